@@ -29,7 +29,9 @@ def test_cubes_overlapping_along_x():
 
 
 def test_cubes_touching_and_separated():
-    assert pair_penetration(unit_cube(), unit_cube((1.0, 0.0, 0.0))) == pytest.approx(0.0, abs=1e-12)
+    assert pair_penetration(unit_cube(), unit_cube((1.0, 0.0, 0.0))) == pytest.approx(
+        0.0, abs=1e-12
+    )
     assert pair_penetration(unit_cube(), unit_cube((1.5, 0.0, 0.0))) == pytest.approx(-0.5)
     # Diagonal separation: the gap lower bound is the largest per-axis gap, 0.5 along x here.
     gap = pair_penetration(unit_cube(), unit_cube((1.5, 1.2, 0.0)))
