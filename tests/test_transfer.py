@@ -1,0 +1,303 @@
+"""The transfer matrix on a toy multi-task env whose every episode the test recomputes in numpy."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import Env, State
+from flax import struct
+
+import srsa_jax  # noqa: F401  (XLA flags before jax)
+from srsa_jax import transfer
+from srsa_jax.errors import SrsaError
+from srsa_jax.transfer import PolicyFns, Source
+
+# A 1-D toy: task = (goal, gain, tolerance). The plant moves x by STEP * gain * action; success
+# latches when |x - goal| < tolerance. Each specialist is a PI controller towards its own goal.
+TOY_TASKS = {
+    "toy-a": (0.0, 1.0, 0.05),
+    "toy-b": (0.3, 0.6, 0.10),
+    "toy-c": (-0.6, 1.5, 0.08),
+}
+TOY_IDS = list(TOY_TASKS)
+STEP = 0.25
+EPISODE_LENGTH = 8
+
+
+@struct.dataclass
+class ToySim:
+    x: jax.Array
+    task_index: jax.Array
+    success: jax.Array
+
+
+class ToyMultiTaskEnv(Env):
+    def __init__(self, task_ids):
+        table = np.array([TOY_TASKS[t] for t in task_ids], np.float32)
+        self.goal, self.gain, self.tolerance = (jnp.asarray(table[:, i]) for i in range(3))
+        self.task_ids = list(task_ids)
+        self.episode_length = EPISODE_LENGTH
+
+    def reset(self, rng):
+        # As InsertionEnv.reset: split off a task-choice key, reset_task with the first half.
+        rng, task_rng = jax.random.split(rng)
+        return self.reset_task(rng, jax.random.randint(task_rng, (), 0, len(self.task_ids)))
+
+    def reset_task(self, rng, task_index):
+        x = jax.random.uniform(rng, (), minval=-1.0, maxval=1.0)
+        sim = ToySim(x=x, task_index=jnp.asarray(task_index, jnp.int32), success=jnp.zeros(()))
+        zero = jnp.zeros(())
+        return State(sim, self._obs(sim), zero, zero, {"success": zero},
+                     {"task_index": sim.task_index})
+
+    def step(self, state, action):
+        sim = state.pipeline_state
+        t = sim.task_index
+        x = sim.x + STEP * self.gain[t] * jnp.clip(action[0], -1.0, 1.0)
+        error = jnp.abs(x - self.goal[t])
+        success = jnp.maximum(sim.success, (error < self.tolerance[t]).astype(jnp.float32))
+        sim = sim.replace(x=x, success=success)
+        return state.replace(pipeline_state=sim, obs=self._obs(sim), reward=-error,
+                             metrics={"success": success})
+
+    @staticmethod
+    def _obs(sim):
+        return {"state": jnp.stack([sim.x, jnp.zeros(())]), "privileged_state": sim.x[None]}
+
+    @property
+    def observation_size(self):
+        return {"state": (2,), "privileged_state": (1,)}
+
+    @property
+    def action_size(self):
+        return 1
+
+    @property
+    def backend(self):
+        return "jax"
+
+
+@struct.dataclass
+class ToyPolicyParams:
+    goal: jax.Array  # []
+    kp: jax.Array
+    ki: jax.Array
+
+
+def toy_step(params, carry, obs, episode_start):
+    """PI controller; carry [B] is the integral of the error, reset where an episode starts."""
+    error = params.goal - obs[:, 0]
+    integral = jnp.where(episode_start, 0.0, carry) + error
+    return integral, (params.kp * error + params.ki * integral)[:, None]
+
+
+TOY_POLICY = PolicyFns(step=toy_step, init_carry=lambda params, batch: jnp.zeros((batch,)))
+
+
+def toy_params(task_id):
+    return ToyPolicyParams(goal=jnp.float32(TOY_TASKS[task_id][0]), kp=jnp.float32(1.0),
+                           ki=jnp.float32(0.1))
+
+
+def toy_sources(ids=TOY_IDS):
+    return [Source(t, toy_params(t), uid=f"uid-{t}") for t in ids]
+
+
+def reference_episode(source_id, target_id, x0):
+    """The toy episode in numpy float32: (success, return)."""
+    goal_s = np.float32(TOY_TASKS[source_id][0])
+    goal_t, gain, tolerance = (np.float32(v) for v in TOY_TASKS[target_id])
+    x, integral, success, total = np.float32(x0), np.float32(0), False, 0.0
+    for _ in range(EPISODE_LENGTH):
+        error = goal_s - x
+        integral = integral + error
+        action = np.clip(np.float32(1.0) * error + np.float32(0.1) * integral, -1, 1)
+        x = np.float32(x + np.float32(STEP) * gain * action)
+        distance = abs(x - goal_t)
+        success = success or bool(distance < tolerance)
+        total += -float(distance)
+    return success, total
+
+
+def reference_matrix(seed, episodes, source_ids=TOY_IDS, target_ids=TOY_IDS):
+    successes = np.zeros((len(source_ids), len(target_ids)), np.int64)
+    for t, target_id in enumerate(target_ids):
+        for e in range(episodes):
+            key = transfer.episode_reset_key(seed, e)
+            x0 = float(jax.random.uniform(key, (), minval=-1.0, maxval=1.0))
+            for s, source_id in enumerate(source_ids):
+                successes[s, t] += reference_episode(source_id, target_id, x0)[0]
+    return successes
+
+
+def run(out_dir=None, episodes=8, seed=3, chunk=12, sources=None, **kwargs):
+    return transfer.evaluate_transfer(
+        sources or toy_sources(), TOY_IDS, episodes, seed, chunk, out_dir,
+        env=ToyMultiTaskEnv(TOY_IDS), policy=TOY_POLICY, **kwargs,
+    )
+
+
+def test_matrix_counts_every_episode_as_the_reference_does(tmp_path):
+    result = run(tmp_path, episodes=8, seed=3, chunk=12)
+    expected = reference_matrix(3, 8)
+    assert result.counts.tolist() == [[8] * 3] * 3
+    np.testing.assert_array_equal(result.success_sum, expected)
+    # The toy is built so transfer is partial: neither all-zero nor all-one off the diagonal.
+    assert 0 < expected.sum() < expected.size * 8
+    assert 0 < result.success[0, 1] < 1 or 0 < result.success[1, 0] < 1
+    saved = np.load(tmp_path / transfer.MATRIX_FILE)
+    np.testing.assert_array_equal(saved["success"], expected / 8)
+    assert saved["source_ids"].tolist() == TOY_IDS and bool(saved["complete"])
+    lines = (tmp_path / transfer.CSV_FILE).read_text().splitlines()
+    assert lines[0].startswith("source_id,target_id,success,successes,episodes")
+    assert len(lines) == 10
+    first = lines[1].split(",")
+    assert first[:2] == ["toy-a", "toy-a"] and int(first[3]) == expected[0, 0]
+    assert (tmp_path / transfer.HEATMAP_FILE).stat().st_size > 1000
+
+
+def test_resume_after_interruption_is_bitwise_identical(tmp_path):
+    whole = run(tmp_path / "whole", episodes=8, chunk=6)
+
+    def interrupt_after_first(chunk_number, partial):
+        if chunk_number == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "cut", episodes=8, chunk=6, on_chunk=interrupt_after_first)
+    partial = transfer.load_partial(tmp_path / "cut" / transfer.MATRIX_FILE)
+    assert 0 < partial["counts"].sum() < 72 and not bool(partial["complete"])
+    resumed = run(tmp_path / "cut", episodes=8, chunk=6)
+    assert resumed.episodes_run == 72 - partial["counts"].sum()
+    np.testing.assert_array_equal(resumed.success_sum, whole.success_sum)
+    np.testing.assert_array_equal(resumed.counts, whole.counts)
+    assert resumed.return_sum.tobytes() == whole.return_sum.tobytes()
+
+    # Extending the same run to more episodes reuses the first 8 and agrees with a fresh 12.
+    extended = run(tmp_path / "cut", episodes=12, chunk=9)
+    assert extended.episodes_run == 36
+    np.testing.assert_array_equal(extended.success_sum, reference_matrix(3, 12))
+
+
+def test_resume_refuses_a_different_run(tmp_path):
+    run(tmp_path, episodes=4, seed=3)
+    with pytest.raises(SrsaError, match="different run"):
+        run(tmp_path, episodes=4, seed=4)
+    fresh = run(tmp_path, episodes=4, seed=4, fresh=True)
+    np.testing.assert_array_equal(fresh.success_sum, reference_matrix(4, 4))
+
+
+def test_diagonal_equals_single_pair_evaluation():
+    matrix = run(episodes=16, seed=11, chunk=64)
+    for i, task_id in enumerate(TOY_IDS):
+        single = transfer.evaluate_single(
+            toy_params(task_id), task_id, 16, 11, env=ToyMultiTaskEnv([task_id]),
+            policy=TOY_POLICY,
+        )
+        assert single.successes == matrix.success_sum[i, i]
+        assert single.episodes == 16
+        assert single.mean_return == pytest.approx(matrix.mean_return[i, i], rel=1e-6)
+        assert single.interval[0] <= single.rate <= single.interval[1]
+
+
+def test_same_policy_twice_in_one_chunk_gives_identical_rows():
+    sources = toy_sources(["toy-b", "toy-a", "toy-b"])
+    result = run(episodes=8, chunk=1024, sources=sources)
+    assert result.success_sum[0].tolist() == result.success_sum[2].tolist()
+    assert result.return_sum[0].tobytes() == result.return_sum[2].tobytes()
+    assert result.success_sum[0].tolist() != result.success_sum[1].tolist()
+
+
+def test_plan_covers_each_remaining_episode_once_in_prefix_order():
+    rng = np.random.default_rng(0)
+    counts = rng.integers(0, 6, size=(5, 4))
+    layout = transfer.plan_layout(5, 4, 6, chunk_size=7, num_devices=2)
+    assert layout.sources_per_chunk == 5 and layout.slots_per_source == 2
+    seen = {}
+    progress = counts.copy()
+    for plan in transfer.plan_chunks(counts, 6, layout):
+        rows, cols = np.nonzero(plan.valid)
+        for r, c in zip(rows, cols, strict=True):
+            s, t, e = plan.source_rows[r], plan.target_index[r, c], plan.episode_index[r, c]
+            assert e == progress[s, t], "episodes of a pair must run in order"
+            progress[s, t] += 1
+            seen[(s, t, e)] = seen.get((s, t, e), 0) + 1
+    assert (progress == 6).all()
+    assert len(seen) == int((6 - counts).sum()) and set(seen.values()) == {1}
+
+
+def test_wilson_interval_by_hand():
+    low, high = transfer.wilson_interval(8, 10)
+    assert float(low) == pytest.approx(0.490157, abs=2e-6)
+    assert float(high) == pytest.approx(0.943319, abs=2e-6)
+    low, high = transfer.wilson_interval(0, 0)
+    assert (float(low), float(high)) == (0.0, 1.0)
+
+
+def test_reset_keys_are_those_of_a_split_seed():
+    key = jax.random.PRNGKey(5)
+    for episode in (0, 3, 9):
+        expected = jax.random.split(jax.random.split(key, 10)[episode])[0]
+        assert (transfer.episode_reset_key(5, episode) == expected).all()
+    assert not (transfer.episode_reset_key(5, 3) == transfer.episode_reset_key(6, 3)).all()
+
+
+def tiny_learner_policies(count, obs_size=2, action_size=1):
+    """Randomly initialised policies of the learner's real LSTM actor (tiny widths)."""
+    from srsa_jax.agents import networks
+
+    policies = []
+    for i in range(count):
+        agent = networks.init_agent_params(
+            jax.random.PRNGKey(100 + i), obs_size, 1, action_size, lstm_size=8,
+            actor_hidden_sizes=(8,), critic_hidden_sizes=(8,),
+        )
+        # Scale the (near-zero) mean head up so the random policies actually move the toy.
+        actor = jax.tree_util.tree_map_with_path(
+            lambda path, x: x * 300.0 if "mean" in jax.tree_util.keystr(path) else x, agent.actor
+        )
+        normalizer = networks.sub_normalizer(networks.init_normalizer(obs_size, 1), "state")
+        policies.append(networks.PolicyParams(normalizer=normalizer, actor=actor))
+    return policies
+
+
+def test_diagonal_equals_learner_evaluate_policy_on_a_single_task_env():
+    from srsa_jax.agents.evaluate import evaluate_policy
+
+    policies = tiny_learner_policies(3)
+    sources = [Source(t, p) for t, p in zip(TOY_IDS, policies, strict=True)]
+    matrix = transfer.evaluate_transfer(
+        sources, TOY_IDS, 16, 2, 1024, None, env=ToyMultiTaskEnv(TOY_IDS)
+    )
+    assert 0 < matrix.success_sum.sum() < 9 * 16
+    for i, task_id in enumerate(TOY_IDS):
+        single = evaluate_policy(ToyMultiTaskEnv([task_id]), policies[i], 16, 2)
+        assert single.successes == matrix.success_sum[i, i]
+        assert single.mean_return == pytest.approx(matrix.mean_return[i, i], rel=1e-5)
+
+
+MULTI_DEVICE_SCRIPT = """
+import json, sys
+import srsa_jax, jax
+sys.path.insert(0, {tests!r})
+import test_transfer as t
+assert jax.device_count() == 2, jax.devices()
+r = t.run(episodes=6, chunk=10)
+print(json.dumps(r.success_sum.tolist()))
+"""
+
+
+def test_sharded_over_two_devices_gives_the_same_matrix():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
+    script = MULTI_DEVICE_SCRIPT.format(tests=os.path.dirname(__file__))
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    sharded = json.loads(done.stdout.strip().splitlines()[-1])
+    assert sharded == reference_matrix(3, 6).tolist()
