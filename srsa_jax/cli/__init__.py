@@ -44,6 +44,9 @@ def main(argv: list[str] | None = None) -> int:
     except SrsaError as err:
         print(f"srsa: error: {err}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `srsa tasks list | head`
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print("srsa: interrupted; everything written so far is kept and resumable", file=sys.stderr)
         return 130
