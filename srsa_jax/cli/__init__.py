@@ -10,6 +10,7 @@ from srsa_jax.errors import SrsaError
 SUBCOMMAND_MODULES = (
     "tasks",
     "render",
+    "disassembly",
     "train",
     "evaluate",
     "features",
