@@ -130,7 +130,7 @@ def _plug_inertial(task: Task) -> str:
     full = [inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2],
             inertia[1, 2]]  # fmt: skip
     return (
-        f'<inertial pos="{_floats(com)}" mass="{task.plug_mass:.6g}" '
+        f'<inertial pos="{_floats(com)}" mass="{task.plug_mass:.9g}" '
         f'fullinertia="{_floats(full)}"/>'
     )
 
