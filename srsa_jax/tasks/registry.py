@@ -23,15 +23,21 @@ def _automate_module():
     """srsa_jax.tasks.automate, or None while it does not exist."""
     try:
         from srsa_jax.tasks import automate
-    except ImportError:
-        return None
+    except ModuleNotFoundError as err:
+        if err.name == "srsa_jax.tasks.automate":
+            return None
+        raise
     if not hasattr(automate, "list_automate_ids") or not hasattr(automate, "load_automate_task"):
         return None
     return automate
 
 
 def _resolve_automate_dir(automate_dir, required: bool) -> Path | None:
-    """The AutoMate directory, or None when none is configured and it is not required."""
+    """The AutoMate directory, or None when none is configured and it is not required.
+
+    A directory the caller names explicitly must be valid; the default one may be missing.
+    """
+    required = required or automate_dir is not None
     if automate_dir is None and not required and paths.default_automate_dir() is None:
         return None
     try:
