@@ -1,4 +1,4 @@
-"""The procedural catalogue, the registry and point clouds (CPU, about 30 s)."""
+"""The procedural catalogue, the registry and point clouds (CPU, 30-45 s on 2 cores)."""
 
 import collections
 
@@ -205,7 +205,7 @@ def test_assembled_pose_plug_rests_on_floor_and_sticks_out(tasks):
         z_axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
         np.testing.assert_allclose(z_axis, [0, 0, -1], atol=1e-12)  # fingertip z points down
         assert plug_hi[2] - position[2] == pytest.approx(8 * MM)
-        assert np.all(position[:2] > plug_lo[:2]) and np.all(position[:2] < plug_hi[:2]), t.id
+        assert winding_number(position[None], triangles_of(t.plug_mesh))[0] > 0.5, t.id
 
 
 def test_plug_walls_are_clearance_from_hole_walls(tasks):
