@@ -1,6 +1,7 @@
 """The procedural catalogue, the registry and point clouds (CPU, 30-45 s on 2 cores)."""
 
 import collections
+import dataclasses
 
 import numpy as np
 import pytest
@@ -343,3 +344,42 @@ def test_point_clouds_shape_determinism_and_surface():
     plug_share = np.mean(d_plug < 1e-6)
     expected = t.plug_mesh.area / (t.plug_mesh.area + t.socket_mesh.area)
     assert plug_share == pytest.approx(expected, abs=0.07)  # area-weighted over both parts
+
+
+def test_registry_wires_in_the_automate_family(monkeypatch, tmp_path):
+    """With an importer and a directory, ids of both families list and load; names resolve."""
+    import sys
+    import types
+
+    import srsa_jax.tasks as tasks_package
+    from srsa_jax.tasks import registry
+
+    (tmp_path / "mesh").mkdir()
+    base = get_task(SMOKE_TASK_IDS[0])
+    loaded = []
+
+    def load_automate_task(asset_id, root):
+        loaded.append((asset_id, root))
+        return dataclasses.replace(base, id=asset_id, source="automate", shape="automate")
+
+    fake = types.ModuleType("srsa_jax.tasks.automate")
+    fake.list_automate_ids = lambda root: ["01029", "01036"]
+    fake.load_automate_task = load_automate_task
+    monkeypatch.setitem(sys.modules, "srsa_jax.tasks.automate", fake)
+    monkeypatch.setattr(tasks_package, "automate", fake, raising=False)
+    registry._automate_ids.cache_clear()
+    try:
+        both = list_task_ids(automate_dir=tmp_path)
+        assert both[-2:] == ["01029", "01036"] and len(both) == len(procedural.catalogue()) + 2
+        assert list_task_ids("automate", tmp_path) == ["01029", "01036"]
+        assert task_set("automate", tmp_path) == ["01029", "01036"]
+        task = get_task("01029", automate_dir=tmp_path)
+        assert task.source == "automate" and loaded == [("01029", tmp_path)]
+        assert get_task("01029", automate_dir=tmp_path) is task  # cached
+        with pytest.raises(SrsaError, match="01029"):
+            get_task("01028", automate_dir=tmp_path)
+        with pytest.raises(SrsaError, match="mesh"):
+            list_task_ids("automate", tmp_path / "missing")
+    finally:
+        registry._automate_ids.cache_clear()
+        registry._get_task.cache_clear()
