@@ -16,6 +16,8 @@ os.rename, and JSON files go through srsa_jax.io. A crash mid-add leaves the lib
 half-staged directory is ignored by readers and removed by the next writer.
 """
 
+from __future__ import annotations
+
 import dataclasses
 import datetime
 import functools
@@ -50,20 +52,33 @@ _TASK_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+=-]*$")
 
 @dataclasses.dataclass(frozen=True)
 class PolicyIO:
-    """How the library reads a checkpoint directory into policy parameters (a pytree)."""
+    """How the library reads checkpoints.
+
+    load(path) -> policy parameters (a pytree); resolve(path) -> the folder to copy into an entry
+    (e.g. the best step of a training run); top-level names in `exclude` are not copied (e.g. the
+    full training state beside the policy).
+    """
 
     load: Callable[[Path], Any]
+    resolve: Callable[[Path], Path] = Path
+    exclude: tuple[str, ...] = ()
 
 
 def default_policy_io() -> PolicyIO:
-    """The learner's orbax checkpoints (srsa_jax.agents.checkpoint)."""
+    """The learner's orbax checkpoints (srsa_jax.agents.checkpoint): a run folder, a checkpoints
+    folder or one step folder; only the step's policy/ and meta/ are copied."""
 
     def load(path: Path):
         from srsa_jax.agents.checkpoint import load_policy_params
 
         return load_policy_params(path)
 
-    return PolicyIO(load=load)
+    def resolve(path: Path) -> Path:
+        from srsa_jax.agents.checkpoint import resolve_policy_dir
+
+        return resolve_policy_dir(path)
+
+    return PolicyIO(load=load, resolve=resolve, exclude=("state",))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,7 +240,29 @@ class SkillLibrary:
                 problems.append(Problem(child.name, reason))
             else:
                 entries.append(entry)
+        seen = {entry.task_id for entry in entries} | {problem.task_id for problem in problems}
+        for task_id, old in self._trashed().items():
+            if task_id not in seen:
+                entry, _ = self._read_entry(old, reference, task_id)
+                if entry is not None:
+                    entries.append(entry)
+        entries.sort(key=lambda entry: entry.task_id)
         return Listing(entries, problems)
+
+    def _trashed(self) -> dict[str, Path]:
+        """Entries a crashed replace left in .trash, by task id: still the library's until the
+        next writer moves them back."""
+        found: dict[str, Path] = {}
+        trash = self.path / TRASH_DIR
+        if trash.is_dir():
+            for old in sorted(trash.iterdir()):
+                try:
+                    task_id = json.loads((old / SKILL_FILE).read_text())["task_id"]
+                except (OSError, ValueError, KeyError, TypeError):
+                    continue
+                if isinstance(task_id, str) and _TASK_ID.match(task_id):
+                    found.setdefault(task_id, old)
+        return found
 
     def list(self) -> list[Entry]:
         """The good entries, sorted by task id; `self.problems` holds the bad ones by id."""
@@ -247,11 +284,13 @@ class SkillLibrary:
         check_task_id(task_id)
         child = self.path / task_id
         if not child.is_dir():
+            child = self._trashed().get(task_id)
+        if child is None:
             raise SrsaError(
                 f"task {task_id!r} is not in the skill library {self.path}: "
                 "`srsa library list` shows what is"
             )
-        entry, reason = self._read_entry(child, self.reference_fingerprint())
+        entry, reason = self._read_entry(child, self.reference_fingerprint(), task_id)
         if entry is None:
             raise SrsaError(f"library entry {task_id!r} in {self.path} is unusable: {reason}")
         return entry
@@ -296,7 +335,9 @@ class SkillLibrary:
                     counts[found] = counts.get(found, 0) + 1
         return max(counts, key=lambda k: counts[k]) if counts else None
 
-    def _read_entry(self, child: Path, reference: str | None) -> tuple[Entry | None, str]:
+    def _read_entry(self, child: Path, reference: str | None, task_id: str | None = None
+                    ) -> tuple[Entry | None, str]:
+        task_id = task_id or child.name
         try:
             meta = json.loads((child / SKILL_FILE).read_text())
         except FileNotFoundError:
@@ -305,8 +346,8 @@ class SkillLibrary:
             return None, f"unreadable {SKILL_FILE} ({type(err).__name__}: {err})"
         if not isinstance(meta, dict):
             return None, f"{SKILL_FILE} is not a JSON object"
-        if meta.get("task_id") != child.name:
-            return None, f"{SKILL_FILE} names task {meta.get('task_id')!r}, not {child.name!r}"
+        if meta.get("task_id") != task_id:
+            return None, f"{SKILL_FILE} names task {meta.get('task_id')!r}, not {task_id!r}"
         checkpoint = child / CHECKPOINT_DIR
         if not checkpoint.is_dir() or not any(checkpoint.iterdir()):
             return None, f"missing checkpoint ({checkpoint} is absent or empty)"
@@ -316,7 +357,7 @@ class SkillLibrary:
                 f"mismatched network: fingerprint {fingerprint} differs from the library's "
                 f"{reference}"
             )
-        return Entry(child.name, child, meta), ""
+        return Entry(task_id, child, meta), ""
 
     # Writing.
 
@@ -340,7 +381,8 @@ class SkillLibrary:
         checkpoint_dir = Path(checkpoint_dir)
         if not checkpoint_dir.is_dir():
             raise SrsaError(f"checkpoint {checkpoint_dir} is not a directory: pass the folder the "
-                            "learner wrote (its policy checkpoint)")
+                            "learner wrote (its run folder or a checkpoint step folder)")
+        checkpoint_dir = Path(self.policy_io.resolve(checkpoint_dir))
         self.path.mkdir(parents=True, exist_ok=True)
         self.cleanup()
         destination = self.path / task_id
@@ -354,7 +396,15 @@ class SkillLibrary:
         self._active_staging.add(staging)
         trashed: Path | None = None
         try:
-            shutil.copytree(checkpoint_dir, staging / CHECKPOINT_DIR, symlinks=False)
+            excluded = set(self.policy_io.exclude)
+            shutil.copytree(
+                checkpoint_dir,
+                staging / CHECKPOINT_DIR,
+                symlinks=False,
+                ignore=lambda folder, names: [
+                    n for n in names if Path(folder) == checkpoint_dir and n in excluded
+                ],
+            )
             try:
                 params = self.policy_io.load(staging / CHECKPOINT_DIR)
             except Exception as err:  # noqa: BLE001
@@ -448,15 +498,12 @@ class SkillLibrary:
         """Undoes what crashed writers left: restores trashed entries, drops dead staging dirs."""
         trash = self.path / TRASH_DIR
         if trash.is_dir():
-            for old in sorted(trash.iterdir()):
-                try:
-                    task_id = json.loads((old / SKILL_FILE).read_text())["task_id"]
-                except (OSError, ValueError, KeyError, TypeError):
-                    task_id = None
-                if task_id and _TASK_ID.match(task_id) and not (self.path / task_id).exists():
+            keep = self._trashed()
+            for task_id, old in keep.items():
+                if not (self.path / task_id).exists():
                     os.rename(old, self.path / task_id)
-                else:
-                    shutil.rmtree(old, ignore_errors=True)
+            for old in sorted(trash.iterdir()):
+                shutil.rmtree(old, ignore_errors=True)
         staging = self.path / STAGING_DIR
         if staging.is_dir():
             for partial in sorted(staging.iterdir()):
@@ -476,3 +523,155 @@ class SkillLibrary:
     def work_dir(self, task_id: str) -> Path:
         """Where `srsa library build` trains the specialist of `task_id` before adding it."""
         return self.path / WORK_DIR / check_task_id(task_id)
+
+
+# Building a library: one specialist per task.
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainedSkill:
+    """What a trainer hands back: where its policy checkpoint is and how it was made."""
+
+    checkpoint_dir: Path
+    training_steps: int
+    config: Mapping[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class OwnTaskSuccess:
+    successes: int
+    episodes: int
+    rate: float
+    interval: tuple[float, float]
+    seed: int
+
+    def to_json(self) -> dict:
+        return {
+            "rate": self.rate,
+            "successes": self.successes,
+            "episodes": self.episodes,
+            "interval": list(self.interval),
+            "interval_kind": "wilson95",
+            "seed": self.seed,
+            "deterministic": True,
+        }
+
+
+# trainer(task_id, work_dir, resume) -> TrainedSkill; evaluator(params, task_id) -> OwnTaskSuccess
+Trainer = Callable[[str, Path, bool], TrainedSkill]
+Evaluator = Callable[[Any, str], OwnTaskSuccess]
+
+
+def learner_trainer(preset: str = "gpu", overrides=(), env_overrides=(), seed: int | None = None
+                    ) -> Trainer:
+    """Trains with srsa_jax.agents.train on envs.make_env([task]) (learner preset + overrides)."""
+
+    def train_task(task_id: str, work_dir: Path, resume: bool) -> TrainedSkill:
+        from envs import make_env
+        from envs.insertion import default_config as env_default_config
+        from srsa_jax.agents import train as learner
+        from srsa_jax.agents.config import default_config, presets
+        from srsa_jax.config import apply_overrides
+
+        table = presets()
+        if preset not in table:
+            raise SrsaError(f"unknown preset {preset!r}; known: {', '.join(sorted(table))}")
+        config = default_config()
+        config = apply_overrides(config, [f"{k}={v!r}" for k, v in table[preset].items()])
+        config = apply_overrides(config, list(overrides))
+        if seed is not None:
+            config.seed = int(seed)
+        env_config = apply_overrides(env_default_config(), list(env_overrides))
+        env = make_env([task_id], env_config)
+        summary = learner.train(
+            env, config, work_dir, resume=resume,
+            extra_meta={"task_id": task_id, "env_config": env_config.to_dict()},
+        )
+        return TrainedSkill(
+            checkpoint_dir=Path(work_dir),
+            training_steps=int(summary.env_steps),
+            config={"learner": config.to_dict(), "env": env_config.to_dict(), "preset": preset},
+        )
+
+    return train_task
+
+
+def transfer_evaluator(episodes: int, seed: int = 0, env_overrides=(), chunk_size: int = 4096
+                       ) -> Evaluator:
+    """Own-task success with the transfer matrix's seeding (equal to its diagonal entry)."""
+
+    def evaluate(params, task_id: str) -> OwnTaskSuccess:
+        from envs import make_env
+        from envs.insertion import default_config as env_default_config
+        from srsa_jax.config import apply_overrides
+        from srsa_jax.transfer import evaluate_single
+
+        env = make_env([task_id], apply_overrides(env_default_config(), list(env_overrides)))
+        result = evaluate_single(params, task_id, episodes, seed, env=env, chunk_size=chunk_size)
+        return OwnTaskSuccess(result.successes, result.episodes, result.rate, result.interval,
+                              seed)
+
+    return evaluate
+
+
+@dataclasses.dataclass(frozen=True)
+class BuildReport:
+    added: list[str]
+    already_present: list[str]
+    skipped: list[Problem]
+
+
+def build_library(
+    library: SkillLibrary,
+    task_ids,
+    *,
+    trainer: Trainer,
+    evaluator: Evaluator,
+    task_set: str | None = None,
+    keep_work: bool = False,
+    print_fn=print,
+) -> BuildReport:
+    """Trains, evaluates and adds a specialist for every task of `task_ids` not yet present.
+
+    Resumable: each task trains in `<lib>/.work/<task_id>/` with the learner's resume, and enters
+    the library only once complete (atomic add), so a killed build reruns from where it stopped.
+    Entries that exist but are unusable are reported and left alone (remove them to rebuild).
+    """
+    library.path.mkdir(parents=True, exist_ok=True)
+    library.cleanup()
+    present = {entry.task_id for entry in library.list()}
+    broken = {problem.task_id: problem.reason for problem in library.problems}
+    added, already, skipped = [], [], []
+    todo = [t for t in task_ids if t not in present and t not in broken]
+    for task_id in task_ids:
+        if task_id in present:
+            already.append(task_id)
+        elif task_id in broken:
+            skipped.append(Problem(task_id, broken[task_id]))
+            print_fn(f"skipping {task_id}: its entry is unusable ({broken[task_id]}); "
+                     f"`srsa library remove {task_id}` to rebuild it")
+    for number, task_id in enumerate(todo, 1):
+        work = library.work_dir(task_id)
+        resuming = work.exists()
+        print_fn(f"[{number}/{len(todo)}] {task_id}: {'resuming' if resuming else 'training'} "
+                 f"in {work}")
+        work.mkdir(parents=True, exist_ok=True)
+        trained = trainer(task_id, work, resuming)
+        params = library.policy_io.load(Path(trained.checkpoint_dir))
+        own = evaluator(params, task_id)
+        print_fn(f"[{number}/{len(todo)}] {task_id}: own-task success {own.rate:.3f} "
+                 f"[{own.interval[0]:.3f}, {own.interval[1]:.3f}] over {own.episodes} episodes")
+        library.add(
+            task_id,
+            trained.checkpoint_dir,
+            {
+                "task_set": task_set,
+                "success": own.to_json(),
+                "training_steps": trained.training_steps,
+                "config": dict(trained.config),
+            },
+        )
+        added.append(task_id)
+        if not keep_work:
+            shutil.rmtree(work, ignore_errors=True)
+    return BuildReport(added, already, skipped)

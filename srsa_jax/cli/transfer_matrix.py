@@ -1,0 +1,86 @@
+"""`srsa transfer-matrix`: every library skill zero-shot on every target task, resumable."""
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from srsa_jax.errors import SrsaError
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "transfer-matrix",
+        help="zero-shot success of every library skill on every target task (.npz, .csv, .png)",
+    )
+    parser.add_argument("--library", type=Path, default=Path("library"))
+    parser.add_argument("--targets", required=True,
+                        help="target task set (procedural, smoke, automate, ...) or ids a,b,c")
+    parser.add_argument("--sources", default=None,
+                        help="comma-separated source task ids (default: every library entry)")
+    parser.add_argument("--episodes", type=int, default=1000, help="episodes per pair")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output directory (default runs/transfer/<targets>)")
+    parser.add_argument("--chunk", type=int, default=16384, help="env slots per chunk")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--fresh", action="store_true",
+                        help="discard a saved partial run in --out instead of resuming it")
+    parser.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="env config override (repeatable)")
+    parser.add_argument("--automate-dir", default=None)
+    parser.set_defaults(func=run)
+
+
+def _duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = int(seconds)
+    return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+def print_progress(info) -> None:
+    print(
+        f"pairs {info.pairs_done}/{info.pairs_total}  episodes {info.episodes_done:,}/"
+        f"{info.episodes_total:,}  {info.episodes_per_s:,.0f} episodes/s  "
+        f"elapsed {_duration(info.elapsed_s)}  left {_duration(info.eta_s)}",
+        flush=True,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from envs import make_env
+    from envs.insertion import default_config as env_default_config
+    from srsa_jax.config import apply_overrides
+    from srsa_jax.library import SkillLibrary
+    from srsa_jax.tasks import task_set
+    from srsa_jax.transfer import transfer_matrix
+
+    if not args.library.is_dir():
+        raise SrsaError(f"no skill library at {args.library}: build one with "
+                        "`srsa library build --tasks SET` or pass --library DIR")
+    target_ids = task_set(args.targets, args.automate_dir)
+    out = args.out or Path("runs") / "transfer" / args.targets.replace(",", "_")[:80]
+    env_config = apply_overrides(env_default_config(), args.env_set)
+    sources = [s.strip() for s in args.sources.split(",") if s.strip()] if args.sources else None
+    result = transfer_matrix(
+        SkillLibrary(args.library),
+        target_ids,
+        args.episodes,
+        args.seed,
+        args.chunk,
+        out,
+        source_ids=sources,
+        env_factory=lambda ids: make_env(list(ids), env_config),
+        progress=print_progress,
+        fresh=args.fresh,
+    )
+    for problem in result.problems:
+        print(f"skipped source {problem.task_id}: {problem.reason}", file=sys.stderr)
+    print(
+        f"{len(result.source_ids)} sources x {len(result.target_ids)} targets x "
+        f"{args.episodes} episodes: {result.episodes_run:,} episodes run in "
+        f"{_duration(result.wall_s)} ({result.episodes_per_s:,.0f} episodes/s)"
+    )
+    for kind, path in result.paths.items():
+        print(f"{kind}: {path}")
+    return 0
