@@ -6,6 +6,7 @@ The AutoMate family is read from a user-given directory; its importer lives in
 
 import difflib
 import functools
+import importlib
 import os
 from pathlib import Path
 
@@ -22,7 +23,7 @@ EASY_MIN_CLEARANCE = 0.5e-3  # m
 def _automate_module():
     """srsa_jax.tasks.automate, or None while it does not exist."""
     try:
-        from srsa_jax.tasks import automate
+        automate = importlib.import_module("srsa_jax.tasks.automate")
     except ModuleNotFoundError as err:
         if err.name == "srsa_jax.tasks.automate":
             return None
