@@ -1,0 +1,286 @@
+"""Orbax checkpoints of training runs and deployable policies.
+
+Layout of a run directory:
+
+    <out>/config.json                 learner config, env facts, network sizes
+    <out>/checkpoints/<iteration>/    the last `keep` checkpoints (orbax, atomic: a step folder
+        state/                        exists only once complete)
+        policy/                       actor, critic and normaliser (what --init and the library use)
+        meta/metadata                 JSON: sizes, config, metrics, history up to this iteration
+    <out>/best/<iteration>/           policy + meta of the best checkpoint by success rate
+
+Resume (`--resume`) restores the whole `TrainingState` of the latest checkpoint: parameters,
+optimiser states, normaliser, RNG keys, iteration count, and, by default, the env states, LSTM
+carries, episode rings and SIL replay, so the next iteration is the one an uninterrupted run would
+have done. With checkpoint.save_env_state=False the env is re-seeded instead (a fresh reset from
+a key derived from the seed and the iteration, zero carries, an emptied episode ring): smaller
+checkpoints, the same learning state, but not the same random stream. With
+checkpoint.save_replay=False the replay restarts empty. A resume needs the same device count.
+"""
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+from brax.training import types as brax_types
+from brax.training.acme import running_statistics
+
+from srsa_jax.agents import networks
+from srsa_jax.agents.networks import AgentParams, PolicyParams
+from srsa_jax.errors import SrsaError
+
+POLICY_FORMAT = "srsa_jax.policy/1"
+
+
+def normalizer_to_dict(normalizer) -> dict:
+    return {
+        "mean": normalizer.mean,
+        "std": normalizer.std,
+        "summed_variance": normalizer.summed_variance,
+        "count_hi": normalizer.count.hi,
+        "count_lo": normalizer.count.lo,
+    }
+
+
+def normalizer_from_dict(d: dict) -> running_statistics.RunningStatisticsState:
+    return running_statistics.RunningStatisticsState(
+        count=brax_types.UInt64(hi=np.asarray(d["count_hi"]), lo=np.asarray(d["count_lo"])),
+        mean=d["mean"],
+        summed_variance=d["summed_variance"],
+        std=d["std"],
+        std_eps=0.0,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentBundle:
+    params: AgentParams
+    normalizer: running_statistics.RunningStatisticsState
+    meta: dict
+
+
+def _manager(directory: Path, keep: int) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=keep, create=True, enable_async_checkpointing=False
+    )
+    return ocp.CheckpointManager(directory, options=options)
+
+
+def _to_host(tree):
+    return jax.tree.map(np.asarray, jax.device_get(tree))
+
+
+class CheckpointStore:
+    """The checkpoints of one run: the last `keep` full states plus the best policy."""
+
+    def __init__(self, out_dir: str | Path, keep: int = 3):
+        self.out_dir = Path(out_dir)
+        self.directory = self.out_dir / "checkpoints"
+        self.best_directory = self.out_dir / "best"
+        self._manager = _manager(self.directory, keep)
+        self._best = _manager(self.best_directory, 1)
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def latest_path(self) -> str | None:
+        step = self.latest_step()
+        return None if step is None else str(self.directory / str(step))
+
+    def best_path(self) -> str | None:
+        step = self._best.latest_step()
+        return None if step is None else str(self.best_directory / str(step))
+
+    def best_success(self) -> float | None:
+        path = self.best_path()
+        if path is None:
+            return None
+        return read_meta(Path(path)).get("metrics", {}).get("success_rate")
+
+    def save(self, trainer, state, step: int, meta: dict, history: list) -> bool:
+        """Saves the state at `step`; also as the best policy if its success rate is the best so
+        far. Returns whether it was the best."""
+        cfg = trainer.config.checkpoint
+        saved = state
+        if not cfg.save_env_state:
+            saved = saved.replace(env_state=None, carry=None, episode_start=None, ring=None)
+        if not cfg.save_replay:
+            saved = saved.replace(replay=None)
+        policy = _policy_tree(state)
+        meta = {**meta, "format": POLICY_FORMAT, "lstm_size": trainer.config.network.lstm_size}
+        full_meta = {**meta, "history": history}
+        self._manager.save(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(_to_host(saved)),
+                policy=ocp.args.StandardSave(policy),
+                meta=ocp.args.JsonSave(_jsonable(full_meta)),
+            ),
+            force=True,
+        )
+        self._manager.wait_until_finished()
+        success = meta.get("metrics", {}).get("success_rate")
+        best = self.best_success()
+        improved = (
+            success is not None
+            and math.isfinite(success)
+            and (best is None or success > best or self._best.latest_step() is None)
+        )
+        if improved:
+            self._best.save(
+                step,
+                args=ocp.args.Composite(
+                    policy=ocp.args.StandardSave(policy),
+                    meta=ocp.args.JsonSave(_jsonable(meta)),
+                ),
+                force=True,
+            )
+            self._best.wait_until_finished()
+        return improved
+
+    def restore_training(self, trainer, config):
+        """(TrainingState, history, best success) of the latest checkpoint."""
+        step = self.latest_step()
+        fresh = trainer.init_state(config.seed)
+        cfg = config.checkpoint
+        target = fresh
+        if not cfg.save_env_state:
+            target = target.replace(env_state=None, carry=None, episode_start=None, ring=None)
+        if not cfg.save_replay:
+            target = target.replace(replay=None)
+        try:
+            restored = self._manager.restore(
+                step,
+                args=ocp.args.Composite(state=ocp.args.StandardRestore(_to_host(target))),
+            ).state
+        except (ValueError, KeyError, TypeError) as err:
+            raise SrsaError(
+                f"checkpoint {self.directory / str(step)} does not match this run's config or "
+                f"device count ({err}); resume with the config it was saved with"
+            ) from err
+        iteration = int(np.asarray(restored.iteration)[0])
+        if not cfg.save_env_state:
+            restored = restored.replace(
+                env_state=fresh.env_state,
+                carry=fresh.carry,
+                episode_start=fresh.episode_start,
+                ring=fresh.ring,
+            )
+            restored = trainer.reseed_envs(restored, config.seed, iteration)
+        if not cfg.save_replay:
+            restored = restored.replace(replay=fresh.replay)
+        meta = read_meta(self.directory / str(step))
+        return restored, list(meta.get("history", [])), self.best_success()
+
+
+def _policy_tree(state) -> dict:
+    params = jax.tree.map(lambda x: np.asarray(x[0]), jax.device_get(state.params))
+    normalizer = jax.tree.map(lambda x: np.asarray(x[0]), jax.device_get(state.normalizer))
+    return {
+        "actor": params.actor,
+        "critic": params.critic,
+        "normalizer": normalizer_to_dict(normalizer),
+    }
+
+
+def _jsonable(obj: Any):
+    return json.loads(json.dumps(obj, default=_json_default))
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, tuple | Path):
+        return list(obj) if isinstance(obj, tuple) else str(obj)
+    return str(obj)
+
+
+def read_meta(step_dir: Path) -> dict:
+    path = Path(step_dir) / "meta" / "metadata"
+    if not path.exists():
+        return {}
+    return json.loads(path.read_text())
+
+
+def resolve_policy_dir(path: str | Path) -> Path:
+    """A step folder holding `policy/` from a step folder, a manager folder or a run folder
+    (the run's best checkpoint, else its latest)."""
+    path = Path(path)
+    if (path / "policy").is_dir():
+        return path
+    for sub in ("best", "checkpoints", "."):
+        folder = path / sub
+        if not folder.is_dir():
+            continue
+        steps = sorted(
+            int(p.name) for p in folder.iterdir() if p.name.isdigit() and (p / "policy").is_dir()
+        )
+        if steps:
+            return folder / str(steps[-1])
+    raise SrsaError(
+        f"no policy checkpoint at {path}: pass a run folder (with best/ or checkpoints/), "
+        "a checkpoints folder, or one checkpoint step folder"
+    )
+
+
+def load_agent_bundle(path: str | Path) -> AgentBundle:
+    """Actor, critic and normaliser of a saved policy (no training script needed)."""
+    step_dir = resolve_policy_dir(path)
+    tree = ocp.StandardCheckpointer().restore(step_dir / "policy")
+    tree = jax.tree.map(jnp.asarray, tree)
+    params = AgentParams(actor=tree["actor"], critic=tree["critic"])
+    return AgentBundle(params, normalizer_from_dict(tree["normalizer"]), read_meta(step_dir))
+
+
+def load_policy_params(path: str | Path) -> PolicyParams:
+    """The deployable `PolicyParams` of a saved policy (stack several with jax.tree.map)."""
+    bundle = load_agent_bundle(path)
+    return networks.policy_params_from(bundle.params, bundle.normalizer)
+
+
+def load_policy(path: str | Path):
+    """(inference function, meta): fn(carry, obs_state [B, Da], episode_start [B]) ->
+    (carry, action [B, A]), jitted and deterministic; start with
+    networks.init_policy_carry(B, meta["lstm_size"])."""
+    policy_params = load_policy_params(path)
+    meta = dict(read_meta(resolve_policy_dir(path)))
+    meta.setdefault("lstm_size", networks.lstm_size_of(policy_params.actor))
+
+    @jax.jit
+    def infer(carry, obs_state, episode_start):
+        return networks.policy_step(policy_params, carry, obs_state, episode_start)
+
+    return infer, meta
+
+
+def check_shapes(expected, got, what: str) -> None:
+    """SrsaError naming the first parameter whose presence or shape differs."""
+    exp = {
+        jax.tree_util.keystr(k): np.shape(v)
+        for k, v in jax.tree_util.tree_leaves_with_path(expected)
+    }
+    have = {
+        jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(got)
+    }
+    for name, shape in exp.items():
+        if name not in have:
+            raise SrsaError(
+                f"{what}: parameter {name} (shape {shape}) is missing from the checkpoint"
+            )
+        if tuple(have[name]) != tuple(shape):
+            raise SrsaError(
+                f"{what}: parameter {name} has shape {tuple(have[name])} in the checkpoint but "
+                f"this network needs {tuple(shape)}; check the task's observation/action sizes "
+                "and network.* settings"
+            )
+    extra = sorted(set(have) - set(exp))
+    if extra:
+        raise SrsaError(f"{what}: checkpoint has parameters this network lacks: {extra[:3]}")

@@ -1,0 +1,81 @@
+"""The learner's `default_config()`: seed Table 1 (PPO + SIL) plus run settings.
+
+Every value is overridable from the CLI with `--set key=value` (srsa_jax.config.apply_overrides).
+Batch sizes are totals over all local devices; each device takes an equal share.
+"""
+
+from ml_collections import ConfigDict
+
+
+def default_config() -> ConfigDict:
+    cfg = ConfigDict()
+    cfg.seed = 0
+    cfg.num_envs = 4096
+    cfg.total_env_steps = 50_000_000
+    # None: take the episode length from the env (its `episode_length` attribute or config).
+    cfg.episode_length = None
+    # Auto-reset: False restarts each env from its cached first state (brax/playground default,
+    # cheap); True draws a fresh reset at every episode end (one env.reset per step, exact).
+    cfg.full_reset = False
+    cfg.success_key = "success"
+
+    cfg.network = ConfigDict()
+    cfg.network.lstm_size = 256
+    cfg.network.actor_hidden_sizes = (256, 128, 64)
+    cfg.network.critic_hidden_sizes = (256, 128, 64)
+
+    cfg.ppo = ConfigDict()
+    cfg.ppo.horizon = 32
+    cfg.ppo.learning_rate = 1e-4
+    cfg.ppo.gamma = 0.99
+    cfg.ppo.gae_lambda = 0.95
+    cfg.ppo.entropy_coef = 0.0
+    cfg.ppo.critic_coef = 2.0
+    cfg.ppo.clip_eps = 0.2
+    cfg.ppo.clip_value = True  # rl_games clips the value update to +-clip_eps around the old one
+    cfg.ppo.bounds_loss_coef = 1e-4  # rl_games soft bound on the mean beyond +-1.1
+    cfg.ppo.max_grad_norm = 1.0
+    cfg.ppo.minibatch_size = 8192  # transitions (= sequences x horizon)
+    cfg.ppo.num_epochs = 8
+    cfg.ppo.normalize_advantages = True
+
+    cfg.sil = ConfigDict()
+    cfg.sil.enabled = True
+    cfg.sil.capacity = 100_000
+    cfg.sil.batch_size = 8192
+    cfg.sil.alpha = 0.6  # priority exponent
+    cfg.sil.value_coef = 0.01  # beta
+    cfg.sil.loss_weight = 1.0
+    cfg.sil.num_updates = 1
+    cfg.sil.learning_rate = 1e-4
+
+    cfg.eval = ConfigDict()
+    cfg.eval.interval = 50  # iterations; 0 = only at the end
+    cfg.eval.episodes = 256
+
+    cfg.checkpoint = ConfigDict()
+    cfg.checkpoint.interval = 50  # iterations
+    cfg.checkpoint.keep = 3
+    cfg.checkpoint.save_env_state = True  # False: resume re-seeds the env reset (see checkpoint.py)
+    cfg.checkpoint.save_replay = True
+
+    cfg.log_interval = 1  # iterations between console lines
+    return cfg
+
+
+def presets() -> dict[str, dict]:
+    """Named override sets for `srsa train --preset`."""
+    return {
+        "gpu": {"num_envs": 4096, "ppo.minibatch_size": 8192, "sil.batch_size": 8192},
+        "cpu-smoke": {
+            "num_envs": 8,
+            "total_env_steps": 8 * 32 * 4,
+            "ppo.minibatch_size": 128,
+            "ppo.num_epochs": 2,
+            "sil.batch_size": 128,
+            "sil.capacity": 4096,
+            "eval.interval": 0,
+            "eval.episodes": 8,
+            "checkpoint.interval": 2,
+        },
+    }

@@ -1,0 +1,202 @@
+"""Actor and critic networks, observation normalisation and the deployable policy step.
+
+Actor (seed Table 1): LSTM(lstm_size) -> MLP hidden_sizes with ELU -> Gaussian mean, plus a
+state-independent log-std (initialised to 0). Critic: MLP hidden_sizes with ELU on the privileged
+observation (asymmetric actor-critic). Both inputs are normalised by brax running statistics.
+
+The deployable policy is the pair `PolicyParams` (actor normaliser + actor parameters) and the pure
+function `policy_step`, which rebuilds the network from the parameter shapes, so parameters of
+several policies stacked on a leading axis can be vmapped over without any other metadata.
+"""
+
+from collections.abc import Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from brax.training.acme import running_statistics
+from flax import struct
+
+ACTOR_OBS_KEY = "state"
+CRITIC_OBS_KEY = "privileged_state"
+# rl_games clips normalised inputs to +-5; it keeps rare outliers from saturating the LSTM gates.
+NORMALISED_OBS_CLIP = 5.0
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+Params = Any
+
+
+@struct.dataclass
+class LSTMCarry:
+    """The actor's recurrent state; both fields [..., lstm_size]."""
+
+    cell: jax.Array
+    hidden: jax.Array
+
+
+@struct.dataclass
+class AgentParams:
+    actor: Params
+    critic: Params
+
+
+@struct.dataclass
+class PolicyParams:
+    """What a deployed policy needs: the actor-input normaliser and the actor parameters."""
+
+    normalizer: running_statistics.NestedMeanStd  # mean/std of obs["state"], each [obs_size]
+    actor: Params
+
+
+def init_policy_carry(batch_size: int, lstm_size: int = 256) -> LSTMCarry:
+    zeros = jnp.zeros((batch_size, lstm_size), jnp.float32)
+    return LSTMCarry(cell=zeros, hidden=zeros)
+
+
+def reset_carry(carry: LSTMCarry, episode_start: jax.Array) -> LSTMCarry:
+    """Zeroes the carry of envs whose episode starts now. carry [B, H], episode_start [B]."""
+    keep = 1.0 - episode_start.astype(carry.cell.dtype)[..., None]
+    return LSTMCarry(cell=carry.cell * keep, hidden=carry.hidden * keep)
+
+
+class ActorNetwork(nn.Module):
+    """One recurrent step: (carry [B, H], obs [B, D]) -> (carry, mean [B, A], log_std [A])."""
+
+    action_size: int
+    lstm_size: int = 256
+    hidden_sizes: Sequence[int] = (256, 128, 64)
+
+    @nn.compact
+    def __call__(self, carry: LSTMCarry, obs: jax.Array):
+        (cell, hidden), features = nn.OptimizedLSTMCell(self.lstm_size, name="lstm")(
+            (carry.cell, carry.hidden), obs
+        )
+        for i, size in enumerate(self.hidden_sizes):
+            features = nn.elu(nn.Dense(size, name=f"hidden_{i}")(features))
+        mean = nn.Dense(
+            self.action_size,
+            name="mean",
+            kernel_init=nn.initializers.variance_scaling(0.01, "fan_in", "uniform"),
+        )(features)
+        log_std = self.param("log_std", nn.initializers.zeros, (self.action_size,))
+        return LSTMCarry(cell=cell, hidden=hidden), mean, log_std
+
+
+class CriticNetwork(nn.Module):
+    """privileged obs [B, D] -> value [B]."""
+
+    hidden_sizes: Sequence[int] = (256, 128, 64)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        features = obs
+        for i, size in enumerate(self.hidden_sizes):
+            features = nn.elu(nn.Dense(size, name=f"hidden_{i}")(features))
+        return nn.Dense(1, name="value")(features)[..., 0]
+
+
+def _hidden_sizes_of(params: Params) -> tuple[int, ...]:
+    sizes, i = [], 0
+    while f"hidden_{i}" in params:
+        sizes.append(int(params[f"hidden_{i}"]["kernel"].shape[-1]))
+        i += 1
+    return tuple(sizes)
+
+
+def actor_from_params(actor_params: Params) -> ActorNetwork:
+    """Rebuilds the actor module from its parameter shapes (no config needed)."""
+    p = actor_params["params"]
+    return ActorNetwork(
+        action_size=int(p["mean"]["kernel"].shape[-1]),
+        lstm_size=int(p["lstm"]["hi"]["kernel"].shape[-1]),
+        hidden_sizes=_hidden_sizes_of(p),
+    )
+
+
+def critic_from_params(critic_params: Params) -> CriticNetwork:
+    return CriticNetwork(hidden_sizes=_hidden_sizes_of(critic_params["params"]))
+
+
+def lstm_size_of(actor_params: Params) -> int:
+    return int(actor_params["params"]["lstm"]["hi"]["kernel"].shape[-1])
+
+
+def init_agent_params(
+    key: jax.Array,
+    actor_obs_size: int,
+    critic_obs_size: int,
+    action_size: int,
+    lstm_size: int = 256,
+    actor_hidden_sizes: Sequence[int] = (256, 128, 64),
+    critic_hidden_sizes: Sequence[int] = (256, 128, 64),
+) -> AgentParams:
+    key_actor, key_critic = jax.random.split(key)
+    actor = ActorNetwork(action_size, lstm_size, tuple(actor_hidden_sizes))
+    critic = CriticNetwork(tuple(critic_hidden_sizes))
+    actor_params = actor.init(
+        key_actor, init_policy_carry(1, lstm_size), jnp.zeros((1, actor_obs_size))
+    )
+    critic_params = critic.init(key_critic, jnp.zeros((1, critic_obs_size)))
+    return AgentParams(actor=actor_params, critic=critic_params)
+
+
+def init_normalizer(actor_obs_size: int, critic_obs_size: int):
+    """Running statistics over the dict {"state": [Da], "privileged_state": [Dc]}."""
+    example = {
+        ACTOR_OBS_KEY: jnp.zeros((actor_obs_size,), jnp.float32),
+        CRITIC_OBS_KEY: jnp.zeros((critic_obs_size,), jnp.float32),
+    }
+    return running_statistics.init_state(example)
+
+
+def normalize(x: jax.Array, mean_std: running_statistics.NestedMeanStd) -> jax.Array:
+    return running_statistics.normalize(x, mean_std, max_abs_value=NORMALISED_OBS_CLIP)
+
+
+def sub_normalizer(normalizer, key: str) -> running_statistics.NestedMeanStd:
+    """The mean/std of one observation entry of a dict normaliser."""
+    return running_statistics.NestedMeanStd(mean=normalizer.mean[key], std=normalizer.std[key])
+
+
+def actor_step(
+    actor_params: Params,
+    normalizer: running_statistics.NestedMeanStd,
+    carry: LSTMCarry,
+    obs_state: jax.Array,
+    episode_start: jax.Array,
+):
+    """One actor step from raw obs. obs_state [B, Da], episode_start [B] -> (carry, mean, log_std).
+
+    The carry is zeroed where an episode starts before it enters the LSTM.
+    """
+    carry = reset_carry(carry, episode_start)
+    net = actor_from_params(actor_params)
+    new_carry, mean, log_std = net.apply(actor_params, carry, normalize(obs_state, normalizer))
+    return new_carry, mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+def critic_value(critic_params: Params, normalizer, obs_priv: jax.Array) -> jax.Array:
+    """Value of raw privileged obs [B, Dc] -> [B]."""
+    net = critic_from_params(critic_params)
+    return net.apply(critic_params, normalize(obs_priv, normalizer))
+
+
+def policy_step(
+    policy_params: PolicyParams, carry: LSTMCarry, obs_state: jax.Array, done_mask: jax.Array
+) -> tuple[LSTMCarry, jax.Array]:
+    """Deterministic deployment step: (carry [B, H], obs [B, Da], episode_start [B]) -> action.
+
+    The action is the Gaussian mean clipped to [-1, 1]. Works under vmap over a leading policy
+    axis of stacked `PolicyParams` (and carries/obs with that axis).
+    """
+    carry, mean, _ = actor_step(
+        policy_params.actor, policy_params.normalizer, carry, obs_state, done_mask
+    )
+    return carry, jnp.clip(mean, -1.0, 1.0)
+
+
+def policy_params_from(agent_params: AgentParams, normalizer) -> PolicyParams:
+    return PolicyParams(
+        normalizer=sub_normalizer(normalizer, ACTOR_OBS_KEY), actor=agent_params.actor
+    )
