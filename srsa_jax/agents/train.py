@@ -315,7 +315,7 @@ class Trainer:
                 terminations=done * (1.0 - truncation),
                 dones=done,
                 success=next_env.metrics[success_key].astype(jnp.float32),
-                episode_return=next_env.info["episode_metrics"]["sum_reward"],
+                episode_return=next_env.info["episode_return"],
             )
             return _RolloutCarry(next_env, next_carry, done.astype(bool), key), record
 
@@ -356,7 +356,7 @@ class Trainer:
             (_, metrics), grads = grad_fn(params, normalizer, take(indices))
             grads = jax.lax.pmean(grads, DEVICE_AXIS)
             updates, opt_state = self.ppo_optimizer.update(grads, opt_state, params)
-            metrics["grad_norm"] = optax.global_norm(grads)
+            metrics["grad_norm"] = optax.tree.norm(grads)
             return (optax.apply_updates(params, updates), opt_state), metrics
 
         def epoch(carry, key_epoch):

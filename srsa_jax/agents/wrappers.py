@@ -1,18 +1,21 @@
 """Training and evaluation wrappers around an unbatched brax Env.
 
-Training: brax VmapWrapper -> brax EpisodeWrapper (time limit, `info["truncation"]`) ->
-`AutoResetFinalObs`, an auto-reset that also keeps the observation reached before the reset in
-`info["final_obs"]`, so the learner can bootstrap truncated episodes from V(final obs).
-Evaluation: VmapWrapper -> EpisodeWrapper, without auto-reset.
+Training: brax VmapWrapper -> `TimeLimit` -> `AutoResetFinalObs`, an auto-reset that also keeps
+the observation reached before the reset in `info["final_obs"]`, so the learner can bootstrap
+truncated episodes from V(final obs). Evaluation: VmapWrapper -> TimeLimit, without auto-reset.
+
+`TimeLimit` replaces brax's EpisodeWrapper because that one marks a step as terminal whenever the
+env itself said done, which is wrong for envs that enforce their own time limit and report it as
+`info["truncation"]` (the insertion env does): here an env's own truncation stays a truncation.
 """
 
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
-from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
+from brax.envs.wrappers.training import VmapWrapper
 
-# info keys owned by EpisodeWrapper / this wrapper: they must survive an auto-reset.
-_EPISODE_KEYS = ("steps", "truncation", "episode_done", "episode_metrics")
+# info keys owned by TimeLimit / AutoResetFinalObs: they must survive an auto-reset.
+_EPISODE_KEYS = ("steps", "truncation", "episode_return")
 _OWN_KEYS = ("first_pipeline_state", "first_obs", "first_info", "final_obs", "reset_rng")
 
 
@@ -44,6 +47,38 @@ def _select(done: jax.Array, reset_tree, stepped_tree):
     return jax.tree.map(where, reset_tree, stepped_tree)
 
 
+class TimeLimit(Wrapper):
+    """Batched time limit: done at `episode_length` steps; info["truncation"] is 1 where an
+    episode ended without a terminal state (time limit, ours or the env's own); info["steps"]
+    counts steps and info["episode_return"] sums rewards since the episode started."""
+
+    def __init__(self, env: Env, episode_length: int):
+        super().__init__(env)
+        self.episode_length = episode_length
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        zeros = jnp.zeros(rng.shape[:-1])
+        state.info["steps"] = zeros
+        state.info["truncation"] = zeros
+        state.info["episode_return"] = zeros
+        return state
+
+    def step(self, state: State, action: jax.Array) -> State:
+        steps = state.info["steps"]
+        episode_return = state.info["episode_return"]
+        state = self.env.step(state, action)
+        env_done = state.done.astype(jnp.float32)
+        env_truncation = state.info.get("truncation", jnp.zeros_like(env_done))
+        terminal = env_done * (1.0 - jnp.asarray(env_truncation, jnp.float32))
+        steps = steps + 1
+        done = jnp.maximum(env_done, (steps >= self.episode_length).astype(jnp.float32))
+        state.info["steps"] = steps
+        state.info["truncation"] = done * (1.0 - terminal)
+        state.info["episode_return"] = episode_return + state.reward
+        return state.replace(done=done)
+
+
 class AutoResetFinalObs(Wrapper):
     """Auto-reset of a batched env; keeps `info["final_obs"]` (the obs before any reset).
 
@@ -68,15 +103,12 @@ class AutoResetFinalObs(Wrapper):
         return state
 
     def step(self, state: State, action: jax.Array) -> State:
-        # brax wrappers update info dicts in place: copy them so the caller's state is untouched.
-        info = dict(state.info)
-        if "episode_metrics" in info:
-            info["episode_metrics"] = dict(info["episode_metrics"])
-        state = state.replace(info=info, metrics=dict(state.metrics))
-        if "steps" in state.info:
-            state.info["steps"] = jnp.where(
-                state.done.astype(bool), jnp.zeros_like(state.info["steps"]), state.info["steps"]
-            )
+        # wrappers update info dicts in place: copy it so the caller's state is untouched.
+        state = state.replace(info=dict(state.info), metrics=dict(state.metrics))
+        started = state.done.astype(bool)  # the previous step ended an episode: counters restart
+        for key in ("steps", "episode_return"):
+            if key in state.info:
+                state.info[key] = jnp.where(started, 0.0, state.info[key])
         state = state.replace(done=jnp.zeros_like(state.done))
         state = self.env.step(state, action)
         done = state.done
@@ -103,9 +135,9 @@ class AutoResetFinalObs(Wrapper):
 
 def wrap_for_training(env: Env, episode_length: int, full_reset: bool = False) -> Env:
     """Batched (reset takes keys [B, 2]), time-limited, auto-resetting env with final_obs."""
-    return AutoResetFinalObs(EpisodeWrapper(VmapWrapper(env), episode_length, 1), full_reset)
+    return AutoResetFinalObs(TimeLimit(VmapWrapper(env), episode_length), full_reset)
 
 
 def wrap_for_eval(env: Env, episode_length: int) -> Env:
     """Batched, time-limited env without auto-reset."""
-    return EpisodeWrapper(VmapWrapper(env), episode_length, 1)
+    return TimeLimit(VmapWrapper(env), episode_length)
