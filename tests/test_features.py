@@ -1,0 +1,293 @@
+"""Feature networks learn what they should on tiny problems: the point-cloud autoencoder tells a
+cube from a cylinder, the forward model uses its context to tell two frictions apart, the action
+autoencoder reconstructs actions; plus the data pipeline and an end-to-end encode."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import srsa_jax  # noqa: F401
+from srsa_jax.errors import SrsaError
+from srsa_jax.features import actions, behavior, data, dynamics, pipeline, pointnet
+
+
+def cube_surface(rng, n, half=0.01):
+    axis = rng.integers(0, 3, n)
+    points = rng.uniform(-half, half, (n, 3))
+    points[np.arange(n), axis] = np.where(rng.uniform(size=n) < 0.5, -half, half)
+    return points
+
+
+def cylinder_surface(rng, n, radius=0.01, height=0.02):
+    side, cap = 2 * np.pi * radius * height, np.pi * radius**2
+    on_side = rng.uniform(size=n) < side / (side + 2 * cap)
+    angle = rng.uniform(0, 2 * np.pi, n)
+    r = np.where(on_side, radius, radius * np.sqrt(rng.uniform(size=n)))
+    z = np.where(
+        on_side,
+        rng.uniform(-height / 2, height / 2, n),
+        np.where(rng.uniform(size=n) < 0.5, -height / 2, height / 2),
+    )
+    return np.stack([r * np.cos(angle), r * np.sin(angle), z], -1)
+
+
+def small_geometry_config():
+    config = pointnet.default_config()
+    config.update(
+        num_points=128,
+        pool_points=512,
+        batch_size=16,
+        epochs=400,
+        steps_per_log=20,
+        point_features=(32, 64, 128),
+        head_features=(64,),
+        decoder_features=(64, 128),
+        rotation_augment="yaw",
+    )
+    return config
+
+
+def test_autoencoder_separates_cube_from_cylinder():
+    rng = np.random.default_rng(0)
+    config = small_geometry_config()
+    pools = np.stack(
+        [
+            data.normalize_cloud(cube_surface(rng, 512), config.cloud_scale),
+            data.normalize_cloud(cylinder_surface(rng, 512), config.cloud_scale),
+        ]
+        * 8
+    )
+    params, losses = pointnet.train_geometry(
+        jax.random.PRNGKey(0), pools.astype(np.float32), config
+    )
+    assert losses[-1] < 0.6 * losses[0]
+
+    clouds, labels = [], []
+    for label, surface in enumerate((cube_surface, cylinder_surface)):
+        for sample in range(6):  # fresh samplings, random yaw rotations
+            points = data.normalize_cloud(surface(rng, 128), config.cloud_scale)
+            key = jax.random.PRNGKey(100 + 10 * label + sample)
+            rotation = np.asarray(data.random_rotations(key, (), "yaw"))
+            clouds.append(points @ rotation.T)
+            labels.append(label)
+    latents = np.asarray(
+        pointnet.encode_clouds(params, jnp.asarray(np.stack(clouds), jnp.float32), config)
+    )
+    labels = np.asarray(labels)
+    distance = np.linalg.norm(latents[:, None] - latents[None], axis=-1)
+    same = (labels[:, None] == labels[None]) & ~np.eye(len(labels), dtype=bool)
+    different = labels[:, None] != labels[None]
+    assert distance[different].mean() > 1.5 * distance[same].mean()
+    nearest = np.argmin(distance + np.eye(len(labels)) * 1e9, axis=1)
+    assert np.all(labels[nearest] == labels)
+
+
+def point_mass_trajectories(rng, friction, num_traj=24, steps=48, dt=0.05):
+    """An overdamped point mass: velocity = force / friction, so each step moves a_t * dt / c."""
+    force = np.zeros((num_traj, 3))
+    positions, acts = [np.zeros((num_traj, 3))], []
+    for _ in range(steps):
+        force = 0.7 * force + 0.3 * rng.uniform(-1, 1, (num_traj, 3))
+        action = np.concatenate([force, np.zeros((num_traj, 3))], axis=1)
+        acts.append(action)
+        positions.append(positions[-1] + 0.01 * dt * force / friction * 20)
+    pos = np.stack(positions[:-1], axis=1).astype(np.float32)
+    quat = np.broadcast_to([1.0, 0, 0, 0], (*pos.shape[:2], 4)).astype(np.float32)
+    return {
+        "fingertip_pos": pos,
+        "fingertip_quat": quat,
+        "action": np.stack(acts, 1).astype(np.float32),
+    }
+
+
+def normalised_batch(trajectories, ids, norms=None):
+    raw = data.stack_trajectories(trajectories, ids, include_joint_pos=False)
+    if norms is None:
+        norms = (
+            data.fit_normalizer(np.asarray(raw.states)),
+            data.fit_normalizer(np.asarray(raw.actions)),
+        )
+    state_norm, action_norm = norms
+    return data.TrajectoryBatch(state_norm(raw.states), action_norm(raw.actions)), norms
+
+
+def test_forward_model_uses_context_to_tell_frictions_apart():
+    rng = np.random.default_rng(1)
+    ids = ("low", "high")
+    frictions = {"low": 1.0, "high": 4.0}
+    train, norms = normalised_batch(
+        {t: point_mass_trajectories(rng, frictions[t], num_traj=64) for t in ids}, ids
+    )
+    held_out, _ = normalised_batch(
+        {t: point_mass_trajectories(rng, frictions[t], num_traj=8) for t in ids}, ids, norms
+    )
+    config = dynamics.default_config()
+    config.update(epochs=600, steps_per_log=100)  # 2 x 64 trajectories: one step an epoch
+    params, losses = dynamics.train_dynamics(jax.random.PRNGKey(0), train, config)
+    model = dynamics.make_model(config, train.states.shape[-1])
+
+    def segments_of(batch, task, key, count=1024):
+        return data.sample_segments(
+            key,
+            batch.states[task : task + 1],
+            batch.actions[task : task + 1],
+            count,
+            config.horizon,
+        )
+
+    low, high = (
+        segments_of(held_out, 0, jax.random.PRNGKey(6)),
+        segments_of(held_out, 1, jax.random.PRNGKey(7)),
+    )
+    both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), low, high)
+    learned = float(dynamics.forward_loss(model, params, both))
+    constant = float(jnp.mean((both.next_state - both.next_state.mean(0)) ** 2))
+    persistence = float(jnp.mean((both.next_state - both.state) ** 2))
+    assert learned < 0.05 * constant
+    assert learned < 0.1 * persistence
+    # The friction is only in the context: the other friction's segments spoil the prediction.
+    swapped = low.replace(context=high.context)
+    assert float(dynamics.forward_loss(model, params, swapped)) > 3.0 * float(
+        dynamics.forward_loss(model, params, low)
+    )
+
+    # Forward retrieval: held-out mean embeddings lie nearest their own friction's training mean.
+    def mean_embedding(segments):
+        return np.asarray(
+            model.apply(params, segments.context, method=dynamics.DynamicsModel.encode)
+        ).mean(0)
+
+    train_means = [
+        mean_embedding(segments_of(train, k, jax.random.PRNGKey(8 + k))) for k in range(2)
+    ]
+    for k, segments in enumerate((low, high)):
+        distances = [np.linalg.norm(mean_embedding(segments) - m) for m in train_means]
+        assert np.argmin(distances) == k
+
+
+def test_action_autoencoder_reconstructs_actions():
+    rng = np.random.default_rng(2)
+    batch, _ = normalised_batch({"a": point_mass_trajectories(rng, 1.0)}, ("a",))
+    config = actions.default_config()
+    config.update(epochs=100, steps_per_log=20)
+    params, losses = actions.train_actions(jax.random.PRNGKey(0), batch, config)
+    model = actions.make_model(config, batch.actions.shape[-1])
+    segments = data.sample_segments(
+        jax.random.PRNGKey(3), batch.states, batch.actions, 1024, config.horizon
+    )
+    error = float(actions.reconstruction_loss(model, params, segments))
+    variance = float(jnp.mean((segments.context_actions - segments.context_actions.mean(0)) ** 2))
+    assert error < 0.25 * variance
+    assert losses[-1] < losses[0]
+
+
+def test_behavior_vae_embeddings_separate_tasks():
+    rng = np.random.default_rng(3)
+    first = point_mass_trajectories(rng, 1.0)
+    second = point_mass_trajectories(rng, 1.0)
+    second["action"] = second["action"] + np.array([1.5, 0, 0, 0, 0, 0], np.float32)
+    batch, _ = normalised_batch({"a": first, "b": second}, ("a", "b"))
+    config = behavior.default_config()
+    config.update(epochs=40, steps_per_log=10)
+    params, losses = behavior.train_behavior(jax.random.PRNGKey(0), batch, config)
+    assert np.isfinite(losses).all() and losses[-1] < losses[0]
+    pairs_a = behavior.sample_pairs(jax.random.PRNGKey(1), batch.states[:1], batch.actions[:1], 200)
+    pairs_b = behavior.sample_pairs(jax.random.PRNGKey(2), batch.states[1:], batch.actions[1:], 200)
+    za = np.asarray(behavior.embed_pairs(params, pairs_a, config))
+    zb = np.asarray(behavior.embed_pairs(params, pairs_b, config))
+    both = np.concatenate([za, zb])
+    nearest = np.argmin(np.linalg.norm(both[:, None] - both[None], axis=-1) + np.eye(400) * 1e9, 1)
+    assert np.mean((nearest < 200) == (np.arange(400) < 200)) > 0.9
+
+
+def test_segments_are_the_right_steps():
+    states = jnp.arange(2 * 20 * 2, dtype=jnp.float32).reshape(2, 20, 2)
+    acts = -states[..., :1]
+    seg = data.gather_segments(states, acts, jnp.array([1]), jnp.array([3]), horizon=4)
+    np.testing.assert_array_equal(seg.state[0], states[1, 7])
+    np.testing.assert_array_equal(seg.action[0], acts[1, 7])
+    np.testing.assert_array_equal(seg.next_state[0], states[1, 8])
+    expected = jnp.concatenate([states[1, 3:7], acts[1, 3:7]], -1).reshape(-1)
+    np.testing.assert_array_equal(seg.context[0], expected)
+    np.testing.assert_array_equal(seg.context_actions[0], acts[1, 3:7].reshape(-1))
+
+
+def test_states_are_relative_and_quaternions_canonical():
+    pos = np.array([[[1.0, 2, 3], [1.5, 2, 3]]], np.float32)
+    quat = np.array([[[-1.0, 0, 0, 0], [0.6, 0.8, 0, 0]]], np.float32)
+    joints = np.ones((1, 2, 7), np.float32)
+    states = data.trajectory_states(
+        {"fingertip_pos": pos, "fingertip_quat": quat, "joint_pos": joints}, include_joint_pos=True
+    )
+    np.testing.assert_allclose(states[0, :, :3], [[0, 0, 0], [0.5, 0, 0]])
+    np.testing.assert_allclose(states[0, 0, 3:7], [1, 0, 0, 0])
+    assert states.shape == (1, 2, 14)
+
+
+def test_split_tasks_is_seeded_and_disjoint():
+    ids = [f"t{i:02d}" for i in range(20)]
+    split = data.split_tasks(ids, 0.1, seed=0)
+    assert len(split.test) == 2 and len(split.train) == 18
+    assert not set(split.test) & set(split.train)
+    assert data.split_tasks(list(reversed(ids)), 0.1, seed=0) == split
+    assert data.parse_split("random:0.1:seed0", ids) == split
+    assert data.split_tasks(ids, 0.1, seed=1) != split
+    assert data.parse_split("test:t03,t05", ids).test == ("t03", "t05")
+    with pytest.raises(SrsaError, match="random:FRACTION"):
+        data.parse_split("half", ids)
+
+
+def tiny_pipeline_config():
+    config = pipeline.default_config()
+    config.geometry.update(
+        num_points=64,
+        pool_points=128,
+        batch_size=8,
+        epochs=5,
+        point_features=(16, 32),
+        head_features=(32,),
+        decoder_features=(32,),
+    )
+    config.dynamics.update(epochs=3, encoder_features=(32, 32), forward_features=(32, 32))
+    config.action.update(epochs=3, encoder_features=(32, 32), decoder_features=(32, 32))
+    config.behavior.update(epochs=3, pairs_per_task=50)
+    config.encode.update(cloud_samplings=2, segment_stride=4, srsa_samples=3)
+    return config
+
+
+def synthetic_task_data(config, frictions=(1.0, 2.0, 4.0)):
+    rng = np.random.default_rng(4)
+    ids = tuple(f"task{i}" for i in range(len(frictions)))
+    trajectories = {
+        t: point_mass_trajectories(rng, f, num_traj=6, steps=30)
+        for t, f in zip(ids, frictions, strict=True)
+    }
+    shapes = [cube_surface, cylinder_surface, cube_surface]
+    pools = np.stack(
+        [
+            np.stack([data.normalize_cloud(shapes[i](rng, config.geometry.pool_points), 0.02)] * 3)
+            for i in range(len(ids))
+        ]
+    ).astype(np.float32)
+    return pipeline.build_task_data(ids, pools, trajectories, config)
+
+
+def test_train_and_encode_end_to_end():
+    config = tiny_pipeline_config()
+    task_data, state_norm, action_norm = synthetic_task_data(config)
+    encoders, losses = pipeline.train_feature_encoders(task_data, state_norm, action_norm, config)
+    assert set(losses) == {"geometry_chamfer", "dynamics_mse", "action_mse", "behavior_elbo"}
+    records = pipeline.encode_tasks(encoders, task_data)
+    assert [r.task_id for r in records] == list(task_data.task_ids)
+    for record in records:
+        assert record.geometry.shape == (96,)
+        assert record.dynamics.shape == (32,) and record.action.shape == (32,)
+        assert record.concatenated.shape == (160,)
+        assert record.behavior.shape == (50, config.behavior.latent_dim)
+        assert record.signatures.shape == (6, 39)
+        assert record.srsa_samples is None
+    # cube (task0, task2) vs cylinder (task1): the same pool of shape gives the same geometry
+    assert np.linalg.norm(records[0].geometry - records[2].geometry) < np.linalg.norm(
+        records[0].geometry - records[1].geometry
+    )
