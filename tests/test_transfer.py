@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -301,3 +302,38 @@ def test_sharded_over_two_devices_gives_the_same_matrix():
     assert done.returncode == 0, done.stderr[-3000:]
     sharded = json.loads(done.stdout.strip().splitlines()[-1])
     assert sharded == reference_matrix(3, 6).tolist()
+
+
+def test_transfer_matrix_from_a_library_skips_bad_entries(tmp_path):
+    from test_library import save_tiny_policy
+
+    from srsa_jax.library import SkillLibrary
+
+    library = SkillLibrary(tmp_path / "lib")
+    for i, task_id in enumerate(["toy-c", "toy-a", "toy-b"]):
+        save_tiny_policy(tmp_path / "ckpt" / task_id / "1", seed=10 + i)
+        library.add(task_id, tmp_path / "ckpt" / task_id / "1", {"task_set": "toy"})
+    save_tiny_policy(tmp_path / "ckpt" / "broken" / "1", seed=20)
+    library.add("toy-broken", tmp_path / "ckpt" / "broken" / "1", {"task_set": "toy"})
+    (tmp_path / "lib" / "toy-broken" / "skill.json").write_text("{")
+    # An extra source whose checkpoint was swapped for another network after it was added.
+    library.add("toy-swapped", tmp_path / "ckpt" / "broken" / "1", {"task_set": "toy"})
+    swapped = tmp_path / "lib" / "toy-swapped" / "checkpoint"
+    shutil.rmtree(swapped)
+    save_tiny_policy(swapped, seed=21, lstm_size=4)
+
+    result = transfer.transfer_matrix(
+        library, TOY_IDS, 4, 0, 64, tmp_path / "out", env_factory=ToyMultiTaskEnv,
+    )
+    assert result.source_ids == TOY_IDS  # ordered as the targets (the task set), not by id
+    reasons = {p.task_id: p.reason for p in result.problems}
+    assert set(reasons) == {"toy-broken", "toy-swapped"}
+    assert "skill.json" in reasons["toy-broken"] and "network" in reasons["toy-swapped"]
+    assert result.counts.tolist() == [[4] * 3] * 3
+    direct = transfer.evaluate_transfer(
+        [Source(t, library.load_policy_params(t)) for t in TOY_IDS], TOY_IDS, 4, 0, 64, None,
+        env=ToyMultiTaskEnv(TOY_IDS),
+    )
+    np.testing.assert_array_equal(result.success_sum, direct.success_sum)
+    saved = np.load(tmp_path / "out" / transfer.MATRIX_FILE)
+    assert saved["source_ids"].tolist() == TOY_IDS

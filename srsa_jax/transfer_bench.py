@@ -1,0 +1,134 @@
+"""Benchmark of the transfer matrix: pairs x episodes per second on whatever backend jax has.
+
+    python -m srsa_jax.transfer_bench --sources 10 --targets 10 --episodes 64 --chunk 16384
+
+Sources are randomly initialised policies of the learner's real network (default sizes), targets
+the first T tasks of a task set on the real insertion env. Prints one summary line, then one JSON
+line. The issue's target: 100 x 100 pairs x 1000 episodes of 128 steps within one hour on one
+H100, i.e. at least 2,778 pair-episodes per second.
+"""
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+import srsa_jax  # noqa: F401  (XLA flags before jax)
+
+TARGET_EPISODES = 100 * 100 * 1000
+TARGET_SECONDS = 3600.0
+
+
+def random_sources(count: int, target_ids, obs_size: int, action_size: int, lstm_size: int,
+                   hidden_sizes, seed: int):
+    import jax
+
+    from srsa_jax.agents import networks
+    from srsa_jax.transfer import Source
+
+    sources = []
+    for i in range(count):
+        agent = networks.init_agent_params(
+            jax.random.fold_in(jax.random.PRNGKey(seed), i), obs_size, 1, action_size,
+            lstm_size=lstm_size, actor_hidden_sizes=hidden_sizes, critic_hidden_sizes=(1,),
+        )
+        normalizer = networks.sub_normalizer(networks.init_normalizer(obs_size, 1), "state")
+        params = networks.PolicyParams(normalizer=normalizer, actor=agent.actor)
+        sources.append(Source(f"random-{i}-on-{target_ids[i % len(target_ids)]}", params))
+    return sources
+
+
+def _commit() -> str | None:
+    try:
+        done = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True,
+                              text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout.strip() or None
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m srsa_jax.transfer_bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sources", type=int, default=10)
+    parser.add_argument("--targets", type=int, default=10)
+    parser.add_argument("--episodes", type=int, default=64, help="episodes per pair")
+    parser.add_argument("--chunk", type=int, default=16384, help="env slots per chunk")
+    parser.add_argument("--task-set", default="procedural")
+    parser.add_argument("--episode-length", type=int, default=None,
+                        help="override the env's episode length (default: the env's, 128)")
+    parser.add_argument("--lstm-size", type=int, default=256)
+    parser.add_argument("--hidden", default="256,128,64", help="actor MLP sizes")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE")
+    args = parser.parse_args(argv)
+
+    import jax
+
+    from envs import make_env
+    from envs.insertion import default_config as env_default_config
+    from srsa_jax.config import apply_overrides
+    from srsa_jax.tasks import task_set
+    from srsa_jax.transfer import evaluate_transfer
+
+    all_ids = task_set(args.task_set)
+    if args.targets > len(all_ids):
+        print(f"task set {args.task_set} has {len(all_ids)} tasks; --targets {args.targets} is "
+              "too many", file=sys.stderr)
+        return 2
+    target_ids = all_ids[: args.targets]
+    env_config = apply_overrides(env_default_config(), args.env_set)
+    if args.episode_length is not None:
+        env_config.episode_length = args.episode_length
+    built = time.perf_counter()
+    env = make_env(target_ids, env_config)
+    build_s = time.perf_counter() - built
+    hidden = tuple(int(h) for h in args.hidden.split(",") if h)
+    sources = random_sources(args.sources, target_ids, env.observation_size["state"][0],
+                             env.action_size, args.lstm_size, hidden, args.seed)
+
+    progress = []
+    result = evaluate_transfer(
+        sources, target_ids, args.episodes, args.seed, args.chunk, None, env=env,
+        progress=progress.append, write_outputs=False,
+    )
+    first_chunk_s = progress[0].elapsed_s if progress else float("nan")
+    steady = progress[-1].episodes_per_s if len(progress) > 1 else result.episodes_per_s
+    length = int(env_config.episode_length)
+    hours = TARGET_EPISODES / steady / 3600.0 if steady > 0 else float("inf")
+    device = jax.devices()[0]
+    record = {
+        "bench": "transfer_matrix",
+        "backend": jax.default_backend(),
+        "device": getattr(device, "device_kind", str(device)),
+        "devices": jax.device_count(),
+        "sources": args.sources,
+        "targets": args.targets,
+        "episodes": args.episodes,
+        "episode_length": length,
+        "chunk": args.chunk,
+        "chunks": len(progress),
+        "env_build_s": round(build_s, 2),
+        "first_chunk_s": round(first_chunk_s, 2),
+        "wall_s": round(result.wall_s, 2),
+        "pair_episodes_per_s": round(steady, 2),
+        "policy_steps_per_s": round(steady * length, 1),
+        "projected_hours_100x100x1000": round(hours, 3),
+        "meets_one_hour_target": bool(hours <= 1.0),
+        "mean_success": float(result.success_sum.sum() / max(result.counts.sum(), 1)),
+        "commit": _commit(),
+    }
+    print(
+        f"transfer matrix {args.sources} x {args.targets} pairs x {args.episodes} episodes of "
+        f"{length} steps on {record['devices']} {record['device']}: "
+        f"{steady:,.1f} pair-episodes/s steady ({steady * length:,.0f} policy steps/s), "
+        f"first chunk {first_chunk_s:.1f} s (compile), wall {result.wall_s:.1f} s; "
+        f"100 x 100 x 1000 would take {hours:.2f} h"
+    )
+    print(json.dumps(record))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
