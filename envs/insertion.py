@@ -1,0 +1,614 @@
+"""The MJX insertion environment (brax `Env`): the Panda holds a plug above a socket and inserts it.
+
+Episode: `episode_length` policy steps at 1/ctrl_dt Hz, each `ctrl_dt / sim_dt` physics substeps
+with the impedance controller evaluated every substep (envs/controller.py). Actions are 6-D in
+[-1, 1] (clipped): position and axis-angle rotation increments of the fingertip target relative to
+the current fingertip pose, times `action_scale_pos` (m) and `action_scale_rot` (rad); the target
+is kept within `target_box` m of the goal.
+
+Termination vs truncation: there is no termination; episodes have a fixed length, and at the last
+step done = 1 with info["truncation"] = 1 (brax convention), so GAE bootstraps from the value of
+the final observation. Success is latched in info["success"] and does not end the episode.
+
+Many tasks, one program: every task of the env is compiled to an MJX model of one shared structure
+(envs/scene.py, `SceneLayout`); the model arrays that differ between tasks (mesh hulls, geom
+frames, friction, plug mass and inertia, ...) are stacked along a task axis, and each env picks its
+task's slice with info["task_index"] inside the jitted step, as do the per-task arrays of
+`TaskData` (grasp pose, depth, clearance, keypoints, surface points).
+
+Measured (this CPU, 2 cores, jax 0.10.2, mujoco-mjx 3.17.0): see MEASUREMENTS below.
+"""
+
+import dataclasses
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+from brax.envs.base import Env, State
+from flax import struct
+from mujoco import mjx
+
+from envs import controller as ctl
+from envs import panda, scene
+from srsa_jax.errors import SrsaError
+from srsa_jax.tasks.base import Task
+
+MEASUREMENTS = """(filled in below by measurement)"""
+
+STATE_OBS_SIZE = 28
+PRIVILEGED_OBS_SIZE = 44
+
+
+def default_config() -> ml_collections.ConfigDict:
+    cfg = ml_collections.ConfigDict()
+    cfg.impl = "jax"  # MJX implementation; "warp" needs warp-lang (not used here)
+    cfg.ctrl_dt = 1.0 / 60.0
+    cfg.sim_dt = 1.0 / 240.0
+    cfg.episode_length = 128
+    cfg.action_scale_pos = 0.005  # m per step at |action| = 1
+    cfg.action_scale_rot = 0.03  # rad per step
+    cfg.target_box = 0.1  # m, the target stays this close to the goal (per axis)
+    cfg.kp = (1000.0, 1000.0, 1000.0, 50.0, 50.0, 50.0)
+    cfg.kd = ml_collections.config_dict.placeholder(tuple)  # None: 2 sqrt(kp)
+    cfg.null_kp = 10.0
+    cfg.null_kd = 6.32
+    cfg.grip_squeeze = 0.002  # m inside the grasp width: about 15 N a finger at kp 7500
+
+    cfg.reward_mode = "dense"  # dense | sparse
+    cfg.reward_scales = ml_collections.ConfigDict(
+        dict(
+            keypoint_baseline=1.0,  # squash (a, b) = (5, 4)
+            keypoint_coarse=1.0,  # (50, 2)
+            keypoint_fine=1.0,  # (100, 0)
+            surface=1.0,  # 1 - tanh(mean surface point distance / surface_length)
+            success=1.0,  # per step once succeeded
+        )
+    )
+    cfg.surface_length = 0.02  # m
+    cfg.num_keypoints = 4
+    cfg.num_surface_points = 32
+
+    cfg.success = ml_collections.ConfigDict(
+        dict(
+            depth_fraction=0.1,  # within this fraction of the insertion depth of fully inserted
+            max_depth_tolerance=0.002,  # m, and at most this
+            lateral_tolerance=0.002,  # m, plus the task's clearance
+        )
+    )
+
+    cfg.reset = ml_collections.ConfigDict(
+        dict(
+            socket_x=(0.4, 0.6),  # m, robot base at the origin
+            socket_y=(-0.1, 0.1),
+            socket_yaw=0.0,  # rad, +- this
+            start_height=(0.0, 0.02),  # m above first contact
+            lateral_noise=0.01,  # m, +- this per axis
+            # Curriculum knob: the plug starts this fraction of its insertion depth inside the
+            # socket (then without lateral noise); 0 = from first contact upwards.
+            start_inserted_fraction=0.0,
+            # s of simulation inside reset to settle the grasp (friction grasp); 0 skips it, and
+            # with it a second compiled copy of the physics.
+            settle_time=0.0,
+            ik_iterations=20,
+            ik_damping=0.05,
+        )
+    )
+    cfg.physics = scene.default_physics_config()
+    return cfg
+
+
+# ----------------------------------------------------------------------------- per-task data
+
+
+class TaskData(struct.PyTreeNode):
+    """Per-task arrays, stacked over the env's tasks along axis 0 (T)."""
+
+    grasp_pos: jax.Array  # (T, 3) fingertip in the plug frame
+    grasp_quat: jax.Array  # (T, 4)
+    insertion_depth: jax.Array  # (T,)
+    clearance: jax.Array  # (T,)
+    grasp_half_width: jax.Array  # (T,) finger opening at the grasp, m
+    keypoints: jax.Array  # (T, K, 3) along the plug axis, plug frame
+    surface_points: jax.Array  # (T, N, 3) on the plug surface, plug frame
+
+
+def _quat_np(q):
+    return np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+
+
+def _rotate_np(q, v):
+    w, u = q[0], q[1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def _grasp_half_width(task: Task) -> float:
+    """Half the plug width between the pads: |y| of the plug in the fingertip frame near the pads."""
+    gpos, gquat = np.asarray(task.grasp_pose[:3]), _quat_np(task.grasp_pose[3:])
+    inv = gquat * np.array([1.0, -1.0, -1.0, -1.0])
+    verts = np.concatenate(task.plug_pieces, axis=0)
+    local = np.stack([_rotate_np(inv, v - gpos) for v in verts])
+    near = np.abs(local[:, 2]) < 0.009  # the pads' half height
+    sel = local[near] if near.any() else local
+    return float(np.abs(sel[:, 1]).max())
+
+
+def _task_arrays(task: Task, config) -> dict:
+    verts = np.concatenate(task.plug_pieces, axis=0)
+    lo, hi = verts.min(axis=0), verts.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    zs = np.linspace(lo[2], hi[2], config.num_keypoints)
+    keypoints = np.stack([np.full_like(zs, centre[0]), np.full_like(zs, centre[1]), zs], axis=1)
+    rng = np.random.default_rng(0)
+    points, _ = _sample_surface(task.plug_mesh, config.num_surface_points, rng)
+    return dict(
+        grasp_pos=np.asarray(task.grasp_pose[:3], np.float32),
+        grasp_quat=_quat_np(task.grasp_pose[3:]).astype(np.float32),
+        insertion_depth=np.float32(task.insertion_depth),
+        clearance=np.float32(task.clearance),
+        grasp_half_width=np.float32(_grasp_half_width(task)),
+        keypoints=keypoints.astype(np.float32),
+        surface_points=points.astype(np.float32),
+    )
+
+
+def _sample_surface(mesh, count, rng):
+    """`count` area-weighted surface points of a trimesh, deterministic for a given rng."""
+    areas = np.asarray(mesh.area_faces, dtype=np.float64)
+    faces = rng.choice(len(areas), size=count, p=areas / areas.sum())
+    tri = np.asarray(mesh.triangles)[faces]
+    u, v = rng.random((2, count))
+    flip = u + v > 1.0
+    u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
+    pts = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
+    return pts, faces
+
+
+# ----------------------------------------------------------------------------- model bank
+
+
+class ModelBank:
+    """One mjx.Model per task, stored as a shared model plus the leaves that differ, stacked."""
+
+    def __init__(self, models: Sequence[mjx.Model]):
+        models = [_pad_convex(m, models) for m in models]
+        leaves0, self.treedef = jax.tree.flatten(models[0])
+        all_leaves = [jax.tree.flatten(m)[0] for m in models]
+        if any(len(leaves) != len(leaves0) for leaves in all_leaves):
+            raise SrsaError("tasks of one env compile to different model structures")
+        self.base_leaves = leaves0
+        self.varying = []
+        stacked = []
+        for i, leaf in enumerate(leaves0):
+            values = [np.asarray(leaves[i]) for leaves in all_leaves]
+            if any(v.shape != values[0].shape for v in values):
+                raise SrsaError(f"model leaf {i} has different shapes across tasks")
+            if any(not np.array_equal(v, values[0]) for v in values[1:]):
+                self.varying.append(i)
+                stacked.append(jnp.asarray(np.stack(values)))
+        self.stacked = tuple(stacked)
+        self.base = models[0]
+
+    def model(self, task_index: jax.Array) -> mjx.Model:
+        """The model of task `task_index` (a traced int)."""
+        if not self.varying:
+            return self.base
+        leaves = list(self.base_leaves)
+        for i, arr in zip(self.varying, self.stacked, strict=True):
+            leaves[i] = arr[task_index]
+        return jax.tree.unflatten(self.treedef, leaves)
+
+
+def _pad_convex(model: mjx.Model, models: Sequence[mjx.Model]) -> mjx.Model:
+    """Pads every mesh's convex data to the largest shape over `models` by repeating entries.
+
+    Repeated vertices, faces (with their normals) and edges change no support function, no
+    separating-axis maximum and no contact face choice; MJX itself pads faces this way.
+    """
+    convex = []
+    for k, mesh in enumerate(model._impl.mesh_convex):
+        others = [m._impl.mesh_convex[k] for m in models]
+        nvert = max(o.vert.shape[0] for o in others)
+        nface = max(o.face.shape[0] for o in others)
+        width = max(o.face.shape[1] for o in others)
+        nedge = max(o.edge.shape[0] for o in others)
+        face = _repeat_last(mesh.face, width, axis=1)
+        convex.append(
+            mesh.replace(
+                vert=_repeat_last(mesh.vert, nvert, 0),
+                face=_repeat_last(face, nface, 0),
+                face_normal=_repeat_last(mesh.face_normal, nface, 0),
+                edge=_repeat_last(mesh.edge, nedge, 0),
+                edge_face_normal=_repeat_last(mesh.edge_face_normal, nedge, 0),
+            )
+        )
+    return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+
+
+def _repeat_last(x, size, axis):
+    x = jnp.asarray(x)
+    n = x.shape[axis]
+    if n == size:
+        return x
+    last = jnp.take(x, jnp.array([n - 1]), axis=axis)
+    reps = [1] * x.ndim
+    reps[axis] = size - n
+    return jnp.concatenate([x, jnp.tile(last, reps)], axis=axis)
+
+
+# ----------------------------------------------------------------------------- the env
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneIndex:
+    """Static ids into the scene's model."""
+
+    robot: ctl.RobotIndex
+    plug_body: int
+    plug_qpos: int  # first qpos of the plug's free joint
+    plug_qvel: int
+    socket_mocap: int
+    plug_geoms: tuple[int, ...]
+    socket_geoms: tuple[int, ...]
+
+
+class InsertionEnv(Env):
+    """Insert a grasped plug into a socket; one or several tasks side by side."""
+
+    def __init__(self, tasks: Sequence[Task], config: ml_collections.ConfigDict | None = None):
+        if not tasks:
+            raise SrsaError("InsertionEnv: no tasks given")
+        self._config = config = config if config is not None else default_config()
+        if config.impl != "jax":
+            raise SrsaError(f"impl={config.impl!r} is not supported here; use impl='jax'")
+        if config.reward_mode not in ("dense", "sparse"):
+            raise SrsaError(f"reward_mode={config.reward_mode!r}; use 'dense' or 'sparse'")
+        self.tasks = tuple(tasks)
+        self.task_ids = tuple(t.id for t in tasks)
+        self.layout = scene.layout_for(self.tasks)
+        self.mj_models = [scene.build_scene(t, config, self.layout) for t in self.tasks]
+        self.mj_model = self.mj_models[0]
+        self.bank = ModelBank([mjx.put_model(m, impl=config.impl) for m in self.mj_models])
+        arrays = [_task_arrays(t, config) for t in self.tasks]
+        self.task_data = TaskData(
+            **{k: jnp.asarray(np.stack([a[k] for a in arrays])) for k in arrays[0]}
+        )
+        m = self.mj_model
+        plug_joint = m.body(scene.PLUG_BODY).jntadr[0]
+        self.index = SceneIndex(
+            robot=ctl.robot_index(m),
+            plug_body=m.body(scene.PLUG_BODY).id,
+            plug_qpos=int(m.jnt_qposadr[plug_joint]),
+            plug_qvel=int(m.jnt_dofadr[plug_joint]),
+            socket_mocap=int(m.body_mocapid[m.body(scene.SOCKET_BODY).id]),
+            plug_geoms=tuple(
+                m.geom(f"plug_piece{k}").id for k in range(self.layout.num_plug_pieces)
+            ),
+            socket_geoms=tuple(
+                m.geom(f"socket_piece{k}").id for k in range(self.layout.num_socket_pieces)
+            ),
+        )
+        self.gains = ctl.gains_from_config(config)
+        self.n_substeps = max(1, int(round(config.ctrl_dt / config.sim_dt)))
+        self.settle_substeps = int(round(config.reset.settle_time / config.sim_dt))
+
+    # -- brax Env API
+
+    @property
+    def config(self) -> ml_collections.ConfigDict:
+        return self._config
+
+    @property
+    def num_tasks(self) -> int:
+        return len(self.tasks)
+
+    @property
+    def observation_size(self) -> dict:
+        return {"state": (STATE_OBS_SIZE,), "privileged_state": (PRIVILEGED_OBS_SIZE,)}
+
+    @property
+    def action_size(self) -> int:
+        return 6
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def dt(self) -> float:
+        return self.n_substeps * float(self._config.sim_dt)
+
+    def reset(self, rng: jax.Array) -> State:
+        """A fresh episode of a task drawn uniformly among the env's tasks."""
+        rng, task_rng = jax.random.split(rng)
+        task_index = jax.random.randint(task_rng, (), 0, self.num_tasks)
+        return self.reset_task(rng, task_index)
+
+    def reset_task(self, rng: jax.Array, task_index: jax.Array) -> State:
+        """A fresh episode of task `task_index` (an int index into `task_ids`)."""
+        cfg = self._config.reset
+        task_index = jnp.asarray(task_index, dtype=jnp.int32)
+        m = self.bank.model(task_index)
+        td = jax.tree.map(lambda x: x[task_index], self.task_data)
+        rng, xy_rng, yaw_rng, height_rng, lateral_rng = jax.random.split(rng, 5)
+
+        socket_pos = jnp.array(
+            [
+                jax.random.uniform(xy_rng, (), minval=cfg.socket_x[0], maxval=cfg.socket_x[1]),
+                jax.random.uniform(
+                    jax.random.fold_in(xy_rng, 1),
+                    (),
+                    minval=cfg.socket_y[0],
+                    maxval=cfg.socket_y[1],
+                ),
+                0.0,
+            ]
+        )
+        yaw = jax.random.uniform(yaw_rng, (), minval=-cfg.socket_yaw, maxval=cfg.socket_yaw)
+        socket_quat = jnp.array([jnp.cos(0.5 * yaw), 0.0, 0.0, jnp.sin(0.5 * yaw)])
+
+        inserted = float(cfg.start_inserted_fraction)
+        height = jax.random.uniform(
+            height_rng, (), minval=cfg.start_height[0], maxval=cfg.start_height[1]
+        )
+        rise = (1.0 - inserted) * td.insertion_depth + (height if inserted == 0.0 else 0.0)
+        lateral = jax.random.uniform(
+            lateral_rng, (2,), minval=-cfg.lateral_noise, maxval=cfg.lateral_noise
+        ) * (1.0 if inserted == 0.0 else 0.0)
+        plug_in_socket = jnp.array([lateral[0], lateral[1], rise])
+        plug_pos = socket_pos + ctl.quat_rotate(socket_quat, plug_in_socket)
+        plug_quat = socket_quat
+        tip_pos, tip_quat = ctl.pose_mul(plug_pos, plug_quat, td.grasp_pos, td.grasp_quat)
+
+        d = mjx.make_data(self.bank.base)
+        d = d.replace(
+            mocap_pos=d.mocap_pos.at[self.index.socket_mocap].set(socket_pos),
+            mocap_quat=d.mocap_quat.at[self.index.socket_mocap].set(socket_quat),
+        )
+        arm_q = self._solve_ik(m, d, tip_pos, tip_quat)
+        d = d.replace(qpos=d.qpos.at[:7].set(arm_q))
+        d = mjx.kinematics(m, d)
+        ft_pos, ft_quat = ctl.fingertip_pose(d, self.index.robot)
+        # Plug placed in the achieved grasp: plug = fingertip * grasp^-1.
+        inv_pos, inv_quat = ctl.pose_inv(td.grasp_pos, td.grasp_quat)
+        plug_pos, plug_quat = ctl.pose_mul(ft_pos, ft_quat, inv_pos, inv_quat)
+        qp = self.index.plug_qpos
+        qpos = d.qpos.at[qp : qp + 3].set(plug_pos).at[qp + 3 : qp + 7].set(plug_quat)
+        qpos = qpos.at[7:9].set(td.grasp_half_width)
+        d = d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel))
+
+        ctrl_fn = self._ctrl_fn(ft_pos, ft_quat, td.grasp_half_width)
+
+        def settle(d, _):
+            return ctl.physics_substep(m, d, ctrl_fn), None
+
+        if self.settle_substeps > 0:
+            d, _ = jax.lax.scan(settle, d, None, length=self.settle_substeps)
+        d = mjx.kinematics(m, d)
+        d = mjx.com_pos(m, d)
+
+        goal_pos, goal_quat = ctl.pose_mul(socket_pos, socket_quat, td.grasp_pos, td.grasp_quat)
+        info = {
+            "task_index": task_index,
+            "step": jnp.int32(0),
+            "success": jnp.float32(0.0),
+            "socket_pos": socket_pos,
+            "socket_quat": socket_quat,
+            "goal_pos": goal_pos,
+            "goal_quat": goal_quat,
+            "truncation": jnp.float32(0.0),
+            "rng": rng,
+        }
+        success, terms, extras = self._evaluate(d, info, td)
+        metrics = {k: jnp.float32(0.0) for k in terms}
+        metrics.update({k: v for k, v in extras.items()})
+        metrics["success"] = jnp.float32(0.0)
+        obs = self._observe(d, info)
+        return State(
+            pipeline_state=d,
+            obs=obs,
+            reward=jnp.float32(0.0),
+            done=jnp.float32(0.0),
+            metrics=metrics,
+            info=info,
+        )
+
+    def step(self, state: State, action: jax.Array) -> State:
+        cfg = self._config
+        m = self.bank.model(state.info["task_index"])
+        td = jax.tree.map(lambda x: x[state.info["task_index"]], self.task_data)
+        d = state.pipeline_state
+        info = self._episode_info(state.info, d, td)
+        action = jnp.clip(action, -1.0, 1.0)
+        ft_pos, ft_quat = ctl.fingertip_pose(d, self.index.robot)
+        target_pos = ft_pos + cfg.action_scale_pos * action[:3]
+        box = cfg.target_box
+        target_pos = jnp.clip(target_pos, info["goal_pos"] - box, info["goal_pos"] + box)
+        target_quat = ctl.quat_mul(
+            ctl.quat_from_axis_angle(cfg.action_scale_rot * action[3:]), ft_quat
+        )
+        ctrl_fn = self._ctrl_fn(target_pos, target_quat, td.grasp_half_width)
+
+        def substep(d, _):
+            return ctl.physics_substep(m, d, ctrl_fn), None
+
+        d, _ = jax.lax.scan(substep, d, None, length=self.n_substeps)
+        # Kinematics of the new state (mjx.step leaves positions of the substep's start).
+        d = mjx.kinematics(m, d)
+        d = mjx.com_pos(m, d)
+
+        success_now, terms, extras = self._evaluate(d, info, td)
+        success = jnp.maximum(info["success"], success_now)
+        step = info["step"] + 1
+        done = (step >= cfg.episode_length).astype(jnp.float32)
+        if cfg.reward_mode == "dense":
+            terms = dict(terms, success=success)
+            scaled = {k: v * cfg.reward_scales[k] for k, v in terms.items()}
+            reward = sum(scaled.values())
+        else:
+            scaled = {"success": success * cfg.reward_scales.success}
+            reward = scaled["success"]
+        info = dict(info, step=step, success=success, truncation=done)
+        metrics = dict(state.metrics)
+        for k in terms:
+            metrics[k] = scaled.get(k, jnp.float32(0.0))
+        metrics.update(extras)
+        metrics["success"] = success
+        return state.replace(
+            pipeline_state=d,
+            obs=self._observe(d, info),
+            reward=jnp.asarray(reward, jnp.float32),
+            done=done,
+            metrics=metrics,
+            info=info,
+        )
+
+    # -- pieces
+
+    def _episode_info(self, info, d, td) -> dict:
+        """info at the start of a step: the socket and goal come from the mocap pose in
+        pipeline_state, and a finished episode's counters restart, so brax's AutoResetWrapper
+        (which restores a cached first pipeline_state and obs but not info) stays consistent."""
+        socket_pos = d.mocap_pos[self.index.socket_mocap]
+        socket_quat = d.mocap_quat[self.index.socket_mocap]
+        goal_pos, goal_quat = ctl.pose_mul(socket_pos, socket_quat, td.grasp_pos, td.grasp_quat)
+        finished = info["step"] >= self._config.episode_length
+        return dict(
+            info,
+            step=jnp.where(finished, 0, info["step"]),
+            success=jnp.where(finished, 0.0, info["success"]),
+            socket_pos=socket_pos,
+            socket_quat=socket_quat,
+            goal_pos=goal_pos,
+            goal_quat=goal_quat,
+        )
+
+    def _ctrl_fn(self, target_pos, target_quat, grasp_half_width):
+        idx, gains = self.index.robot, self.gains
+
+        def fn(m, d):
+            return ctl.control(m, d, idx, gains, target_pos, target_quat, grasp_half_width)
+
+        return fn
+
+    def _solve_ik(self, m, d, tip_pos, tip_quat):
+        """Damped least squares from the nominal posture to the fingertip pose; (7,) joints."""
+        cfg = self._config.reset
+        lam2 = cfg.ik_damping**2
+        lower = jnp.asarray(panda.JOINT_LOWER)
+        upper = jnp.asarray(panda.JOINT_UPPER)
+
+        def body(q, _):
+            dd = d.replace(qpos=d.qpos.at[:7].set(q))
+            dd = mjx.kinematics(m, dd)
+            dd = mjx.com_pos(m, dd)
+            pos, quat = ctl.fingertip_pose(dd, self.index.robot)
+            err = jnp.concatenate([tip_pos - pos, ctl.rotation_error(tip_quat, quat)])
+            jac = ctl.fingertip_jacobian(m, dd, self.index.robot)
+            dq = jac.T @ jnp.linalg.solve(jac @ jac.T + lam2 * jnp.eye(6), err)
+            return jnp.clip(q + dq, lower, upper), None
+
+        q0 = jnp.asarray(panda.NOMINAL_QPOS, dtype=jnp.float32)
+        q, _ = jax.lax.scan(body, q0, None, length=cfg.ik_iterations)
+        return q
+
+    def plug_pose(self, d: mjx.Data) -> tuple[jax.Array, jax.Array]:
+        b = self.index.plug_body
+        return d.xpos[b], d.xquat[b]
+
+    def _evaluate(self, d, info, td):
+        """Success now (float), unscaled dense reward terms, and diagnostic metrics."""
+        cfg = self._config
+        plug_pos, plug_quat = self.plug_pose(d)
+        s_pos, s_quat = info["socket_pos"], info["socket_quat"]
+        # Goal plug pose = socket pose (assembled plug pose is the identity in the socket frame).
+        rel = ctl.quat_rotate(ctl.quat_conj(s_quat), plug_pos - s_pos)
+        depth_tol = jnp.minimum(
+            cfg.success.depth_fraction * td.insertion_depth, cfg.success.max_depth_tolerance
+        )
+        lateral = jnp.linalg.norm(rel[:2])
+        lateral_tol = cfg.success.lateral_tolerance + td.clearance
+        success = ((rel[2] < depth_tol) & (lateral < lateral_tol)).astype(jnp.float32)
+
+        def world(points, pos, quat):
+            return pos + ctl.quat_rotate(quat[None], points)
+
+        kp_now = world(td.keypoints, plug_pos, plug_quat)
+        kp_goal = world(td.keypoints, s_pos, s_quat)
+        kp_dist = jnp.mean(jnp.linalg.norm(kp_now - kp_goal, axis=-1))
+        sp_now = world(td.surface_points, plug_pos, plug_quat)
+        sp_goal = world(td.surface_points, s_pos, s_quat)
+        sp_dist = jnp.mean(jnp.linalg.norm(sp_now - sp_goal, axis=-1))
+
+        def squash(x, a, b):
+            return 1.0 / (jnp.exp(a * x) + b + jnp.exp(-a * x))
+
+        terms = {
+            "keypoint_baseline": squash(kp_dist, 5.0, 4.0),
+            "keypoint_coarse": squash(kp_dist, 50.0, 2.0),
+            "keypoint_fine": squash(kp_dist, 100.0, 0.0),
+            "surface": 1.0 - jnp.tanh(sp_dist / cfg.surface_length),
+        }
+        extras = {
+            "keypoint_distance": kp_dist,
+            "plug_height": rel[2],
+            "plug_lateral_error": lateral,
+        }
+        return success, terms, extras
+
+    def _observe(self, d, info) -> dict:
+        ft_pos, ft_quat = ctl.fingertip_pose(d, self.index.robot)
+        ft_quat = _canonical(ft_quat)
+        goal_pos, goal_quat = info["goal_pos"], _canonical(info["goal_quat"])
+        rel_quat = _canonical(ctl.quat_mul(ctl.quat_conj(goal_quat), ft_quat))
+        jacp, jacr = mjx.jac(
+            self.bank.base, d, ft_pos, self.index.robot.hand_body
+        )  # the Jacobian's structure is shared by every task
+        lin_vel = jacp.T @ d.qvel
+        ang_vel = jacr.T @ d.qvel
+        plug_pos, plug_quat = self.plug_pose(d)
+        q = d.qpos[:7]
+        state = jnp.concatenate(
+            [q, ft_pos, ft_quat, goal_pos, goal_quat, ft_pos - goal_pos, rel_quat]
+        )
+        privileged = jnp.concatenate(
+            [
+                q,
+                d.qvel[:7],
+                ft_pos,
+                ft_quat,
+                lin_vel,
+                ang_vel,
+                goal_pos,
+                goal_quat,
+                plug_pos,
+                _canonical(plug_quat),
+                goal_pos - ft_pos,
+            ]
+        )
+        return {"state": state, "privileged_state": privileged}
+
+
+def _canonical(q):
+    """Quaternion with w >= 0 (q and -q are one rotation)."""
+    return jnp.where(q[..., :1] < 0.0, -q, q)
+
+
+def make_env(
+    task_ids: str | Sequence[str] | Task | Sequence[Task],
+    config: ml_collections.ConfigDict | None = None,
+) -> InsertionEnv:
+    """InsertionEnv of one task id or several (or Task objects)."""
+    if isinstance(task_ids, (str, Task)):
+        task_ids = [task_ids]
+    tasks = []
+    for t in task_ids:
+        if isinstance(t, Task):
+            tasks.append(t)
+        else:
+            from srsa_jax.tasks import get_task
+
+            tasks.append(get_task(t))
+    return InsertionEnv(tasks, config)

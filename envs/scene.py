@@ -1,0 +1,353 @@
+"""MuJoCo scene of one task: table, Panda, the socket as a mocap body and the plug as a free body.
+
+Contacts are filtered with contype/conaffinity so that only the pairs that matter exist (MJX pays
+every candidate pair's full contact count): the plug's pieces have contype 1 and conaffinity 0, and
+everything it may touch (socket pieces, finger pads, table) has contype 0 and conaffinity 1. So the
+candidate pairs are plug piece x (socket pieces + 2 pads + table) and nothing else.
+
+Many tasks, one structure: `SceneLayout` fixes the number of plug and socket piece slots and the
+vertex count of every slot for a whole task set. A task with fewer pieces fills the spare slots with
+a small cube parked 10 m away (plug spares above the plug, socket spares below the socket, so spares
+never meet anything); a piece with fewer vertices is padded with interior points (midpoints between
+its centroid and its vertices), which leave the hull, and so every support function, unchanged.
+Every task of a set then compiles to models whose arrays have the same shapes; envs/insertion.py
+stacks the arrays that differ between tasks and picks one task's per env.
+
+Physics options (see PHYSICS_NOTES below for the measurements behind them) live in the env config
+(`config.sim_dt`, `config.physics`), defaulted here by `default_physics_config()`.
+"""
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+
+import ml_collections
+import mujoco
+import numpy as np
+import trimesh
+
+from envs import panda
+from srsa_jax.errors import SrsaError
+from srsa_jax.tasks.base import Task
+
+PLUG_BODY = "plug"
+SOCKET_BODY = "socket"
+TABLE_GEOM = "table"
+PARK_DISTANCE = 10.0  # m, where spare piece slots wait
+_SPARE_HALF = 0.002  # m, half side of the spare cube
+
+PHYSICS_NOTES = """(filled in by measurement; see the module docstring of envs/insertion.py)"""
+
+
+def default_physics_config() -> ml_collections.ConfigDict:
+    """Solver options of the scene; `sim_dt` (the timestep) sits in the env config."""
+    cfg = ml_collections.ConfigDict()
+    cfg.solver = "newton"  # newton | cg
+    cfg.iterations = 4
+    cfg.ls_iterations = 8
+    cfg.cone = "pyramidal"  # pyramidal | elliptic
+    cfg.impratio = 1.0
+    cfg.integrator = "implicitfast"
+    cfg.contact_solref = (0.01, 1.0)  # timeconst, dampratio of plug contacts
+    cfg.contact_solimp = (0.99, 0.999, 0.001, 0.5, 2.0)
+    cfg.margin = 0.0
+    cfg.table_friction = 0.3
+    cfg.pad_friction = 2.0
+    cfg.plug_damping = 0.0  # free-joint damping of the plug
+    # "weld": the plug is held by a soft weld equality between hand and plug at the grasp pose
+    # (pads do not collide); "friction": the pads squeeze the plug and friction holds it.
+    cfg.grasp = "weld"
+    cfg.weld_solref = (0.01, 1.0)
+    cfg.weld_solimp = (0.95, 0.99, 0.001, 0.5, 2.0)
+    return cfg
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneLayout:
+    """Shared piece structure of a task set: slot counts and vertices per slot."""
+
+    plug_vertices: tuple[int, ...]  # vertex count of each plug piece slot
+    socket_vertices: tuple[int, ...]
+
+    @property
+    def num_plug_pieces(self) -> int:
+        return len(self.plug_vertices)
+
+    @property
+    def num_socket_pieces(self) -> int:
+        return len(self.socket_vertices)
+
+
+def layout_for(tasks: Sequence[Task]) -> SceneLayout:
+    """The smallest layout that holds every task of `tasks`."""
+    if not tasks:
+        raise SrsaError("layout_for: no tasks given; pass at least one task")
+
+    def slots(pieces_per_task):
+        n = max(len(p) for p in pieces_per_task)
+        counts = []
+        for k in range(n):
+            counts.append(max([len(p[k]) for p in pieces_per_task if k < len(p)] + [8]))
+        return tuple(counts)
+
+    return SceneLayout(
+        plug_vertices=slots([t.plug_pieces for t in tasks]),
+        socket_vertices=slots([t.socket_pieces for t in tasks]),
+    )
+
+
+def _pad_vertices(vertices: np.ndarray, count: int) -> np.ndarray:
+    """(V, 3) -> (count, 3) with interior points appended; the hull is unchanged."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if len(vertices) > count:
+        raise SrsaError(
+            f"piece has {len(vertices)} vertices, slot holds {count}; rebuild the layout"
+        )
+    centroid = vertices.mean(axis=0)
+    extra = count - len(vertices)
+    reps = np.resize(np.arange(len(vertices)), extra)
+    interior = 0.5 * (centroid + vertices[reps])
+    return np.concatenate([vertices, interior], axis=0)
+
+
+def _spare_piece(offset_z: float) -> np.ndarray:
+    h = _SPARE_HALF
+    corners = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
+    return corners + np.array([0.0, 0.0, offset_z])
+
+
+def slot_pieces(pieces: Sequence[np.ndarray], counts: Sequence[int], park_z: float) -> list:
+    """Pieces padded to the layout's slots; spare slots hold a parked cube."""
+    out = []
+    for k, count in enumerate(counts):
+        piece = pieces[k] if k < len(pieces) else _spare_piece(park_z)
+        out.append(_pad_vertices(piece, count))
+    return out
+
+
+def _plug_inertia(task: Task) -> tuple[np.ndarray, np.ndarray]:
+    """Centre of mass and full inertia (xx yy zz xy xz yz) of the plug at task.plug_mass."""
+    mesh = task.plug_mesh
+    if mesh.is_volume and mesh.mass > 0:
+        com = np.asarray(mesh.center_mass)
+        inertia = np.asarray(mesh.moment_inertia) * (task.plug_mass / mesh.mass)
+    else:  # a solid box of the mesh's extents
+        com = np.asarray(mesh.bounds.mean(axis=0))
+        ex = np.asarray(mesh.extents)
+        inertia = np.diag(task.plug_mass / 12.0 * (ex[[1, 0, 0]] ** 2 + ex[[2, 2, 1]] ** 2))
+    full = np.array(
+        [inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2]]
+    )
+    return com, full
+
+
+def _enum(name: str, table: dict):
+    if name not in table:
+        raise SrsaError(f"physics option {name!r} unknown; use one of {sorted(table)}")
+    return table[name]
+
+
+def build_spec(
+    task: Task,
+    config: ml_collections.ConfigDict | None = None,
+    layout: SceneLayout | None = None,
+    mesh_files: dict | None = None,
+) -> mujoco.MjSpec:
+    """The scene of `task` as an MjSpec. `config` is the env config (sim_dt, physics).
+
+    mesh_files: optional {mesh name: file path}; when given, meshes reference these files
+    (for export) instead of carrying their vertices inline.
+    """
+    if config is None:
+        from envs.insertion import default_config
+
+        config = default_config()
+    phys = config.physics
+    layout = layout or layout_for([task])
+    spec = panda.load_panda_spec()
+    spec.modelname = f"srsa_{task.id}"
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+
+    opt = spec.option
+    opt.timestep = float(config.sim_dt)
+    opt.iterations = int(phys.iterations)
+    opt.ls_iterations = int(phys.ls_iterations)
+    opt.impratio = float(phys.impratio)
+    opt.solver = _enum(
+        phys.solver, {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
+    )
+    opt.cone = _enum(
+        phys.cone,
+        {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC},
+    )
+    opt.integrator = _enum(
+        phys.integrator,
+        {
+            "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+            "euler": mujoco.mjtIntegrator.mjINT_EULER,
+        },
+    )
+    opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
+    opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+
+    if phys.grasp not in ("weld", "friction"):
+        raise SrsaError(f"physics.grasp={phys.grasp!r}; use 'weld' or 'friction'")
+    for pad in panda.PAD_GEOMS:
+        g = spec.geom(pad)
+        g.contype, g.conaffinity = 0, (1 if phys.grasp == "friction" else 0)
+        g.friction = [float(phys.pad_friction), 0.005, 0.0001]
+
+    world = spec.worldbody
+    spec.add_texture(
+        name="grid",
+        type=mujoco.mjtTexture.mjTEXTURE_2D,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+        rgb1=[0.55, 0.6, 0.65],
+        rgb2=[0.45, 0.5, 0.55],
+        width=256,
+        height=256,
+    )
+    spec.add_material(name="grid", texrepeat=[8, 8], textures=["", "grid"])
+    world.add_light(pos=[0.5, 0.0, 1.5], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8])
+    world.add_geom(
+        name=TABLE_GEOM,
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[1.0, 1.0, 0.01],
+        contype=0,
+        conaffinity=1,
+        friction=[float(phys.table_friction), 0.005, 0.0001],
+        material="grid",
+    )
+    world.add_camera(name="overview", pos=[1.1, -0.6, 0.5], xyaxes=[0.5, 0.87, 0, -0.3, 0.17, 0.94])
+
+    friction = [float(task.friction), 0.005, 0.0001]
+    solref = [float(v) for v in phys.contact_solref]
+    solimp = [float(v) for v in phys.contact_solimp]
+
+    socket = world.add_body(name=SOCKET_BODY, mocap=True, pos=[0.5, 0.0, 0.0])
+    for k, verts in enumerate(
+        slot_pieces(task.socket_pieces, layout.socket_vertices, -PARK_DISTANCE)
+    ):
+        name = f"socket_piece{k}"
+        _add_mesh(spec, name, verts, mesh_files)
+        socket.add_geom(
+            name=name,
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=name,
+            contype=0,
+            conaffinity=1,
+            friction=friction,
+            solref=solref,
+            solimp=solimp,
+            margin=float(phys.margin),
+            rgba=[0.35, 0.45, 0.8, 1.0],
+        )
+    socket.add_site(name="socket_origin", size=[0.003, 0, 0], group=2)
+
+    com, inertia = _plug_inertia(task)
+    plug = world.add_body(
+        name=PLUG_BODY,
+        pos=[0.5, 0.0, 0.1],
+        mass=float(task.plug_mass),
+        ipos=com.tolist(),
+        fullinertia=inertia.tolist(),
+        explicitinertial=True,
+    )
+    free = plug.add_freejoint(name="plug_free")
+    free.damping = [float(phys.plug_damping), 0.0, 0.0]
+    for k, verts in enumerate(slot_pieces(task.plug_pieces, layout.plug_vertices, PARK_DISTANCE)):
+        name = f"plug_piece{k}"
+        _add_mesh(spec, name, verts, mesh_files)
+        plug.add_geom(
+            name=name,
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=name,
+            contype=1,
+            conaffinity=0,
+            friction=friction,
+            solref=solref,
+            solimp=solimp,
+            margin=float(phys.margin),
+            rgba=[0.9, 0.55, 0.2, 1.0],
+        )
+    plug.add_site(name="plug_origin", size=[0.003, 0, 0], group=2)
+    if phys.grasp == "weld":
+        _add_grasp_weld(spec, task, phys)
+    return spec
+
+
+def _add_grasp_weld(spec: mujoco.MjSpec, task: Task, phys) -> None:
+    """Weld plug to hand at the grasp: plug in hand = T(fingertip offset) * grasp^-1."""
+    gpos = np.asarray(task.grasp_pose[:3], dtype=np.float64)
+    gquat = np.asarray(task.grasp_pose[3:], dtype=np.float64)
+    gquat = gquat / np.linalg.norm(gquat)
+    inv_quat = gquat * np.array([1.0, -1.0, -1.0, -1.0])
+    inv_pos = -_rotate(inv_quat, gpos)
+    rel_pos = np.array([0.0, 0.0, panda.FINGERTIP_OFFSET]) + inv_pos
+    eq = spec.add_equality(
+        name="grasp",
+        type=mujoco.mjtEq.mjEQ_WELD,
+        objtype=mujoco.mjtObj.mjOBJ_BODY,
+        name1=panda.HAND_BODY,
+        name2=PLUG_BODY,
+    )
+    # data: anchor, relpose pos and quat (plug in hand), torquescale. Anchor 0: with this
+    # relpose the weld's error is zero exactly at the grasp (checked with mj_forward).
+    anchor = np.zeros(3)
+    data = np.zeros(len(eq.data))
+    data[:11] = np.concatenate([anchor, rel_pos, inv_quat, [1.0]])
+    eq.data = data
+    eq.solref = [float(v) for v in phys.weld_solref]
+    eq.solimp = [float(v) for v in phys.weld_solimp]
+
+
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    w, u = q[0], q[1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def _add_mesh(spec: mujoco.MjSpec, name: str, vertices: np.ndarray, mesh_files: dict | None):
+    if mesh_files is not None and name in mesh_files:
+        spec.add_mesh(name=name, file=str(mesh_files[name]))
+    else:
+        spec.add_mesh(name=name, uservert=np.asarray(vertices, dtype=np.float64).ravel().tolist())
+
+
+def build_scene(
+    task: Task, config: ml_collections.ConfigDict | None = None, layout: SceneLayout | None = None
+) -> mujoco.MjModel:
+    """Compiled MuJoCo model of `task`'s scene (see build_spec)."""
+    try:
+        return build_spec(task, config, layout).compile()
+    except ValueError as err:
+        raise SrsaError(f"task {task.id}: scene does not compile ({err})") from err
+
+
+def export_scene(task: Task, out_dir, config: ml_collections.ConfigDict | None = None) -> Path:
+    """Writes `<out_dir>/<task id>.xml` and its piece meshes (OBJ) under `<out_dir>/meshes`.
+
+    Open it with `python -m mujoco.viewer --mjcf=<path>`. Returns the XML path.
+    """
+    out_dir = Path(out_dir)
+    mesh_dir = out_dir / "meshes"
+    mesh_dir.mkdir(parents=True, exist_ok=True)
+    layout = layout_for([task])
+    files = {}
+    for prefix, pieces, counts, park in (
+        ("plug_piece", task.plug_pieces, layout.plug_vertices, PARK_DISTANCE),
+        ("socket_piece", task.socket_pieces, layout.socket_vertices, -PARK_DISTANCE),
+    ):
+        for k, verts in enumerate(slot_pieces(pieces, counts, park)):
+            path = mesh_dir / f"{prefix}{k}.obj"
+            hull = trimesh.convex.convex_hull(verts)
+            path.write_text(trimesh.exchange.obj.export_obj(hull, include_normals=False))
+            files[f"{prefix}{k}"] = Path("meshes") / path.name
+    spec = build_spec(task, config, layout, mesh_files=files)
+    spec.meshdir = str(out_dir.resolve())
+    spec.compile()  # fail here, not in the viewer
+    # Mesh paths relative to the XML, so the folder can move.
+    xml = spec.to_xml().replace(f'meshdir="{spec.meshdir}"', 'meshdir="."')
+    xml_path = out_dir / f"{task.id}.xml"
+    xml_path.write_text(xml)
+    return xml_path

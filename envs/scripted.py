@@ -1,0 +1,80 @@
+"""Scripted insertion: align above the socket, then descend with compliance.
+
+Uses only the actor observation (fingertip pose and goal fingertip pose), so it is a policy like
+any other: `scripted_insertion_action(env, state)` works on one state or a batch (leading axes).
+Lateral and rotation errors are driven to zero each step (clipped to the action range); once the
+fingertip is within `align_tolerance` of the goal's vertical line it pushes down by one action step,
+which with the impedance controller is a compliant push of about kp * action_scale_pos (5 N at the
+defaults) rather than a position command, so the plug slides into the chamfer-free hole.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import controller as ctl
+
+ALIGN_TOLERANCE = 0.001  # m
+LIFT_ABOVE = 0.003  # m lateral error beyond which the plug rises a little while it aligns
+
+
+def scripted_insertion_action(env, state, align_tolerance: float = ALIGN_TOLERANCE) -> jax.Array:
+    """(…, 6) actions in [-1, 1] from state.obs["state"] (…, 28)."""
+    obs = state.obs["state"]
+    cfg = env.config
+    ft_pos, ft_quat = obs[..., 7:10], obs[..., 10:14]
+    goal_pos, goal_quat = obs[..., 14:17], obs[..., 17:21]
+    error = goal_pos - ft_pos
+    lateral = jnp.linalg.norm(error[..., :2], axis=-1, keepdims=True)
+    move_xy = error[..., :2] / cfg.action_scale_pos
+    aligned = lateral < align_tolerance
+    descend = jnp.where(aligned, -1.0, jnp.where(lateral > LIFT_ABOVE, 0.3, 0.0))
+    rot = ctl.rotation_error(goal_quat, ft_quat) / cfg.action_scale_rot
+    action = jnp.concatenate([move_xy, descend, rot], axis=-1)
+    return jnp.clip(action, -1.0, 1.0)
+
+
+def rollout_scripted(env, task_index: int, episodes: int, seed: int):
+    """Final states of `episodes` scripted episodes of task `task_index`, all at once."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    runner = _runner(env)
+    return runner(keys, jnp.full((episodes,), task_index, dtype=jnp.int32))
+
+
+_RUNNERS = {}
+
+
+def _runner(env):
+    if id(env) in _RUNNERS:
+        return _RUNNERS[id(env)][1]
+    reset = jax.vmap(env.reset_task)
+    step = jax.vmap(env.step)
+
+    @jax.jit
+    def run(keys, task_indices):
+        state = reset(keys, task_indices)
+
+        def body(state, _):
+            state = step(state, scripted_insertion_action(env, state))
+            return state, state.metrics["success"]
+
+        state, success = jax.lax.scan(body, state, None, length=env.config.episode_length)
+        return state, success
+
+    _RUNNERS[id(env)] = (env, run)  # keeps env alive so its id is not reused
+    return run
+
+
+def insertion_success_table(task_ids, episodes: int = 32, seed: int = 0, config=None) -> dict:
+    """Scripted success rate per task id: {task_id: fraction of episodes succeeded}.
+
+    One multi-task env (one compile) serves every task; each task runs `episodes` episodes.
+    """
+    from envs.insertion import make_env
+
+    env = make_env(list(task_ids), config)
+    table = {}
+    for k, task_id in enumerate(env.task_ids):
+        state, _ = rollout_scripted(env, k, episodes, seed + k)
+        table[task_id] = float(np.mean(np.asarray(state.metrics["success"])))
+    return table
