@@ -1,5 +1,7 @@
 """`srsa tasks list/show/export` through srsa_jax.cli.main (CPU, a few seconds)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -101,3 +103,16 @@ def test_export_command_writes_a_scene_mujoco_opens(capsys, tmp_path):
         path = out.split("wrote ", 1)[1].split(";", 1)[0]
         model = mujoco.MjModel.from_xml_path(path)
         assert model.nbody >= 3  # world, socket, plug (and the robot in the full scene)
+
+
+def test_automate_listing_numbers_come_from_cache_records(monkeypatch, tmp_path):
+    from srsa_jax.cli.tasks import _automate_cached_numbers
+
+    monkeypatch.setenv("SRSA_CACHE", str(tmp_path))
+    folder = tmp_path / "automate"
+    folder.mkdir()
+    record = {"insertion_depth": 0.0304, "clearance": 0.0005, "friction": 0.5}
+    (folder / "01029-abc.json").write_text(json.dumps(record))
+    (folder / "01036-abc.json").write_text("{not json")
+    numbers = _automate_cached_numbers(["01029", "01036", "01041"])
+    assert numbers == {"01029": record}

@@ -1,6 +1,7 @@
 """`srsa tasks`: list, show and export the assembly tasks of the catalogue."""
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -8,6 +9,7 @@ import trimesh
 
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_write_bytes, atomic_write_text
+from srsa_jax.paths import cache_dir
 from srsa_jax.tasks import procedural, registry
 from srsa_jax.tasks.base import Task
 
@@ -47,16 +49,26 @@ def _format_table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-def _automate_cached_depths(ids: list[str], root) -> dict[str, float]:
-    """Insertion depths the AutoMate importer already knows without decomposing, when it says."""
-    module = registry._automate_module()
-    lookup = getattr(module, "cached_insertion_depths", None) if module else None
-    if lookup is None:
+def _automate_cached_numbers(ids: list[str]) -> dict[str, dict]:
+    """Depth, clearance and friction of AutoMate tasks already built, read from the importer's
+    cache records (`<cache>/automate/<id>-<key>.json`, newest per id); nothing is built here, so
+    tasks never built show "-". The numbers are for display only."""
+    folder = cache_dir() / "automate"
+    if not folder.is_dir():
         return {}
-    try:
-        return dict(lookup(ids, root))
-    except Exception:  # a listing must not fail because a cache is unreadable
-        return {}
+    numbers = {}
+    for task_id in ids:
+        records = sorted(folder.glob(f"{task_id}-*.json"), key=lambda p: p.stat().st_mtime)
+        if not records:
+            continue
+        try:
+            meta = json.loads(records[-1].read_text())
+            numbers[task_id] = {
+                k: float(meta[k]) for k in ("insertion_depth", "clearance", "friction")
+            }
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # an unreadable record only costs the listing its numbers
+    return numbers
 
 
 def run_list(args: argparse.Namespace) -> int:
@@ -78,12 +90,14 @@ def run_list(args: argparse.Namespace) -> int:
                 for i in registry.list_task_ids(None, args.automate_dir)
                 if i not in procedural_ids
             ]
-        root = registry._resolve_automate_dir(args.automate_dir, required=False)
-        depths = _automate_cached_depths(ids, root) if ids else {}
+        numbers = _automate_cached_numbers(ids)
         for task_id in ids:
-            depth = depths.get(task_id)
-            depth_text = f"{depth * 1e3:.2f}" if depth is not None else "-"
-            rows.append([task_id, "automate", "automate", depth_text, "-", "-"])
+            known = numbers.get(task_id)
+            if known is None:
+                rows.append([task_id, "automate", "automate", "-", "-", "-"])
+                continue
+            rows.append([task_id, "automate", "automate", f"{known['insertion_depth'] * 1e3:.2f}",
+                         f"{known['clearance'] * 1e3:.2f}", f"{known['friction']:g}"])  # fmt: skip
     print(_format_table(header, rows))
     print(f"{len(rows)} tasks")
     return 0
