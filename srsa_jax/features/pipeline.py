@@ -1,6 +1,7 @@
 """Training all feature encoders on a task set, and encoding a task with frozen encoders."""
 
 import dataclasses
+import zlib
 from collections.abc import Sequence
 from typing import Any
 
@@ -91,6 +92,46 @@ def build_task_data(
     return task_data, state_norm, action_norm
 
 
+def load_task_data(
+    task_ids: Sequence[str],
+    dataset_dir,
+    config: ConfigDict,
+    state_norm: data.Normalizer | None = None,
+    action_norm: data.Normalizer | None = None,
+    automate_dir=None,
+) -> tuple[TaskData, data.Normalizer, data.Normalizer]:
+    """TaskData from the catalogue's meshes (point clouds) and `<dataset_dir>/<id>.npz` paths."""
+    from srsa_jax.tasks import get_task
+
+    trajectories = data.load_trajectories(dataset_dir, task_ids)
+    pools = np.stack(
+        [
+            data.task_cloud_pool(
+                get_task(t, automate_dir), config.geometry.pool_points, config.geometry.cloud_scale
+            )
+            for t in task_ids
+        ]
+    )
+    return build_task_data(task_ids, pools, trajectories, config, state_norm, action_norm)
+
+
+def describe_task_data(task_data: TaskData, dataset_dir) -> dict:
+    """What the encoders were trained on, for the JSON description."""
+    num_tasks, num_traj, steps, state_dim = task_data.states.shape
+    return {
+        "task_ids": list(task_data.task_ids),
+        "dataset_dir": str(dataset_dir) if dataset_dir is not None else None,
+        "trajectories_per_task": num_traj,
+        "steps_per_trajectory": steps,
+        "state": "fingertip position minus its first value (3), quaternion wxyz with w >= 0 (4)"
+        + (", joint positions (7)" if state_dim > 7 else ""),
+        "state_dim": state_dim,
+        "action_dim": int(task_data.actions.shape[-1]),
+        "clouds": "plug, socket, assembled: centred on the centroid, divided by cloud_scale",
+        "cloud_pool_points": int(task_data.pools.shape[2]),
+    }
+
+
 def train_feature_encoders(
     task_data: TaskData,
     state_norm: data.Normalizer,
@@ -174,6 +215,11 @@ def sample_features(
     return jnp.concatenate([geometry, dyn.mean(axis=1), act.mean(axis=1)], axis=-1)
 
 
+def task_key(task_id: str, seed: int) -> jax.Array:
+    """A key of the task alone, so a task's features do not depend on the tasks encoded with it."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), zlib.crc32(task_id.encode()) & 0x7FFFFFFF)
+
+
 def encode_tasks(
     encoders: FeatureEncoders,
     task_data: TaskData,
@@ -186,117 +232,137 @@ def encode_tasks(
     `encode.srsa_samples` sampled features under them, drawn as during F's training.
     """
     config = encoders.config
-    root = jax.random.PRNGKey(config.seed + 1)
-    cloud_key, pair_key, srsa_key = jax.random.split(root, 3)
-    num_tasks = len(task_data.task_ids)
-
-    geometry_encoder = pointnet.encoder_module(config.geometry)
-    geometry_params = {"params": encoders.encoder_params()["geometry"]}
-    samplings = config.encode.cloud_samplings
-
-    @jax.jit
-    def geometry_features(key):
-        keys = jax.random.split(key, samplings)
-
-        def one(k):
-            clouds = data.sample_from_pool(k, task_data.pools, config.geometry.num_points)
-            clouds = clouds - clouds.mean(axis=-2, keepdims=True)
-            return geometry_encoder.apply(geometry_params, clouds).reshape(num_tasks, -1)
-
-        return jax.lax.map(one, keys).mean(axis=0)
-
-    geometry = np.asarray(geometry_features(cloud_key))
-
+    keys = jnp.stack([task_key(t, config.seed + 1) for t in task_data.task_ids])
     horizon = config.dynamics.horizon
     num_traj, steps = task_data.states.shape[1:3]
     traj, start = data.all_segment_starts(num_traj, steps, horizon, config.encode.segment_stride)
+    geometry_encoder = pointnet.encoder_module(config.geometry)
     context_encoder = dynamics.encoder_module(config.dynamics)
     action_encoder = actions.encoder_module(config.action)
     behavior_model = behavior.make_model(
         config.behavior, task_data.states.shape[-1] + task_data.actions.shape[-1]
     )
+    params = encoders.encoder_params()
 
     @jax.jit
-    def trajectory_features(task_keys):
-        def one(inputs):  # one task: mean embeddings over all segments, sampled pair embeddings
-            states, actions_, key = inputs
+    def encode(pools, states, actions_, keys):
+        def one(inputs):
+            pool, states, actions_, key = inputs  # one task
+            cloud_key, pair_key = jax.random.split(key)
+
+            def sampled_geometry(k):
+                clouds = data.sample_from_pool(k, pool, config.geometry.num_points)
+                clouds = clouds - clouds.mean(axis=-2, keepdims=True)
+                return geometry_encoder.apply({"params": params["geometry"]}, clouds).reshape(-1)
+
+            samplings = jax.random.split(cloud_key, config.encode.cloud_samplings)
+            geometry = jax.lax.map(sampled_geometry, samplings).mean(axis=0)
             segments = data.gather_segments(states, actions_, traj, start, horizon)
-            dyn = context_encoder.apply(
-                {"params": encoders.dynamics["params"]["encoder"]}, segments.context
-            )
-            act = action_encoder.apply(
-                {"params": encoders.action["params"]["encoder"]}, segments.context
-            )
+            dyn = context_encoder.apply({"params": params["dynamics"]}, segments.context)
+            act = action_encoder.apply({"params": params["action"]}, segments.context)
             pairs = behavior.sample_pairs(
-                key, states[None], actions_[None], config.behavior.pairs_per_task
+                pair_key, states[None], actions_[None], config.behavior.pairs_per_task
             )
             embedded = behavior_model.apply(
                 encoders.behavior, pairs, method=behavior.StateActionVAE.embed
             )
-            return dyn.mean(axis=0), act.mean(axis=0), embedded
+            return geometry, dyn.mean(axis=0), act.mean(axis=0), embedded
 
-        return jax.lax.map(one, (task_data.states, task_data.actions, task_keys))
+        return jax.lax.map(one, (pools, states, actions_, keys))
 
-    dyn, act, embeddings = (
-        np.asarray(x) for x in trajectory_features(jax.random.split(pair_key, num_tasks))
+    geometry, dyn, act, embeddings = (
+        np.asarray(x, np.float32)
+        for x in encode(task_data.pools, task_data.states, task_data.actions, keys)
     )
     signatures = np.asarray(
-        signature.trajectory_signatures(task_data.fingertip_pos, config.signature)
+        signature.trajectory_signatures(task_data.fingertip_pos, config.signature), np.float32
     )
-
     srsa = None
     if finetuned_encoder_params is not None:
         if predictor_config is None:
             raise ValueError("predictor_config is needed with finetuned_encoder_params")
-        srsa = np.asarray(
-            sample_feature_sets(
-                finetuned_encoder_params,
-                srsa_key,
-                task_data,
-                config,
-                predictor_config,
-                config.encode.srsa_samples,
-            )
-        )  # (M, K, 160)
-
+        srsa = srsa_feature_samples(finetuned_encoder_params, task_data, config, predictor_config)
     return [
         TaskFeatures(
             task_id=task_id,
-            geometry=geometry[k].astype(np.float32),
-            dynamics=dyn[k].astype(np.float32),
-            action=act[k].astype(np.float32),
-            behavior=embeddings[k].astype(np.float32),
-            signatures=signatures[k].astype(np.float32),
-            srsa_samples=None if srsa is None else srsa[:, k].astype(np.float32),
+            geometry=geometry[k],
+            dynamics=dyn[k],
+            action=act[k],
+            behavior=embeddings[k],
+            signatures=signatures[k],
+            srsa_samples=None if srsa is None else srsa[k],
         )
         for k, task_id in enumerate(task_data.task_ids)
     ]
 
 
-def sample_feature_sets(
+def srsa_feature_samples(
     encoder_params: dict,
-    key: jax.Array,
     task_data: TaskData,
     config: ConfigDict,
     predictor_config: ConfigDict,
-    num_samples: int,
-) -> jax.Array:
-    """(num_samples, K, 160) sampled features, drawn as during the predictor's training."""
+) -> np.ndarray:
+    """(K, encode.srsa_samples, 160) sampled features of each task under `encoder_params`, drawn
+    as during the predictor's training, with each task's own key."""
+    keys = jnp.stack([task_key(t, config.seed + 2) for t in task_data.task_ids])
 
     @jax.jit
-    def draw(key):
-        return jax.lax.map(
-            lambda k: sample_features(
-                encoder_params,
-                k,
-                task_data.pools,
-                task_data.states,
-                task_data.actions,
-                config,
-                predictor_config.num_points,
-                predictor_config.segments_per_sample,
-            ),
-            jax.random.split(key, num_samples),
+    def draw(pools, states, actions_, keys):
+        def one(inputs):
+            pool, states, actions_, key = inputs
+
+            def sample(k):
+                return sample_features(
+                    encoder_params,
+                    k,
+                    pool[None],
+                    states[None],
+                    actions_[None],
+                    config,
+                    predictor_config.num_points,
+                    predictor_config.segments_per_sample,
+                )[0]
+
+            return jax.lax.map(sample, jax.random.split(key, config.encode.srsa_samples))
+
+        return jax.lax.map(one, (pools, states, actions_, keys))
+
+    samples = draw(task_data.pools, task_data.states, task_data.actions, keys)
+    return np.asarray(samples, np.float32)
+
+
+def training_feature_fn(task_data: TaskData, config: ConfigDict, predictor_config: ConfigDict):
+    """(encoder params, key) -> (K, 160): one fresh sampled feature per task, for F's training."""
+
+    def feature_fn(encoder_params, key):
+        return sample_features(
+            encoder_params,
+            key,
+            task_data.pools,
+            task_data.states,
+            task_data.actions,
+            config,
+            predictor_config.num_points,
+            predictor_config.segments_per_sample,
         )
 
-    return draw(key)
+    return feature_fn
+
+
+def train_transfer_predictor(
+    encoders: FeatureEncoders,
+    task_data: TaskData,
+    matrix,
+    split,
+    predictor_config: ConfigDict,
+):
+    """F trained on the measured pairs among the split's train tasks (sources that are test tasks
+    are left out, as are test targets), fine-tuning the encoders on `task_data`'s tasks."""
+    from srsa_jax.features import predictor
+
+    test = set(split.test)
+    sources = [s for s in matrix.source_ids if s not in test]
+    targets = [t for t in split.train if t in matrix.target_ids]
+    pairs = predictor.make_pairs(matrix, task_data.task_ids, targets, sources=sources)
+    feature_fn = training_feature_fn(task_data, encoders.config, predictor_config)
+    return predictor.train_predictor(pairs, feature_fn, encoders.encoder_params(), predictor_config)
