@@ -1,21 +1,37 @@
 """Sets XLA flags that this project needs before jax initialises a backend.
 
-XLA's CPU fusion emitters compile exponentially slowly in the depth of a kinematic tree: a 7-link
-MJX chain takes ~20 s a call with them and ~2 ms without (DESIGN.md). The flag only touches the
-CPU backend, so it is harmless on GPU machines, where the host CPU backend still exists.
+XLA's CPU fusion emitters of jaxlib 0.10 compile exponentially slowly in the depth of a kinematic
+tree: a 7-link MJX chain takes ~20 s a call with them and ~2 ms without (DESIGN.md). jaxlib 0.11
+removed the flag, and XLA aborts the process on a flag it does not know ("Unknown flag in
+XLA_FLAGS"); there the problem is gone (measured on jaxlib 0.11.2, CPU backend: the same chain
+compiles in 2.7 s and runs in 45 ms at batch 256). So the flag is added only for jaxlib < 0.11.
+It only touches the CPU backend, so it is harmless on GPU machines with jaxlib 0.10.
 """
 
 import os
 import sys
 import warnings
+from importlib import metadata
 
 CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters"
+
+
+def jaxlib_needs_fusion_flag() -> bool:
+    """Whether the installed jaxlib still has the fusion-emitter flag (versions before 0.11)."""
+    try:
+        version = metadata.version("jaxlib")
+    except metadata.PackageNotFoundError:
+        return False
+    major, minor = (
+        int("".join(c for c in part if c.isdigit()) or 0) for part in version.split(".")[:2]
+    )
+    return (major, minor) < (0, 11)
 
 
 def ensure_cpu_flags() -> None:
     """Adds `--xla_cpu_use_fusion_emitters=false` to XLA_FLAGS unless the user set that flag."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if CPU_FUSION_FLAG in flags:
+    if CPU_FUSION_FLAG in flags or not jaxlib_needs_fusion_flag():
         return
     os.environ["XLA_FLAGS"] = (flags + f" {CPU_FUSION_FLAG}=false").strip()
     if "jax" in sys.modules and _backends_initialised():
@@ -32,5 +48,5 @@ def _backends_initialised() -> bool:
         from jax._src import xla_bridge
 
         return bool(getattr(xla_bridge, "_backends", {}))
-    except Exception:  # private API moved: assume the worst only if we cannot tell
+    except Exception:  # private API moved: cannot tell, so do not warn
         return False
