@@ -1,0 +1,314 @@
+"""Throughput of the full insertion env: `make bench-env` (= `python -m envs.bench`).
+
+Random actions in [-1, 1] through the impedance controller, `--steps` policy steps in one jitted
+scan of the vmapped env step, at each batch size of `--batches`; envs of all `--tasks` side by
+side (each env resets to a random task of the set). Prints a markdown table and one JSON line:
+policy steps/s, physics steps/s (policy steps times substeps), compile times, device memory
+(jax `memory_stats()` where the backend has it, e.g. GPU).
+
+  --profile DIR   a jax.profiler trace of one timed call at the largest batch (TensorBoard's
+                  profile plugin or Perfetto read it)
+  --breakdown     times, separately and at the largest batch, the pieces of one physics substep
+                  (each jitted and vmapped like the env): kinematics, collision detection, the
+                  rest of the position stage, the controller (Jacobian, mass matrix, torque),
+                  the constraint solve with acceleration and integration, and the whole substep
+"""
+
+import argparse
+import json
+import math
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computation)
+from envs import controller as ctl
+from envs.insertion import default_config, make_env
+from srsa_jax.config import apply_overrides
+from srsa_jax.errors import SrsaError
+
+GPU_BATCHES = (1024, 4096, 16384)
+CPU_BATCHES = (32, 128)
+
+
+def _block(tree):
+    return jax.block_until_ready(tree)
+
+
+def _timed(fn, *args, repeats: int = 3) -> float:
+    """Best wall time (s) of `repeats` calls of an already compiled fn."""
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        _block(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _compile(fn, *args):
+    """(compiled fn, seconds to lower and compile)."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def memory_stats() -> dict | None:
+    """Device memory of the first device in MiB, or None where the backend reports none."""
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # backends without the API raise instead of returning None
+        return None
+    if not stats:
+        return None
+    mib = 1024.0**2
+    keys = ("bytes_in_use", "peak_bytes_in_use", "bytes_limit")
+    return {k.replace("bytes", "mib"): round(stats[k] / mib, 1) for k in keys if k in stats}
+
+
+def make_runner(env, steps: int):
+    """fn(state, rng) -> state: `steps` vmapped env steps with uniform random actions."""
+    step = jax.vmap(env.step)
+
+    def run(state, rng):
+        def body(state, key):
+            batch = state.reward.shape[0]
+            action = jax.random.uniform(key, (batch, env.action_size), minval=-1.0, maxval=1.0)
+            return step(state, action), None
+
+        state, _ = jax.lax.scan(body, state, jax.random.split(rng, steps))
+        return state
+
+    return run
+
+
+def bench_batch(env, batch: int, steps: int, seed: int, profile_dir: str | None = None) -> dict:
+    reset = jax.vmap(env.reset)
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    reset_c, reset_compile = _compile(reset, keys)
+    state = _block(reset_c(keys))
+    reset_s = _timed(reset_c, keys, repeats=1)
+    run_c, run_compile = _compile(make_runner(env, steps), state, jax.random.PRNGKey(seed + 1))
+    _block(run_c(state, jax.random.PRNGKey(seed + 2)))  # warm
+    seconds = _timed(run_c, state, jax.random.PRNGKey(seed + 3), repeats=2)
+    if profile_dir:
+        with jax.profiler.trace(profile_dir):
+            _block(run_c(state, jax.random.PRNGKey(seed + 4)))
+    final = _block(run_c(state, jax.random.PRNGKey(seed + 5)))
+    finite = bool(np.all(np.isfinite(np.asarray(final.obs["privileged_state"]))))
+    policy_sps = batch * steps / seconds
+    return {
+        "batch": batch,
+        "steps": steps,
+        "seconds": round(seconds, 4),
+        "policy_steps_per_s": round(policy_sps, 1),
+        "physics_steps_per_s": round(policy_sps * env.n_substeps, 1),
+        "reset_compile_s": round(reset_compile, 2),
+        "step_compile_s": round(run_compile, 2),
+        "reset_s": round(reset_s, 4),
+        "finite": finite,
+        "memory": memory_stats(),
+    }
+
+
+# ----------------------------------------------------------------------------- breakdown
+
+
+def breakdown(env, batch: int, seed: int, warm_steps: int = 8) -> dict:
+    """Seconds per vmapped call of each piece of one physics substep, at `batch` envs in contact.
+
+    Each piece is its own jitted function of the same batch of states, so the sum of the pieces
+    need not equal the whole substep (XLA fuses across pieces inside one jit).
+    """
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    state = jax.jit(jax.vmap(env.reset))(keys)
+    # A few steps pressing down, so the plug is in contact with the socket.
+    push = jnp.zeros((batch, 6)).at[:, 2].set(-1.0)
+    step = jax.jit(jax.vmap(env.step))
+    for _ in range(warm_steps):
+        state = step(state, push)
+    data = _block(state.pipeline_state)
+    task_index = state.info["task_index"]
+    robot, gains = env.index.robot, env.gains
+
+    def per_env(fn):
+        def batched(task_index, d):
+            return jax.vmap(lambda i, di: fn(env.bank.model(i), di))(task_index, d)
+
+        return batched
+
+    def kinematics(m, d):
+        return mjx.com_pos(m, mjx.kinematics(m, d))
+
+    def collision(m, d):
+        return mjx.collision(m, d)
+
+    def position_stage(m, d):
+        return mjx.fwd_position(m, d)
+
+    def controller(m, d):
+        pos, quat = ctl.fingertip_pose(d, robot)
+        return ctl.control(m, d, robot, gains, pos + 0.001, quat)
+
+    def solve(m, d):
+        d = mjx.fwd_acceleration(m, mjx.fwd_actuation(m, d))
+        d = mjx.solve(m, d)
+        if m.opt.integrator == mjx.IntegratorType.EULER:
+            return mjx.euler(m, d)
+        return mjx.implicit(m, d)
+
+    def substep(m, d):
+        pos, quat = ctl.fingertip_pose(d, robot)
+        return ctl.physics_substep(
+            m, d, lambda mm, dd: ctl.control(mm, dd, robot, gains, pos + 0.001, quat)
+        )
+
+    # Pieces later in the pipeline need the earlier stages' outputs as their input.
+    staged = _block(
+        jax.jit(per_env(lambda m, d: mjx.fwd_velocity(m, mjx.fwd_position(m, d))))(task_index, data)
+    )
+    ctrl = jax.jit(per_env(controller))(task_index, staged)
+    actuated = staged.replace(ctrl=ctrl)
+    pieces = {
+        "kinematics": (kinematics, data),
+        "collision": (collision, staged),
+        "position_stage": (position_stage, data),
+        "controller": (controller, staged),
+        "solve_integrate": (solve, actuated),
+        "substep": (substep, data),
+    }
+    out = {"batch": batch, "contacts_active": None, "seconds": {}, "compile_s": {}}
+    ncon = np.asarray(staged._impl.contact.dist) if hasattr(staged, "_impl") else None
+    if ncon is not None:
+        out["contacts_active"] = round(float(np.mean(np.sum(ncon < 0.0, axis=-1))), 2)
+    for name, (fn, arg) in pieces.items():
+        compiled, compile_s = _compile(per_env(fn), task_index, arg)
+        _block(compiled(task_index, arg))
+        out["seconds"][name] = _timed(compiled, task_index, arg, repeats=5)
+        out["compile_s"][name] = round(compile_s, 2)
+    whole = out["seconds"]["substep"]
+    out["fraction_of_substep"] = {
+        k: round(v / whole, 3) for k, v in out["seconds"].items() if k != "substep"
+    }
+    out["seconds"] = {k: round(v, 6) for k, v in out["seconds"].items()}
+    return out
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def _table(rows: list[dict]) -> str:
+    head = (
+        "| batch | policy steps/s | physics steps/s | reset compile s | step compile s | "
+        "memory peak MiB |\n|---:|---:|---:|---:|---:|---:|"
+    )
+    lines = [head]
+    for r in rows:
+        peak = (r["memory"] or {}).get("peak_mib_in_use", "-")
+        lines.append(
+            f"| {r['batch']} | {r['policy_steps_per_s']:,.0f} | {r['physics_steps_per_s']:,.0f} "
+            f"| {r['reset_compile_s']:.1f} | {r['step_compile_s']:.1f} | {peak} |"
+        )
+    return "\n".join(lines)
+
+
+def _breakdown_table(b: dict) -> str:
+    lines = [
+        f"Breakdown at batch {b['batch']} (per vmapped call; contacts active per env: "
+        f"{b['contacts_active']})",
+        "| piece | ms a call | share of one substep |",
+        "|---|---:|---:|",
+    ]
+    for name, seconds in b["seconds"].items():
+        share = b["fraction_of_substep"].get(name, 1.0)
+        lines.append(f"| {name} | {seconds * 1e3:.3f} | {share:.0%} |")
+    return "\n".join(lines)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m envs.bench", description=__doc__.split("\n")[0]
+    )
+    parser.add_argument("--batches", default=None, help="comma-separated batch sizes")
+    parser.add_argument("--steps", type=int, default=128, help="policy steps a timed call")
+    parser.add_argument("--tasks", default=None, help="task set or ids (default: see below)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--profile", default=None, metavar="DIR", help="write a jax trace here")
+    parser.add_argument("--breakdown", action="store_true", help="time the substep's pieces")
+    parser.add_argument("--automate-dir", default=None)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    return parser.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from srsa_jax.tasks import EASY_TASK_ID, get_task, task_set
+
+    backend = jax.default_backend()
+    on_cpu = backend == "cpu"
+    if args.batches:
+        try:
+            batches = [int(b) for b in args.batches.split(",") if b.strip()]
+        except ValueError as err:
+            raise SrsaError(f"--batches {args.batches!r}: give integers like 1024,4096") from err
+    else:
+        batches = list(CPU_BATCHES if on_cpu else GPU_BATCHES)
+    tasks_arg = args.tasks or (EASY_TASK_ID if on_cpu else "procedural")
+    task_ids = task_set(tasks_arg, args.automate_dir)
+    config = apply_overrides(default_config(), args.set)
+    t0 = time.perf_counter()
+    env = make_env([get_task(t, args.automate_dir) for t in task_ids], config)
+    build_s = time.perf_counter() - t0
+    device = jax.devices()[0]
+    print(
+        f"backend {backend} ({device.device_kind}), {len(task_ids)} tasks, "
+        f"{env.n_substeps} substeps a policy step, env built in {build_s:.1f} s",
+        flush=True,
+    )
+    rows = []
+    for k, batch in enumerate(batches):
+        profile_dir = args.profile if (args.profile and k == len(batches) - 1) else None
+        row = bench_batch(env, batch, args.steps, args.seed, profile_dir)
+        rows.append(row)
+        print(
+            f"batch {batch}: {row['physics_steps_per_s']:,.0f} physics steps/s "
+            f"(compile {row['step_compile_s']:.1f} s)",
+            flush=True,
+        )
+    print()
+    print(_table(rows))
+    result = {
+        "bench": "env",
+        "backend": backend,
+        "device": device.device_kind,
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "tasks": len(task_ids),
+        "task_set": tasks_arg,
+        "substeps": env.n_substeps,
+        "sim_dt": float(config.sim_dt),
+        "env_build_s": round(build_s, 2),
+        "rows": rows,
+    }
+    if args.breakdown:
+        b = breakdown(env, max(batches), args.seed)
+        print()
+        print(_breakdown_table(b))
+        result["breakdown"] = b
+    if args.profile:
+        print(f"\nprofile trace of one call at batch {batches[-1]} in {args.profile}")
+    print()
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except SrsaError as err:
+        print(f"envs.bench: error: {err}", file=sys.stderr)
+        sys.exit(2)
