@@ -9,7 +9,7 @@ import pytest
 
 import srsa_jax  # noqa: F401
 from srsa_jax.errors import SrsaError
-from srsa_jax.features import actions, behavior, data, dynamics, pipeline, pointnet
+from srsa_jax.features import actions, behavior, data, dynamics, pipeline, pointnet, store
 
 
 def cube_surface(rng, n, half=0.01):
@@ -273,10 +273,17 @@ def synthetic_task_data(config, frictions=(1.0, 2.0, 4.0)):
     return pipeline.build_task_data(ids, pools, trajectories, config)
 
 
-def test_train_and_encode_end_to_end():
+@pytest.fixture(scope="module")
+def trained():
+    """Tiny encoders trained once on three synthetic tasks, shared by the tests below."""
     config = tiny_pipeline_config()
     task_data, state_norm, action_norm = synthetic_task_data(config)
     encoders, losses = pipeline.train_feature_encoders(task_data, state_norm, action_norm, config)
+    return config, task_data, encoders, losses
+
+
+def test_train_and_encode_end_to_end(trained):
+    config, task_data, encoders, losses = trained
     assert set(losses) == {"geometry_chamfer", "dynamics_mse", "action_mse", "behavior_elbo"}
     records = pipeline.encode_tasks(encoders, task_data)
     assert [r.task_id for r in records] == list(task_data.task_ids)
@@ -291,3 +298,96 @@ def test_train_and_encode_end_to_end():
     assert np.linalg.norm(records[0].geometry - records[2].geometry) < np.linalg.norm(
         records[0].geometry - records[1].geometry
     )
+    # a task's features do not depend on which tasks are encoded with it
+    alone = pipeline.encode_tasks(encoders, subset(task_data, [1]))[0]
+    np.testing.assert_allclose(alone.geometry, records[1].geometry, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(alone.behavior, records[1].behavior, rtol=1e-5, atol=1e-6)
+
+
+def subset(task_data, indices):
+    return pipeline.TaskData(
+        task_ids=tuple(task_data.task_ids[i] for i in indices),
+        pools=task_data.pools[np.asarray(indices)],
+        states=task_data.states[np.asarray(indices)],
+        actions=task_data.actions[np.asarray(indices)],
+        fingertip_pos=task_data.fingertip_pos[np.asarray(indices)],
+    )
+
+
+def test_store_round_trips_encoders_and_feature_cache(trained, tmp_path):
+    config, task_data, encoders, losses = trained
+    encoders_id = store.save_encoders(tmp_path, encoders, losses, {"task_ids": ["task0"]})
+    loaded, description = store.load_encoders(tmp_path)
+    assert description["encoders_id"] == encoders_id
+    assert description["config"]["geometry"]["num_points"] == config.geometry.num_points
+    assert "last" in description["losses"]["dynamics_mse"]
+    before = pipeline.encode_tasks(encoders, task_data)
+    after = pipeline.encode_tasks(loaded, task_data)
+    for a, b in zip(before, after, strict=True):
+        np.testing.assert_allclose(a.concatenated, b.concatenated, rtol=1e-6, atol=1e-7)
+    store.write_feature_cache(tmp_path, before, encoders_id)
+    cached = store.read_feature_cache(tmp_path, ["task0", "task1", "nope"], encoders_id)
+    assert sorted(cached) == ["task0", "task1"]
+    np.testing.assert_array_equal(cached["task1"].signatures, before[1].signatures)
+    assert store.read_feature_cache(tmp_path, ["task0"], "other-encoders") == {}
+    with pytest.raises(SrsaError, match="run srsa features train"):
+        store.load_encoders(tmp_path / "missing")
+
+
+def test_predictor_fine_tunes_saves_and_retrieves(trained, tmp_path):
+    from srsa_jax import retrieval
+    from srsa_jax.features import predictor
+
+    config, task_data, encoders, losses = trained
+    ids = task_data.task_ids
+    success = np.array([[0.9, 0.1, 0.8], [0.2, 0.9, 0.1], [0.7, 0.2, 0.9]], np.float32)
+    matrix = data.TransferMatrix(success, np.full_like(success, 10.0), ids, ids)
+    split = data.TaskSplit(train=("task0", "task1"), test=("task2",))
+    predictor_config = predictor.default_config()
+    predictor_config.update(epochs=4, num_points=32, steps_per_log=2, num_seeds=2)
+    result = pipeline.train_transfer_predictor(encoders, task_data, matrix, split, predictor_config)
+    assert result.losses.shape == (2, 2)
+    predictor_id = store.save_predictor(tmp_path, result, {"split": {"test": ["task2"]}})
+    trained_f, finetuned, loaded_config, description = store.load_predictor(tmp_path, 1)
+    assert description["predictor_id"] == predictor_id and loaded_config.num_seeds == 2
+    samples = pipeline.srsa_feature_samples(finetuned, task_data, config, loaded_config)
+    assert samples.shape == (3, config.encode.srsa_samples, 160)
+    records = pipeline.encode_tasks(encoders, task_data, finetuned, loaded_config)
+    np.testing.assert_allclose(records[0].srsa_samples, samples[0], rtol=1e-5, atol=1e-6)
+    ranking = retrieval.retrieve("srsa", records[:2], records[2], predictor=trained_f)
+    assert sorted(s for s, _ in ranking) == ["task0", "task1"]
+    with pytest.raises(SrsaError, match="not in the predictor's 2 seeds"):
+        store.load_predictor(tmp_path, 2)
+
+
+def test_retrieve_cli_prints_a_ranking(trained, tmp_path, capsys):
+    import json
+
+    from srsa_jax.cli import main
+
+    _, task_data, encoders, losses = trained
+    features_dir = tmp_path / "features"
+    encoders_id = store.save_encoders(features_dir, encoders, losses, {"dataset_dir": None})
+    store.write_feature_cache(features_dir, pipeline.encode_tasks(encoders, task_data), encoders_id)
+    library = tmp_path / "library"
+    for task_id in ("task0", "task1"):  # the layout srsa_jax.library reads
+        (library / task_id / "checkpoint").mkdir(parents=True)
+        (library / task_id / "checkpoint" / "params").write_text("stand-in")
+        (library / task_id / "skill.json").write_text(
+            json.dumps({"task_id": task_id, "network_fingerprint": "net"})
+        )
+    args = ["retrieve", "--target", "task2", "--library", str(library)]
+    args += ["--features", str(features_dir)]
+    assert main([*args, "--method", "geometry"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert "minus L2 distance" in lines[0] and lines[1].split() == ["rank", "source", "score"]
+    assert [line.split()[1] for line in lines[2:]] == ["task0", "task1"]  # task0 is a cube too
+    assert main([*args, "--method", "signature", "--top", "1"]) == 0
+    assert len(capsys.readouterr().out.strip().splitlines()) == 3
+    assert main([*args, "--method", "nearest"]) == 2
+    assert "unknown retrieval method" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["retrieve", "--method", "l2", "--target", "task2", "--library", str(empty),
+                 "--features", str(features_dir)]) == 2  # fmt: skip
+    assert "is empty: add skills with srsa library add/build" in capsys.readouterr().err
