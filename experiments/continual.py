@@ -1,0 +1,116 @@
+"""Continual learning (seed Algorithm 2, A.5.3, Fig. 13): epochs needed to reach success 0.5 /
+0.6 / 0.7 / 0.8 for every batch of new tasks, SRSA (library grows, retrieval + PPO/SIL) against
+AutoMate (every task from scratch).
+
+    python -m experiments.continual --preset smoke|full [--out results/]
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+from ml_collections import ConfigDict
+
+from experiments import common
+from srsa_jax import continual
+from srsa_jax.library import SkillLibrary
+
+STRATEGIES = {"SRSA": "srsa", "AutoMate": "automate"}
+
+
+def continual_config(art, strategy: str, seed: int) -> ConfigDict:
+    cfg = continual.default_config()
+    preset = art.world.preset
+    cfg.initial, cfg.batch = int(preset.continual_initial), int(preset.continual_batch)
+    cfg.geometry_until = int(preset.geometry_until)
+    cfg.strategy = strategy
+    cfg.task_set = preset.tasks
+    cfg.adapt = art.world.adapt_config(seed=seed)
+    cfg.transfer.update(episodes=int(preset.transfer_episodes),
+                        chunk_size=int(preset.transfer_chunk))
+    cfg.predictor_seed = seed
+    return cfg
+
+
+def seeded_library(art, work: Path, initial) -> SkillLibrary:
+    """The initial library: copies of the cached specialists of the initial tasks."""
+    library = SkillLibrary(work / "library")
+    present = set(library.task_ids())
+    for task_id in initial:
+        if task_id not in present:
+            entry = art.library.get(task_id)
+            library.add(task_id, entry.checkpoint_path, dict(entry.meta))
+    return library
+
+
+def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
+    art = common.artefacts(preset, cache, print_fn)
+    world = art.world
+    levels = continual.default_config().thresholds
+    results = {}
+    for name, strategy in STRATEGIES.items():
+        for seed in range(world.preset.continual_seeds):
+            cfg = continual_config(art, strategy, seed)
+            work = world.cache / "continual" / f"{strategy}-s{seed}"
+            plan = continual.plan_batches(world.task_ids, cfg)
+            library = seeded_library(art, work, plan.initial)
+            results.setdefault(name, []).append(continual.run_continual(
+                world.task_ids, work, cfg, library=library, features=world.features(),
+                env_factory=lambda ids: world.env(ids, "dense"),
+                trainer_for=world.trainer, print_fn=print_fn,
+            ))
+    batches = len(next(iter(results.values()))[0].plan.batches)
+    header = ["batch", *[f"{n} to {lv:g}" for lv in levels for n in STRATEGIES]]
+    rows = []
+
+    def epochs(name, batch, level):
+        values = []
+        for result in results[name]:
+            for record in result.tasks.values():
+                wanted = record["batch"] >= 1 if batch is None else record["batch"] == batch
+                if not wanted:
+                    continue
+                got = record["epochs_to"].get(f"{level:g}")
+                values.append(got if got is not None else record["epochs"])
+        return values
+
+    def cell(values):
+        return f"{np.mean(values):.1f} ({np.std(values):.1f})" if values else "-"
+
+    for batch in [*range(1, batches + 1), None]:
+        rows.append(["all" if batch is None else batch,
+                     *[cell(epochs(n, batch, lv)) for lv in levels for n in STRATEGIES]])
+    table = common.markdown_table(header, rows)
+    from srsa_jax.plots import bar_chart
+
+    out.mkdir(parents=True, exist_ok=True)
+    bar_chart(
+        {f"batch {b}": {n: float(np.mean(epochs(n, b, 0.8))) for n in STRATEGIES}
+         for b in range(1, batches + 1)},
+        out / "continual.png",
+        errors={f"batch {b}": {n: float(np.std(epochs(n, b, 0.8))) for n in STRATEGIES}
+                for b in range(1, batches + 1)},
+        title=f"epochs to reach success 0.8 per batch ({preset})", ylabel="epochs",
+    )
+    notes = (
+        f"Epochs to reach each success level: mean (standard deviation over tasks and "
+        f"{world.preset.continual_seeds} seeds); a task that never reached a level counts as its epoch "
+        f"budget ({world.preset.epochs}). Initial library of "
+        f"{world.preset.continual_initial}, batches of {world.preset.continual_batch}; "
+        "geometry retrieval while the library holds "
+        f"fewer than {world.preset.geometry_until} skills, then F on the library's own transfer "
+        "matrix. Paper (Fig. 13, 90 tasks, 5 runs): SRSA needs markedly fewer epochs than "
+        "AutoMate at every level. ![plot](continual.png)"
+    )
+    data = {n: [{"tasks": r.tasks, "batches_done": r.batches_done} for r in rs]
+            for n, rs in results.items()}
+    return common.write_report(out, "continual", "Continual learning: epochs to success levels",
+                               preset, [notes, table], {"results": data})
+
+
+def main(argv=None) -> int:
+    return common.run_main(run, "continual", __doc__, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""Library size vs out-of-distribution transfer (seed A.8): zero-shot success of the skill SRSA
+retrieves for hard targets from libraries of growing size (random subsets of the prior tasks; F
+trained on each subset's own transfer matrix). Full preset: targets 00004, 00015, 00016, 00028,
+00030 (AutoMate); other presets: the test tasks of split 1 stand in for them.
+
+    python -m experiments.library_size --preset smoke|full [--out results/]
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments import common
+from srsa_jax import adapt as adaptation
+
+PAPER = {  # seed A.8, transfer success (%) of the retrieved skill
+    10: {"00004": 15.9, "00015": 6.9, "00016": 0.2, "00028": 12.2, "00030": 39.1},
+    50: {"00004": 12.7, "00015": 8.4, "00016": 0.3, "00028": 27.5, "00030": 49.4},
+    90: {"00004": 24.2, "00015": 28.4, "00016": 19.3, "00028": 18.1, "00030": 82.6},
+}
+
+
+def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
+    art = common.artefacts(preset, cache, print_fn)
+    cfg = art.world.preset
+    features = art.world.features()
+    targets = [t for t in cfg.ood_tasks if t in art.world.task_ids] or list(art.split(0).test)
+    prior = [t for t in art.world.task_ids if t not in targets]
+    values = {}  # size -> target -> [per seed]
+    for size in cfg.library_sizes:
+        size = min(int(size), len(prior))
+        for seed in range(cfg.seeds):
+            rng = np.random.default_rng(1000 * size + seed)
+            subset = sorted(rng.choice(prior, size=size, replace=False).tolist())
+            fit = art.world.fit(art.matrix, subset, seed)
+            retriever = adaptation.space_retriever("srsa", features, fit)
+            for target in targets:
+                source = retriever(target, subset)[0][0]
+                values.setdefault(size, {}).setdefault(target, []).append(
+                    art.matrix.entry(source, target))
+    header = ["library size", *targets, "paper (00004/15/16/28/30)"]
+    rows = []
+    for size, by_target in values.items():
+        paper = PAPER.get(size)
+        rows.append([size, *[common.mean_std(by_target[t]) for t in targets],
+                     " / ".join(f"{v:.1f}" for v in paper.values()) if paper else "-"])
+    out.mkdir(parents=True, exist_ok=True)
+    from srsa_jax.plots import line_plot
+
+    sizes = list(values)
+    line_plot(
+        {t: (sizes, [float(np.mean(values[s][t])) for s in sizes]) for t in targets},
+        out / "library_size.png",
+        bands={t: ([float(np.mean(values[s][t]) - np.std(values[s][t])) for s in sizes],
+                   [float(np.mean(values[s][t]) + np.std(values[s][t])) for s in sizes])
+               for t in targets},
+        title=f"transfer success of the retrieved skill vs library size ({preset})",
+        xlabel="library size", ylabel="success rate", ylim=(-0.02, 1.02),
+    )
+    notes = (
+        f"Measured zero-shot success (%) of the SRSA-retrieved skill on each target, mean "
+        f"(standard deviation over {cfg.seeds} random libraries of that size). Targets: "
+        f"{', '.join(targets)}"
+        + ("" if cfg.ood_tasks else " (procedural stand-ins for the seed's OOD tasks)")
+        + ". ![plot](library_size.png)"
+    )
+    return common.write_report(
+        out, "library_size", "Library size vs out-of-distribution transfer", preset,
+        [notes, common.markdown_table(header, rows)],
+        {"values": {str(s): v for s, v in values.items()}},
+    )
+
+
+def main(argv=None) -> int:
+    return common.run_main(run, "library_size", __doc__, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""Skill retrieval (seed Fig. 4, 11, 12, A.10): mean zero-shot transfer success of the skill each
+method retrieves for the test tasks of random 90/10 splits, over predictor seeds, next to the
+best possible choice (oracle).
+
+    python -m experiments.retrieval --preset smoke|full [--out results/]
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments import common
+from srsa_jax import retrieval
+
+PAPER = {  # seed A.7 / A.10: test task sets 1-3
+    "srsa": (62.7, 53.7, 44.9),
+    "l2": (51.6, 47.1, 35.3),
+    "l1": (50.8, 49.0, 35.0),
+    "cosine": (52.6, 46.5, 36.1),
+}
+
+
+def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
+    art = common.artefacts(preset, cache, print_fn)
+    cfg = art.world.preset
+    scores = {m: {} for m in (*retrieval.METHODS, "oracle")}  # method -> split -> [per seed]
+    picks = {}
+    for split_index in range(cfg.splits):
+        split = art.split(split_index)
+        for seed in range(cfg.split_seeds):
+            fit = art.world.fit(art.matrix, split.train, seed)
+            records = fit.with_samples(art.world.task_ids)
+            for method in retrieval.METHODS:
+                evaluation = retrieval.evaluate_retrieval(
+                    method, art.matrix, split, records, predictor=fit.predictor
+                )
+                scores[method].setdefault(split_index, []).append(evaluation.mean_success)
+                picks[f"split{split_index}/seed{seed}/{method}"] = evaluation.per_target
+            scores["oracle"].setdefault(split_index, []).append(evaluation.mean_oracle)
+    splits = list(range(cfg.splits))
+    header = ["method", *[f"test set {k + 1}" for k in splits], "mean", "paper (sets 1/2/3)"]
+    rows = []
+    for method, by_split in scores.items():
+        paper = PAPER.get(method)
+        rows.append([
+            method,
+            *[common.mean_std(by_split[k]) for k in splits],
+            common.mean_std([np.mean(v) for v in by_split.values()]),
+            " / ".join(f"{p:.1f}" for p in paper) if paper else "-",
+        ])
+    table = common.markdown_table(header, rows)
+    png = out / "retrieval.png"
+    out.mkdir(parents=True, exist_ok=True)
+    from srsa_jax.plots import bar_chart
+
+    bar_chart(
+        {f"set {k + 1}": {m: float(np.mean(v[k])) for m, v in scores.items()} for k in splits},
+        png,
+        errors={f"set {k + 1}": {m: float(np.std(v[k])) for m, v in scores.items()}
+                for k in splits},
+        title=f"zero-shot transfer success of the retrieved skill ({preset})",
+        ylabel="success rate", ylim=(0, 1),
+    )
+    notes = (
+        f"Mean (standard deviation over {cfg.split_seeds} predictor seeds) of the measured "
+        f"zero-shot success (%) of the retrieved skill, averaged over each split's "
+        f"{len(art.split(0).test)} test tasks; {len(art.world.task_ids)} tasks, random splits "
+        f"with test fraction {cfg.test_fraction}. Feature encoders are trained once per preset, "
+        "so methods other than srsa (whose F is retrained per seed) show no spread over seeds. "
+        f"Transfer matrix: {cfg.transfer_episodes} episodes a pair. ![plot](retrieval.png)"
+    )
+    return common.write_report(
+        out, "retrieval", "Skill retrieval: transfer success of retrieved skills", preset,
+        [notes, table], {"scores": {m: {str(k): v for k, v in s.items()} for m, s in
+                                    scores.items()}, "picks": picks},
+    )
+
+
+def main(argv=None) -> int:
+    return common.run_main(run, "retrieval", __doc__, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""Continual learning (Algorithm 2): the batch plan, the retrieval schedule, and a run on the
+point-mass world that is interrupted after batch 1 and resumed without retraining batch 1, with
+geometry retrieval first and F on the library's own transfer matrix once the library is big
+enough."""
+
+import json
+
+import pytest
+
+import srsa_jax  # noqa: F401  (XLA flags before jax)
+from experiments import common
+from srsa_jax import continual
+from srsa_jax.errors import SrsaError
+from srsa_jax.library import SkillLibrary
+
+IDS = ["pm-rot000", "pm-rot020", "pm-rot070", "pm-rot160"]
+
+
+def test_plan_batches_by_hand():
+    cfg = continual.default_config()
+    cfg.initial, cfg.batch, cfg.order_seed = 2, 2, -1
+    ids = [f"t{i}" for i in range(7)]
+    plan = continual.plan_batches(ids, cfg)
+    assert plan.initial == ["t0", "t1"]
+    assert plan.batches == [["t2", "t3"], ["t4", "t5"], ["t6"]]
+    cfg.order_seed = 3
+    shuffled = continual.plan_batches(ids, cfg)
+    assert sorted(shuffled.order) == ids and shuffled.order == continual.plan_batches(
+        ids, cfg).order
+    cfg.initial = 7
+    with pytest.raises(SrsaError, match="leave none"):
+        continual.plan_batches(ids, cfg)
+
+
+def test_retrieval_schedule():
+    cfg = continual.default_config()
+    assert continual.method_for(cfg, 39) == "geometry"
+    assert continual.method_for(cfg, 40) == "srsa"
+    cfg.strategy = "automate"
+    assert continual.method_for(cfg, 90) == "none"
+    tuned = continual.adapt_config_for(cfg, "none")
+    assert tuned.from_scratch and not tuned.sil
+    assert not continual.initial_config(cfg).sil
+
+
+class Interrupted(Exception):
+    pass
+
+
+def test_resumes_between_batches(tmp_path, tmp_path_factory):
+    art = common.artefacts("test", tmp_path_factory.getbasetemp() / "test-artefacts",
+                           print_fn=common.quiet)
+    world = art.world
+    cfg = continual.default_config()
+    cfg.initial, cfg.batch, cfg.order_seed = 2, 1, -1
+    cfg.geometry_until = 3  # batch 1 (library of 2): geometry; batch 2 (library of 3): F
+    cfg.adapt = world.adapt_config(epochs=8)
+    cfg.transfer.update(episodes=16, chunk_size=1024)
+    work = tmp_path / "continual"
+    library = SkillLibrary(work / "library")
+    for task_id in IDS[:2]:  # the initial library: the shared specialists
+        entry = art.library.get(task_id)
+        library.add(task_id, entry.checkpoint_path, dict(entry.meta))
+
+    def run(**kwargs):
+        return continual.run_continual(
+            IDS, work, cfg, library=library, features=world.features(),
+            env_factory=lambda ids: world.env(ids, "dense"), trainer_for=world.trainer,
+            print_fn=common.quiet, **kwargs,
+        )
+
+    first = run(stop_after_batches=1)
+    assert first.batches_done == 1
+    assert first.trained_now == ["pm-rot070"]
+    assert first.tasks["pm-rot000"]["method"] == "given"
+    batch1 = first.tasks["pm-rot070"]
+    assert batch1["batch"] == 1 and batch1["method"] == "geometry"
+    assert batch1["source_id"] in ("pm-rot000", "pm-rot020")
+    assert set(batch1["epochs_to"]) == {"0.5", "0.6", "0.7", "0.8"}
+    state = json.loads((work / continual.STATE_FILE).read_text())
+    assert state["batches_done"] == 1 and "pm-rot160" not in state["tasks"]
+
+    second = run()
+    assert second.trained_now == ["pm-rot160"], "batch 1 and the initial skills are not retrained"
+    assert second.batches_done == 2
+    assert second.tasks["pm-rot070"] == batch1
+    last = second.tasks["pm-rot160"]
+    assert last["method"] == "srsa" and last["library_size"] == 3
+    # F was trained on the library's own 3 x 3 transfer matrix, measured once.
+    assert list((work / "matrix").glob("*/transfer_matrix.npz"))
+    assert sorted(second.plan.initial) == ["pm-rot000", "pm-rot020"]
+    summary = continual.summarize(second, cfg.thresholds)
+    assert set(summary) == {1, 2} and summary[2]["0.8"]["tasks"] == 1
+
+    # A third call finds everything done.
+    assert run().trained_now == []
+    # Another configuration in the same work dir is refused.
+    cfg.batch = 2
+    with pytest.raises(SrsaError, match="other tasks or settings"):
+        run()
