@@ -71,9 +71,11 @@ def _as_axes(piece) -> HullAxes:
 
 
 def _candidate_axes(a: HullAxes, b: HullAxes) -> np.ndarray:
-    """All SAT axes for the pair: (N, 3) unit vectors."""
+    """All SAT axes for the pair: (N, 3) unit vectors (duplicates are harmless, not removed)."""
     cross = np.cross(a.edge_dirs[:, None, :], b.edge_dirs[None, :, :]).reshape(-1, 3)
-    return _unique_directions(np.concatenate([a.face_normals, b.face_normals, cross], axis=0))
+    norms = np.linalg.norm(cross, axis=1)
+    keep = norms > 1e-9
+    return np.concatenate([a.face_normals, b.face_normals, cross[keep] / norms[keep, None]])
 
 
 def _penetration_along_path(a: HullAxes, b: HullAxes, dz: np.ndarray) -> np.ndarray:

@@ -1,0 +1,422 @@
+"""Importer for the AutoMate assemblies (mesh/<id>/asset_{plug,socket}.obj, plug_grasps.json,
+asset_info.yaml): tasks with convex pieces, insertion depth, clearance and grasp, cached on disk.
+
+Nothing here is copied from the assets into the repository: everything derived lives under
+srsa_jax.paths.cache_dir()/automate, keyed by a hash of the input bytes, the settings and the code
+version.
+"""
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from srsa_jax.errors import SrsaError
+from srsa_jax.io import atomic_save_npz, atomic_write_json
+from srsa_jax.paths import AUTOMATE_ENV, automate_dir, cache_dir
+from srsa_jax.tasks.base import Task
+from srsa_jax.tasks.decompose import DECOMPOSE_VERSION, cached_decompose, open_hole
+from srsa_jax.tasks.meshio import content_hash, mesh_from_obj_bytes, read_mesh_bytes
+from srsa_jax.tasks.overlap import insertion_overlap_details
+
+# Bump when anything below changes what a task contains: it is part of the cache key.
+AUTOMATE_VERSION = "1"
+FINGERTIP_OFFSET = 0.1034  # m along the hand's local z, hand frame to fingertip-centre frame
+MAX_PLUG_PIECES = 8
+MAX_SOCKET_PIECES = 16
+OVERLAP_TOLERANCE = 2e-4  # m
+DEFAULT_DENSITY = 8000.0
+DEFAULT_FRICTION = 0.5
+
+
+def resolve_root(root: str | os.PathLike | None = None) -> Path:
+    """The AutoMate directory: `root`, else $SRSA_AUTOMATE_DIR, else ../shared/automate."""
+    if root is not None and not Path(root).is_dir():
+        raise SrsaError(
+            f"AutoMate directory {root} does not exist: pass --automate-dir or set "
+            f"{AUTOMATE_ENV} to the folder that holds mesh/ and plug_grasps.json"
+        )
+    return automate_dir(root)
+
+
+def list_automate_ids(root: str | os.PathLike | None = None) -> list[str]:
+    """Sorted folder names under mesh/ that hold both asset_plug.obj and asset_socket.obj."""
+    mesh_root = resolve_root(root) / "mesh"
+    return sorted(
+        entry.name
+        for entry in os.scandir(mesh_root)
+        if entry.is_dir()
+        and os.path.isfile(os.path.join(entry.path, "asset_plug.obj"))
+        and os.path.isfile(os.path.join(entry.path, "asset_socket.obj"))
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Metadata files
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError as err:
+        raise SrsaError(f"{path} does not exist: the AutoMate directory needs it") from err
+    except (OSError, ValueError) as err:
+        raise SrsaError(f"cannot read {path}: {err}") from err
+
+
+def read_grasps(root: Path) -> dict[str, np.ndarray]:
+    """plug_grasps.json: asset id -> (7,) hand pose in the plug frame, x y z qw qx qy qz."""
+    raw = _read_json(root / "plug_grasps.json")
+    grasps = {}
+    for key, value in raw.items():
+        pose = np.asarray(value, np.float64)
+        if pose.shape != (7,) or not np.all(np.isfinite(pose)):
+            raise SrsaError(f"{root / 'plug_grasps.json'}: {key} is not 7 finite numbers")
+        grasps[key.removeprefix("asset_")] = pose
+    return grasps
+
+
+def read_asset_info(root: Path) -> dict[str, dict[str, float]]:
+    """asset_info.yaml: asset id -> {plug_density, plug_friction, socket_friction}."""
+    path = root / "asset_info.yaml"
+    if not path.exists():
+        return {}
+    import yaml
+
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as err:
+        raise SrsaError(f"cannot read {path}: {str(err).splitlines()[0]}") from err
+    info = {}
+    for key, parts in raw.items():
+        asset_id = str(key).removeprefix("asset_")
+        plug = parts.get(f"{asset_id}_plug", {}) if isinstance(parts, dict) else {}
+        socket = parts.get(f"{asset_id}_socket", {}) if isinstance(parts, dict) else {}
+        info[asset_id] = {
+            "plug_density": float(plug.get("density", DEFAULT_DENSITY)),
+            "plug_friction": float(plug.get("friction", DEFAULT_FRICTION)),
+            "socket_friction": float(socket.get("friction", DEFAULT_FRICTION)),
+        }
+    return info
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit quaternion w x y z; (4,) -> (3, 3)."""
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def fingertip_pose_from_hand(hand_pose: np.ndarray, offset: float = FINGERTIP_OFFSET) -> np.ndarray:
+    """Fingertip-centre pose (7,) from a hand pose (7,), both x y z qw qx qy qz in the plug frame:
+    the same orientation, moved `offset` along the hand's local z."""
+    hand_pose = np.asarray(hand_pose, np.float64)
+    quat = hand_pose[3:] / np.linalg.norm(hand_pose[3:])
+    position = hand_pose[:3] + quat_to_matrix(quat) @ np.array([0.0, 0.0, offset])
+    return np.concatenate([position, quat])
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry measured from the meshes
+
+
+def surface_points(
+    mesh: trimesh.Trimesh, spacing: float, seed: int, max_points: int = 1_500_000
+) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices plus area-uniform samples about `spacing` apart: points (N, 3), face ids (N,)
+    (-1 for vertices)."""
+    count = int(np.clip(4.0 * mesh.area / spacing**2, 20_000, max_points))
+    samples, faces = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    points = np.concatenate([mesh.vertices, samples])
+    face_ids = np.concatenate([np.full(len(mesh.vertices), -1), faces])
+    return points, face_ids
+
+
+def insertion_depth_from_meshes(
+    plug: trimesh.Trimesh,
+    socket: trimesh.Trimesh,
+    lateral_radius: float = 2e-3,
+    cell: float = 2.5e-4,
+) -> float:
+    """How far (m) the plug must rise along +z from its assembled pose until it is free.
+
+    Free: every plug point is above all socket material within `lateral_radius` of it in xy, so
+    the plug can also move that far sideways. On an xy grid of `cell`: the socket's top height
+    dilated by the radius, minus the plug's lowest height; the largest difference over cells.
+    """
+    plug_pts, _ = surface_points(plug, cell, seed=0)
+    socket_pts, _ = surface_points(socket, cell, seed=1)
+    lo = np.minimum(plug_pts.min(0), socket_pts.min(0))[:2] - 2 * lateral_radius
+    hi = np.maximum(plug_pts.max(0), socket_pts.max(0))[:2] + 2 * lateral_radius
+    shape = tuple(np.ceil((hi - lo) / cell).astype(int) + 1)
+
+    def flat_cells(points: np.ndarray) -> np.ndarray:
+        ij = np.floor((points[:, :2] - lo) / cell).astype(np.int64)
+        return ij[:, 0] * shape[1] + ij[:, 1]
+
+    socket_top = np.full(shape[0] * shape[1], -np.inf)
+    np.maximum.at(socket_top, flat_cells(socket_pts), socket_pts[:, 2])
+    plug_bottom = np.full(shape[0] * shape[1], np.inf)
+    np.minimum.at(plug_bottom, flat_cells(plug_pts), plug_pts[:, 2])
+    k = int(np.ceil(lateral_radius / cell))
+    yy, xx = np.mgrid[-k : k + 1, -k : k + 1]
+    disc = (xx**2 + yy**2) <= (lateral_radius / cell) ** 2
+    dilated = ndimage.maximum_filter(
+        socket_top.reshape(shape), footprint=disc, mode="constant", cval=-np.inf
+    ).ravel()
+    both = np.isfinite(plug_bottom) & np.isfinite(dilated)
+    if not both.any():
+        return 0.0
+    return max(0.0, float((dilated[both] - plug_bottom[both]).max()))
+
+
+def estimate_clearance(
+    plug: trimesh.Trimesh,
+    socket: trimesh.Trimesh,
+    insertion_depth: float,
+    near: float = 2e-3,
+    spacing: float = 3e-4,
+) -> float:
+    """Per-side lateral gap (m) between plug and socket walls in the insertion band.
+
+    Plug surface samples with a near-horizontal normal, in the lowest `insertion_depth` of the
+    plug, are matched to the exact closest point on the socket's triangles (candidates from a
+    k-d tree of socket samples); the median of the distances under `near` (the walls the plug
+    faces, not far-away features). NaN when no plug wall faces a socket wall.
+    """
+    plug_pts, plug_faces = surface_points(plug, spacing, seed=2, max_points=200_000)
+    keep = plug_faces >= 0
+    plug_pts, normals = plug_pts[keep], plug.face_normals[plug_faces[keep]]
+    z0 = plug.bounds[0, 2]
+    band = (plug_pts[:, 2] <= z0 + insertion_depth) & (np.abs(normals[:, 2]) < 0.3)
+    queries = plug_pts[band]
+    if len(queries) == 0:
+        return float("nan")
+    if len(queries) > 20_000:
+        queries = queries[np.random.default_rng(0).choice(len(queries), 20_000, replace=False)]
+    socket_pts, socket_faces = surface_points(socket, spacing, seed=3, max_points=400_000)
+    tree = cKDTree(socket_pts)
+    dist, _ = tree.query(queries, k=1)
+    candidates = queries[dist < near + spacing]
+    if len(candidates) == 0:
+        return float("nan")
+    _, idx = tree.query(candidates, k=8)
+    face_ids = socket_faces[idx]  # (Q, 8); vertices (-1) use a face that holds them
+    vertex_face = socket.vertex_faces[:, 0]
+    from_vertex = face_ids < 0
+    face_ids[from_vertex] = vertex_face[np.clip(idx[from_vertex], 0, len(socket.vertices) - 1)]
+    triangles = socket.triangles[face_ids.ravel()]
+    closest = trimesh.triangles.closest_point(triangles, np.repeat(candidates, 8, axis=0))
+    exact = np.linalg.norm(closest - np.repeat(candidates, 8, axis=0), axis=1).reshape(-1, 8)
+    gaps = exact.min(axis=1)
+    gaps = gaps[gaps < near]
+    return float(np.median(gaps)) if len(gaps) else float("nan")
+
+
+# ---------------------------------------------------------------------------------------------
+# Tasks
+
+
+@dataclasses.dataclass(frozen=True)
+class AutomateBuild:
+    """A task plus how it was made, for the decomposition report."""
+
+    task: Task
+    raw_overlap: float  # m, worst piece overlap before the hole was opened
+    final_overlap: float  # m, after
+    cuts: int
+    removed_pieces: int
+    max_shrink: float  # m, worst hull simplification shrink (plug and socket)
+    methods: tuple[str, str]  # decomposition method of plug, socket
+    attempts: tuple[str, ...]  # failed decomposition attempts
+    fingertip_in_plug_box: bool
+    fingertip_below_top: float  # m, plug top z minus fingertip z
+    build_seconds: float
+    from_cache: bool
+
+
+def _asset_paths(asset_id: str, root: Path) -> tuple[Path, Path]:
+    folder = root / "mesh" / asset_id
+    if not folder.is_dir():
+        import difflib
+
+        close = difflib.get_close_matches(asset_id, list_automate_ids(root), n=3, cutoff=0.5)
+        hint = f" (closest: {', '.join(close)})" if close else ""
+        raise SrsaError(f"unknown AutoMate asset id {asset_id!r}: no {folder}{hint}")
+    return folder / "asset_plug.obj", folder / "asset_socket.obj"
+
+
+def _cache_key(plug_bytes: bytes, socket_bytes: bytes, grasp: np.ndarray, info: dict) -> str:
+    settings = json.dumps(
+        {
+            "grasp": [float(v) for v in grasp],
+            "info": info,
+            "pieces": [MAX_PLUG_PIECES, MAX_SOCKET_PIECES],
+            "tolerance": OVERLAP_TOLERANCE,
+            "versions": [AUTOMATE_VERSION, DECOMPOSE_VERSION],
+        },
+        sort_keys=True,
+    )
+    return content_hash(plug_bytes, socket_bytes, settings)
+
+
+def build_automate_task(asset_id: str, root: str | os.PathLike | None = None) -> AutomateBuild:
+    """The AutoMate task `asset_id` and its build record, from the cache when it is there."""
+    start = time.perf_counter()
+    root = resolve_root(root)
+    plug_path, socket_path = _asset_paths(asset_id, root)
+    plug_bytes, socket_bytes = read_mesh_bytes(plug_path), read_mesh_bytes(socket_path)
+    grasps = read_grasps(root)
+    if asset_id not in grasps:
+        raise SrsaError(f"{root / 'plug_grasps.json'} has no grasp for asset_{asset_id}")
+    info = read_asset_info(root).get(
+        asset_id,
+        {
+            "plug_density": DEFAULT_DENSITY,
+            "plug_friction": DEFAULT_FRICTION,
+            "socket_friction": DEFAULT_FRICTION,
+        },
+    )
+    key = _cache_key(plug_bytes, socket_bytes, grasps[asset_id], info)
+    folder = cache_dir() / "automate"
+    meta_path, npz_path = folder / f"{asset_id}-{key}.json", folder / f"{asset_id}-{key}.npz"
+    cached = _load_cached(asset_id, meta_path, npz_path, start)
+    if cached is not None:
+        return cached
+
+    plug = mesh_from_obj_bytes(plug_bytes, plug_path)
+    socket = mesh_from_obj_bytes(socket_bytes, socket_path)
+    depth = insertion_depth_from_meshes(plug, socket)
+    clearance = estimate_clearance(plug, socket, depth)
+    plug_dec = cached_decompose(plug, plug_bytes, MAX_PLUG_PIECES)
+    socket_dec = cached_decompose(socket, socket_bytes, MAX_SOCKET_PIECES)
+    socket_points, _ = surface_points(socket, 3e-4, seed=4, max_points=300_000)
+    opening = open_hole(
+        plug_dec.pieces, socket_dec.pieces, depth, OVERLAP_TOLERANCE, socket_points=socket_points
+    )
+    fingertip = fingertip_pose_from_hand(grasps[asset_id])
+    volume = abs(float(plug.volume)) if plug.is_volume else float(plug.convex_hull.volume)
+    meta = {
+        "asset_id": asset_id,
+        "insertion_depth": depth,
+        "clearance": clearance,
+        "friction": info["plug_friction"],
+        "socket_friction": info["socket_friction"],
+        "plug_density": info["plug_density"],
+        "plug_volume": volume,
+        "plug_mass": volume * info["plug_density"],
+        "grasp_pose": fingertip.tolist(),
+        "hand_pose": grasps[asset_id].tolist(),
+        "hole_opening": opening.opening,
+        "raw_overlap": opening.overlap_before,
+        "final_overlap": opening.overlap_after,
+        "cuts": opening.cuts,
+        "removed_pieces": opening.removed_pieces,
+        "max_shrink": max(plug_dec.max_shrink, socket_dec.max_shrink),
+        "methods": [plug_dec.method, socket_dec.method],
+        "attempts": list(plug_dec.attempts + socket_dec.attempts),
+        "plug_watertight": bool(plug.is_watertight),
+        "socket_watertight": bool(socket.is_watertight),
+        "build_seconds": time.perf_counter() - start,
+    }
+    atomic_save_npz(
+        npz_path,
+        plug_vertices=plug.vertices,
+        plug_faces=plug.faces,
+        socket_vertices=socket.vertices,
+        socket_faces=socket.faces,
+        **_pack("plug_pieces", plug_dec.pieces),
+        **_pack("socket_pieces", opening.socket_pieces),
+    )
+    atomic_write_json(meta_path, meta)
+    return _from_parts(meta, plug, socket, plug_dec.pieces, opening.socket_pieces, start, False)
+
+
+def load_automate_task(asset_id: str, root: str | os.PathLike | None = None) -> Task:
+    """The AutoMate task `asset_id` (source "automate", shape "automate", geometry_id = id)."""
+    return build_automate_task(asset_id, root).task
+
+
+def _pack(name: str, pieces) -> dict:
+    return {
+        f"{name}_vertices": np.concatenate(pieces) if pieces else np.zeros((0, 3)),
+        f"{name}_lengths": np.array([len(p) for p in pieces], np.int64),
+    }
+
+
+def _unpack(data, name: str) -> tuple[np.ndarray, ...]:
+    vertices, lengths = data[f"{name}_vertices"], data[f"{name}_lengths"]
+    ends = np.cumsum(lengths)
+    return tuple(vertices[e - n : e].copy() for n, e in zip(lengths, ends, strict=True))
+
+
+def _load_cached(asset_id, meta_path: Path, npz_path: Path, start: float) -> AutomateBuild | None:
+    if not (meta_path.exists() and npz_path.exists()):
+        return None
+    try:
+        meta = json.loads(meta_path.read_text())
+        with np.load(npz_path) as data:
+            plug = trimesh.Trimesh(data["plug_vertices"], data["plug_faces"], process=False)
+            socket = trimesh.Trimesh(data["socket_vertices"], data["socket_faces"], process=False)
+            plug_pieces, socket_pieces = (
+                _unpack(data, "plug_pieces"),
+                _unpack(data, "socket_pieces"),
+            )
+        return _from_parts(meta, plug, socket, plug_pieces, socket_pieces, start, True)
+    except (OSError, ValueError, KeyError):
+        return None  # a damaged entry is rebuilt
+
+
+def _from_parts(meta, plug, socket, plug_pieces, socket_pieces, start, from_cache) -> AutomateBuild:
+    fingertip = np.asarray(meta["grasp_pose"])
+    task = Task(
+        id=meta["asset_id"],
+        source="automate",
+        shape="automate",
+        geometry_id=meta["asset_id"],
+        plug_mesh=plug,
+        socket_mesh=socket,
+        plug_pieces=tuple(plug_pieces),
+        socket_pieces=tuple(socket_pieces),
+        insertion_depth=float(meta["insertion_depth"]),
+        clearance=float(meta["clearance"]),
+        friction=float(meta["friction"]),
+        plug_mass=float(meta["plug_mass"]),
+        grasp_pose=fingertip,
+        hole_opening=float(meta["hole_opening"]),
+    )
+    lo, hi = plug.bounds
+    return AutomateBuild(
+        task=task,
+        raw_overlap=float(meta["raw_overlap"]),
+        final_overlap=float(meta["final_overlap"]),
+        cuts=int(meta["cuts"]),
+        removed_pieces=int(meta["removed_pieces"]),
+        max_shrink=float(meta["max_shrink"]),
+        methods=tuple(meta["methods"]),
+        attempts=tuple(meta["attempts"]),
+        fingertip_in_plug_box=bool(np.all(fingertip[:3] >= lo) and np.all(fingertip[:3] <= hi)),
+        fingertip_below_top=float(hi[2] - fingertip[2]),
+        build_seconds=(
+            float(meta["build_seconds"]) if not from_cache else time.perf_counter() - start
+        ),
+        from_cache=from_cache,
+    )
+
+
+def check_overlap(task: Task, n_samples: int = 20) -> float:
+    """Worst piece overlap (m) of a built task along its insertion path."""
+    return insertion_overlap_details(
+        task.plug_pieces, task.socket_pieces, task.insertion_depth, n_samples
+    ).worst

@@ -1,0 +1,568 @@
+"""Convex decomposition for MJX: coacd in worker processes, hull simplification, hole opening.
+
+coacd 1.0.14 can abort the whole process (`std::logic_error: unexpected code path was hit`), so
+every call runs in a spawned child process; a crashed or timed-out child moves on to the next
+settings in the attempt list and, when all fail, to a slab fallback that needs no coacd.
+
+MJX collides mesh pairs as convex hulls and wants at most 32 vertices per hull, so each hull is
+reduced to a subset of its own vertices: the hull of a subset lies inside the original hull, so
+simplification only shrinks pieces, which cannot close a hole (it can only loosen the fit).
+"""
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import trimesh
+from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
+
+from srsa_jax.io import atomic_save_npz, atomic_write_json
+from srsa_jax.paths import cache_dir
+from srsa_jax.tasks.meshio import content_hash
+from srsa_jax.tasks.overlap import insertion_overlap_details
+
+MAX_PIECE_VERTICES = 32
+# Bump when the decomposition code changes what it returns: it is part of the cache key.
+DECOMPOSE_VERSION = "2"
+
+
+class WorkerCrashed(RuntimeError):
+    """A child process died (abort, segfault, timeout) or raised."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CoacdSettings:
+    """The coacd.run_coacd arguments one attempt uses."""
+
+    threshold: float = 0.05
+    max_convex_hull: int = 16
+    preprocess_mode: str = "auto"
+    preprocess_resolution: int = 30
+    resolution: int = 500
+    mcts_nodes: int = 10
+    mcts_iterations: int = 40
+    mcts_max_depth: int = 2
+    seed: int = 0
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def attempt_schedule(max_pieces: int, watertight: bool = True) -> tuple[CoacdSettings, ...]:
+    """Settings tried in order after a crash.
+
+    A watertight mesh goes in as it is (preprocess "off"): coacd's voxel remeshing moves the
+    surface by up to a voxel (0.4 mm on a 40 mm plug at resolution 30), which would make the
+    pieces bulge into the fit. Retries change preprocessing, seed and threshold (the 1.0.14 abort
+    depends on all of them).
+    """
+    first = "off" if watertight else "auto"
+    return (
+        CoacdSettings(threshold=0.05, max_convex_hull=max_pieces, preprocess_mode=first),
+        CoacdSettings(
+            threshold=0.05,
+            max_convex_hull=max_pieces,
+            preprocess_mode="auto",
+            seed=1,
+            preprocess_resolution=50,
+        ),
+        CoacdSettings(
+            threshold=0.08,
+            max_convex_hull=max(2, max_pieces // 2),
+            preprocess_mode="on",
+            resolution=1000,
+            seed=2,
+        ),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Worker processes
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """Watchdog thread body: end this worker when the process that started it is gone."""
+    while True:
+        time.sleep(2.0)
+        if os.getppid() != parent_pid:
+            os._exit(3)
+
+
+def _child_main(conn, fn, args, parent_pid: int) -> None:
+    import threading
+
+    threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
+    try:
+        conn.send(("ok", fn(*args)))
+    except BaseException:  # report any failure to the parent instead of dying silently
+        conn.send(("error", traceback.format_exc(limit=4)))
+    finally:
+        conn.close()
+
+
+def run_isolated(fn: Callable, *args: Any, timeout_s: float | None = 600.0) -> Any:
+    """fn(*args) in a fresh spawned process; WorkerCrashed if it aborts, raises or times out.
+
+    fn must be importable (a module-level function) and its arguments and result picklable.
+    """
+    ctx = multiprocessing.get_context("spawn")
+    parent_conn, child_conn = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child_main, args=(child_conn, fn, args, os.getpid()), daemon=False)
+    proc.start()
+    child_conn.close()
+    try:
+        if not parent_conn.poll(timeout_s):
+            raise WorkerCrashed(f"{getattr(fn, '__name__', fn)} timed out after {timeout_s} s")
+        try:
+            status, payload = parent_conn.recv()
+        except EOFError as err:
+            proc.join(5.0)
+            raise WorkerCrashed(
+                f"{getattr(fn, '__name__', fn)} worker died (exit code {proc.exitcode})"
+            ) from err
+    finally:
+        if proc.is_alive():
+            proc.join(1.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+        parent_conn.close()
+    if status != "ok":
+        raise WorkerCrashed(f"{getattr(fn, '__name__', fn)} raised: {payload.strip()}")
+    return payload
+
+
+def coacd_hulls(vertices: np.ndarray, faces: np.ndarray, settings: CoacdSettings) -> list:
+    """Run coacd (in the calling process: call it through run_isolated); list of (V, 3) arrays."""
+    import coacd
+
+    coacd.set_log_level("error")
+    parts = coacd.run_coacd(
+        coacd.Mesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64)),
+        threshold=settings.threshold,
+        max_convex_hull=settings.max_convex_hull,
+        preprocess_mode=settings.preprocess_mode,
+        preprocess_resolution=settings.preprocess_resolution,
+        resolution=settings.resolution,
+        mcts_nodes=settings.mcts_nodes,
+        mcts_iterations=settings.mcts_iterations,
+        mcts_max_depth=settings.mcts_max_depth,
+        seed=settings.seed,
+    )
+    return [np.asarray(v, np.float64) for v, _ in parts]
+
+
+# ---------------------------------------------------------------------------------------------
+# Hull geometry
+
+
+def _hull(points: np.ndarray) -> ConvexHull:
+    try:
+        return ConvexHull(points)
+    except QhullError:
+        return ConvexHull(points, qhull_options="QJ")
+
+
+def hull_vertices(points: np.ndarray) -> np.ndarray:
+    """The extreme points of a point set; (N, 3) -> (V, 3)."""
+    return np.asarray(points, np.float64)[_hull(points).vertices]
+
+
+@dataclasses.dataclass(frozen=True)
+class SimplifiedHull:
+    vertices: np.ndarray  # (<= max_vertices, 3), a subset of the input hull's vertices
+    max_shrink: float  # m, largest distance of a dropped vertex outside the kept hull
+    volume_ratio: float  # kept volume / original volume
+
+
+def simplify_hull(points: np.ndarray, max_vertices: int = MAX_PIECE_VERTICES) -> SimplifiedHull:
+    """Greedy vertex subset of the hull of `points` with at most `max_vertices` vertices.
+
+    Starts from the extreme points along the axes and diagonals, then repeatedly adds the vertex
+    farthest outside the current hull, so the kept hull tracks the support extent in every
+    direction. The result lies inside the original hull (a subset's hull always does).
+    """
+    verts = hull_vertices(points)
+    original_volume = _hull(verts).volume
+    if len(verts) <= max_vertices:
+        return SimplifiedHull(verts, 0.0, 1.0)
+    centred = verts - verts.mean(axis=0)
+    seed_dirs = np.array(
+        [[1, 0, 0], [0, 1, 0], [0, 0, 1]] + [[sx, sy, 1] for sx in (-1, 1) for sy in (-1, 1)],
+        float,
+    )
+    chosen: list[int] = []
+    for d in np.concatenate([seed_dirs, -seed_dirs]):
+        for idx in (int(np.argmax(centred @ d)),):
+            if idx not in chosen:
+                chosen.append(idx)
+    chosen = chosen[: max(4, min(len(chosen), max_vertices))]
+    max_out = np.inf
+    while True:
+        hull = _hull(verts[chosen])
+        outside = verts @ hull.equations[:, :3].T + hull.equations[:, 3]  # (V, F)
+        dist = outside.max(axis=1)
+        dist[chosen] = -np.inf
+        far = int(np.argmax(dist))
+        max_out = max(float(dist[far]), 0.0)
+        if len(chosen) >= max_vertices or max_out <= 1e-9:
+            break
+        chosen.append(far)
+    kept = verts[sorted(chosen)]
+    kept = kept[_hull(kept).vertices]
+    return SimplifiedHull(kept, max_out, float(_hull(kept).volume / original_volume))
+
+
+def clip_piece(vertices: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray | None:
+    """The part of a convex piece with normal . x <= offset; None if (almost) nothing is left."""
+    normal = np.asarray(normal, np.float64)
+    proj = vertices @ normal
+    if proj.max() <= offset:
+        return vertices
+    if proj.min() >= offset - 1e-6:
+        return None
+    hull = _hull(vertices)
+    halfspaces = np.concatenate([hull.equations, np.append(normal, -offset)[None]], axis=0)
+    interior = _chebyshev_centre(halfspaces)
+    if interior is None:
+        return None
+    try:
+        clipped = HalfspaceIntersection(halfspaces, interior).intersections
+    except (QhullError, ValueError):
+        return None
+    if len(clipped) < 4:
+        return None
+    try:
+        return hull_vertices(clipped)
+    except (QhullError, ValueError):
+        return None
+
+
+def _chebyshev_centre(halfspaces: np.ndarray) -> np.ndarray | None:
+    """A point strictly inside {x: A x + b <= 0}, or None if the region is (nearly) empty."""
+    from scipy.optimize import linprog
+
+    a, b = halfspaces[:, :3], halfspaces[:, 3]
+    norms = np.linalg.norm(a, axis=1, keepdims=True)
+    res = linprog(
+        c=[0.0, 0.0, 0.0, -1.0],
+        A_ub=np.hstack([a, norms]),
+        b_ub=-b,
+        bounds=[(None, None)] * 3 + [(0.0, None)],
+        method="highs",
+    )
+    if not res.success or res.x[3] < 1e-7:
+        return None
+    return res.x[:3]
+
+
+def piece_volume(vertices: np.ndarray) -> float:
+    try:
+        return float(_hull(vertices).volume)
+    except (QhullError, ValueError):
+        return 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+# Decomposition with retries
+
+
+@dataclasses.dataclass(frozen=True)
+class Decomposition:
+    pieces: tuple[np.ndarray, ...]  # each (<= 32, 3)
+    method: str  # "coacd" or "slab-fallback"
+    settings: dict | None  # the coacd settings that produced the pieces
+    attempts: tuple[str, ...]  # one line per failed attempt
+    max_shrink: float  # m, worst simplification shrink over the pieces
+    seconds: float
+
+
+def slab_pieces(mesh: trimesh.Trimesh, cells: int = 3) -> list[np.ndarray]:
+    """Fallback without coacd: hulls of the mesh cut into cells x cells columns in xy."""
+    lo, hi = mesh.bounds
+    edges_x = np.linspace(lo[0], hi[0], cells + 1)
+    edges_y = np.linspace(lo[1], hi[1], cells + 1)
+    pieces = []
+    for ix in range(cells):
+        for iy in range(cells):
+            part = mesh
+            for normal, origin in (
+                ([1, 0, 0], [edges_x[ix], 0, 0]),
+                ([-1, 0, 0], [edges_x[ix + 1], 0, 0]),
+                ([0, 1, 0], [0, edges_y[iy], 0]),
+                ([0, -1, 0], [0, edges_y[iy + 1], 0]),
+            ):
+                if part is None or len(part.faces) == 0:
+                    break
+                part = part.slice_plane(origin, normal, cap=False)
+            if part is not None and len(part.vertices) >= 4 and piece_volume(part.vertices) > 0:
+                pieces.append(hull_vertices(part.vertices))
+    return pieces or [hull_vertices(mesh.vertices)]
+
+
+def _merge_smallest(pieces: list[np.ndarray], max_pieces: int) -> list[np.ndarray]:
+    """Drop the smallest pieces beyond max_pieces (coacd's cap is usually met already)."""
+    if len(pieces) <= max_pieces:
+        return pieces
+    order = np.argsort([-piece_volume(p) for p in pieces])
+    return [pieces[i] for i in sorted(order[:max_pieces])]
+
+
+def decompose(
+    mesh: trimesh.Trimesh,
+    max_pieces: int,
+    attempts: Sequence[CoacdSettings] | None = None,
+    max_vertices: int = MAX_PIECE_VERTICES,
+    timeout_s: float = 600.0,
+    hull_fn: Callable = coacd_hulls,
+) -> Decomposition:
+    """Convex pieces of `mesh` (<= max_pieces, each <= max_vertices vertices).
+
+    Each coacd attempt runs in its own process; the first that returns wins. `hull_fn` is the
+    worker function (tests pass one that crashes).
+    """
+    start = time.perf_counter()
+    failures: list[str] = []
+    hulls, method, used = None, "slab-fallback", None
+    if attempts is None:
+        attempts = attempt_schedule(max_pieces, bool(mesh.is_watertight))
+    for settings in attempts:
+        try:
+            hulls = run_isolated(hull_fn, mesh.vertices, mesh.faces, settings, timeout_s=timeout_s)
+        except WorkerCrashed as err:
+            failures.append(f"{settings.as_dict()}: {str(err).splitlines()[-1][:200]}")
+            continue
+        hulls = [h for h in hulls if len(h) >= 4 and piece_volume(h) > 0]
+        if hulls:
+            method, used = "coacd", settings.as_dict()
+            break
+        failures.append(f"{settings.as_dict()}: no pieces")
+    if not hulls:
+        hulls = slab_pieces(mesh)
+    hulls = _merge_smallest(hulls, max_pieces)
+    simplified = [simplify_hull(h, max_vertices) for h in hulls]
+    return Decomposition(
+        pieces=tuple(s.vertices for s in simplified),
+        method=method,
+        settings=used,
+        attempts=tuple(failures),
+        max_shrink=max((s.max_shrink for s in simplified), default=0.0),
+        seconds=time.perf_counter() - start,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Keeping the hole open
+
+
+@dataclasses.dataclass(frozen=True)
+class HoleOpening:
+    socket_pieces: tuple[np.ndarray, ...]
+    opening: float  # m, deepest cut into the real socket (0 when cuts removed only bulges)
+    deepest_cut: float  # m, deepest cut into a socket piece
+    cuts: int
+    removed_pieces: int
+    overlap_before: float  # m
+    overlap_after: float  # m
+
+
+def swept_piece(vertices: np.ndarray, lift: float) -> np.ndarray:
+    """The convex volume a piece sweeps when lifted by `lift` along +z."""
+    return hull_vertices(np.concatenate([vertices, vertices + [0.0, 0.0, lift]]))
+
+
+def _boxes_apart(a: np.ndarray, b: np.ndarray, margin: float) -> bool:
+    return bool(
+        np.any(a.min(axis=0) - b.max(axis=0) > margin)
+        or np.any(b.min(axis=0) - a.max(axis=0) > margin)
+    )
+
+
+def _separating_cut(sweep, piece: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """Minimum-overlap SAT axis between a swept plug piece and a socket piece.
+
+    Returns (overlap, normal, offset): keeping {x: normal . x <= offset} of the socket piece
+    separates the two.
+    """
+    from srsa_jax.tasks.overlap import _candidate_axes, hull_axes
+
+    axes = _candidate_axes(sweep, hull_axes(piece))
+    proj_p = sweep.vertices @ axes.T
+    proj_s = piece @ axes.T
+    push_plus = proj_p.max(axis=0) - proj_s.min(axis=0)  # socket piece moved to the + side
+    push_minus = proj_s.max(axis=0) - proj_p.min(axis=0)
+    overlap = np.minimum(push_plus, push_minus)
+    k = int(np.argmin(overlap))
+    if push_plus[k] <= push_minus[k]:
+        return float(overlap[k]), -axes[k], float(-proj_p[:, k].max())
+    return float(overlap[k]), axes[k], float(proj_p[:, k].min())
+
+
+def open_hole(
+    plug_pieces: Sequence[np.ndarray],
+    socket_pieces: Sequence[np.ndarray],
+    insertion_depth: float,
+    tolerance: float = 2e-4,
+    socket_points: np.ndarray | None = None,
+    max_rounds: int = 4,
+    n_samples: int = 20,
+) -> HoleOpening:
+    """Cut socket pieces away from the plug's insertion path until no pair overlaps > tolerance.
+
+    Each plug piece sweeps a convex volume over the path; a socket piece that overlaps it by
+    more than `tolerance` is cut by the plane of their minimum-overlap separating axis, placed
+    where the swept piece ends. Cuts remove socket material only, so the plug keeps its shape.
+
+    `socket_points` (N, 3), samples of the real socket surface, measure what a cut costs: a
+    cut that removes only the hull's bulge into the hole leaves every real surface point of
+    that piece on the kept side; `opening` is how far real surface points lay beyond the cuts,
+    the amount the hole was widened (or made shallower) compared with the real socket.
+    """
+    from srsa_jax.tasks.overlap import hull_axes
+
+    before = insertion_overlap_details(plug_pieces, socket_pieces, insertion_depth, n_samples)
+    if before.worst <= tolerance:
+        return HoleOpening(tuple(socket_pieces), 0.0, 0.0, 0, 0, before.worst, before.worst)
+    swept = [hull_axes(swept_piece(p, insertion_depth)) for p in plug_pieces]
+    sockets: list[np.ndarray | None] = [np.asarray(s) for s in socket_pieces]
+    planes: list[list[tuple[np.ndarray, float]]] = [[] for _ in sockets]
+    deepest, cuts, removed = 0.0, 0, 0
+    for _ in range(max_rounds):
+        changed = False
+        for j in range(len(sockets)):
+            for sweep in swept:
+                piece = sockets[j]
+                if piece is None:
+                    break
+                if _boxes_apart(sweep.vertices, piece, tolerance):
+                    continue
+                overlap, normal, offset = _separating_cut(sweep, piece)
+                if overlap <= tolerance:
+                    continue
+                planes[j].append((normal, offset))
+                deepest = max(deepest, overlap)
+                cuts += 1
+                changed = True
+                clipped = clip_piece(piece, normal, offset)
+                if clipped is None or piece_volume(clipped) < 1e-12:
+                    sockets[j] = None
+                    removed += 1
+                else:
+                    sockets[j] = clipped
+        if not changed:
+            break
+    opening = deepest
+    if socket_points is not None:
+        opening = _material_cut(socket_pieces, planes, np.asarray(socket_points))
+    final = [simplify_hull(s).vertices for s in sockets if s is not None]
+    after = insertion_overlap_details(plug_pieces, final, insertion_depth, n_samples)
+    return HoleOpening(
+        socket_pieces=tuple(final),
+        opening=opening,
+        deepest_cut=deepest,
+        cuts=cuts,
+        removed_pieces=removed,
+        overlap_before=before.worst,
+        overlap_after=after.worst,
+    )
+
+
+def _material_cut(original_pieces, planes, points: np.ndarray, inside_tol: float = 1e-5) -> float:
+    """Deepest real surface point (of those inside each original piece) beyond its cut planes."""
+    worst = 0.0
+    for piece, piece_planes in zip(original_pieces, planes, strict=True):
+        if not piece_planes:
+            continue
+        eq = _hull(piece).equations
+        lo, hi = piece.min(axis=0) - inside_tol, piece.max(axis=0) + inside_tol
+        near = points[np.all((points >= lo) & (points <= hi), axis=1)]
+        inside = near[(near @ eq[:, :3].T + eq[:, 3]).max(axis=1) <= inside_tol]
+        if len(inside) == 0:
+            continue
+        normals = np.array([n for n, _ in piece_planes])
+        offsets = np.array([o for _, o in piece_planes])
+        beyond = (inside @ normals.T - offsets).max()
+        worst = max(worst, float(beyond))
+    return worst
+
+
+# ---------------------------------------------------------------------------------------------
+# Cache
+
+
+def _pack_pieces(pieces: Sequence[np.ndarray]) -> dict:
+    lengths = np.array([len(p) for p in pieces], np.int64)
+    stacked = np.concatenate(pieces, axis=0) if len(pieces) else np.zeros((0, 3))
+    return {"vertices": stacked, "lengths": lengths}
+
+
+def _unpack_pieces(vertices: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, ...]:
+    ends = np.cumsum(lengths)
+    return tuple(vertices[e - n : e].copy() for n, e in zip(lengths, ends, strict=True))
+
+
+def decomposition_key(
+    mesh_bytes: bytes, max_pieces: int, attempts: Sequence[CoacdSettings], max_vertices: int
+) -> str:
+    settings = json.dumps(
+        {
+            "attempts": [a.as_dict() for a in attempts],
+            "max_pieces": max_pieces,
+            "max_vertices": max_vertices,
+            "version": DECOMPOSE_VERSION,
+        },
+        sort_keys=True,
+    )
+    return content_hash(mesh_bytes, settings)
+
+
+def cached_decompose(
+    mesh: trimesh.Trimesh,
+    mesh_bytes: bytes,
+    max_pieces: int,
+    attempts: Sequence[CoacdSettings] | None = None,
+    max_vertices: int = MAX_PIECE_VERTICES,
+    timeout_s: float = 900.0,
+) -> Decomposition:
+    """decompose() with the result stored under cache_dir()/pieces, keyed by the mesh file's bytes,
+    the settings and DECOMPOSE_VERSION."""
+    if attempts is None:
+        attempts = attempt_schedule(max_pieces, bool(mesh.is_watertight))
+    attempts = tuple(attempts)
+    key = decomposition_key(mesh_bytes, max_pieces, attempts, max_vertices)
+    folder = cache_dir() / "pieces"
+    meta_path, npz_path = folder / f"{key}.json", folder / f"{key}.npz"
+    if meta_path.exists() and npz_path.exists():
+        try:
+            meta = json.loads(meta_path.read_text())
+            with np.load(npz_path) as data:
+                pieces = _unpack_pieces(data["vertices"], data["lengths"])
+            return Decomposition(
+                pieces=pieces,
+                method=meta["method"],
+                settings=meta["settings"],
+                attempts=tuple(meta["attempts"]),
+                max_shrink=meta["max_shrink"],
+                seconds=meta["seconds"],
+            )
+        except (OSError, ValueError, KeyError):
+            pass  # a damaged entry is rebuilt below
+    result = decompose(mesh, max_pieces, attempts, max_vertices, timeout_s)
+    atomic_save_npz(npz_path, **_pack_pieces(result.pieces))
+    atomic_write_json(
+        meta_path,
+        {
+            "method": result.method,
+            "settings": result.settings,
+            "attempts": list(result.attempts),
+            "max_shrink": result.max_shrink,
+            "seconds": result.seconds,
+        },
+    )
+    return result
