@@ -10,7 +10,8 @@ gripper actuators in assets/panda.xml) towards `grip_squeeze` inside the grasp w
 
 `physics_substep` splits `mjx.step` so the controller sees the kinematics, Jacobian, mass matrix
 and bias forces of the current substep (no one-step lag): fwd_position, fwd_velocity, control,
-fwd_actuation, fwd_acceleration, solve, integrate.
+fwd_actuation, fwd_acceleration, solve, integrate; fwd_position is envs.scene's, which batches
+all mesh-mesh pairs into one collision call.
 """
 
 import jax
@@ -19,7 +20,7 @@ import mujoco
 from flax import struct
 from mujoco import mjx
 
-from envs import panda
+from envs import panda, scene
 
 # ----------------------------------------------------------------------------- quaternion math
 # Quaternions are (w, x, y, z) as in MuJoCo.
@@ -185,7 +186,7 @@ def control(m, d, idx, gains, target_pos, target_quat, grasp_half_width) -> jax.
 
 def physics_substep(m: mjx.Model, d: mjx.Data, ctrl_fn) -> mjx.Data:
     """One physics step with ctrl = ctrl_fn(m, d) computed from this substep's kinematics."""
-    d = mjx.fwd_position(m, d)
+    d = scene.fwd_position(m, d)
     d = mjx.fwd_velocity(m, d)
     d = d.replace(ctrl=ctrl_fn(m, d))
     d = mjx.fwd_actuation(m, d)

@@ -8,7 +8,9 @@ is kept within `target_box` m of the goal.
 
 Termination vs truncation: there is no termination; episodes have a fixed length, and at the last
 step done = 1 with info["truncation"] = 1 (brax convention), so GAE bootstraps from the value of
-the final observation. Success is latched in info["success"] and does not end the episode.
+the final observation. Success is latched in info["success"] and does not end the episode. Under
+brax's EpisodeWrapper set config.done_at_time_limit = False: that wrapper sets done and truncation
+itself and reads an env's own done as a termination.
 
 Many tasks, one program: every task of the env is compiled to an MJX model of one shared structure
 (envs/scene.py, `SceneLayout`); the model arrays that differ between tasks (mesh hulls, geom
@@ -47,6 +49,9 @@ def default_config() -> ml_collections.ConfigDict:
     cfg.ctrl_dt = 1.0 / 60.0
     cfg.sim_dt = 1.0 / 240.0
     cfg.episode_length = 128
+    # done = truncation = 1 at the last step. Set False under brax's EpisodeWrapper, which sets
+    # done and truncation itself and would read an env's done as a termination (truncation 0).
+    cfg.done_at_time_limit = True
     cfg.action_scale_pos = 0.005  # m per step at |action| = 1
     cfg.action_scale_rot = 0.03  # rad per step
     cfg.target_box = 0.1  # m, the target stays this close to the goal (per axis)
@@ -125,7 +130,7 @@ def _rotate_np(q, v):
 
 
 def _grasp_half_width(task: Task) -> float:
-    """Half the plug width between the pads: |y| of the plug in the fingertip frame near the pads."""
+    """Half the plug width between the pads: max |y| near the pads, in the fingertip frame."""
     gpos, gquat = np.asarray(task.grasp_pose[:3]), _quat_np(task.grasp_pose[3:])
     inv = gquat * np.array([1.0, -1.0, -1.0, -1.0])
     verts = np.concatenate(task.plug_pieces, axis=0)
@@ -181,7 +186,7 @@ class ModelBank:
         self.base_leaves = leaves0
         self.varying = []
         stacked = []
-        for i, leaf in enumerate(leaves0):
+        for i in range(len(leaves0)):
             values = [np.asarray(leaves[i]) for leaves in all_leaves]
             if any(v.shape != values[0].shape for v in values):
                 raise SrsaError(f"model leaf {i} has different shapes across tasks")
@@ -202,18 +207,19 @@ class ModelBank:
 
 
 def _pad_convex(model: mjx.Model, models: Sequence[mjx.Model]) -> mjx.Model:
-    """Pads every mesh's convex data to the largest shape over `models` by repeating entries.
+    """Pads every mesh's convex data to one shape (the largest of all meshes of all `models`) by
+    repeating entries, so envs/scene.py's batched_collision can stack them.
 
     Repeated vertices, faces (with their normals) and edges change no support function, no
     separating-axis maximum and no contact face choice; MJX itself pads faces this way.
     """
+    others = [c for m in models for c in m._impl.mesh_convex]
+    nvert = max(o.vert.shape[0] for o in others)
+    nface = max(o.face.shape[0] for o in others)
+    width = max(o.face.shape[1] for o in others)
+    nedge = max(o.edge.shape[0] for o in others)
     convex = []
-    for k, mesh in enumerate(model._impl.mesh_convex):
-        others = [m._impl.mesh_convex[k] for m in models]
-        nvert = max(o.vert.shape[0] for o in others)
-        nface = max(o.face.shape[0] for o in others)
-        width = max(o.face.shape[1] for o in others)
-        nedge = max(o.edge.shape[0] for o in others)
+    for mesh in model._impl.mesh_convex:
         face = _repeat_last(mesh.face, width, axis=1)
         convex.append(
             mesh.replace(
@@ -442,7 +448,8 @@ class InsertionEnv(Env):
         success_now, terms, extras = self._evaluate(d, info, td)
         success = jnp.maximum(info["success"], success_now)
         step = info["step"] + 1
-        done = (step >= cfg.episode_length).astype(jnp.float32)
+        at_limit = (step >= cfg.episode_length).astype(jnp.float32)
+        done = at_limit if cfg.done_at_time_limit else jnp.zeros_like(at_limit)
         if cfg.reward_mode == "dense":
             terms = dict(terms, success=success)
             scaled = {k: v * cfg.reward_scales[k] for k, v in terms.items()}

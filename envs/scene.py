@@ -21,10 +21,19 @@ import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import ml_collections
 import mujoco
 import numpy as np
 import trimesh
+from mujoco import mjx
+
+# Private MJX pieces used by batched_collision (pinned mujoco-mjx; see the section below).
+from mujoco.mjx._src import collision_convex as _mjx_cc
+from mujoco.mjx._src import collision_driver as _mjx_cd
+from mujoco.mjx._src import math as _mjx_math
+from mujoco.mjx._src.collision_types import ConvexInfo as _ConvexInfo
 
 from envs import panda
 from srsa_jax.errors import SrsaError
@@ -351,3 +360,111 @@ def export_scene(task: Task, out_dir, config: ml_collections.ConfigDict | None =
     xml_path = out_dir / f"{task.id}.xml"
     xml_path.write_text(xml)
     return xml_path
+
+
+# ----------------------------------------------------------------------------- batched collision
+#
+# MJX groups candidate pairs by (geom types, mesh ids) and compiles one collision function per
+# group, so P plug pieces x S socket pieces cost P*S compiled mesh-mesh functions (48 for the
+# procedural set: tens of minutes of CPU compile). Every mesh here is padded to one shared convex
+# shape (ModelBank in envs/insertion.py), so all mesh-mesh pairs of a condim can run as ONE
+# vmapped call on gathered per-pair hull data, and all plane-mesh pairs as another. Other pairs
+# (pads-plug boxes in the friction grasp) use MJX's own functions. Same contacts, same order of
+# parameters as mjx.collision, one compiled function per kind.
+
+_MESH = mujoco.mjtGeom.mjGEOM_MESH
+_PLANE = mujoco.mjtGeom.mjGEOM_PLANE
+
+
+def _plane_convex(plane_pos, plane_mat, convex: _ConvexInfo):
+    """Up to 4 contacts of a convex hull with a plane (as mjx's plane_convex)."""
+    vert = convex.vert
+    local_plane = convex.mat.T @ (plane_pos - convex.pos)
+    n_local = convex.mat.T @ plane_mat[:, 2]
+    support = (local_plane - vert) @ n_local
+    idx = _mjx_cc._manifold_points(vert, support > jnp.maximum(0.0, support.max() - 1e-3), n_local)
+    pos = convex.pos + vert[idx] @ convex.mat.T
+    n = plane_mat[:, 2]
+    frame = jnp.stack([_mjx_math.make_frame(n)] * 4)
+    unique = jnp.tril(idx == idx[:, None]).sum(axis=1) == 1
+    dist = jnp.where(unique, -support[idx], 1.0)
+    pos = pos - 0.5 * dist[:, None] * n
+    return dist, pos, frame
+
+
+def _convex_convex(c1: _ConvexInfo, c2: _ConvexInfo):
+    dist, pos, n = _mjx_cc._convex_convex(c1, c2)
+    return dist, pos, jax.vmap(_mjx_math.make_frame)(n)
+
+
+def batched_collision(m, d):
+    """mjx.collision with all mesh-mesh pairs (and all plane-mesh pairs) batched per condim."""
+    if d._impl.ncon == 0:
+        return d
+    groups = _mjx_cd._contact_groups(m, d)
+    stack = jax.tree.map(lambda *x: jnp.stack(x), *m._impl.mesh_convex)
+
+    def convex_info(geom, mesh_id):
+        c = jax.tree.map(lambda x: x[mesh_id], stack)
+        return _ConvexInfo(
+            pos=d.geom_xpos[geom],
+            mat=d.geom_xmat[geom],
+            size=m.geom_size[geom],
+            vert=c.vert,
+            face=c.face,
+            face_normal=c.face_normal,
+            edge=c.edge,
+            edge_face_normal=c.edge_face_normal,
+        )
+
+    merged: dict = {}
+    done = []
+    for key, contact in groups.items():
+        if key.types in ((_MESH, _MESH), (_PLANE, _MESH)):
+            n = contact.geom.shape[0]
+            ids = np.stack([np.full(n, key.data_ids[0]), np.full(n, key.data_ids[1])], axis=1)
+            merged.setdefault((key.types, key.condim), []).append((contact, ids))
+            continue
+        func = _mjx_cd._COLLISION_FUNC[key.types]
+        dist, pos, frame = func(m, d, key, contact.geom)
+        if func.ncon > 1:
+            contact = jax.tree.map(lambda x, r=func.ncon: jnp.repeat(x, r, axis=0), contact)
+        done.append((key.condim, contact.replace(dist=dist, pos=pos, frame=frame)))
+
+    for (types, condim), parts in merged.items():
+        contact = jax.tree.map(lambda *x: jnp.concatenate(x), *[p[0] for p in parts])
+        ids = np.concatenate([p[1] for p in parts])
+        geom = contact.geom
+        if types == (_MESH, _MESH):
+            c1 = jax.vmap(convex_info)(geom[:, 0], ids[:, 0])
+            c2 = jax.vmap(convex_info)(geom[:, 1], ids[:, 1])
+            dist, pos, frame = jax.vmap(_convex_convex)(c1, c2)
+        else:
+            c2 = jax.vmap(convex_info)(geom[:, 1], ids[:, 1])
+            dist, pos, frame = jax.vmap(_plane_convex)(
+                d.geom_xpos[geom[:, 0]], d.geom_xmat[geom[:, 0]], c2
+            )
+        contact = jax.tree.map(lambda x: jnp.repeat(x, 4, axis=0), contact)
+        contact = contact.replace(
+            dist=dist.reshape(-1), pos=pos.reshape(-1, 3), frame=frame.reshape(-1, 3, 3)
+        )
+        done.append((condim, contact))
+
+    done.sort(key=lambda item: item[0])  # grouped by condim, as make_condim sized them
+    contact = jax.tree.map(lambda *x: jnp.concatenate(x), *[c for _, c in done])
+    return d.tree_replace({"_impl.contact": contact})
+
+
+def fwd_position(m, d):
+    """mjx.fwd_position with `batched_collision` in place of mjx.collision."""
+    d = mjx.kinematics(m, d)
+    d = mjx.com_pos(m, d)
+    d = mjx.camlight(m, d)
+    d = mjx.tendon(m, d)
+    d = mjx.crb(m, d)
+    d = mjx.tendon_armature(m, d)
+    d = mjx.factor_m(m, d)
+    d = batched_collision(m, d)
+    d = mjx.make_constraint(m, d)
+    d = mjx.transmission(m, d)
+    return d

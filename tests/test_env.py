@@ -1,0 +1,313 @@
+"""InsertionEnv on CPU: one multi-task env, one compiled (brax-wrapped) step shared by every test.
+
+The env holds EASY_TASK_ID (1 plug piece, 9 socket pieces) and SMOKE_TASK_IDS[0] (a square,
+1 x 5 pieces, so its spare socket slots are parked), side by side in one batch.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import Env, State
+from brax.envs.wrappers import training as brax_training
+
+import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
+from envs import insertion, scripted, wrappers
+from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS
+
+BATCH = 8
+SEED = 3
+
+
+@pytest.fixture(scope="module")
+def env():
+    config = insertion.default_config()
+    config.done_at_time_limit = False  # brax's EpisodeWrapper owns done and truncation here
+    return insertion.make_env([EASY_TASK_ID, SMOKE_TASK_IDS[0]], config)
+
+
+@pytest.fixture(scope="module")
+def wrapped(env):
+    """brax's training wrappers (episode, vmap, auto-reset) around the env, jitted once."""
+    w = brax_training.wrap(env, episode_length=env.config.episode_length)
+    return w, jax.jit(w.reset), jax.jit(w.step)
+
+
+@pytest.fixture(scope="module")
+def start(wrapped):
+    _, reset, _ = wrapped
+    return reset(jax.random.split(jax.random.PRNGKey(SEED), BATCH))
+
+
+def _rollout(wrapped, state, policy, steps):
+    """Python loop over the jitted step; returns the final state and per-step records."""
+    _, _, step = wrapped
+    records = []
+    for i in range(steps):
+        state = step(state, policy(state, i))
+        d = state.pipeline_state
+        plug_socket = _plug_socket_mask(state)
+        dist = np.where(plug_socket, np.asarray(d._impl.contact.dist), np.inf)
+        records.append(
+            dict(
+                success=np.asarray(state.metrics["success"]),
+                height=np.asarray(state.metrics["plug_height"]),
+                lateral=np.asarray(state.metrics["plug_lateral_error"]),
+                min_dist=dist.min(axis=1),
+                finite=np.isfinite(np.asarray(d.qpos)).all(axis=1)
+                & np.isfinite(np.asarray(state.reward))
+                & np.isfinite(np.asarray(state.obs["privileged_state"])).all(axis=1),
+                done=np.asarray(state.done),
+                truncation=np.asarray(state.info["truncation"]),
+            )
+        )
+    stacked = {k: np.stack([r[k] for r in records]) for k in records[0]}
+    return state, stacked
+
+
+_MASKS = {}
+
+
+def _plug_socket_mask(state):
+    geom = np.asarray(state.pipeline_state._impl.contact.geom[0])
+    key = geom.tobytes()
+    if key not in _MASKS:
+        env = _ENV[0]
+        plug, sock = set(env.index.plug_geoms), set(env.index.socket_geoms)
+        _MASKS[key] = np.array(
+            [(a in plug and b in sock) or (b in plug and a in sock) for a, b in geom]
+        )
+    return _MASKS[key]
+
+
+_ENV = []
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _remember_env(env):
+    _ENV.append(env)
+    yield
+    _ENV.clear()
+
+
+def _task(env, state):
+    return np.asarray(state.info["task_index"])
+
+
+def test_batch_holds_both_tasks(env, start):
+    assert set(_task(env, start).tolist()) == {0, 1}
+
+
+def test_observation_shapes_and_values(env, start):
+    assert env.observation_size == {"state": (28,), "privileged_state": (44,)}
+    assert env.action_size == 6
+    obs = {k: np.asarray(v) for k, v in start.obs.items()}
+    assert obs["state"].shape == (BATCH, 28) and obs["privileged_state"].shape == (BATCH, 44)
+    d = start.pipeline_state
+    site = env.index.robot.fingertip_site
+    tip_pos = np.asarray(d.site_xpos[:, site])
+    tip_quat = np.asarray(d.xquat[:, env.index.robot.hand_body])
+    tip_quat = np.where(tip_quat[:, :1] < 0, -tip_quat, tip_quat)
+    np.testing.assert_allclose(obs["state"][:, :7], np.asarray(d.qpos[:, :7]), atol=1e-6)
+    np.testing.assert_allclose(obs["state"][:, 7:10], tip_pos, atol=1e-6)
+    np.testing.assert_allclose(obs["state"][:, 10:14], tip_quat, atol=1e-6)
+    # Goal fingertip pose = socket pose x grasp pose (plug assembled pose is the identity).
+    for b, k in enumerate(_task(env, start)):
+        task = env.tasks[k]
+        goal = np.asarray(start.info["socket_pos"][b]) + _rotate(
+            np.asarray(start.info["socket_quat"][b]), task.grasp_pose[:3]
+        )
+        np.testing.assert_allclose(obs["state"][b, 14:17], goal, atol=1e-6)
+    np.testing.assert_allclose(obs["state"][:, 21:24], tip_pos - obs["state"][:, 14:17], atol=1e-6)
+    priv = obs["privileged_state"]
+    np.testing.assert_allclose(priv[:, 14:21], obs["state"][:, 7:14], atol=1e-6)
+    np.testing.assert_allclose(
+        priv[:, 34:37], np.asarray(d.xpos[:, env.index.plug_body]), atol=1e-6
+    )
+    np.testing.assert_allclose(priv[:, 41:44], -obs["state"][:, 21:24], atol=1e-6)
+
+
+def _rotate(q, v):
+    w, u = q[0], q[1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def test_reset_distribution(env, start):
+    cfg = env.config.reset
+    sock = np.asarray(start.info["socket_pos"])
+    assert np.all((sock[:, 0] >= cfg.socket_x[0]) & (sock[:, 0] <= cfg.socket_x[1]))
+    assert np.all((sock[:, 1] >= cfg.socket_y[0]) & (sock[:, 1] <= cfg.socket_y[1]))
+    depth = np.array([env.tasks[k].insertion_depth for k in _task(env, start)])
+    height = np.asarray(start.metrics["plug_height"])
+    lateral = np.asarray(start.metrics["plug_lateral_error"])
+    assert np.all(height >= depth - 1e-3) and np.all(height <= depth + 0.02 + 1e-3)
+    assert np.all(lateral <= np.sqrt(2) * cfg.lateral_noise + 1e-3)
+    # IK put the fingertip where the grasp wants it: the plug is at its sampled pose, upright.
+    plug_quat = np.asarray(start.pipeline_state.xquat[:, env.index.plug_body])
+    assert np.all(np.abs(plug_quat[:, 0]) > 0.999)
+    assert np.all(np.asarray(start.metrics["success"]) == 0.0)
+
+
+def test_determinism(wrapped, start):
+    _, reset, step = wrapped
+    again = reset(jax.random.split(jax.random.PRNGKey(SEED), BATCH))
+    np.testing.assert_array_equal(np.asarray(again.obs["state"]), np.asarray(start.obs["state"]))
+    action = jnp.tile(jnp.array([0.3, -0.2, -0.5, 0.1, 0.0, -0.2]), (BATCH, 1))
+    a, b = step(start, action), step(again, action)
+    np.testing.assert_array_equal(
+        np.asarray(a.obs["privileged_state"]), np.asarray(b.obs["privileged_state"])
+    )
+    other = reset(jax.random.split(jax.random.PRNGKey(SEED + 1), BATCH))
+    assert not np.allclose(np.asarray(other.obs["state"]), np.asarray(start.obs["state"]))
+
+
+def test_scripted_insertion_succeeds_and_success_flips_only_at_insertion(env, wrapped, start):
+    def policy(state, _):
+        return scripted.scripted_insertion_action(env, state)
+
+    steps = env.config.episode_length - 1  # stop before brax's auto-reset
+    _, rec = _rollout(wrapped, start, policy, steps)
+    assert rec["finite"].all()
+    easy = _task(env, start) == 0
+    assert easy.sum() >= 3
+    assert rec["success"][-1][easy].all(), rec["height"][-1]
+    assert rec["success"][-1].mean() >= 0.9
+    depth = np.array([env.tasks[k].insertion_depth for k in _task(env, start)])
+    tol = np.minimum(0.1 * depth, 0.002)
+    flips = rec["success"][1:] > rec["success"][:-1]
+    first = rec["success"][0] > 0
+    assert not first.any()  # starts above the socket: not a success
+    t, b = np.nonzero(flips)
+    assert np.all(rec["height"][t + 1, b] < tol[b])
+    assert np.all(
+        rec["lateral"][t + 1, b]
+        < 0.002 + np.array([env.tasks[k].clearance for k in _task(env, start)])[b]
+    )
+    # While the plug is still above the socket entry, no success.
+    above = rec["height"] > depth[None]
+    assert not rec["success"][above].any()
+    # Contacts during insertion do not penetrate more than 1 mm.
+    assert rec["min_dist"].min() > -1e-3
+
+
+def test_zero_action_does_not_succeed(env, wrapped, start):
+    zero = jnp.zeros((BATCH, 6))
+    _, rec = _rollout(wrapped, start, lambda s, i: zero, 64)
+    assert rec["finite"].all()
+    assert not rec["success"].any()
+    depth = np.array([env.tasks[k].insertion_depth for k in _task(env, start)])
+    assert np.all(rec["height"][-1] > 0.5 * depth)
+
+
+def test_random_actions_no_nan_or_penetration_and_brax_auto_reset(env, wrapped, start):
+    keys = jax.random.split(jax.random.PRNGKey(7), 200)
+
+    def policy(state, i):
+        return jax.random.uniform(keys[i], (BATCH, 6), minval=-1.0, maxval=1.0)
+
+    final, rec = _rollout(wrapped, start, policy, 200)
+    assert rec["finite"].all()
+    assert rec["min_dist"].min() > -1e-3, rec["min_dist"].min()
+    # Time limit: done and truncation exactly at step 128 (brax EpisodeWrapper and the env agree).
+    n = env.config.episode_length
+    assert rec["done"][n - 1].all() and rec["truncation"][n - 1].all()
+    assert not rec["done"][: n - 1].any() and not rec["done"][n:].any()
+    # brax's AutoResetWrapper brought every env back to its cached first state, and the env's
+    # own counters restarted with it.
+    assert np.all(np.asarray(final.info["step"]) == 200 - n)
+
+
+def test_dense_reward_is_the_sum_of_its_scaled_terms(env, wrapped, start):
+    _, _, step = wrapped
+    s = step(start, jnp.zeros((BATCH, 6)))
+    terms = ["keypoint_baseline", "keypoint_coarse", "keypoint_fine", "surface", "success"]
+    total = sum(np.asarray(s.metrics[k]) for k in terms)
+    np.testing.assert_allclose(np.asarray(s.reward), total, rtol=1e-5)
+    assert np.all(np.asarray(s.metrics["keypoint_fine"]) > 0)
+
+
+def test_multi_task_uses_each_tasks_data(env, start):
+    goal_z = np.asarray(start.obs["state"][:, 16]) - np.asarray(start.info["socket_pos"][:, 2])
+    want = np.array([env.tasks[k].grasp_pose[2] for k in _task(env, start)])
+    np.testing.assert_allclose(goal_z, want, atol=1e-6)
+    assert len(set(np.round(want, 6))) == 2
+    assert env.bank.varying  # some model arrays differ between the two tasks
+
+
+# ----------------------------------------------------------------------------- our auto-reset
+
+
+class _CounterEnv(Env):
+    """A tiny brax Env (no physics) to test RandomizedAutoReset's logic exactly."""
+
+    episode_length = 3
+    num_tasks = 2
+
+    def reset_task(self, rng, task_index):
+        rng, draw = jax.random.split(rng)
+        obs = jax.random.uniform(draw, (2,))
+        info = {"task_index": task_index, "step": jnp.int32(0), "rng": rng, "truncation": 0.0}
+        return State(None, obs, jnp.float32(0), jnp.float32(0), {"m": jnp.float32(0)}, info)
+
+    def reset(self, rng):
+        return self.reset_task(rng, 0)
+
+    def step(self, state, action):
+        step = state.info["step"] + 1
+        done = (step >= self.episode_length).astype(jnp.float32)
+        info = dict(state.info, step=step, truncation=done)
+        obs = state.obs + action
+        return state.replace(
+            obs=obs,
+            reward=jnp.float32(1),
+            done=done,
+            info=info,
+            metrics={"m": step.astype(jnp.float32)},
+        )
+
+    @property
+    def observation_size(self):
+        return 2
+
+    @property
+    def action_size(self):
+        return 2
+
+    @property
+    def backend(self):
+        return "none"
+
+
+def test_randomized_auto_reset_draws_fresh_episodes():
+    env = wrappers.RandomizedAutoReset(_CounterEnv(), num_envs=4)
+    np.testing.assert_array_equal(np.asarray(env.task_indices), [0, 1, 0, 1])
+    step = jax.jit(env.step)
+    s0 = env.reset(jax.random.PRNGKey(0))
+    s = s0
+    for _ in range(2):
+        s = step(s, jnp.ones((4, 2)))
+        assert not np.asarray(s.done).any()
+    s = step(s, jnp.ones((4, 2)))
+    assert np.asarray(s.done).all() and np.asarray(s.info["truncation"]).all()
+    np.testing.assert_allclose(np.asarray(s.info["final_obs"]), np.asarray(s0.obs) + 3.0)
+    assert np.all(np.asarray(s.metrics["m"]) == 3)  # the finished episode's metrics stay
+    assert np.all(np.asarray(s.info["step"]) == 0)  # a new episode started
+    assert not np.allclose(np.asarray(s.obs), np.asarray(s0.obs))  # with fresh randomness
+    np.testing.assert_array_equal(np.asarray(s.info["task_index"]), [0, 1, 0, 1])
+    s = step(s, jnp.zeros((4, 2)))
+    assert not np.asarray(s.done).any()
+
+
+@pytest.mark.slow
+def test_training_env_on_the_real_env():
+    train = wrappers.make_training_env([EASY_TASK_ID, SMOKE_TASK_IDS[0]], num_envs=4)
+    step = jax.jit(train.step)
+    s0 = train.reset(jax.random.PRNGKey(0))
+    s = s0
+    for _ in range(train.env.config.episode_length):
+        s = step(s, jnp.zeros((4, 6)))
+    assert np.asarray(s.done).all()
+    assert np.all(np.asarray(s.info["step"]) == 0)
+    assert not np.allclose(np.asarray(s.info["socket_pos"]), np.asarray(s0.info["socket_pos"]))
+    assert np.isfinite(np.asarray(s.obs["state"])).all()

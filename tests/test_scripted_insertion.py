@@ -1,0 +1,59 @@
+"""The scripted insertion controller: its action logic by hand, and its success rate (slow)."""
+
+import types
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
+from envs import insertion, scripted
+from srsa_jax.tasks import SMOKE_TASK_IDS, get_task
+
+
+def _fake(tip_pos, goal_pos, tip_quat=(0.0, 1.0, 0.0, 0.0), goal_quat=(0.0, 1.0, 0.0, 0.0)):
+    obs = np.zeros(28, np.float32)
+    obs[7:10], obs[10:14], obs[14:17], obs[17:21] = tip_pos, tip_quat, goal_pos, goal_quat
+    env = types.SimpleNamespace(config=insertion.default_config())
+    state = types.SimpleNamespace(obs={"state": jnp.asarray(obs)})
+    return env, state
+
+
+def test_misaligned_moves_sideways_without_descending():
+    env, state = _fake(tip_pos=(0.5, 0.0, 0.06), goal_pos=(0.5 + 0.002, -0.001, 0.03))
+    a = np.asarray(scripted.scripted_insertion_action(env, state))
+    scale = env.config.action_scale_pos
+    np.testing.assert_allclose(a[:2], [0.002 / scale, -0.001 / scale], rtol=1e-4)
+    assert a[2] == 0.0  # 2.2 mm off: hold height (below the 3 mm lift threshold)
+    np.testing.assert_allclose(a[3:], 0.0, atol=1e-6)
+
+
+def test_far_off_rises_and_clips():
+    env, state = _fake(tip_pos=(0.5, 0.0, 0.06), goal_pos=(0.52, 0.0, 0.03))
+    a = np.asarray(scripted.scripted_insertion_action(env, state))
+    np.testing.assert_allclose(a[:3], [1.0, 0.0, 0.3], atol=1e-6)
+
+
+def test_aligned_descends_and_corrects_rotation():
+    angle = 0.006  # rad about world z
+    goal_quat = (0.0, np.cos(angle / 2), np.sin(angle / 2), 0.0)  # z-rotation of the down pose
+    env, state = _fake(tip_pos=(0.5, 0.0, 0.06), goal_pos=(0.5003, 0.0, 0.03), goal_quat=goal_quat)
+    a = np.asarray(scripted.scripted_insertion_action(env, state))
+    assert a[2] == -1.0
+    np.testing.assert_allclose(a[3:], [0.0, 0.0, angle / env.config.action_scale_rot], atol=1e-4)
+
+
+def test_batched():
+    env, _ = _fake((0, 0, 0), (0, 0, 0))
+    obs = jnp.zeros((3, 5, 28)).at[..., 10:14].set(jnp.array([0.0, 1.0, 0.0, 0.0]))
+    obs = obs.at[..., 17:21].set(jnp.array([0.0, 1.0, 0.0, 0.0]))
+    a = scripted.scripted_insertion_action(env, types.SimpleNamespace(obs={"state": obs}))
+    assert a.shape == (3, 5, 6)
+
+
+@pytest.mark.slow
+def test_scripted_success_rate_on_smoke_tasks():
+    ids = [i for i in SMOKE_TASK_IDS if get_task(i).clearance >= 0.0003]
+    table = scripted.insertion_success_table(ids, episodes=16, seed=0)
+    assert set(table) == set(ids)
+    assert all(rate >= 0.9 for rate in table.values()), table
