@@ -335,8 +335,9 @@ class SkillLibrary:
                     counts[found] = counts.get(found, 0) + 1
         return max(counts, key=lambda k: counts[k]) if counts else None
 
-    def _read_entry(self, child: Path, reference: str | None, task_id: str | None = None
-                    ) -> tuple[Entry | None, str]:
+    def _read_entry(
+        self, child: Path, reference: str | None, task_id: str | None = None
+    ) -> tuple[Entry | None, str]:
         task_id = task_id or child.name
         try:
             meta = json.loads((child / SKILL_FILE).read_text())
@@ -380,8 +381,10 @@ class SkillLibrary:
         check_task_id(task_id)
         checkpoint_dir = Path(checkpoint_dir)
         if not checkpoint_dir.is_dir():
-            raise SrsaError(f"checkpoint {checkpoint_dir} is not a directory: pass the folder the "
-                            "learner wrote (its run folder or a checkpoint step folder)")
+            raise SrsaError(
+                f"checkpoint {checkpoint_dir} is not a directory: pass the folder the "
+                "learner wrote (its run folder or a checkpoint step folder)"
+            )
         checkpoint_dir = Path(self.policy_io.resolve(checkpoint_dir))
         self.path.mkdir(parents=True, exist_ok=True)
         self.cleanup()
@@ -562,13 +565,36 @@ Trainer = Callable[[str, Path, bool], TrainedSkill]
 Evaluator = Callable[[Any, str], OwnTaskSuccess]
 
 
-def learner_trainer(preset: str = "gpu", overrides=(), env_overrides=(), seed: int | None = None
-                    ) -> Trainer:
-    """Trains with srsa_jax.agents.train on envs.make_env([task]) (learner preset + overrides)."""
+def insertion_env_factory(env_overrides=()) -> Callable[[str], Any]:
+    """task id -> the single-task insertion env (envs.make_env) with config overrides."""
 
-    def train_task(task_id: str, work_dir: Path, resume: bool) -> TrainedSkill:
+    def make(task_id: str):
         from envs import make_env
         from envs.insertion import default_config as env_default_config
+        from srsa_jax.config import apply_overrides
+
+        return make_env([task_id], apply_overrides(env_default_config(), list(env_overrides)))
+
+    return make
+
+
+def _env_config_dict(env) -> dict | None:
+    config = getattr(env, "config", None)
+    return config.to_dict() if hasattr(config, "to_dict") else None
+
+
+def learner_trainer(
+    preset: str = "gpu",
+    overrides=(),
+    env_overrides=(),
+    seed: int | None = None,
+    env_factory: Callable[[str], Any] | None = None,
+) -> Trainer:
+    """Trains with srsa_jax.agents.train (learner preset + `--set` overrides) on the task's env
+    (`env_factory(task_id)`, default the insertion env with `env_overrides`)."""
+    env_factory = env_factory or insertion_env_factory(env_overrides)
+
+    def train_task(task_id: str, work_dir: Path, resume: bool) -> TrainedSkill:
         from srsa_jax.agents import train as learner
         from srsa_jax.agents.config import default_config, presets
         from srsa_jax.config import apply_overrides
@@ -581,35 +607,41 @@ def learner_trainer(preset: str = "gpu", overrides=(), env_overrides=(), seed: i
         config = apply_overrides(config, list(overrides))
         if seed is not None:
             config.seed = int(seed)
-        env_config = apply_overrides(env_default_config(), list(env_overrides))
-        env = make_env([task_id], env_config)
+        env = env_factory(task_id)
+        env_config = _env_config_dict(env)
         summary = learner.train(
-            env, config, work_dir, resume=resume,
-            extra_meta={"task_id": task_id, "env_config": env_config.to_dict()},
+            env,
+            config,
+            work_dir,
+            resume=resume,
+            extra_meta={"task_id": task_id, "env_config": env_config},
+            print_fn=lambda line: print(f"  {task_id}: {line}", flush=True),
         )
         return TrainedSkill(
             checkpoint_dir=Path(work_dir),
             training_steps=int(summary.env_steps),
-            config={"learner": config.to_dict(), "env": env_config.to_dict(), "preset": preset},
+            config={"learner": config.to_dict(), "env": env_config, "preset": preset},
         )
 
     return train_task
 
 
-def transfer_evaluator(episodes: int, seed: int = 0, env_overrides=(), chunk_size: int = 4096
-                       ) -> Evaluator:
+def transfer_evaluator(
+    episodes: int,
+    seed: int = 0,
+    env_overrides=(),
+    chunk_size: int = 4096,
+    env_factory: Callable[[str], Any] | None = None,
+) -> Evaluator:
     """Own-task success with the transfer matrix's seeding (equal to its diagonal entry)."""
+    env_factory = env_factory or insertion_env_factory(env_overrides)
 
     def evaluate(params, task_id: str) -> OwnTaskSuccess:
-        from envs import make_env
-        from envs.insertion import default_config as env_default_config
-        from srsa_jax.config import apply_overrides
         from srsa_jax.transfer import evaluate_single
 
-        env = make_env([task_id], apply_overrides(env_default_config(), list(env_overrides)))
+        env = env_factory(task_id)
         result = evaluate_single(params, task_id, episodes, seed, env=env, chunk_size=chunk_size)
-        return OwnTaskSuccess(result.successes, result.episodes, result.rate, result.interval,
-                              seed)
+        return OwnTaskSuccess(result.successes, result.episodes, result.rate, result.interval, seed)
 
     return evaluate
 
@@ -648,19 +680,24 @@ def build_library(
             already.append(task_id)
         elif task_id in broken:
             skipped.append(Problem(task_id, broken[task_id]))
-            print_fn(f"skipping {task_id}: its entry is unusable ({broken[task_id]}); "
-                     f"`srsa library remove {task_id}` to rebuild it")
+            print_fn(
+                f"skipping {task_id}: its entry is unusable ({broken[task_id]}); "
+                f"`srsa library remove {task_id}` to rebuild it"
+            )
     for number, task_id in enumerate(todo, 1):
         work = library.work_dir(task_id)
         resuming = work.exists()
-        print_fn(f"[{number}/{len(todo)}] {task_id}: {'resuming' if resuming else 'training'} "
-                 f"in {work}")
+        print_fn(
+            f"[{number}/{len(todo)}] {task_id}: {'resuming' if resuming else 'training'} in {work}"
+        )
         work.mkdir(parents=True, exist_ok=True)
         trained = trainer(task_id, work, resuming)
         params = library.policy_io.load(Path(trained.checkpoint_dir))
         own = evaluator(params, task_id)
-        print_fn(f"[{number}/{len(todo)}] {task_id}: own-task success {own.rate:.3f} "
-                 f"[{own.interval[0]:.3f}, {own.interval[1]:.3f}] over {own.episodes} episodes")
+        print_fn(
+            f"[{number}/{len(todo)}] {task_id}: own-task success {own.rate:.3f} "
+            f"[{own.interval[0]:.3f}, {own.interval[1]:.3f}] over {own.episodes} episodes"
+        )
         library.add(
             task_id,
             trained.checkpoint_dir,

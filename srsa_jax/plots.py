@@ -139,8 +139,14 @@ def bar_chart(
         err = None
         if errors is not None:
             err = [errors.get(g, {}).get(name, 0.0) for g in group_names]
-        ax.bar(x + (i - (len(series_names) - 1) / 2) * width, heights, width, yerr=err, label=name,
-               capsize=2)
+        ax.bar(
+            x + (i - (len(series_names) - 1) / 2) * width,
+            heights,
+            width,
+            yerr=err,
+            label=name,
+            capsize=2,
+        )
     ax.set_xticks(x)
     ax.set_xticklabels(group_names, rotation=45 if len(group_names) > 6 else 0, ha="right")
     if ylim is not None:

@@ -21,6 +21,7 @@ there, with any chunk size.
 """
 
 import dataclasses
+import functools
 import itertools
 import json
 import math
@@ -62,6 +63,7 @@ class PolicyFns:
     obs_key: str = "state"
 
 
+@functools.cache
 def default_policy_fns() -> PolicyFns:
     """The learner's LSTM actor (srsa_jax.agents.networks), deterministic actions."""
     from srsa_jax.agents import networks
@@ -133,6 +135,8 @@ def _observation(obs, key: str):
     return obs[key] if isinstance(obs, dict) else obs
 
 
+# Cached so that repeated runs on one env object (resume, extension, tests) compile once.
+@functools.lru_cache(maxsize=4)
 def make_chunk_rollout(env, policy: PolicyFns, episode_length: int, mesh: Mesh) -> Callable:
     """A jitted fn(stacked_params, target_index [R, M], episode_index [R, M], seed)
     -> EpisodeOutcome [R, M]: one fixed-length deterministic episode per slot.
@@ -197,8 +201,9 @@ class ChunkLayout:
         return self.sources_per_chunk * self.slots_per_source
 
 
-def plan_layout(num_sources: int, num_targets: int, episodes: int, chunk_size: int,
-                num_devices: int) -> ChunkLayout:
+def plan_layout(
+    num_sources: int, num_targets: int, episodes: int, chunk_size: int, num_devices: int
+) -> ChunkLayout:
     """R = all sources if they fit, M = the rest of the chunk, at most what one source needs.
 
     The layout depends only on the run's shape (not on what is left), so a resumed run compiles
@@ -328,8 +333,13 @@ class ProgressInfo:
     elapsed_s: float
 
 
-def _run_identity(sources: Sequence[Source], target_ids: Sequence[str], seed: int,
-                  episode_length: int, env_config: Any) -> dict:
+def _run_identity(
+    sources: Sequence[Source],
+    target_ids: Sequence[str],
+    seed: int,
+    episode_length: int,
+    env_config: Any,
+) -> dict:
     return {
         "source_ids": [s.task_id for s in sources],
         "source_uids": [s.uid for s in sources],
@@ -360,8 +370,9 @@ def load_partial(path: str | os.PathLike) -> dict | None:
     return arrays
 
 
-def _save(path: Path, identity: dict, episodes: int, success_sum, counts, return_sum,
-          layout: ChunkLayout) -> None:
+def _save(
+    path: Path, identity: dict, episodes: int, success_sum, counts, return_sum, layout: ChunkLayout
+) -> None:
     with np.errstate(invalid="ignore", divide="ignore"):
         success = np.where(counts > 0, success_sum / np.maximum(counts, 1), np.nan)
     atomic_save_npz(
@@ -449,9 +460,15 @@ def evaluate_transfer(
 
     def result(wall_s: float, episodes_run: int, paths=None) -> TransferResult:
         return TransferResult(
-            source_ids=identity["source_ids"], target_ids=list(target_ids),
-            success_sum=success_sum.copy(), counts=counts.copy(), return_sum=return_sum.copy(),
-            seed=int(seed), episodes=int(episodes), paths=dict(paths or {}), wall_s=wall_s,
+            source_ids=identity["source_ids"],
+            target_ids=list(target_ids),
+            success_sum=success_sum.copy(),
+            counts=counts.copy(),
+            return_sum=return_sum.copy(),
+            seed=int(seed),
+            episodes=int(episodes),
+            paths=dict(paths or {}),
+            wall_s=wall_s,
             episodes_run=episodes_run,
         )
 
@@ -488,8 +505,11 @@ def evaluate_transfer(
             rows, cols = np.nonzero(done_plan.valid)
             sources_done = done_plan.source_rows[rows]
             targets_done = done_plan.target_index[rows, cols]
-            np.add.at(success_sum, (sources_done, targets_done),
-                      (success[rows, cols] > 0.5).astype(np.int64))
+            np.add.at(
+                success_sum,
+                (sources_done, targets_done),
+                (success[rows, cols] > 0.5).astype(np.int64),
+            )
             np.add.at(counts, (sources_done, targets_done), 1)
             np.add.at(return_sum, (sources_done, targets_done), rewards[rows, cols])
             episodes_run += len(rows)
@@ -505,15 +525,17 @@ def evaluate_transfer(
                 steady_rate = steady_episodes / max(now - steady_start, 1e-9)
                 rate = steady_rate if steady_episodes else episodes_run / max(now - start, 1e-9)
                 left = total_episodes - int(counts.sum())
-                progress(ProgressInfo(
-                    pairs_done=int(np.sum(counts >= episodes)),
-                    pairs_total=num_sources * num_targets,
-                    episodes_done=int(counts.sum()),
-                    episodes_total=total_episodes,
-                    episodes_per_s=rate,
-                    eta_s=left / rate if rate > 0 else math.inf,
-                    elapsed_s=now - start,
-                ))
+                progress(
+                    ProgressInfo(
+                        pairs_done=int(np.sum(counts >= episodes)),
+                        pairs_total=num_sources * num_targets,
+                        episodes_done=int(counts.sum()),
+                        episodes_total=total_episodes,
+                        episodes_per_s=rate,
+                        eta_s=left / rate if rate > 0 else math.inf,
+                        elapsed_s=now - start,
+                    )
+                )
             if on_chunk is not None:
                 on_chunk(chunk_number, result(now - start, episodes_run))
         in_flight = upcoming
@@ -551,8 +573,9 @@ def write_csv(result: TransferResult, path: str | os.PathLike) -> Path:
     return path
 
 
-def write_heatmap(result: TransferResult, path: str | os.PathLike, title: str | None = None
-                  ) -> Path:
+def write_heatmap(
+    result: TransferResult, path: str | os.PathLike, title: str | None = None
+) -> Path:
     from srsa_jax.plots import heatmap
 
     done = int(result.counts.min()) if result.counts.size else 0
@@ -571,8 +594,9 @@ def write_heatmap(result: TransferResult, path: str | os.PathLike, title: str | 
 # The library-facing API.
 
 
-def order_sources(source_ids: Sequence[str], target_ids: Sequence[str],
-                  reference: Sequence[str] | None = None) -> list[str]:
+def order_sources(
+    source_ids: Sequence[str], target_ids: Sequence[str], reference: Sequence[str] | None = None
+) -> list[str]:
     """Sources in task-set order: by position among the targets (or `reference`), then by id."""
     from srsa_jax.plots import order_by_reference
 
@@ -591,7 +615,8 @@ def load_sources(library, source_ids: Sequence[str] | None = None, target_ids=()
     if source_ids is not None:
         missing = [s for s in source_ids if s not in by_id]
         problems += [
-            Problem(s, "not in the library") for s in missing
+            Problem(s, "not in the library")
+            for s in missing
             if not any(p.task_id == s for p in problems)
         ]
         wanted = [s for s in source_ids if s in by_id]
@@ -612,8 +637,12 @@ def load_sources(library, source_ids: Sequence[str] | None = None, target_ids=()
         majority = max(tally, key=lambda k: tally[k])
         for source, fingerprint in loaded:
             if fingerprint != majority:
-                problems.append(Problem(source.task_id, f"mismatched network {fingerprint}, "
-                                                        f"the other sources have {majority}"))
+                problems.append(
+                    Problem(
+                        source.task_id,
+                        f"mismatched network {fingerprint}, the other sources have {majority}",
+                    )
+                )
         loaded = [(s, f) for s, f in loaded if f == majority]
     return [source for source, _ in loaded], problems
 
@@ -678,8 +707,16 @@ def evaluate_single(
     if env is None:
         env = (env_factory or default_env_factory)([task_id])
     result = evaluate_transfer(
-        [Source(task_id, params)], [task_id], episodes, seed, chunk_size, None, env=env,
-        policy=policy, write_outputs=False, **kwargs,
+        [Source(task_id, params)],
+        [task_id],
+        episodes,
+        seed,
+        chunk_size,
+        None,
+        env=env,
+        policy=policy,
+        write_outputs=False,
+        **kwargs,
     )
     low, high = result.interval()
     return PairEvaluation(

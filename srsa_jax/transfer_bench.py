@@ -20,8 +20,9 @@ TARGET_EPISODES = 100 * 100 * 1000
 TARGET_SECONDS = 3600.0
 
 
-def random_sources(count: int, target_ids, obs_size: int, action_size: int, lstm_size: int,
-                   hidden_sizes, seed: int):
+def random_sources(
+    count: int, target_ids, obs_size: int, action_size: int, lstm_size: int, hidden_sizes, seed: int
+):
     import jax
 
     from srsa_jax.agents import networks
@@ -30,8 +31,13 @@ def random_sources(count: int, target_ids, obs_size: int, action_size: int, lstm
     sources = []
     for i in range(count):
         agent = networks.init_agent_params(
-            jax.random.fold_in(jax.random.PRNGKey(seed), i), obs_size, 1, action_size,
-            lstm_size=lstm_size, actor_hidden_sizes=hidden_sizes, critic_hidden_sizes=(1,),
+            jax.random.fold_in(jax.random.PRNGKey(seed), i),
+            obs_size,
+            1,
+            action_size,
+            lstm_size=lstm_size,
+            actor_hidden_sizes=hidden_sizes,
+            critic_hidden_sizes=(1,),
         )
         normalizer = networks.sub_normalizer(networks.init_normalizer(obs_size, 1), "state")
         params = networks.PolicyParams(normalizer=normalizer, actor=agent.actor)
@@ -41,23 +47,31 @@ def random_sources(count: int, target_ids, obs_size: int, action_size: int, lstm
 
 def _commit() -> str | None:
     try:
-        done = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True,
-                              text=True, timeout=10)
+        done = subprocess.run(
+            ["git", "describe", "--always", "--dirty"], capture_output=True, text=True, timeout=10
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     return done.stdout.strip() or None
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m srsa_jax.transfer_bench", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m srsa_jax.transfer_bench",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--sources", type=int, default=10)
     parser.add_argument("--targets", type=int, default=10)
     parser.add_argument("--episodes", type=int, default=64, help="episodes per pair")
     parser.add_argument("--chunk", type=int, default=16384, help="env slots per chunk")
     parser.add_argument("--task-set", default="procedural")
-    parser.add_argument("--episode-length", type=int, default=None,
-                        help="override the env's episode length (default: the env's, 128)")
+    parser.add_argument(
+        "--episode-length",
+        type=int,
+        default=None,
+        help="override the env's episode length (default: the env's, 128)",
+    )
     parser.add_argument("--lstm-size", type=int, default=256)
     parser.add_argument("--hidden", default="256,128,64", help="actor MLP sizes")
     parser.add_argument("--seed", type=int, default=0)
@@ -74,8 +88,11 @@ def main(argv=None) -> int:
 
     all_ids = task_set(args.task_set)
     if args.targets > len(all_ids):
-        print(f"task set {args.task_set} has {len(all_ids)} tasks; --targets {args.targets} is "
-              "too many", file=sys.stderr)
+        print(
+            f"task set {args.task_set} has {len(all_ids)} tasks; --targets {args.targets} is "
+            "too many",
+            file=sys.stderr,
+        )
         return 2
     target_ids = all_ids[: args.targets]
     env_config = apply_overrides(env_default_config(), args.env_set)
@@ -85,13 +102,27 @@ def main(argv=None) -> int:
     env = make_env(target_ids, env_config)
     build_s = time.perf_counter() - built
     hidden = tuple(int(h) for h in args.hidden.split(",") if h)
-    sources = random_sources(args.sources, target_ids, env.observation_size["state"][0],
-                             env.action_size, args.lstm_size, hidden, args.seed)
+    sources = random_sources(
+        args.sources,
+        target_ids,
+        env.observation_size["state"][0],
+        env.action_size,
+        args.lstm_size,
+        hidden,
+        args.seed,
+    )
 
     progress = []
     result = evaluate_transfer(
-        sources, target_ids, args.episodes, args.seed, args.chunk, None, env=env,
-        progress=progress.append, write_outputs=False,
+        sources,
+        target_ids,
+        args.episodes,
+        args.seed,
+        args.chunk,
+        None,
+        env=env,
+        progress=progress.append,
+        write_outputs=False,
     )
     first_chunk_s = progress[0].elapsed_s if progress else float("nan")
     steady = progress[-1].episodes_per_s if len(progress) > 1 else result.episodes_per_s

@@ -20,16 +20,37 @@ from srsa_jax.errors import SrsaError
 from srsa_jax.library import OwnTaskSuccess, SkillLibrary, TrainedSkill
 
 
-def save_tiny_policy(step_dir: Path, seed: int = 0, lstm_size: int = 8, with_state=False) -> Path:
-    """A real learner checkpoint step folder (policy/ + meta/) of a random tiny actor."""
+def save_tiny_policy(
+    step_dir: Path,
+    seed: int = 0,
+    lstm_size: int = 8,
+    with_state=False,
+    obs_size=2,
+    action_size=1,
+    critic_obs_size=1,
+    mean_scale=1.0,
+) -> Path:
+    """A real learner checkpoint step folder (policy/ + meta/) of a random tiny actor; its mean
+    head scaled by `mean_scale` (the learner initialises it near zero)."""
     agent = networks.init_agent_params(
-        jax.random.PRNGKey(seed), 2, 1, 1, lstm_size=lstm_size, actor_hidden_sizes=(8,),
+        jax.random.PRNGKey(seed),
+        obs_size,
+        critic_obs_size,
+        action_size,
+        lstm_size=lstm_size,
+        actor_hidden_sizes=(8,),
         critic_hidden_sizes=(8,),
     )
+    actor = jax.tree_util.tree_map_with_path(
+        lambda path, x: x * mean_scale if "mean" in jax.tree_util.keystr(path) else x,
+        agent.actor,
+    )
     tree = {
-        "actor": agent.actor,
+        "actor": actor,
         "critic": agent.critic,
-        "normalizer": checkpoint.normalizer_to_dict(networks.init_normalizer(2, 1)),
+        "normalizer": checkpoint.normalizer_to_dict(
+            networks.init_normalizer(obs_size, critic_obs_size)
+        ),
     }
     step_dir.parent.mkdir(parents=True, exist_ok=True)
     checkpointer = ocp.StandardCheckpointer()
@@ -55,8 +76,12 @@ def checkpoints(tmp_path_factory):
 
 
 def meta(rate=0.5):
-    return {"task_set": "toy", "success": {"rate": rate, "episodes": 8, "interval": [0.2, 0.8]},
-            "training_steps": 1024, "config": {"lr": 1e-4}}
+    return {
+        "task_set": "toy",
+        "success": {"rate": rate, "episodes": 8, "interval": [0.2, 0.8]},
+        "training_steps": 1024,
+        "config": {"lr": 1e-4},
+    }
 
 
 def tree_equal(x, y) -> bool:
@@ -91,8 +116,9 @@ def test_add_list_get_load_remove_roundtrip(tmp_path, checkpoints):
         library.add("toy-a", checkpoints["c"], meta())
     replaced = library.add("toy-a", checkpoints["c"], meta(0.9), overwrite=True)
     assert replaced.uid != entry.uid and replaced.success == 0.9
-    assert tree_equal(library.load_policy_params("toy-a"),
-                      checkpoint.load_policy_params(checkpoints["c"]))
+    assert tree_equal(
+        library.load_policy_params("toy-a"), checkpoint.load_policy_params(checkpoints["c"])
+    )
 
     library.remove("toy-b")
     assert [e.task_id for e in library.list()] == ["toy-a"]
@@ -109,8 +135,10 @@ def test_add_from_a_run_folder_copies_only_the_policy(tmp_path):
     save_tiny_policy(run / "best" / "2", seed=6, with_state=False)
     entry = SkillLibrary(tmp_path / "lib").add("toy-a", run, meta())
     assert sorted(p.name for p in entry.checkpoint_path.iterdir()) == ["meta", "policy"]
-    assert tree_equal(SkillLibrary(tmp_path / "lib").load_policy_params("toy-a"),
-                      checkpoint.load_policy_params(run / "best" / "2"))
+    assert tree_equal(
+        SkillLibrary(tmp_path / "lib").load_policy_params("toy-a"),
+        checkpoint.load_policy_params(run / "best" / "2"),
+    )
 
 
 def test_mismatched_network_is_refused(tmp_path, checkpoints):
@@ -160,7 +188,9 @@ def kill_mid_add(library_dir, task_id, checkpoint_dir):
     script = KILL_SCRIPT
     done = subprocess.run(
         [sys.executable, "-c", script, str(library_dir), task_id, str(checkpoint_dir)],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert done.returncode == 9, done.stderr[-2000:]
 
@@ -184,8 +214,9 @@ def test_killed_replace_keeps_the_old_entry(tmp_path, checkpoints):
     kill_mid_add(tmp_path / "lib", "toy-a", checkpoints["b"])
     assert not (tmp_path / "lib" / "toy-a").exists()
     assert [e.uid for e in library.list()] == [old.uid]  # readers still find it
-    assert tree_equal(library.load_policy_params("toy-a"),
-                      checkpoint.load_policy_params(checkpoints["a"]))
+    assert tree_equal(
+        library.load_policy_params("toy-a"), checkpoint.load_policy_params(checkpoints["a"])
+    )
     library.cleanup()  # what the next writer does first
     assert (tmp_path / "lib" / "toy-a").is_dir() and library.get("toy-a").uid == old.uid
     assert not any((tmp_path / "lib" / lib.TRASH_DIR).iterdir())
@@ -254,11 +285,23 @@ def test_build_resumes_after_a_kill_and_skips_present_tasks(tmp_path, checkpoint
     library = SkillLibrary(tmp_path / "lib")
     tasks = ["toy-a", "toy-b", "toy-c"]
     with pytest.raises(KeyboardInterrupt):
-        lib.build_library(library, tasks, trainer=trainer, evaluator=evaluator, task_set="toy",
-                          print_fn=lambda *_: None)
+        lib.build_library(
+            library,
+            tasks,
+            trainer=trainer,
+            evaluator=evaluator,
+            task_set="toy",
+            print_fn=lambda *_: None,
+        )
     assert library.task_ids() == ["toy-a"]
-    report = lib.build_library(library, tasks, trainer=trainer, evaluator=evaluator,
-                               task_set="toy", print_fn=lambda *_: None)
+    report = lib.build_library(
+        library,
+        tasks,
+        trainer=trainer,
+        evaluator=evaluator,
+        task_set="toy",
+        print_fn=lambda *_: None,
+    )
     assert report.added == ["toy-b", "toy-c"] and report.already_present == ["toy-a"]
     assert calls == [("toy-a", False), ("toy-b", False), ("toy-b", True), ("toy-c", False)]
     assert library.task_ids() == tasks
@@ -266,3 +309,64 @@ def test_build_resumes_after_a_kill_and_skips_present_tasks(tmp_path, checkpoint
     assert entry.meta["success"]["rate"] == 0.375 and entry.meta["training_steps"] == 4096
     assert entry.meta["task_set"] == "toy"
     assert not any((tmp_path / "lib" / lib.WORK_DIR).iterdir())
+
+
+def _recording(function, calls):
+    def wrapper(*args, **kwargs):
+        calls.append(args[1:])
+        return function(*args, **kwargs)
+
+    return wrapper
+
+
+def test_build_with_the_real_learner_resumes_a_killed_training(tmp_path, monkeypatch):
+    from srsa_jax.agents.point_mass import PointMass
+
+    class PointMassTask(PointMass):
+        def reset_task(self, rng, task_index):
+            return self.reset(rng)
+
+    trainer = lib.learner_trainer(
+        "cpu-smoke",
+        ["total_env_steps=2048", "checkpoint.interval=2"],
+        env_factory=lambda task_id: PointMassTask(),
+    )
+    evaluator = lib.transfer_evaluator(8, seed=0, env_factory=lambda task_id: PointMassTask())
+    library = SkillLibrary(tmp_path / "lib")
+    real_save = checkpoint.CheckpointStore.save
+
+    def save_then_die(self, *args, **kwargs):
+        improved = real_save(self, *args, **kwargs)
+        if self.latest_step() == 2:
+            raise KeyboardInterrupt  # killed right after the iteration-2 checkpoint
+        return improved
+
+    monkeypatch.setattr(checkpoint.CheckpointStore, "save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        lib.build_library(
+            library, ["pm-a"], trainer=trainer, evaluator=evaluator, print_fn=lambda *_: None
+        )
+    work = library.work_dir("pm-a")
+    assert (work / "checkpoints" / "2").is_dir() and library.task_ids() == []
+    monkeypatch.setattr(checkpoint.CheckpointStore, "save", real_save)
+    resumed = []
+    monkeypatch.setattr(
+        checkpoint.CheckpointStore,
+        "restore_training",
+        _recording(checkpoint.CheckpointStore.restore_training, resumed),
+    )
+    report = lib.build_library(
+        library,
+        ["pm-a"],
+        trainer=trainer,
+        evaluator=evaluator,
+        task_set="pm",
+        print_fn=lambda *_: None,
+    )
+    assert report.added == ["pm-a"] and not work.exists()
+    assert len(resumed) == 1  # the second build resumed the killed run instead of restarting
+    entry = library.get("pm-a")
+    assert entry.meta["training_steps"] == 2048 and entry.meta["success"]["episodes"] == 8
+    assert entry.meta["config"]["preset"] == "cpu-smoke"
+    own = evaluator(library.load_policy_params("pm-a"), "pm-a")
+    assert own.successes == entry.meta["success"]["successes"]

@@ -53,8 +53,9 @@ class ToyMultiTaskEnv(Env):
         x = jax.random.uniform(rng, (), minval=-1.0, maxval=1.0)
         sim = ToySim(x=x, task_index=jnp.asarray(task_index, jnp.int32), success=jnp.zeros(()))
         zero = jnp.zeros(())
-        return State(sim, self._obs(sim), zero, zero, {"success": zero},
-                     {"task_index": sim.task_index})
+        return State(
+            sim, self._obs(sim), zero, zero, {"success": zero}, {"task_index": sim.task_index}
+        )
 
     def step(self, state, action):
         sim = state.pipeline_state
@@ -63,8 +64,9 @@ class ToyMultiTaskEnv(Env):
         error = jnp.abs(x - self.goal[t])
         success = jnp.maximum(sim.success, (error < self.tolerance[t]).astype(jnp.float32))
         sim = sim.replace(x=x, success=success)
-        return state.replace(pipeline_state=sim, obs=self._obs(sim), reward=-error,
-                             metrics={"success": success})
+        return state.replace(
+            pipeline_state=sim, obs=self._obs(sim), reward=-error, metrics={"success": success}
+        )
 
     @staticmethod
     def _obs(sim):
@@ -101,8 +103,9 @@ TOY_POLICY = PolicyFns(step=toy_step, init_carry=lambda params, batch: jnp.zeros
 
 
 def toy_params(task_id):
-    return ToyPolicyParams(goal=jnp.float32(TOY_TASKS[task_id][0]), kp=jnp.float32(1.0),
-                           ki=jnp.float32(0.1))
+    return ToyPolicyParams(
+        goal=jnp.float32(TOY_TASKS[task_id][0]), kp=jnp.float32(1.0), ki=jnp.float32(0.1)
+    )
 
 
 def toy_sources(ids=TOY_IDS):
@@ -138,8 +141,15 @@ def reference_matrix(seed, episodes, source_ids=TOY_IDS, target_ids=TOY_IDS):
 
 def run(out_dir=None, episodes=8, seed=3, chunk=12, sources=None, **kwargs):
     return transfer.evaluate_transfer(
-        sources or toy_sources(), TOY_IDS, episodes, seed, chunk, out_dir,
-        env=ToyMultiTaskEnv(TOY_IDS), policy=TOY_POLICY, **kwargs,
+        sources or toy_sources(),
+        TOY_IDS,
+        episodes,
+        seed,
+        chunk,
+        out_dir,
+        env=ToyMultiTaskEnv(TOY_IDS),
+        policy=TOY_POLICY,
+        **kwargs,
     )
 
 
@@ -197,7 +207,11 @@ def test_diagonal_equals_single_pair_evaluation():
     matrix = run(episodes=16, seed=11, chunk=64)
     for i, task_id in enumerate(TOY_IDS):
         single = transfer.evaluate_single(
-            toy_params(task_id), task_id, 16, 11, env=ToyMultiTaskEnv([task_id]),
+            toy_params(task_id),
+            task_id,
+            16,
+            11,
+            env=ToyMultiTaskEnv([task_id]),
             policy=TOY_POLICY,
         )
         assert single.successes == matrix.success_sum[i, i]
@@ -255,8 +269,13 @@ def tiny_learner_policies(count, obs_size=2, action_size=1):
     policies = []
     for i in range(count):
         agent = networks.init_agent_params(
-            jax.random.PRNGKey(100 + i), obs_size, 1, action_size, lstm_size=8,
-            actor_hidden_sizes=(8,), critic_hidden_sizes=(8,),
+            jax.random.PRNGKey(100 + i),
+            obs_size,
+            1,
+            action_size,
+            lstm_size=8,
+            actor_hidden_sizes=(8,),
+            critic_hidden_sizes=(8,),
         )
         # Scale the (near-zero) mean head up so the random policies actually move the toy.
         actor = jax.tree_util.tree_map_with_path(
@@ -295,10 +314,11 @@ print(json.dumps(r.success_sum.tolist()))
 
 def test_sharded_over_two_devices_gives_the_same_matrix():
     env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     script = MULTI_DEVICE_SCRIPT.format(tests=os.path.dirname(__file__))
-    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
-                          text=True, timeout=300)
+    done = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     sharded = json.loads(done.stdout.strip().splitlines()[-1])
     assert sharded == reference_matrix(3, 6).tolist()
@@ -323,7 +343,13 @@ def test_transfer_matrix_from_a_library_skips_bad_entries(tmp_path):
     save_tiny_policy(swapped, seed=21, lstm_size=4)
 
     result = transfer.transfer_matrix(
-        library, TOY_IDS, 4, 0, 64, tmp_path / "out", env_factory=ToyMultiTaskEnv,
+        library,
+        TOY_IDS,
+        4,
+        0,
+        64,
+        tmp_path / "out",
+        env_factory=ToyMultiTaskEnv,
     )
     assert result.source_ids == TOY_IDS  # ordered as the targets (the task set), not by id
     reasons = {p.task_id: p.reason for p in result.problems}
@@ -331,9 +357,60 @@ def test_transfer_matrix_from_a_library_skips_bad_entries(tmp_path):
     assert "skill.json" in reasons["toy-broken"] and "network" in reasons["toy-swapped"]
     assert result.counts.tolist() == [[4] * 3] * 3
     direct = transfer.evaluate_transfer(
-        [Source(t, library.load_policy_params(t)) for t in TOY_IDS], TOY_IDS, 4, 0, 64, None,
+        [Source(t, library.load_policy_params(t)) for t in TOY_IDS],
+        TOY_IDS,
+        4,
+        0,
+        64,
+        None,
         env=ToyMultiTaskEnv(TOY_IDS),
     )
     np.testing.assert_array_equal(result.success_sum, direct.success_sum)
     saved = np.load(tmp_path / "out" / transfer.MATRIX_FILE)
     assert saved["source_ids"].tolist() == TOY_IDS
+
+
+@pytest.mark.slow
+def test_real_env_and_learner_matrix_resume_and_diagonal(tmp_path):
+    """3 procedural smoke tasks x 3 random real policies (saved as real checkpoints), 8 episodes."""
+    from test_library import save_tiny_policy
+
+    from envs import make_env
+    from srsa_jax.agents.evaluate import evaluate_policy
+    from srsa_jax.library import SkillLibrary
+    from srsa_jax.tasks import SMOKE_TASK_IDS
+
+    ids = list(SMOKE_TASK_IDS[:3])
+    library = SkillLibrary(tmp_path / "lib")
+    for i, task_id in enumerate(ids):
+        step = save_tiny_policy(
+            tmp_path / "ckpt" / task_id / "1",
+            seed=30 + i,
+            obs_size=28,
+            action_size=6,
+            critic_obs_size=44,
+            mean_scale=100.0,
+        )
+        library.add(task_id, step, {"task_set": "smoke"})
+    env = make_env(ids)
+
+    def interrupt(chunk_number, partial):
+        if chunk_number == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        transfer.transfer_matrix(
+            library, ids, 8, 0, 24, tmp_path / "out", env_factory=lambda _: env, on_chunk=interrupt
+        )
+    resumed = transfer.transfer_matrix(
+        library, ids, 8, 0, 24, tmp_path / "out", env_factory=lambda _: env
+    )
+    whole = transfer.transfer_matrix(library, ids, 8, 0, 24, None, env_factory=lambda _: env)
+    assert resumed.counts.tolist() == [[8] * 3] * 3
+    np.testing.assert_array_equal(resumed.success_sum, whole.success_sum)
+    assert resumed.return_sum.tobytes() == whole.return_sum.tobytes()
+    assert np.isfinite(whole.return_sum).all() and len(np.unique(whole.return_sum)) == 9
+    for i, task_id in enumerate(ids):
+        single = evaluate_policy(make_env([task_id]), library.load_policy_params(task_id), 8, 0)
+        assert single.successes == whole.success_sum[i, i]
+        assert single.mean_return == pytest.approx(whole.mean_return[i, i], rel=1e-4, abs=1e-4)

@@ -16,14 +16,19 @@ def register(subparsers) -> None:
     commands = parser.add_subparsers(dest="library_command", required=True)
 
     def with_library(sub):
-        sub.add_argument("--library", type=Path, default=Path(DEFAULT_LIBRARY),
-                         help=f"library directory (default {DEFAULT_LIBRARY}/)")
+        sub.add_argument(
+            "--library",
+            type=Path,
+            default=Path(DEFAULT_LIBRARY),
+            help=f"library directory (default {DEFAULT_LIBRARY}/)",
+        )
         return sub
 
     listing = with_library(commands.add_parser("list", help="the entries and any bad ones"))
     listing.add_argument("--json", action="store_true", help="print the index as JSON")
-    listing.add_argument("--verify", action="store_true",
-                         help="also load every checkpoint and check its network")
+    listing.add_argument(
+        "--verify", action="store_true", help="also load every checkpoint and check its network"
+    )
     listing.set_defaults(func=run_list)
 
     show = with_library(commands.add_parser("show", help="one entry's skill.json"))
@@ -32,16 +37,29 @@ def register(subparsers) -> None:
 
     add = with_library(commands.add_parser("add", help="add a trained policy as a task's skill"))
     add.add_argument("--task", required=True, help="the task id the policy was trained on")
-    add.add_argument("--checkpoint", required=True, type=Path,
-                     help="the learner's run folder (its best checkpoint) or a step folder")
+    add.add_argument(
+        "--checkpoint",
+        required=True,
+        type=Path,
+        help="the learner's run folder (its best checkpoint) or a step folder",
+    )
     add.add_argument("--task-set", default=None, help="the task set it belongs to (recorded)")
-    add.add_argument("--episodes", type=int, default=256,
-                     help="own-task evaluation episodes (0: do not evaluate)")
+    add.add_argument(
+        "--episodes",
+        type=int,
+        default=256,
+        help="own-task evaluation episodes (0: do not evaluate)",
+    )
     add.add_argument("--seed", type=int, default=0, help="evaluation seed")
     add.add_argument("--features", type=Path, default=None, help="a cached features .npz")
     add.add_argument("--force", action="store_true", help="replace an existing entry")
-    add.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
-                     help="env config override for the evaluation (repeatable)")
+    add.add_argument(
+        "--env-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="env config override for the evaluation (repeatable)",
+    )
     add.set_defaults(func=run_add)
 
     remove = with_library(commands.add_parser("remove", help="delete an entry"))
@@ -51,22 +69,43 @@ def register(subparsers) -> None:
     index = with_library(commands.add_parser("index", help="rebuild index.json from the entries"))
     index.set_defaults(func=run_index)
 
-    build = with_library(commands.add_parser(
-        "build", help="train, evaluate and add a specialist for every task of a set not present"))
-    build.add_argument("--tasks", required=True,
-                       help="a task set (procedural, smoke, automate, ...) or ids a,b,c")
+    build = with_library(
+        commands.add_parser(
+            "build", help="train, evaluate and add a specialist for every task of a set not present"
+        )
+    )
+    build.add_argument(
+        "--tasks", required=True, help="a task set (procedural, smoke, automate, ...) or ids a,b,c"
+    )
     build.add_argument("--preset", default="gpu", help="learner preset (gpu, cpu-smoke)")
-    build.add_argument("--episodes", type=int, default=None,
-                       help="own-task evaluation episodes (default 1000 gpu, 8 cpu-smoke)")
+    build.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="own-task evaluation episodes (default 1000 gpu, 8 cpu-smoke)",
+    )
     build.add_argument("--seed", type=int, default=None, help="training seed (learner default)")
     build.add_argument("--eval-seed", type=int, default=0)
-    build.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                       help="learner config override (repeatable)")
-    build.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
-                       help="env config override (repeatable)")
+    build.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="learner config override (repeatable)",
+    )
+    build.add_argument(
+        "--env-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="env config override (repeatable)",
+    )
     build.add_argument("--automate-dir", default=None)
-    build.add_argument("--keep-work", action="store_true",
-                       help="keep each task's training run under <library>/.work/")
+    build.add_argument(
+        "--keep-work",
+        action="store_true",
+        help="keep each task's training run under <library>/.work/",
+    )
     build.set_defaults(func=run_build)
 
 
@@ -97,11 +136,16 @@ def run_list(args: argparse.Namespace) -> int:
                 good.append(entry)
         entries = good
     if args.json:
-        print(json.dumps({
-            "library": str(library.path),
-            "entries": [entry.summary() for entry in entries],
-            "problems": [{"task_id": p.task_id, "reason": p.reason} for p in problems],
-        }, indent=2))
+        print(
+            json.dumps(
+                {
+                    "library": str(library.path),
+                    "entries": [entry.summary() for entry in entries],
+                    "problems": [{"task_id": p.task_id, "reason": p.reason} for p in problems],
+                },
+                indent=2,
+            )
+        )
         return 0
     if not entries and not problems:
         print(f"library {library.path} is empty (srsa library build --tasks SET to fill it)")
@@ -111,15 +155,17 @@ def run_list(args: argparse.Namespace) -> int:
     for entry in entries:
         info = entry.summary()
         interval = info["success_interval"]
-        rows.append([
-            entry.task_id,
-            str(info["task_set"] or "-"),
-            _fmt(info["success"], ".3f"),
-            "-" if not interval else f"[{interval[0]:.3f}, {interval[1]:.3f}]",
-            _fmt(info["episodes"], "d"),
-            _fmt(info["training_steps"], ",d"),
-            "yes" if info["has_features"] else "no",
-        ])
+        rows.append(
+            [
+                entry.task_id,
+                str(info["task_set"] or "-"),
+                _fmt(info["success"], ".3f"),
+                "-" if not interval else f"[{interval[0]:.3f}, {interval[1]:.3f}]",
+                _fmt(info["episodes"], "d"),
+                _fmt(info["training_steps"], ",d"),
+                "yes" if info["has_features"] else "no",
+            ]
+        )
     widths = [max(len(r[k]) for r in [header, *rows]) for k in range(len(header))]
     for row in [header, *rows]:
         print("  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)).rstrip())
@@ -140,23 +186,27 @@ def run_add(args: argparse.Namespace) -> int:
 
     library = _open(args)
     if args.task in library and not args.force:
-        raise SrsaError(f"task {args.task!r} is already in {library.path}: pass --force to "
-                        "replace it")
+        raise SrsaError(
+            f"task {args.task!r} is already in {library.path}: pass --force to replace it"
+        )
     meta = {"task_set": args.task_set}
     if args.episodes > 0:
         params = library.policy_io.load(library.policy_io.resolve(args.checkpoint))
         own = transfer_evaluator(args.episodes, args.seed, args.env_set)(params, args.task)
         meta["success"] = own.to_json()
-        print(f"{args.task}: own-task success {own.rate:.3f} "
-              f"[{own.interval[0]:.3f}, {own.interval[1]:.3f}] over {own.episodes} episodes")
+        print(
+            f"{args.task}: own-task success {own.rate:.3f} "
+            f"[{own.interval[0]:.3f}, {own.interval[1]:.3f}] over {own.episodes} episodes"
+        )
     summary = _run_summary(args.checkpoint)
     if summary:
         meta["training_steps"] = summary.get("env_steps")
     config = _run_config(args.checkpoint)
     if config:
         meta["config"] = config
-    entry = library.add(args.task, args.checkpoint, meta, features_path=args.features,
-                        overwrite=args.force)
+    entry = library.add(
+        args.task, args.checkpoint, meta, features_path=args.features, overwrite=args.force
+    )
     print(f"added {entry.task_id} to {library.path} ({entry.path})")
     return 0
 
@@ -192,8 +242,10 @@ def run_remove(args: argparse.Namespace) -> int:
 
 def run_index(args: argparse.Namespace) -> int:
     index = _open(args).rebuild_index()
-    print(f"index of {len(index['entries'])} entries, {len(index['problems'])} problem(s) written "
-          f"to {args.library / 'index.json'}")
+    print(
+        f"index of {len(index['entries'])} entries, {len(index['problems'])} problem(s) written "
+        f"to {args.library / 'index.json'}"
+    )
     return 0
 
 
@@ -212,6 +264,8 @@ def run_build(args: argparse.Namespace) -> int:
         task_set=args.tasks,
         keep_work=args.keep_work,
     )
-    print(f"library {library.path}: {len(report.added)} added, {len(report.already_present)} "
-          f"already present, {len(report.skipped)} skipped (bad entries)")
+    print(
+        f"library {library.path}: {len(report.added)} added, {len(report.already_present)} "
+        f"already present, {len(report.skipped)} skipped (bad entries)"
+    )
     return 1 if report.skipped else 0

@@ -14,19 +14,34 @@ def register(subparsers) -> None:
         help="zero-shot success of every library skill on every target task (.npz, .csv, .png)",
     )
     parser.add_argument("--library", type=Path, default=Path("library"))
-    parser.add_argument("--targets", required=True,
-                        help="target task set (procedural, smoke, automate, ...) or ids a,b,c")
-    parser.add_argument("--sources", default=None,
-                        help="comma-separated source task ids (default: every library entry)")
+    parser.add_argument(
+        "--targets",
+        required=True,
+        help="target task set (procedural, smoke, automate, ...) or ids a,b,c",
+    )
+    parser.add_argument(
+        "--sources",
+        default=None,
+        help="comma-separated source task ids (default: every library entry)",
+    )
     parser.add_argument("--episodes", type=int, default=1000, help="episodes per pair")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="output directory (default runs/transfer/<targets>)")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="output directory (default runs/transfer/<targets>)"
+    )
     parser.add_argument("--chunk", type=int, default=16384, help="env slots per chunk")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--fresh", action="store_true",
-                        help="discard a saved partial run in --out instead of resuming it")
-    parser.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
-                        help="env config override (repeatable)")
+    parser.add_argument(
+        "--fresh",
+        action="store_true",
+        help="discard a saved partial run in --out instead of resuming it",
+    )
+    parser.add_argument(
+        "--env-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="env config override (repeatable)",
+    )
     parser.add_argument("--automate-dir", default=None)
     parser.set_defaults(func=run)
 
@@ -56,8 +71,10 @@ def run(args: argparse.Namespace) -> int:
     from srsa_jax.transfer import transfer_matrix
 
     if not args.library.is_dir():
-        raise SrsaError(f"no skill library at {args.library}: build one with "
-                        "`srsa library build --tasks SET` or pass --library DIR")
+        raise SrsaError(
+            f"no skill library at {args.library}: build one with "
+            "`srsa library build --tasks SET` or pass --library DIR"
+        )
     target_ids = task_set(args.targets, args.automate_dir)
     out = args.out or Path("runs") / "transfer" / args.targets.replace(",", "_")[:80]
     env_config = apply_overrides(env_default_config(), args.env_set)
