@@ -54,7 +54,7 @@ def normalizer_from_dict(d: dict) -> running_statistics.RunningStatisticsState:
         mean=d["mean"],
         summed_variance=d["summed_variance"],
         std=d["std"],
-        std_eps=0.0,
+        std_eps=np.float32(0.0),
     )
 
 
@@ -79,8 +79,16 @@ def _to_host(tree):
 class CheckpointStore:
     """The checkpoints of one run: the last `keep` full states plus the best policy."""
 
-    def __init__(self, out_dir: str | Path, keep: int = 3):
+    def __init__(
+        self,
+        out_dir: str | Path,
+        keep: int = 3,
+        save_env_state: bool = True,
+        save_replay: bool = True,
+    ):
         self.out_dir = Path(out_dir)
+        self.save_env_state = save_env_state
+        self.save_replay = save_replay
         self.directory = self.out_dir / "checkpoints"
         self.best_directory = self.out_dir / "best"
         self._manager = _manager(self.directory, keep)
@@ -103,17 +111,20 @@ class CheckpointStore:
             return None
         return read_meta(Path(path)).get("metrics", {}).get("success_rate")
 
-    def save(self, trainer, state, step: int, meta: dict, history: list) -> bool:
-        """Saves the state at `step`; also as the best policy if its success rate is the best so
-        far. Returns whether it was the best."""
-        cfg = trainer.config.checkpoint
-        saved = state
-        if not cfg.save_env_state:
-            saved = saved.replace(env_state=None, carry=None, episode_start=None, ring=None)
-        if not cfg.save_replay:
-            saved = saved.replace(replay=None)
+    def _saved_part(self, state):
+        if not self.save_env_state:
+            state = state.replace(env_state=None, carry=None, episode_start=None, ring=None)
+        if not self.save_replay:
+            state = state.replace(replay=None)
+        return state
+
+    def save(self, state, step: int, meta: dict, history: list) -> bool:
+        """Saves the state at `step`; also as the best policy if meta["metrics"]["success_rate"]
+        is the best so far. Returns whether it was the best."""
+        saved = self._saved_part(state)
         policy = _policy_tree(state)
-        meta = {**meta, "format": POLICY_FORMAT, "lstm_size": trainer.config.network.lstm_size}
+        lstm_size = networks.lstm_size_of(policy["actor"])
+        meta = {**meta, "format": POLICY_FORMAT, "lstm_size": lstm_size}
         full_meta = {**meta, "history": history}
         self._manager.save(
             step,
@@ -144,16 +155,12 @@ class CheckpointStore:
             self._best.wait_until_finished()
         return improved
 
-    def restore_training(self, trainer, config):
-        """(TrainingState, history, best success) of the latest checkpoint."""
+    def restore_training(self, trainer, seed: int):
+        """(TrainingState, history, best success) of the latest checkpoint; parts that were not
+        saved come from a fresh init (env re-seeded from `seed` and the iteration)."""
         step = self.latest_step()
-        fresh = trainer.init_state(config.seed)
-        cfg = config.checkpoint
-        target = fresh
-        if not cfg.save_env_state:
-            target = target.replace(env_state=None, carry=None, episode_start=None, ring=None)
-        if not cfg.save_replay:
-            target = target.replace(replay=None)
+        fresh = trainer.init_state(seed)
+        target = self._saved_part(fresh)
         try:
             restored = self._manager.restore(
                 step,
@@ -165,16 +172,18 @@ class CheckpointStore:
                 f"device count ({err}); resume with the config it was saved with"
             ) from err
         iteration = int(np.asarray(restored.iteration)[0])
-        if not cfg.save_env_state:
+        if not self.save_env_state:
             restored = restored.replace(
                 env_state=fresh.env_state,
                 carry=fresh.carry,
                 episode_start=fresh.episode_start,
                 ring=fresh.ring,
             )
-            restored = trainer.reseed_envs(restored, config.seed, iteration)
-        if not cfg.save_replay:
+            restored = trainer.reseed_envs(restored, seed, iteration)
+        if not self.save_replay:
             restored = restored.replace(replay=fresh.replay)
+        # the same device placement as a fresh state, so the compiled iteration is reused
+        restored = jax.tree.map(lambda x, ref: jax.device_put(x, ref.sharding), restored, fresh)
         meta = read_meta(self.directory / str(step))
         return restored, list(meta.get("history", [])), self.best_success()
 

@@ -147,7 +147,9 @@ def init_normalizer(actor_obs_size: int, critic_obs_size: int):
         ACTOR_OBS_KEY: jnp.zeros((actor_obs_size,), jnp.float32),
         CRITIC_OBS_KEY: jnp.zeros((critic_obs_size,), jnp.float32),
     }
-    return running_statistics.init_state(example)
+    # std_eps as a float32 array, not a Python float: a weakly typed leaf would make a restored
+    # checkpoint (strongly typed) miss the compiled iteration's cache.
+    return running_statistics.init_state(example).replace(std_eps=jnp.float32(0.0))
 
 
 def normalize(x: jax.Array, mean_std: running_statistics.NestedMeanStd) -> jax.Array:

@@ -478,10 +478,18 @@ class Trainer:
         )
         return new_state, metrics
 
-    # ----- host-side views -----
+    # ----- host-side helpers -----
 
-    def num_iterations(self) -> int:
-        return max(1, math.ceil(self.config.total_env_steps / self.layout.env_steps_per_iteration))
+    def evaluator(self, episodes: int):
+        """A compiled deterministic evaluator on the raw env (cached per episode count)."""
+        from srsa_jax.agents import evaluate as evaluation
+
+        cache = self.__dict__.setdefault("_evaluators", {})
+        if episodes not in cache:
+            cache[episodes] = evaluation.make_evaluator(
+                self.raw_env, episodes, self.episode_length, self.config.success_key
+            )
+        return cache[episodes]
 
 
 def make_trainer(env: Env, config: ConfigDict | None = None, num_devices: int | None = None):
@@ -537,7 +545,6 @@ def train(
     trainer: a Trainer built for the same env and config, to reuse its compiled iteration.
     """
     from srsa_jax.agents import checkpoint as ckpt
-    from srsa_jax.agents import evaluate as evaluation
 
     config = config or default_config()
     out = Path(out_dir)
@@ -552,10 +559,15 @@ def train(
         "config": config.to_dict(),
         **(extra_meta or {}),
     }
-    store = ckpt.CheckpointStore(out, keep=config.checkpoint.keep)
+    store = ckpt.CheckpointStore(
+        out,
+        keep=config.checkpoint.keep,
+        save_env_state=bool(config.checkpoint.save_env_state),
+        save_replay=bool(config.checkpoint.save_replay),
+    )
     history: list[dict] = []
     if resume and store.latest_step() is not None:
-        state, history, _ = store.restore_training(trainer, config)
+        state, history, _ = store.restore_training(trainer, config.seed)
         print_fn(f"resumed from iteration {int(state.iteration[0])} in {store.directory}")
     else:
         if resume:
@@ -575,14 +587,9 @@ def train(
 
     atomic_write_json(out / "config.json", meta_base)
 
-    evaluator = evaluation.make_evaluator(
-        trainer.raw_env,
-        episodes=config.eval.episodes,
-        episode_length=trainer.episode_length,
-        success_key=config.success_key,
-    )
+    evaluator = trainer.evaluator(config.eval.episodes)
     writer = _tensorboard(out / "tb")
-    num_iterations = trainer.num_iterations()
+    num_iterations = max(1, math.ceil(config.total_env_steps / layout.env_steps_per_iteration))
     start_iteration = int(np.asarray(state.iteration)[0])
     steps_per_iteration = layout.env_steps_per_iteration
     print_fn(
@@ -604,9 +611,12 @@ def train(
         steps_window += steps_per_iteration
         is_last = done == num_iterations
         log_now = done % max(1, config.log_interval) == 0 or is_last
-        eval_now = is_last or (config.eval.interval and done % config.eval.interval == 0)
         ckpt_now = is_last or (
             config.checkpoint.interval and done % config.checkpoint.interval == 0
+        )
+        # every checkpoint is evaluated, so "best" always compares deterministic success rates
+        eval_now = config.eval.episodes > 0 and (
+            ckpt_now or (config.eval.interval and done % config.eval.interval == 0)
         )
         if not (log_now or eval_now or ckpt_now):
             continue
@@ -651,9 +661,9 @@ def train(
             metrics_for_ckpt = {
                 "iteration": done,
                 "env_steps": done * steps_per_iteration,
-                "success_rate": eval_success if eval_success is not None else last_train_success,
+                "success_rate": eval_success,
             }
-            store.save(trainer, state, done, {**meta_base, "metrics": metrics_for_ckpt}, history)
+            store.save(state, done, {**meta_base, "metrics": metrics_for_ckpt}, history)
     writer.close()
     wall = time.time() - t_start
     steps_done = (num_iterations - start_iteration) * steps_per_iteration

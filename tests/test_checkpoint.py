@@ -1,0 +1,155 @@
+"""Checkpoints: a killed-and-resumed run continues exactly; --init; load_policy needs no trainer."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
+from srsa_jax.agents import checkpoint, evaluate, networks, point_mass, train
+from srsa_jax.agents.config import default_config
+from srsa_jax.config import apply_overrides
+from srsa_jax.errors import SrsaError
+
+STEPS_PER_ITERATION = 16 * 16
+BASE = [
+    "num_envs=16",
+    "ppo.horizon=16",
+    "ppo.minibatch_size=128",
+    "ppo.num_epochs=2",
+    "sil.batch_size=64",
+    "sil.capacity=512",
+    "network.lstm_size=16",
+    "network.actor_hidden_sizes=(32,)",
+    "network.critic_hidden_sizes=(32,)",
+    "eval.episodes=16",
+    "checkpoint.interval=1",
+    "checkpoint.keep=5",
+]
+
+
+def config_for(iterations: int, *extra: str):
+    return apply_overrides(
+        default_config(), BASE + [f"total_env_steps={iterations * STEPS_PER_ITERATION}", *extra]
+    )
+
+
+def quiet(*_):
+    pass
+
+
+@pytest.fixture(scope="module")
+def env():
+    return point_mass.PointMass()
+
+
+@pytest.fixture(scope="module")
+def trainer(env):
+    return train.Trainer(env, config_for(3))
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory, env, trainer):
+    out = tmp_path_factory.mktemp("uninterrupted")
+    train.train(env, config_for(3), out, trainer=trainer, print_fn=quiet)
+    return out
+
+
+def saved_state(run_dir, step):
+    return ocp.StandardCheckpointer().restore(run_dir / "checkpoints" / str(step) / "state")
+
+
+def test_killed_run_resumes_to_the_same_next_iteration(tmp_path, env, trainer, uninterrupted):
+    train.train(env, config_for(2), tmp_path, trainer=trainer, print_fn=quiet)
+    # "kill": nothing of that run survives but its directory; the resumed run restores iteration
+    # 2 (parameters, optimisers, normaliser, env states, carries, episode ring, replay, RNG) and
+    # does iteration 3.
+    summary = train.train(
+        env, config_for(3), tmp_path, resume=True, trainer=trainer, print_fn=quiet
+    )
+    assert summary.iterations == 3
+    resumed, straight = saved_state(tmp_path, 3), saved_state(uninterrupted, 3)
+    leaves_r = jax.tree_util.tree_leaves_with_path(resumed)
+    leaves_s = dict(jax.tree_util.tree_leaves_with_path(straight))
+    assert len(leaves_r) == len(leaves_s) > 20
+    for path, value in leaves_r:
+        np.testing.assert_array_equal(value, leaves_s[path], err_msg=jax.tree_util.keystr(path))
+    assert int(np.asarray(resumed["iteration"])[0]) == 3
+    assert np.asarray(resumed["replay"]["valid"]).any()  # the replay came back too
+    # the history of the resumed run continues the interrupted one
+    assert [r["iteration"] for r in summary.history] == [1, 2, 3]
+
+
+def test_best_and_latest_checkpoints_are_kept(uninterrupted):
+    steps = sorted(
+        int(p.name) for p in (uninterrupted / "checkpoints").iterdir() if p.name.isdigit()
+    )
+    assert steps == [1, 2, 3]
+    best = list((uninterrupted / "best").iterdir())
+    assert len([p for p in best if p.name.isdigit()]) == 1
+    assert checkpoint.resolve_policy_dir(uninterrupted).parent.name == "best"
+    meta = checkpoint.read_meta(checkpoint.resolve_policy_dir(uninterrupted))
+    assert (
+        meta["actor_obs_size"] == 6
+        and meta["action_size"] == 2
+        and "success_rate" in meta["metrics"]
+    )
+
+
+def test_load_policy_runs_without_the_trainer_and_matches_evaluation(env, uninterrupted):
+    infer, meta = checkpoint.load_policy(uninterrupted / "checkpoints" / "3")
+    episodes, seed = 16, 5
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    state = jax.vmap(env.reset)(keys)
+    carry = networks.init_policy_carry(episodes, meta["lstm_size"])
+    start = jnp.ones((episodes,), bool)
+    for _ in range(env.episode_length):
+        carry, action = infer(carry, state.obs["state"], start)
+        assert action.shape == (episodes, 2) and float(jnp.abs(action).max()) <= 1.0
+        state = jax.vmap(env.step)(state, action)
+        start = jnp.zeros_like(start)
+    params = checkpoint.load_policy_params(uninterrupted / "checkpoints" / "3")
+    result = evaluate.evaluate_policy(env, params, episodes, seed)
+    assert result.successes == int(np.sum(np.asarray(state.metrics["success"]) > 0.5))
+    assert 0.0 <= result.ci_low <= result.success_rate <= result.ci_high <= 1.0
+
+
+def test_init_from_checkpoint_loads_actor_critic_and_normaliser(env, trainer, uninterrupted):
+    bundle = checkpoint.load_agent_bundle(uninterrupted / "checkpoints" / "3")
+    state = trainer.init_state(0, bundle.params, bundle.normalizer)
+    for got, want in zip(
+        jax.tree.leaves(train.unreplicate(state.params)),
+        jax.tree.leaves(bundle.params),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_allclose(
+        train.unreplicate(state.normalizer).mean["state"], bundle.normalizer.mean["state"]
+    )
+    assert float(np.abs(bundle.normalizer.mean["state"]).sum()) > 0  # a trained normaliser
+
+
+def test_init_with_mismatched_shapes_names_the_parameter(tmp_path, env, uninterrupted):
+    wider = config_for(1, "network.lstm_size=24")
+    with pytest.raises(SrsaError, match=r"parameter .*hidden_0.*\(16, 32\).*needs \(24, 32\)"):
+        train.train(env, wider, tmp_path, init_path=uninterrupted, print_fn=quiet)
+
+
+def test_resume_with_a_reseeded_env_and_no_saved_replay(tmp_path, env, trainer):
+    extra = ("checkpoint.save_env_state=False", "checkpoint.save_replay=False")
+    train.train(env, config_for(2, *extra), tmp_path, trainer=trainer, print_fn=quiet)
+    assert not (tmp_path / "checkpoints" / "2" / "state" / "env_state").exists()
+    store = checkpoint.CheckpointStore(tmp_path, save_env_state=False, save_replay=False)
+    state, history, _ = store.restore_training(trainer, seed=0)
+    assert int(np.asarray(state.iteration)[0]) == 2 and len(history) == 2
+    assert not np.asarray(state.replay.valid).any()  # replay not saved: restarts empty
+    assert not np.asarray(state.ring.valid).any()
+    assert np.asarray(state.episode_start).all()  # fresh episodes from a re-seeded reset
+    saved = saved_state(tmp_path, 2)
+    for got, want in zip(
+        jax.tree.leaves(jax.device_get(state.params)), jax.tree.leaves(saved["params"]), strict=True
+    ):
+        np.testing.assert_array_equal(got, want)
+    state, _ = trainer.iteration(state)
+    assert int(np.asarray(state.iteration)[0]) == 3
