@@ -45,21 +45,25 @@ def _rank(ids: Sequence[str], scores: np.ndarray, tiebreak: np.ndarray | None = 
     return [(ids[i], float(scores[i])) for i in order]
 
 
+@jax.jit
+def _nearest_in_chunk(queries: jax.Array, keys: jax.Array, keys_sq: jax.Array):
+    """queries (Q, D), keys (K, D), keys_sq (K,) -> nearest key index (Q,), L2 distance (Q,)."""
+    d2 = jnp.sum(queries**2, -1)[:, None] + keys_sq[None] - 2.0 * queries @ keys.T
+    return jnp.argmin(d2, axis=-1), jnp.sqrt(jnp.maximum(jnp.min(d2, axis=-1), 0.0))
+
+
 def _nearest_source(queries: np.ndarray, keys: np.ndarray, chunk: int = 1024):
     """For each query (Q, D): index of and L2 distance to the nearest key (K, D)."""
     keys_j = jnp.asarray(keys, jnp.float32)
     keys_sq = jnp.sum(keys_j**2, axis=-1)
-
-    @jax.jit
-    def search(q):
-        d2 = jnp.sum(q**2, -1)[:, None] + keys_sq[None] - 2.0 * q @ keys_j.T
-        return jnp.argmin(d2, axis=-1), jnp.sqrt(jnp.maximum(jnp.min(d2, axis=-1), 0.0))
-
     indices, distances = [], []
     for begin in range(0, len(queries), chunk):
-        i, d = search(jnp.asarray(queries[begin : begin + chunk], jnp.float32))
-        indices.append(np.asarray(i))
-        distances.append(np.asarray(d))
+        block = np.asarray(queries[begin : begin + chunk], np.float32)
+        padded = np.zeros((chunk, block.shape[1]), np.float32)  # one compiled shape per library
+        padded[: len(block)] = block
+        i, d = _nearest_in_chunk(jnp.asarray(padded), keys_j, keys_sq)
+        indices.append(np.asarray(i)[: len(block)])
+        distances.append(np.asarray(d)[: len(block)])
     return np.concatenate(indices), np.concatenate(distances)
 
 

@@ -57,7 +57,9 @@ def run_train(args: argparse.Namespace) -> int:
     task_data, state_norm, action_norm = pipeline.load_task_data(
         task_ids, args.dataset, config, automate_dir=args.automate_dir
     )
-    encoders, losses = pipeline.train_feature_encoders(task_data, state_norm, action_norm, config)
+    encoders, losses = pipeline.train_feature_encoders(
+        task_data, state_norm, action_norm, config, progress=print_progress
+    )
     description = pipeline.describe_task_data(task_data, args.dataset.absolute())
     description["task_set"] = args.tasks
     encoders_id = store.save_encoders(out, encoders, losses, description)
@@ -67,6 +69,12 @@ def run_train(args: argparse.Namespace) -> int:
         print(f"{name:18s} first {float(curve[0]):.5g}  last {float(curve[-1]):.5g}")
     print(f"encoders {encoders_id} and {len(records)} task features written to {out}")
     return 0
+
+
+def print_progress(name: str, chunk: int, num_chunks: int, loss) -> None:
+    every = max(1, num_chunks // 20)
+    if chunk % every == 0 or chunk == num_chunks - 1:
+        print(f"  {name:18s} chunk {chunk + 1:5d}/{num_chunks}  loss {float(loss.mean()):.5g}")
 
 
 def run_encode(args: argparse.Namespace) -> int:

@@ -48,7 +48,12 @@ def run_train(args: argparse.Namespace) -> int:
         f"training F on {len(split.train)} train targets x {len(matrix.source_ids)} sources "
         f"({len(split.test)} test targets held out: {', '.join(split.test)})"
     )
-    result = pipeline.train_transfer_predictor(encoders, task_data, matrix, split, config)
+    from srsa_jax.cli.features import print_progress
+
+    result = pipeline.train_transfer_predictor(
+        encoders, task_data, matrix, split, config,
+        on_chunk=lambda chunk, n, loss: print_progress("transfer_bce", chunk, n, loss),
+    )  # fmt: skip
     print(f"transfer BCE first {result.losses[0].mean():.4f}  last {result.losses[-1].mean():.4f}")
 
     base = pipeline.encode_tasks(encoders, task_data)

@@ -67,7 +67,9 @@ def reconstruction_loss(model: ActionAutoencoder, params, segments: data.Segment
     return jnp.mean((model.apply(params, segments) - segments.context_actions) ** 2)
 
 
-def train_actions(key: jax.Array, trajectories: data.TrajectoryBatch, config: ConfigDict):
+def train_actions(
+    key: jax.Array, trajectories: data.TrajectoryBatch, config: ConfigDict, on_chunk=None
+):
     """Trains encoder and decoder over all tasks' normalised trajectories; (params, losses)."""
     states, actions = trajectories.states, trajectories.actions
     num_tasks, num_traj = states.shape[:2]
@@ -90,5 +92,6 @@ def train_actions(key: jax.Array, trajectories: data.TrajectoryBatch, config: Co
         state,
         num_steps=config.epochs * steps_per_epoch,
         steps_per_log=config.steps_per_log,
+        on_chunk=on_chunk,
     )
     return state.params, losses

@@ -77,7 +77,9 @@ def sample_pairs(key: jax.Array, states: jax.Array, actions: jax.Array, batch: i
     return jnp.concatenate([flat_states[index], flat_actions[index]], axis=-1)
 
 
-def train_behavior(key: jax.Array, trajectories: data.TrajectoryBatch, config: ConfigDict):
+def train_behavior(
+    key: jax.Array, trajectories: data.TrajectoryBatch, config: ConfigDict, on_chunk=None
+):
     states, actions = trajectories.states, trajectories.actions
     model = make_model(config, states.shape[-1] + actions.shape[-1])
     init_key, noise_key, train_key = jax.random.split(key, 3)
@@ -96,6 +98,7 @@ def train_behavior(key: jax.Array, trajectories: data.TrajectoryBatch, config: C
         state,
         num_steps=config.epochs * steps_per_epoch,
         steps_per_log=config.steps_per_log,
+        on_chunk=on_chunk,
     )
     return state.params, losses
 

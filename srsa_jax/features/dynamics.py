@@ -96,7 +96,9 @@ def forward_loss(model: DynamicsModel, params, segments: data.Segments) -> jax.A
     return jnp.mean((predicted - segments.next_state) ** 2)
 
 
-def train_dynamics(key: jax.Array, trajectories: data.TrajectoryBatch, config: ConfigDict):
+def train_dynamics(
+    key: jax.Array, trajectories: data.TrajectoryBatch, config: ConfigDict, on_chunk=None
+):
     """Trains encoder and forward model over all tasks' normalised trajectories.
 
     One epoch = as many segments as there are trajectories (K * N), in minibatches.
@@ -123,5 +125,6 @@ def train_dynamics(key: jax.Array, trajectories: data.TrajectoryBatch, config: C
         state,
         num_steps=config.epochs * steps_per_epoch,
         steps_per_log=config.steps_per_log,
+        on_chunk=on_chunk,
     )
     return state.params, losses

@@ -137,21 +137,35 @@ def train_feature_encoders(
     state_norm: data.Normalizer,
     action_norm: data.Normalizer,
     config: ConfigDict,
+    progress=None,
 ) -> tuple[FeatureEncoders, dict[str, np.ndarray]]:
-    """Trains geometry, dynamics, action and behavior networks; returns them and their losses."""
+    """Trains geometry, dynamics, action and behavior networks; returns them and their losses.
+
+    `progress(name, chunk, num_chunks, loss)`, when given, is called after every logged chunk.
+    """
     if config.dynamics.horizon != config.action.horizon:
         raise SrsaError("dynamics.horizon and action.horizon must be equal (segments are shared)")
     root = jax.random.PRNGKey(config.seed)
     geometry_key, dynamics_key, action_key, behavior_key = jax.random.split(root, 4)
     trajectories = data.TrajectoryBatch(task_data.states, task_data.actions)
     pools = task_data.pools.reshape(-1, *task_data.pools.shape[2:])
-    geometry_params, geometry_losses = pointnet.train_geometry(geometry_key, pools, config.geometry)
-    dynamics_params, dynamics_losses = dynamics.train_dynamics(
-        dynamics_key, trajectories, config.dynamics
+
+    def reporter(name):
+        if progress is None:
+            return None
+        return lambda chunk, num_chunks, loss: progress(name, chunk, num_chunks, loss)
+
+    geometry_params, geometry_losses = pointnet.train_geometry(
+        geometry_key, pools, config.geometry, reporter("geometry_chamfer")
     )
-    action_params, action_losses = actions.train_actions(action_key, trajectories, config.action)
+    dynamics_params, dynamics_losses = dynamics.train_dynamics(
+        dynamics_key, trajectories, config.dynamics, reporter("dynamics_mse")
+    )
+    action_params, action_losses = actions.train_actions(
+        action_key, trajectories, config.action, reporter("action_mse")
+    )
     behavior_params, behavior_losses = behavior.train_behavior(
-        behavior_key, trajectories, config.behavior
+        behavior_key, trajectories, config.behavior, reporter("behavior_elbo")
     )
     encoders = FeatureEncoders(
         config=config,
@@ -355,6 +369,7 @@ def train_transfer_predictor(
     matrix,
     split,
     predictor_config: ConfigDict,
+    on_chunk=None,
 ):
     """F trained on the measured pairs among the split's train tasks (sources that are test tasks
     are left out, as are test targets), fine-tuning the encoders on `task_data`'s tasks."""

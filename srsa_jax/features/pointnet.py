@@ -116,7 +116,7 @@ def sample_training_clouds(key: jax.Array, pools: jax.Array, config: ConfigDict)
     return jnp.einsum("bij,bnj->bni", rotations, clouds)
 
 
-def train_geometry(key: jax.Array, pools: np.ndarray, config: ConfigDict):
+def train_geometry(key: jax.Array, pools: np.ndarray, config: ConfigDict, on_chunk=None):
     """Trains the autoencoder on every part cloud in `pools` (P, pool_points, 3), normalised.
 
     Returns (params, losses): losses is the mean Chamfer distance of each logged chunk.
@@ -138,6 +138,7 @@ def train_geometry(key: jax.Array, pools: np.ndarray, config: ConfigDict):
         state,
         num_steps=config.epochs * steps_per_epoch,
         steps_per_log=config.steps_per_log,
+        on_chunk=on_chunk,
     )
     return state.params, losses
 

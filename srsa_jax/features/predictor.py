@@ -118,7 +118,11 @@ class PredictorResult:
 
 
 def train_predictor(
-    pairs: PairSet, feature_fn: FeatureFn, encoder_params: Any, config: ConfigDict
+    pairs: PairSet,
+    feature_fn: FeatureFn,
+    encoder_params: Any,
+    config: ConfigDict,
+    on_chunk=None,
 ) -> PredictorResult:
     """Trains F (and fine-tunes the encoders behind `feature_fn`) on the measured pairs."""
     measured = pairs.weight > 0
@@ -166,6 +170,7 @@ def train_predictor(
         num_steps=config.epochs * steps_per_epoch,
         steps_per_log=config.steps_per_log,
         over_seeds=True,
+        on_chunk=on_chunk,
     )
     return PredictorResult(params=state.params, losses=losses, config=config)
 

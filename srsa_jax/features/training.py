@@ -46,11 +46,13 @@ def run_training(
     num_steps: int,
     steps_per_log: int,
     over_seeds: bool = False,
+    on_chunk: Callable[[int, int, np.ndarray], None] | None = None,
 ) -> tuple[TrainState, np.ndarray]:
     """Runs `num_steps` steps (rounded up to whole chunks) as jitted scans of `steps_per_log`
     steps, so one function is compiled; returns the state and the mean loss of every chunk,
     (num_chunks,) or (num_chunks, num_seeds) when `over_seeds` (the state then carries a leading
-    seed axis and every seed trains at once under vmap)."""
+    seed axis and every seed trains at once under vmap). `on_chunk(chunk, num_chunks, loss)` is
+    called on the host after every chunk (progress, timing)."""
     steps_per_log = max(1, min(steps_per_log, num_steps))
     num_chunks = -(-num_steps // steps_per_log)
 
@@ -60,7 +62,9 @@ def run_training(
 
     run_chunk = jax.jit(jax.vmap(chunk) if over_seeds else chunk)
     history = []
-    for _ in range(num_chunks):
+    for index in range(num_chunks):
         state, loss = run_chunk(state)
         history.append(np.asarray(loss))
+        if on_chunk is not None:
+            on_chunk(index, num_chunks, history[-1])
     return state, np.stack(history) if history else np.zeros((0,))
