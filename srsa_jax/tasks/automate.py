@@ -251,7 +251,13 @@ def _asset_paths(asset_id: str, root: Path) -> tuple[Path, Path]:
     if not folder.is_dir():
         import difflib
 
-        close = difflib.get_close_matches(asset_id, list_automate_ids(root), n=3, cutoff=0.5)
+        known = list_automate_ids(root)
+        if asset_id.isdigit():
+            close = sorted(
+                (k for k in known if k.isdigit()), key=lambda k: abs(int(k) - int(asset_id))
+            )[:3]
+        else:
+            close = difflib.get_close_matches(asset_id, known, n=3, cutoff=0.5)
         hint = f" (closest: {', '.join(close)})" if close else ""
         raise SrsaError(f"unknown AutoMate asset id {asset_id!r}: no {folder}{hint}")
     return folder / "asset_plug.obj", folder / "asset_socket.obj"

@@ -29,7 +29,7 @@ from srsa_jax.tasks.overlap import insertion_overlap_details
 
 MAX_PIECE_VERTICES = 32
 # Bump when the decomposition code changes what it returns: it is part of the cache key.
-DECOMPOSE_VERSION = "2"
+DECOMPOSE_VERSION = "3"
 
 
 class WorkerCrashed(RuntimeError):
@@ -40,13 +40,13 @@ class WorkerCrashed(RuntimeError):
 class CoacdSettings:
     """The coacd.run_coacd arguments one attempt uses."""
 
-    threshold: float = 0.05
+    threshold: float = 0.08
     max_convex_hull: int = 16
     preprocess_mode: str = "auto"
     preprocess_resolution: int = 30
-    resolution: int = 500
-    mcts_nodes: int = 10
-    mcts_iterations: int = 40
+    resolution: int = 400
+    mcts_nodes: int = 6
+    mcts_iterations: int = 20
     mcts_max_depth: int = 2
     seed: int = 0
 
@@ -64,19 +64,15 @@ def attempt_schedule(max_pieces: int, watertight: bool = True) -> tuple[CoacdSet
     """
     first = "off" if watertight else "auto"
     return (
-        CoacdSettings(threshold=0.05, max_convex_hull=max_pieces, preprocess_mode=first),
+        CoacdSettings(max_convex_hull=max_pieces, preprocess_mode=first),
         CoacdSettings(
-            threshold=0.05,
-            max_convex_hull=max_pieces,
-            preprocess_mode="auto",
-            seed=1,
-            preprocess_resolution=50,
+            max_convex_hull=max_pieces, preprocess_mode="auto", seed=1, preprocess_resolution=50
         ),
         CoacdSettings(
-            threshold=0.08,
+            threshold=0.12,
             max_convex_hull=max(2, max_pieces // 2),
             preprocess_mode="on",
-            resolution=1000,
+            resolution=600,
             seed=2,
         ),
     )
@@ -283,26 +279,18 @@ class Decomposition:
     seconds: float
 
 
-def slab_pieces(mesh: trimesh.Trimesh, cells: int = 3) -> list[np.ndarray]:
-    """Fallback without coacd: hulls of the mesh cut into cells x cells columns in xy."""
+def slab_pieces(mesh: trimesh.Trimesh, cells: int = 3, samples: int = 20_000) -> list[np.ndarray]:
+    """Fallback without coacd: hulls of the surface points in each of cells x cells xy columns."""
+    points, _ = trimesh.sample.sample_surface(mesh, samples, seed=0)
+    points = np.concatenate([mesh.vertices, points])
     lo, hi = mesh.bounds
-    edges_x = np.linspace(lo[0], hi[0], cells + 1)
-    edges_y = np.linspace(lo[1], hi[1], cells + 1)
+    ij = np.floor((points[:, :2] - lo[:2]) / np.maximum(hi[:2] - lo[:2], 1e-12) * cells)
+    ij = np.clip(ij.astype(int), 0, cells - 1)
     pieces = []
-    for ix in range(cells):
-        for iy in range(cells):
-            part = mesh
-            for normal, origin in (
-                ([1, 0, 0], [edges_x[ix], 0, 0]),
-                ([-1, 0, 0], [edges_x[ix + 1], 0, 0]),
-                ([0, 1, 0], [0, edges_y[iy], 0]),
-                ([0, -1, 0], [0, edges_y[iy + 1], 0]),
-            ):
-                if part is None or len(part.faces) == 0:
-                    break
-                part = part.slice_plane(origin, normal, cap=False)
-            if part is not None and len(part.vertices) >= 4 and piece_volume(part.vertices) > 0:
-                pieces.append(hull_vertices(part.vertices))
+    for cell in np.unique(ij[:, 0] * cells + ij[:, 1]):
+        members = points[ij[:, 0] * cells + ij[:, 1] == cell]
+        if len(members) >= 4 and piece_volume(members) > 0:
+            pieces.append(hull_vertices(members))
     return pieces or [hull_vertices(mesh.vertices)]
 
 
@@ -457,10 +445,10 @@ def open_hole(
                     sockets[j] = clipped
         if not changed:
             break
+    final = [simplify_hull(s).vertices for s in sockets if s is not None]
     opening = deepest
     if socket_points is not None:
-        opening = _material_cut(socket_pieces, planes, np.asarray(socket_points))
-    final = [simplify_hull(s).vertices for s in sockets if s is not None]
+        opening = _material_cut(socket_pieces, planes, final, np.asarray(socket_points))
     after = insertion_overlap_details(plug_pieces, final, insertion_depth, n_samples)
     return HoleOpening(
         socket_pieces=tuple(final),
@@ -473,22 +461,40 @@ def open_hole(
     )
 
 
-def _material_cut(original_pieces, planes, points: np.ndarray, inside_tol: float = 1e-5) -> float:
-    """Deepest real surface point (of those inside each original piece) beyond its cut planes."""
+def _inside(points: np.ndarray, piece: np.ndarray, tol: float) -> np.ndarray:
+    """Which points (N, 3) lie in the convex piece, up to `tol`; (N,) bool."""
+    eq = _hull(piece).equations
+    lo, hi = piece.min(axis=0) - tol, piece.max(axis=0) + tol
+    mask = np.all((points >= lo) & (points <= hi), axis=1)
+    if mask.any():
+        mask[mask] = (points[mask] @ eq[:, :3].T + eq[:, 3]).max(axis=1) <= tol
+    return mask
+
+
+def _material_cut(original_pieces, planes, final_pieces, points: np.ndarray, tol=1e-6) -> float:
+    """Deepest real surface point that a cut removed from every piece.
+
+    Candidates: points inside an original piece and beyond one of its cut planes; those still
+    inside some final piece are kept by another piece and cost nothing.
+    """
     worst = 0.0
     for piece, piece_planes in zip(original_pieces, planes, strict=True):
         if not piece_planes:
             continue
-        eq = _hull(piece).equations
-        lo, hi = piece.min(axis=0) - inside_tol, piece.max(axis=0) + inside_tol
-        near = points[np.all((points >= lo) & (points <= hi), axis=1)]
-        inside = near[(near @ eq[:, :3].T + eq[:, 3]).max(axis=1) <= inside_tol]
+        inside = points[_inside(points, piece, tol)]
         if len(inside) == 0:
             continue
         normals = np.array([n for n, _ in piece_planes])
         offsets = np.array([o for _, o in piece_planes])
-        beyond = (inside @ normals.T - offsets).max()
-        worst = max(worst, float(beyond))
+        beyond = (inside @ normals.T - offsets).max(axis=1)
+        lost, depth = inside[beyond > tol], beyond[beyond > tol]
+        for kept in final_pieces:
+            if len(lost) == 0:
+                break
+            still = _inside(lost, kept, tol)
+            lost, depth = lost[~still], depth[~still]
+        if len(depth):
+            worst = max(worst, float(depth.max()))
     return worst
 
 
