@@ -22,7 +22,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
     table = adaptation.success_table(by_variant, test_tasks, art.world.preset.report_epochs,
                                      metric)
     out.mkdir(parents=True, exist_ok=True)
-    common.curves_figure(
+    common.plot(common.curves_figure,
         {f"dense reward ({metric})": {v: common.curve_band(rs, metric)
                                       for v, rs in by_variant.items()}},
         out / "ablations.png",

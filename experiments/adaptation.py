@@ -77,7 +77,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
                                       metric))
         data[reward] = {v: [r.to_json() for r in rs] for v, rs in runs[reward].items()}
     out.mkdir(parents=True, exist_ok=True)
-    common.curves_figure(panels(runs), out / "adaptation.png")
+    common.plot(common.curves_figure, panels(runs), out / "adaptation.png")
     return common.write_report(out, "adaptation", "Skill adaptation: SRSA vs AutoMate", preset,
                                sections, {"runs": data})
 

@@ -82,7 +82,7 @@ def preset_config(preset: str) -> ConfigDict:
             "num_envs=64", "ppo.horizon=16", "ppo.minibatch_size=256", "ppo.num_epochs=4",
             "ppo.learning_rate=1e-3", "sil.learning_rate=1e-3", "sil.batch_size=256",
             "sil.capacity=4096", "network.lstm_size=32", "network.actor_hidden_sizes=(64, 64)",
-            "network.critic_hidden_sizes=(64, 64)", "full_reset=True", "checkpoint.interval=0",
+            "network.critic_hidden_sizes=(64, 64)", "checkpoint.interval=0",
         ),
         "smoke": ("checkpoint.interval=0",),
         "full": (),
@@ -521,6 +521,15 @@ def quiet(*_args, **_kwargs) -> None:
 
 def verbose() -> Callable:
     return print if os.environ.get("SRSA_QUIET") != "1" else quiet
+
+
+def plot(fn, *args, **kwargs):
+    """Calls a plotting function; without matplotlib (e.g. a bare GPU machine) says so instead."""
+    try:
+        return fn(*args, **kwargs)
+    except ImportError as err:
+        print(f"plot skipped ({err}); install matplotlib for the PNG")
+        return None
 
 
 def curves_figure(panels: dict, path: Path, xlabel: str = "epoch",

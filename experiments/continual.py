@@ -84,7 +84,8 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
     from srsa_jax.plots import bar_chart
 
     out.mkdir(parents=True, exist_ok=True)
-    bar_chart(
+    common.plot(
+        bar_chart,
         {f"batch {b}": {n: float(np.mean(epochs(n, b, 0.8))) for n in STRATEGIES}
          for b in range(1, batches + 1)},
         out / "continual.png",
@@ -94,8 +95,8 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
     )
     notes = (
         f"Epochs to reach each success level: mean (standard deviation over tasks and "
-        f"{world.preset.continual_seeds} seeds); a task that never reached a level counts as its epoch "
-        f"budget ({world.preset.epochs}). Initial library of "
+        f"{world.preset.continual_seeds} seeds); a task that never reached a level counts as "
+        f"its epoch budget ({world.preset.epochs}). Initial library of "
         f"{world.preset.continual_initial}, batches of {world.preset.continual_batch}; "
         "geometry retrieval while the library holds "
         f"fewer than {world.preset.geometry_until} skills, then F on the library's own transfer "

@@ -49,7 +49,8 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
     from srsa_jax.plots import line_plot
 
     sizes = list(values)
-    line_plot(
+    common.plot(
+        line_plot,
         {t: (sizes, [float(np.mean(values[s][t])) for s in sizes]) for t in targets},
         out / "library_size.png",
         bands={t: ([float(np.mean(values[s][t]) - np.std(values[s][t])) for s in sizes],

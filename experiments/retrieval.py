@@ -39,7 +39,8 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
                 picks[f"split{split_index}/seed{seed}/{method}"] = evaluation.per_target
             scores["oracle"].setdefault(split_index, []).append(evaluation.mean_oracle)
     splits = list(range(cfg.splits))
-    header = ["method", *[f"test set {k + 1}" for k in splits], "mean", "paper (sets 1/2/3)"]
+    header = ["method", *[f"test set {k + 1}" for k in splits], "mean (std) over sets",
+              "paper (sets 1/2/3)"]
     rows = []
     for method, by_split in scores.items():
         paper = PAPER.get(method)
@@ -54,7 +55,8 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     from srsa_jax.plots import bar_chart
 
-    bar_chart(
+    common.plot(
+        bar_chart,
         {f"set {k + 1}": {m: float(np.mean(v[k])) for m, v in scores.items()} for k in splits},
         png,
         errors={f"set {k + 1}": {m: float(np.std(v[k])) for m, v in scores.items()}

@@ -3,11 +3,15 @@ evaluation of a fine-tuning run is at the source's success, a random init at abo
 bookkeeping by hand, retrieval errors, resumable summaries, the CLI's flags."""
 
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import srsa_jax  # noqa: F401  (XLA flags before jax)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/ is not installed
 from experiments import common
 from srsa_jax import adapt
 from srsa_jax.errors import SrsaError
@@ -28,8 +32,9 @@ def _config(**changes):
 @pytest.fixture(scope="module")
 def skill(tmp_path_factory):
     """The test world's specialists (point mass, trained from scratch), shared by the session."""
-    art = common.artefacts("test", tmp_path_factory.getbasetemp() / "test-artefacts",
-                           print_fn=common.quiet)
+    art = common.artefacts(
+        "test", tmp_path_factory.getbasetemp() / "test-artefacts", print_fn=common.quiet
+    )
     root = tmp_path_factory.mktemp("adapt")
     return root, art.library, art.matrix
 
@@ -41,17 +46,27 @@ def test_fine_tuning_starts_at_the_retrieved_skill(skill):
     cfg = _config(retrieval="geometry", epochs=1, eval_interval=1, zero_shot_episodes=128)
     features = common.PointMassFeatures(list(common.point_mass_angles()))
     retriever = adapt.space_retriever("geometry", features)
-    tuned = adapt.adapt("pm-rot020", library, cfg, root / "tuned", retriever=retriever,
-                        env=target_env, print_fn=common.quiet)
+    tuned = adapt.adapt(
+        "pm-rot020",
+        library,
+        cfg,
+        root / "tuned",
+        retriever=retriever,
+        env=target_env,
+        print_fn=common.quiet,
+    )
     scratch_cfg = _config(retrieval="none", epochs=1, eval_interval=1)
-    scratch = adapt.adapt("pm-rot020", library, scratch_cfg, root / "scratch", env=target_env,
-                          print_fn=common.quiet)
+    scratch = adapt.adapt(
+        "pm-rot020", library, scratch_cfg, root / "scratch", env=target_env, print_fn=common.quiet
+    )
     assert tuned.source_id == "pm-rot000" and tuned.variant == "SRSA-geom"
     assert scratch.source_id is None and scratch.variant == "SRSA-noRetr"
     first_tuned = tuned.curve[0]["eval_success"]
     first_scratch = scratch.curve[0]["eval_success"]
-    print(f"zero-shot {tuned.zero_shot_success:.3f}, after 1 epoch: init {first_tuned:.3f}, "
-          f"random {first_scratch:.3f}")
+    print(
+        f"zero-shot {tuned.zero_shot_success:.3f}, after 1 epoch: init {first_tuned:.3f}, "
+        f"random {first_scratch:.3f}"
+    )
     # A 20 degree rotation keeps most of the skill: the zero-shot success is high, and one
     # epoch of fine-tuning starts there (within binomial noise of 128 episodes) ...
     assert tuned.zero_shot_success >= 0.6
@@ -63,8 +78,15 @@ def test_fine_tuning_starts_at_the_retrieved_skill(skill):
     assert saved["retrieval"]["source_id"] == "pm-rot000"
     assert saved["curve"][0]["epoch"] == 1
     # A finished run is returned as it is, without training again.
-    again = adapt.adapt("pm-rot020", library, cfg, root / "tuned", retriever=retriever,
-                        env=target_env, print_fn=common.quiet)
+    again = adapt.adapt(
+        "pm-rot020",
+        library,
+        cfg,
+        root / "tuned",
+        retriever=retriever,
+        env=target_env,
+        print_fn=common.quiet,
+    )
     assert again.wall_time_s == tuned.wall_time_s
 
 
@@ -128,8 +150,21 @@ def test_cli_flags_map_to_the_config():
     from srsa_jax.cli import build_parser
 
     args = build_parser().parse_args(
-        ["adapt", "--target", "x", "--library", "lib", "--from-scratch", "--no-sil",
-         "--reward", "sparse", "--seed", "4", "--preset", "cpu-smoke"]
+        [
+            "adapt",
+            "--target",
+            "x",
+            "--library",
+            "lib",
+            "--from-scratch",
+            "--no-sil",
+            "--reward",
+            "sparse",
+            "--seed",
+            "4",
+            "--preset",
+            "cpu-smoke",
+        ]
     )
     cfg = cli.config_from_args(args)
     assert adapt.variant_name(cfg) == "AutoMate"

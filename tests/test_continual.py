@@ -4,10 +4,14 @@ geometry retrieval first and F on the library's own transfer matrix once the lib
 enough."""
 
 import json
+import sys
+from pathlib import Path
 
 import pytest
 
 import srsa_jax  # noqa: F401  (XLA flags before jax)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/ is not installed
 from experiments import common
 from srsa_jax import continual
 from srsa_jax.errors import SrsaError
@@ -25,8 +29,9 @@ def test_plan_batches_by_hand():
     assert plan.batches == [["t2", "t3"], ["t4", "t5"], ["t6"]]
     cfg.order_seed = 3
     shuffled = continual.plan_batches(ids, cfg)
-    assert sorted(shuffled.order) == ids and shuffled.order == continual.plan_batches(
-        ids, cfg).order
+    assert (
+        sorted(shuffled.order) == ids and shuffled.order == continual.plan_batches(ids, cfg).order
+    )
     cfg.initial = 7
     with pytest.raises(SrsaError, match="leave none"):
         continual.plan_batches(ids, cfg)
@@ -48,8 +53,9 @@ class Interrupted(Exception):
 
 
 def test_resumes_between_batches(tmp_path, tmp_path_factory):
-    art = common.artefacts("test", tmp_path_factory.getbasetemp() / "test-artefacts",
-                           print_fn=common.quiet)
+    art = common.artefacts(
+        "test", tmp_path_factory.getbasetemp() / "test-artefacts", print_fn=common.quiet
+    )
     world = art.world
     cfg = continual.default_config()
     cfg.initial, cfg.batch, cfg.order_seed = 2, 1, -1
@@ -64,9 +70,15 @@ def test_resumes_between_batches(tmp_path, tmp_path_factory):
 
     def run(**kwargs):
         return continual.run_continual(
-            IDS, work, cfg, library=library, features=world.features(),
-            env_factory=lambda ids: world.env(ids, "dense"), trainer_for=world.trainer,
-            print_fn=common.quiet, **kwargs,
+            IDS,
+            work,
+            cfg,
+            library=library,
+            features=world.features(),
+            env_factory=lambda ids: world.env(ids, "dense"),
+            trainer_for=world.trainer,
+            print_fn=common.quiet,
+            **kwargs,
         )
 
     first = run(stop_after_batches=1)

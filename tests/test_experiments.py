@@ -4,11 +4,15 @@ artefacts are built once and shared. The insertion-env smoke preset of one exper
 test."""
 
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import srsa_jax  # noqa: F401  (XLA flags before jax)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/ is not installed
 from experiments import ablations, adaptation, common, continual, library_size, retrieval
 
 
@@ -69,7 +73,8 @@ def test_adaptation_and_ablations(shared):
         assert f"| {variant} |" in text
     # The ablations reuse the adaptation experiment's SRSA and AutoMate runs.
     assert [r["wall_time_s"] for r in data["runs"]["SRSA"]] == [
-        r["wall_time_s"] for r in runs["SRSA"]]
+        r["wall_time_s"] for r in runs["SRSA"]
+    ]
 
 
 def test_continual(shared):
