@@ -144,36 +144,39 @@ def make_chunk_rollout(env, policy: PolicyFns, episode_length: int, mesh: Mesh) 
     Row r uses source r of `stacked_params` (leading axis R). The slot axis M is split over the
     devices of `mesh` (M must be a multiple of their number); parameters are replicated.
     """
+    # The env runs on one flat batch of R * M slots (as in training); only the policy sees the
+    # [R, M] grid, vmapped over its source axis R.
     reset = jax.vmap(env.reset_task)
     step = jax.vmap(env.step)
-
-    def one_source(params, target_index, keys):
-        slots = target_index.shape[0]
-        episode_start = jnp.zeros((slots,), dtype=bool)
-
-        def body(carry: RolloutCarry, _):
-            obs = _observation(carry.env_state.obs, policy.obs_key)
-            policy_carry, action = policy.step(params, carry.policy_carry, obs, episode_start)
-            env_state = step(carry.env_state, action)
-            return RolloutCarry(env_state, policy_carry, carry.reward_sum + env_state.reward), None
-
-        first = RolloutCarry(
-            env_state=reset(keys, target_index),
-            policy_carry=policy.init_carry(params, slots),
-            reward_sum=jnp.zeros((slots,), jnp.float32),
-        )
-        last, _ = jax.lax.scan(body, first, None, length=episode_length)
-        success = last.env_state.metrics["success"].astype(jnp.float32)
-        return EpisodeOutcome(success=success, reward_sum=last.reward_sum)
+    act = jax.vmap(policy.step)
 
     def reset_key(seed, episode):
         return _task_reset_key(_episode_key(seed, episode))
 
     def chunk(stacked_params, target_index, episode_index, seed):
-        keys = jax.vmap(jax.vmap(reset_key, in_axes=(None, 0)), in_axes=(None, 0))(
-            seed, episode_index.astype(jnp.uint32)
+        rows, slots = target_index.shape
+        keys = jax.vmap(reset_key, in_axes=(None, 0))(
+            seed, episode_index.reshape(-1).astype(jnp.uint32)
         )
-        return jax.vmap(one_source)(stacked_params, target_index, keys)
+        episode_start = jnp.zeros((rows, slots), dtype=bool)
+
+        def body(carry: RolloutCarry, _):
+            obs = _observation(carry.env_state.obs, policy.obs_key)
+            obs = obs.reshape(rows, slots, *obs.shape[1:])
+            policy_carry, action = act(stacked_params, carry.policy_carry, obs, episode_start)
+            env_state = step(carry.env_state, action.reshape(rows * slots, *action.shape[2:]))
+            return RolloutCarry(env_state, policy_carry, carry.reward_sum + env_state.reward), None
+
+        first = RolloutCarry(
+            env_state=reset(keys, target_index.reshape(-1)),
+            policy_carry=jax.vmap(lambda params: policy.init_carry(params, slots))(stacked_params),
+            reward_sum=jnp.zeros((rows * slots,), jnp.float32),
+        )
+        last, _ = jax.lax.scan(body, first, None, length=episode_length)
+        success = last.env_state.metrics["success"].astype(jnp.float32)
+        return EpisodeOutcome(
+            success=success.reshape(rows, slots), reward_sum=last.reward_sum.reshape(rows, slots)
+        )
 
     slot_spec = P(None, SLOT_AXIS)
     sharded = jax.shard_map(

@@ -414,3 +414,43 @@ def test_real_env_and_learner_matrix_resume_and_diagonal(tmp_path):
         single = evaluate_policy(make_env([task_id]), library.load_policy_params(task_id), 8, 0)
         assert single.successes == whole.success_sum[i, i]
         assert single.mean_return == pytest.approx(whole.mean_return[i, i], rel=1e-4, abs=1e-4)
+
+
+def test_cli_transfer_matrix_writes_outputs_and_resumes(tmp_path, monkeypatch, capsys):
+    from test_library import save_tiny_policy
+
+    import envs
+    import srsa_jax.tasks
+    from srsa_jax.cli import main as srsa_main
+    from srsa_jax.library import SkillLibrary
+
+    library = SkillLibrary(tmp_path / "lib")
+    for i, task_id in enumerate(TOY_IDS):
+        save_tiny_policy(tmp_path / "ckpt" / task_id / "1", seed=40 + i, mean_scale=300.0)
+        library.add(task_id, tmp_path / "ckpt" / task_id / "1", {"task_set": "toy"})
+    monkeypatch.setattr(envs, "make_env", lambda ids, config=None: ToyMultiTaskEnv(ids))
+    monkeypatch.setattr(srsa_jax.tasks, "task_set", lambda name, automate_dir=None: TOY_IDS)
+    argv = [
+        "transfer-matrix",
+        "--library",
+        str(tmp_path / "lib"),
+        "--targets",
+        "toy",
+        "--episodes",
+        "6",
+        "--chunk",
+        "9",
+        "--out",
+        str(tmp_path / "out"),
+    ]
+    assert srsa_main(argv) == 0
+    out = capsys.readouterr().out
+    assert "pairs 9/9" in out and "episodes/s" in out and "left" in out
+    for name in (transfer.MATRIX_FILE, transfer.CSV_FILE, transfer.HEATMAP_FILE):
+        assert (tmp_path / "out" / name).is_file()
+    first = transfer.load_partial(tmp_path / "out" / transfer.MATRIX_FILE)
+    assert srsa_main(argv + ["--episodes", "10"]) == 0  # extends the saved run
+    assert "36 episodes run" in capsys.readouterr().out.replace(",", "")
+    extended = transfer.load_partial(tmp_path / "out" / transfer.MATRIX_FILE)
+    assert extended["counts"].tolist() == [[10] * 3] * 3
+    assert (extended["success_sum"] >= first["success_sum"]).all()
