@@ -24,7 +24,6 @@ SMALL = [
     "network.lstm_size=32",
     "network.actor_hidden_sizes=(64, 64)",
     "network.critic_hidden_sizes=(64, 64)",
-    "full_reset=True",
     "eval.interval=0",
     "eval.episodes=128",
     "checkpoint.interval=0",

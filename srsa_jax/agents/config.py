@@ -14,9 +14,10 @@ def default_config() -> ConfigDict:
     cfg.total_env_steps = 50_000_000
     # None: take the episode length from the env (its `episode_length` attribute or config).
     cfg.episode_length = None
-    # Auto-reset: False restarts each env from its cached first state (brax/playground default,
-    # cheap); True draws a fresh reset at every episode end (one env.reset per step, exact).
-    cfg.full_reset = False
+    # Auto-reset (agents/wrappers.py): "batch" = a fresh randomised reset of all envs when they
+    # all finish together (fixed-length episodes), else the cached first state; "cached" = always
+    # the cached first state (brax default); "every_step" = a fresh reset for every episode.
+    cfg.reset_mode = "batch"
     cfg.success_key = "success"
 
     cfg.network = ConfigDict()

@@ -173,7 +173,7 @@ class Trainer:
         )
         self.num_devices = num_devices or jax.local_device_count()
         self.layout = make_layout(config, self.episode_length, self.num_devices)
-        self.env = wrappers.wrap_for_training(env, self.episode_length, bool(config.full_reset))
+        self.env = wrappers.wrap_for_training(env, self.episode_length, config.reset_mode)
         self.sil_enabled = bool(config.sil.enabled)
         ppo = config.ppo
         self.ppo_optimizer = _optimizer(ppo.learning_rate, ppo.max_grad_norm)

@@ -79,28 +79,44 @@ class TimeLimit(Wrapper):
         return state.replace(done=done)
 
 
+RESET_MODES = ("batch", "cached", "every_step")
+
+
 class AutoResetFinalObs(Wrapper):
     """Auto-reset of a batched env; keeps `info["final_obs"]` (the obs before any reset).
 
-    full_reset=False restarts a finished env from its cached first state (pipeline state, obs
-    and the env's own info entries), like brax's AutoResetWrapper; full_reset=True calls
-    env.reset with a fresh key for every env at every step and keeps it where an episode ended.
+    reset_mode:
+      "cached": a finished env restarts from its cached first state (pipeline state, obs and the
+        env's own info entries), like brax's AutoResetWrapper: cheap, but each env replays the
+        same start forever.
+      "batch" (default): as "cached", except that when every env of the batch finishes at the
+        same step (fixed-length episodes, as in the insertion env) the whole batch gets a fresh
+        randomised reset inside one lax.cond, which also becomes the new cache: one reset per
+        episode, and every episode is new.
+      "every_step": env.reset with a fresh key for every env at every step, kept where an episode
+        ended: exact for any env, at the price of one reset per step.
     """
 
-    def __init__(self, env: Env, full_reset: bool = False):
+    def __init__(self, env: Env, reset_mode: str = "batch"):
         super().__init__(env)
-        self.full_reset = full_reset
+        if reset_mode not in RESET_MODES:
+            raise ValueError(f"reset_mode={reset_mode!r}; use one of {RESET_MODES}")
+        self.reset_mode = reset_mode
 
     def reset(self, rng: jax.Array) -> State:
         state = self.env.reset(rng)
         state.info["final_obs"] = state.obs
-        if self.full_reset:
-            state.info["reset_rng"] = jax.vmap(lambda k: jax.random.fold_in(k, 1))(rng)
-        else:
+        state.info["reset_rng"] = jax.vmap(lambda k: jax.random.fold_in(k, 1))(rng)
+        if self.reset_mode != "every_step":
             state.info["first_pipeline_state"] = state.pipeline_state
             state.info["first_obs"] = state.obs
             state.info["first_info"] = _env_info(state.info)
         return state
+
+    def _fresh(self, reset_rng: jax.Array):
+        keys = jax.vmap(lambda k: jax.random.split(k, 2))(reset_rng)
+        fresh = self.env.reset(keys[:, 0])
+        return fresh.pipeline_state, fresh.obs, _env_info(fresh.info), keys[:, 1]
 
     def step(self, state: State, action: jax.Array) -> State:
         # wrappers update info dicts in place: copy it so the caller's state is untouched.
@@ -112,30 +128,40 @@ class AutoResetFinalObs(Wrapper):
         state = state.replace(done=jnp.zeros_like(state.done))
         state = self.env.step(state, action)
         done = state.done
-        state.info["final_obs"] = state.obs
-        if self.full_reset:
-            keys = jax.vmap(lambda k: jax.random.split(k, 2))(state.info["reset_rng"])
-            fresh = self.env.reset(keys[:, 0])
-            state.info["reset_rng"] = keys[:, 1]
-            first_pipeline, first_obs, first_info = (
-                fresh.pipeline_state,
-                fresh.obs,
-                _env_info(fresh.info),
+        info = state.info
+        info["final_obs"] = state.obs
+        if self.reset_mode == "every_step":
+            first_pipeline, first_obs, first_info, info["reset_rng"] = self._fresh(
+                info["reset_rng"]
             )
         else:
-            first_pipeline = state.info["first_pipeline_state"]
-            first_obs = state.info["first_obs"]
-            first_info = state.info["first_info"]
+            cached = (
+                info["first_pipeline_state"],
+                info["first_obs"],
+                info["first_info"],
+                info["reset_rng"],
+            )
+            if self.reset_mode == "batch":
+                cached = jax.lax.cond(
+                    jnp.all(done.astype(bool)),
+                    lambda c: self._fresh(c[3]),
+                    lambda c: c,
+                    cached,
+                )
+            first_pipeline, first_obs, first_info, info["reset_rng"] = cached
+            info["first_pipeline_state"] = first_pipeline
+            info["first_obs"] = first_obs
+            info["first_info"] = first_info
         pipeline_state = _select(done, first_pipeline, state.pipeline_state)
         obs = _select(done, first_obs, state.obs)
-        own_info = _env_info(state.info)
-        state.info.update(_select(done, first_info, {k: own_info[k] for k in first_info}))
-        return state.replace(pipeline_state=pipeline_state, obs=obs)
+        own_info = _env_info(info)
+        info.update(_select(done, first_info, {k: own_info[k] for k in first_info}))
+        return state.replace(pipeline_state=pipeline_state, obs=obs, info=info)
 
 
-def wrap_for_training(env: Env, episode_length: int, full_reset: bool = False) -> Env:
+def wrap_for_training(env: Env, episode_length: int, reset_mode: str = "batch") -> Env:
     """Batched (reset takes keys [B, 2]), time-limited, auto-resetting env with final_obs."""
-    return AutoResetFinalObs(TimeLimit(VmapWrapper(env), episode_length), full_reset)
+    return AutoResetFinalObs(TimeLimit(VmapWrapper(env), episode_length), reset_mode)
 
 
 def wrap_for_eval(env: Env, episode_length: int) -> Env:

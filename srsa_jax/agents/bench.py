@@ -1,0 +1,95 @@
+"""`make bench-train`: training env steps/s (rollout + GAE + PPO epochs + SIL) on this backend.
+
+Uses the insertion env (envs.make_env) when it is importable, else the point-mass test env.
+A benchmark script, not a test: it prints, it asserts nothing.
+
+    python -m srsa_jax.agents.bench [--task ID] [--envs 1024 4096] [--iterations 5] [--no-sil]
+"""
+
+import argparse
+import json
+import time
+
+import jax
+
+import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
+from srsa_jax.agents import point_mass
+from srsa_jax.agents.config import default_config, presets
+from srsa_jax.agents.train import Trainer
+from srsa_jax.config import apply_overrides
+
+
+def make_env(task: str | None, use_point_mass: bool):
+    if not use_point_mass:
+        try:
+            import envs
+        except ImportError:
+            envs = None
+        if envs is not None and hasattr(envs, "make_env"):
+            from srsa_jax.tasks.registry import list_task_ids
+
+            task_id = task or list_task_ids("procedural")[0]
+            env = envs.make_env([task_id], envs.default_config())
+            return env, task_id
+    return point_mass.PointMass(), "point_mass"
+
+
+def bench_one(env, num_envs: int, iterations: int, sil: bool, overrides) -> dict:
+    config = apply_overrides(default_config(), [f"{k}={v!r}" for k, v in presets()["gpu"].items()])
+    config = apply_overrides(config, overrides)
+    config.num_envs = num_envs
+    config.ppo.minibatch_size = min(config.ppo.minibatch_size, num_envs * config.ppo.horizon)
+    config.sil.enabled = sil
+    trainer = Trainer(env, config)
+    t0 = time.time()
+    state = trainer.init_state(0)
+    jax.block_until_ready(state)
+    t_init = time.time() - t0
+    t0 = time.time()
+    state, metrics = trainer.iteration(state)
+    jax.block_until_ready(metrics)
+    t_first = time.time() - t0
+    t0 = time.time()
+    for _ in range(iterations):
+        state, metrics = trainer.iteration(state)
+    jax.block_until_ready(metrics)
+    elapsed = time.time() - t0
+    steps = iterations * trainer.layout.env_steps_per_iteration
+    return {
+        "num_envs": num_envs,
+        "devices": trainer.num_devices,
+        "sil": sil,
+        "init_s": round(t_init, 2),
+        "first_iteration_s (compile)": round(t_first, 2),
+        "iteration_s": round(elapsed / iterations, 4),
+        "env_steps_per_s": round(steps / elapsed, 1),
+    }
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", help="insertion task id (default: the first procedural task)")
+    parser.add_argument("--envs", type=int, nargs="+")
+    parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--no-sil", action="store_true")
+    parser.add_argument("--point-mass", action="store_true", help="bench the tiny test env")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--json", help="write the results to this file")
+    args = parser.parse_args(argv)
+    env, name = make_env(args.task, args.point_mass)
+    backend = jax.default_backend()
+    sizes = args.envs or ([1024, 4096] if backend == "gpu" else [16])
+    print(f"bench-train: env {name}, backend {backend}, devices {jax.devices()}")
+    results = []
+    for n in sizes:
+        r = bench_one(env, n, args.iterations, not args.no_sil, args.set)
+        results.append(r)
+        print(json.dumps(r))
+    if args.json:
+        from srsa_jax.io import atomic_write_json
+
+        atomic_write_json(args.json, {"env": name, "backend": backend, "results": results})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,84 @@
+"""`srsa train`: train a specialist (or fine-tune one with --init) on an insertion task."""
+
+import argparse
+
+from srsa_jax.errors import SrsaError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train a PPO+SIL policy on a task",
+        description="Train a recurrent PPO + SIL policy on one insertion task (seed Table 1).",
+    )
+    p.add_argument("--task", required=True, help="task id (see `srsa tasks list`)")
+    p.add_argument("--preset", default="gpu", help="gpu (4096 envs) or cpu-smoke (8 envs)")
+    p.add_argument("--envs", type=int, help="number of parallel envs (overrides the preset)")
+    p.add_argument("--steps", type=int, help="total env steps")
+    p.add_argument("--seed", type=int, help="random seed")
+    p.add_argument("--reward", choices=("dense", "sparse"), default="dense")
+    p.add_argument("--init", help="start from this policy checkpoint (run or step folder)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--no-sil", action="store_true", help="plain PPO (the AutoMate baseline)")
+    p.add_argument("--out", help="run folder (default runs/<task>)")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="learner config override"
+    )
+    p.add_argument(
+        "--env-set", action="append", default=[], metavar="KEY=VALUE", help="env config override"
+    )
+    p.set_defaults(func=run)
+
+
+def learner_config(args: argparse.Namespace):
+    """The learner config from defaults, the preset, --set and the shorthand flags."""
+    from srsa_jax.agents.config import default_config, presets
+    from srsa_jax.config import apply_overrides
+
+    table = presets()
+    if args.preset not in table:
+        raise SrsaError(f"unknown preset {args.preset!r}; use one of: {', '.join(sorted(table))}")
+    config = apply_overrides(
+        default_config(), [f"{k}={v!r}" for k, v in table[args.preset].items()]
+    )
+    config = apply_overrides(config, args.set)
+    if args.envs is not None:
+        config.num_envs = args.envs
+        config.ppo.minibatch_size = min(config.ppo.minibatch_size, args.envs * config.ppo.horizon)
+    if args.steps is not None:
+        config.total_env_steps = args.steps
+    if args.seed is not None:
+        config.seed = args.seed
+    if args.no_sil:
+        config.sil.enabled = False
+    return config
+
+
+def run(args: argparse.Namespace) -> int:
+    import envs
+    from envs.insertion import default_config as env_default_config
+    from srsa_jax.agents.train import train
+    from srsa_jax.config import apply_overrides
+
+    config = learner_config(args)
+    env_config = apply_overrides(env_default_config(), args.env_set)
+    env_config.reward_mode = args.reward
+    config.episode_length = int(env_config.episode_length)
+    env = envs.make_env([args.task], env_config)
+    out = args.out or f"runs/{args.task}"
+    summary = train(
+        env,
+        config,
+        out,
+        init_path=args.init,
+        resume=args.resume,
+        extra_meta={"task_id": args.task, "env_config": env_config.to_dict()},
+    )
+    rate = summary.eval_success_rate
+    print(
+        f"done: {summary.env_steps:,} env steps in {summary.wall_time_s:.0f} s "
+        f"({summary.env_steps_per_s:,.0f}/s); deterministic success "
+        f"{'n/a' if rate is None else f'{rate:.3f}'}; best {summary.best_checkpoint}; "
+        f"summary {out}/summary.json"
+    )
+    return 0
