@@ -60,9 +60,16 @@ def default_physics_config() -> ml_collections.ConfigDict:
     cfg.contact_solref = (0.01, 1.0)  # timeconst, dampratio of plug contacts
     cfg.contact_solimp = (0.99, 0.999, 0.001, 0.5, 2.0)
     cfg.margin = 0.0
+    # Contacts kept per step (the deepest), whatever the number of candidate piece pairs: bounds
+    # the constraint solver's size for task sets with many pieces (-1: keep all).
+    cfg.max_contact_points = 32
     cfg.table_friction = 0.3
     cfg.pad_friction = 2.0
     cfg.plug_damping = 0.0  # free-joint damping of the plug
+    # Free-joint armature of the plug (kg, kg m^2). A 20 g plug has ~2e-7 kg m^2 of rotational
+    # inertia; against the weld and stiff contacts that made its rotation blow up in float32 MJX
+    # (447 rad/s within 3 policy steps); 1e-4 slows its rotation and adds 0.1 g to its mass.
+    cfg.plug_armature = 1e-4
     # "weld": the plug is held by a soft weld equality between hand and plug at the grasp pose
     # (pads do not collide); "friction": the pads squeeze the plug and friction holds it.
     cfg.grasp = "weld"
@@ -198,6 +205,8 @@ def build_spec(
     )
     opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
     opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    if int(phys.max_contact_points) > -1:
+        spec.add_numeric(name="max_contact_points", data=[float(phys.max_contact_points)])
 
     if phys.grasp not in ("weld", "friction"):
         raise SrsaError(f"physics.grasp={phys.grasp!r}; use 'weld' or 'friction'")
@@ -264,6 +273,7 @@ def build_spec(
     )
     free = plug.add_freejoint(name="plug_free")
     free.damping = [float(phys.plug_damping), 0.0, 0.0]
+    free.armature = float(phys.plug_armature)
     for k, verts in enumerate(slot_pieces(task.plug_pieces, layout.plug_vertices, PARK_DISTANCE)):
         name = f"plug_piece{k}"
         _add_mesh(spec, name, verts, mesh_files)
@@ -450,8 +460,16 @@ def batched_collision(m, d):
         )
         done.append((condim, contact))
 
-    done.sort(key=lambda item: item[0])  # grouped by condim, as make_condim sized them
-    contact = jax.tree.map(lambda *x: jnp.concatenate(x), *[c for _, c in done])
+    max_points = _mjx_cd._numeric(m, "max_contact_points")
+    per_condim = []
+    for condim in sorted({c for c, _ in done}):
+        parts = [c for k, c in done if k == condim]
+        contact = jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
+        if -1 < max_points < contact.dist.shape[0]:  # keep the deepest, as mjx.collision does
+            _, keep = jax.lax.top_k(-contact.dist, k=max_points)
+            contact = jax.tree.map(lambda x, keep=keep: x[keep], contact)
+        per_condim.append(contact)
+    contact = jax.tree.map(lambda *x: jnp.concatenate(x), *per_condim)
     return d.tree_replace({"_impl.contact": contact})
 
 

@@ -3,7 +3,8 @@
 Uses only the actor observation (fingertip pose and goal fingertip pose), so it is a policy like
 any other: `scripted_insertion_action(env, state)` works on one state or a batch (leading axes).
 Lateral and rotation errors are driven to zero each step (clipped to the action range); once the
-fingertip is within `align_tolerance` of the goal's vertical line it pushes down by one action step,
+fingertip is within `align_tolerance` of the goal's vertical line it pushes down by one action step
+(otherwise it holds its height, so a plug resting on the rim slides instead of being pressed),
 which with the impedance controller is a compliant push of about kp * action_scale_pos (5 N at the
 defaults) rather than a position command, so the plug slides into the chamfer-free hole.
 """
@@ -14,7 +15,7 @@ import numpy as np
 
 from envs import controller as ctl
 
-ALIGN_TOLERANCE = 0.001  # m
+ALIGN_TOLERANCE = 0.0003  # m; at 1 mm the plug landed on the rim of 0.5 mm-clearance holes
 LIFT_ABOVE = 0.003  # m lateral error beyond which the plug rises a little while it aligns
 
 

@@ -65,19 +65,13 @@ def _rollout(wrapped, state, policy, steps):
     return state, stacked
 
 
-_MASKS = {}
-
-
 def _plug_socket_mask(state):
-    geom = np.asarray(state.pipeline_state._impl.contact.geom[0])
-    key = geom.tobytes()
-    if key not in _MASKS:
-        env = _ENV[0]
-        plug, sock = set(env.index.plug_geoms), set(env.index.socket_geoms)
-        _MASKS[key] = np.array(
-            [(a in plug and b in sock) or (b in plug and a in sock) for a, b in geom]
-        )
-    return _MASKS[key]
+    """(B, ncon) True where a contact is between a plug piece and a socket piece."""
+    env = _ENV[0]
+    geom = np.asarray(state.pipeline_state._impl.contact.geom)
+    plug, sock = list(env.index.plug_geoms), list(env.index.socket_geoms)
+    a, b = geom[..., 0], geom[..., 1]
+    return (np.isin(a, plug) & np.isin(b, sock)) | (np.isin(b, plug) & np.isin(a, sock))
 
 
 _ENV = []

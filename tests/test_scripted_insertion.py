@@ -37,7 +37,7 @@ def test_far_off_rises_and_clips():
 def test_aligned_descends_and_corrects_rotation():
     angle = 0.006  # rad about world z
     goal_quat = (0.0, np.cos(angle / 2), np.sin(angle / 2), 0.0)  # z-rotation of the down pose
-    env, state = _fake(tip_pos=(0.5, 0.0, 0.06), goal_pos=(0.5003, 0.0, 0.03), goal_quat=goal_quat)
+    env, state = _fake(tip_pos=(0.5, 0.0, 0.06), goal_pos=(0.5002, 0.0, 0.03), goal_quat=goal_quat)
     a = np.asarray(scripted.scripted_insertion_action(env, state))
     assert a[2] == -1.0
     np.testing.assert_allclose(a[3:], [0.0, 0.0, angle / env.config.action_scale_rot], atol=1e-4)
