@@ -26,7 +26,7 @@ from srsa_jax.tasks.meshio import content_hash, mesh_from_obj_bytes, read_mesh_b
 from srsa_jax.tasks.overlap import insertion_overlap_details
 
 # Bump when anything below changes what a task contains: it is part of the cache key.
-AUTOMATE_VERSION = "1"
+AUTOMATE_VERSION = "2"
 FINGERTIP_OFFSET = 0.1034  # m along the hand's local z, hand frame to fingertip-centre frame
 MAX_PLUG_PIECES = 8
 MAX_SOCKET_PIECES = 16
@@ -308,8 +308,14 @@ def build_automate_task(asset_id: str, root: str | os.PathLike | None = None) ->
     plug_dec = cached_decompose(plug, plug_bytes, MAX_PLUG_PIECES)
     socket_dec = cached_decompose(socket, socket_bytes, MAX_SOCKET_PIECES)
     socket_points, _ = surface_points(socket, 3e-4, seed=4, max_points=300_000)
+    plug_points, _ = surface_points(plug, 3e-4, seed=5, max_points=300_000)
     opening = open_hole(
-        plug_dec.pieces, socket_dec.pieces, depth, OVERLAP_TOLERANCE, socket_points=socket_points
+        plug_dec.pieces,
+        socket_dec.pieces,
+        depth,
+        OVERLAP_TOLERANCE,
+        socket_points=socket_points,
+        plug_points=plug_points,
     )
     fingertip = fingertip_pose_from_hand(grasps[asset_id])
     volume = abs(float(plug.volume)) if plug.is_volume else float(plug.convex_hull.volume)
@@ -328,6 +334,7 @@ def build_automate_task(asset_id: str, root: str | os.PathLike | None = None) ->
         "raw_overlap": opening.overlap_before,
         "final_overlap": opening.overlap_after,
         "cuts": opening.cuts,
+        "plug_cuts": opening.plug_cuts,
         "removed_pieces": opening.removed_pieces,
         "max_shrink": max(plug_dec.max_shrink, socket_dec.max_shrink),
         "methods": [plug_dec.method, socket_dec.method],
@@ -342,11 +349,27 @@ def build_automate_task(asset_id: str, root: str | os.PathLike | None = None) ->
         plug_faces=plug.faces,
         socket_vertices=socket.vertices,
         socket_faces=socket.faces,
-        **_pack("plug_pieces", plug_dec.pieces),
+        **_pack("plug_pieces", opening.plug_pieces),
         **_pack("socket_pieces", opening.socket_pieces),
     )
     atomic_write_json(meta_path, meta)
-    return _from_parts(meta, plug, socket, plug_dec.pieces, opening.socket_pieces, start, False)
+    return _from_parts(meta, plug, socket, opening.plug_pieces, opening.socket_pieces, start, False)
+
+
+def pieces_cached(asset_id: str, root: str | os.PathLike | None = None) -> bool:
+    """Whether both parts' convex pieces are in the cache (no decomposition is run)."""
+    from srsa_jax.tasks.decompose import MAX_PIECE_VERTICES, attempt_schedule, decomposition_key
+
+    root = resolve_root(root)
+    caps = (MAX_PLUG_PIECES, MAX_SOCKET_PIECES)
+    for path, cap in zip(_asset_paths(asset_id, root), caps, strict=True):
+        data = read_mesh_bytes(path)
+        mesh = mesh_from_obj_bytes(data, path)
+        attempts = attempt_schedule(cap, bool(mesh.is_watertight))
+        key = decomposition_key(data, cap, attempts, MAX_PIECE_VERTICES)
+        if not (cache_dir() / "pieces" / f"{key}.npz").exists():
+            return False
+    return True
 
 
 def load_automate_task(asset_id: str, root: str | os.PathLike | None = None) -> Task:

@@ -351,17 +351,19 @@ def decompose(
 
 @dataclasses.dataclass(frozen=True)
 class HoleOpening:
+    plug_pieces: tuple[np.ndarray, ...]
     socket_pieces: tuple[np.ndarray, ...]
-    opening: float  # m, deepest cut into the real socket (0 when cuts removed only bulges)
-    deepest_cut: float  # m, deepest cut into a socket piece
-    cuts: int
+    opening: float  # m, deepest real surface removed by the cuts (0: only hull bulges went)
+    deepest_cut: float  # m, deepest cut into a piece
+    cuts: int  # socket-side plus plug-side cuts
+    plug_cuts: int
     removed_pieces: int
     overlap_before: float  # m
     overlap_after: float  # m
 
 
 def swept_piece(vertices: np.ndarray, lift: float) -> np.ndarray:
-    """The convex volume a piece sweeps when lifted by `lift` along +z."""
+    """The convex volume a piece sweeps when moved by `lift` along +z."""
     return hull_vertices(np.concatenate([vertices, vertices + [0.0, 0.0, lift]]))
 
 
@@ -372,24 +374,51 @@ def _boxes_apart(a: np.ndarray, b: np.ndarray, margin: float) -> bool:
     )
 
 
-def _separating_cut(sweep, piece: np.ndarray) -> tuple[float, np.ndarray, float]:
-    """Minimum-overlap SAT axis between a swept plug piece and a socket piece.
+def _separating_cut(fixed, piece: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """Minimum-overlap SAT axis between a fixed convex volume (HullAxes) and a piece.
 
-    Returns (overlap, normal, offset): keeping {x: normal . x <= offset} of the socket piece
+    Returns (overlap, normal, offset): keeping {x: normal . x <= offset} of the piece
     separates the two.
     """
     from srsa_jax.tasks.overlap import _candidate_axes, hull_axes
 
-    axes = _candidate_axes(sweep, hull_axes(piece))
-    proj_p = sweep.vertices @ axes.T
+    axes = _candidate_axes(fixed, hull_axes(piece))
+    proj_f = fixed.vertices @ axes.T
     proj_s = piece @ axes.T
-    push_plus = proj_p.max(axis=0) - proj_s.min(axis=0)  # socket piece moved to the + side
-    push_minus = proj_s.max(axis=0) - proj_p.min(axis=0)
+    push_plus = proj_f.max(axis=0) - proj_s.min(axis=0)  # piece moved to the + side
+    push_minus = proj_s.max(axis=0) - proj_f.min(axis=0)
     overlap = np.minimum(push_plus, push_minus)
     k = int(np.argmin(overlap))
     if push_plus[k] <= push_minus[k]:
-        return float(overlap[k]), -axes[k], float(-proj_p[:, k].max())
-    return float(overlap[k]), axes[k], float(proj_p[:, k].min())
+        return float(overlap[k]), -axes[k], float(-proj_f[:, k].max())
+    return float(overlap[k]), axes[k], float(proj_f[:, k].min())
+
+
+def _cut_cost(pieces, index: int, normal, offset, points, tol: float = 1e-6) -> float:
+    """How deep real surface points (of the part) would be lost by cutting pieces[index]."""
+    if points is None:
+        return 0.0
+    inside = points[_inside(points, pieces[index], tol)]
+    if len(inside) == 0:
+        return 0.0
+    beyond = inside @ normal - offset
+    lost, depth = inside[beyond > tol], beyond[beyond > tol]
+    for k, other in enumerate(pieces):
+        if k == index or other is None or len(lost) == 0:
+            continue
+        still = _inside(lost, other, tol)
+        lost, depth = lost[~still], depth[~still]
+    return float(depth.max()) if len(depth) else 0.0
+
+
+def _apply_cut(pieces, index, normal, offset) -> bool:
+    """Cut pieces[index] in place; True when the piece vanished."""
+    clipped = clip_piece(pieces[index], normal, offset)
+    if clipped is None or piece_volume(clipped) < 1e-12:
+        pieces[index] = None
+        return True
+    pieces[index] = clipped
+    return False
 
 
 def open_hole(
@@ -398,63 +427,77 @@ def open_hole(
     insertion_depth: float,
     tolerance: float = 2e-4,
     socket_points: np.ndarray | None = None,
+    plug_points: np.ndarray | None = None,
     max_rounds: int = 4,
     n_samples: int = 20,
 ) -> HoleOpening:
-    """Cut socket pieces away from the plug's insertion path until no pair overlaps > tolerance.
+    """Cut pieces apart until no plug/socket pair overlaps by more than `tolerance` anywhere on
+    the insertion path.
 
-    Each plug piece sweeps a convex volume over the path; a socket piece that overlaps it by
-    more than `tolerance` is cut by the plane of their minimum-overlap separating axis, placed
-    where the swept piece ends. Cuts remove socket material only, so the plug keeps its shape.
-
-    `socket_points` (N, 3), samples of the real socket surface, measure what a cut costs: a
-    cut that removes only the hull's bulge into the hole leaves every real surface point of
-    that piece on the kept side; `opening` is how far real surface points lay beyond the cuts,
-    the amount the hole was widened (or made shallower) compared with the real socket.
+    For an overlapping pair, two cuts would separate them: the socket piece cut by the plane of
+    the minimum-overlap separating axis against the volume the plug piece sweeps over the path,
+    or the plug piece cut against the socket piece swept the other way. `socket_points` and
+    `plug_points` (N, 3), samples of the real surfaces, price each cut: the depth of real
+    surface it removes that no other piece of the part still covers (0 when the cut takes only
+    a hull's bulge into the gap). The cheaper cut is made (the socket one on a tie or without
+    points). `opening` is the largest such price paid: how much the fit was loosened.
     """
     from srsa_jax.tasks.overlap import hull_axes
 
     before = insertion_overlap_details(plug_pieces, socket_pieces, insertion_depth, n_samples)
     if before.worst <= tolerance:
-        return HoleOpening(tuple(socket_pieces), 0.0, 0.0, 0, 0, before.worst, before.worst)
-    swept = [hull_axes(swept_piece(p, insertion_depth)) for p in plug_pieces]
+        return HoleOpening(
+            tuple(plug_pieces), tuple(socket_pieces), 0.0, 0.0, 0, 0, 0, before.worst, before.worst
+        )
+    plugs: list[np.ndarray | None] = [np.asarray(p) for p in plug_pieces]
     sockets: list[np.ndarray | None] = [np.asarray(s) for s in socket_pieces]
-    planes: list[list[tuple[np.ndarray, float]]] = [[] for _ in sockets]
-    deepest, cuts, removed = 0.0, 0, 0
+    points = {"plug": plug_points, "socket": socket_points}
+    opening = deepest = 0.0
+    cuts = plug_cuts = removed = 0
     for _ in range(max_rounds):
         changed = False
-        for j in range(len(sockets)):
-            for sweep in swept:
-                piece = sockets[j]
-                if piece is None:
+        for i in range(len(plugs)):
+            for j in range(len(sockets)):
+                if plugs[i] is None:
                     break
-                if _boxes_apart(sweep.vertices, piece, tolerance):
+                if sockets[j] is None:
                     continue
-                overlap, normal, offset = _separating_cut(sweep, piece)
+                if _boxes_apart(plugs[i], sockets[j], tolerance + insertion_depth):
+                    continue
+                sweep_up = hull_axes(swept_piece(plugs[i], insertion_depth))
+                overlap, s_normal, s_offset = _separating_cut(sweep_up, sockets[j])
                 if overlap <= tolerance:
                     continue
-                planes[j].append((normal, offset))
+                socket_cost = _cut_cost(sockets, j, s_normal, s_offset, points["socket"])
+                plug_cost = np.inf
+                if plug_points is not None and socket_cost > 0.0:
+                    sweep_down = hull_axes(swept_piece(sockets[j], -insertion_depth))
+                    _, p_normal, p_offset = _separating_cut(sweep_down, plugs[i])
+                    plug_cost = _cut_cost(plugs, i, p_normal, p_offset, points["plug"])
+                if plug_cost < socket_cost:
+                    removed += _apply_cut(plugs, i, p_normal, p_offset)
+                    plug_cuts += 1
+                    opening = max(opening, plug_cost)
+                else:
+                    removed += _apply_cut(sockets, j, s_normal, s_offset)
+                    opening = max(opening, socket_cost)
                 deepest = max(deepest, overlap)
                 cuts += 1
                 changed = True
-                clipped = clip_piece(piece, normal, offset)
-                if clipped is None or piece_volume(clipped) < 1e-12:
-                    sockets[j] = None
-                    removed += 1
-                else:
-                    sockets[j] = clipped
         if not changed:
             break
-    final = [simplify_hull(s).vertices for s in sockets if s is not None]
-    opening = deepest
-    if socket_points is not None:
-        opening = _material_cut(socket_pieces, planes, final, np.asarray(socket_points))
-    after = insertion_overlap_details(plug_pieces, final, insertion_depth, n_samples)
+    if socket_points is None and plug_points is None:
+        opening = deepest
+    final_plugs = [simplify_hull(p).vertices for p in plugs if p is not None]
+    final_sockets = [simplify_hull(s).vertices for s in sockets if s is not None]
+    after = insertion_overlap_details(final_plugs, final_sockets, insertion_depth, n_samples)
     return HoleOpening(
-        socket_pieces=tuple(final),
+        plug_pieces=tuple(final_plugs),
+        socket_pieces=tuple(final_sockets),
         opening=opening,
         deepest_cut=deepest,
         cuts=cuts,
+        plug_cuts=plug_cuts,
         removed_pieces=removed,
         overlap_before=before.worst,
         overlap_after=after.worst,
@@ -469,33 +512,6 @@ def _inside(points: np.ndarray, piece: np.ndarray, tol: float) -> np.ndarray:
     if mask.any():
         mask[mask] = (points[mask] @ eq[:, :3].T + eq[:, 3]).max(axis=1) <= tol
     return mask
-
-
-def _material_cut(original_pieces, planes, final_pieces, points: np.ndarray, tol=1e-6) -> float:
-    """Deepest real surface point that a cut removed from every piece.
-
-    Candidates: points inside an original piece and beyond one of its cut planes; those still
-    inside some final piece are kept by another piece and cost nothing.
-    """
-    worst = 0.0
-    for piece, piece_planes in zip(original_pieces, planes, strict=True):
-        if not piece_planes:
-            continue
-        inside = points[_inside(points, piece, tol)]
-        if len(inside) == 0:
-            continue
-        normals = np.array([n for n, _ in piece_planes])
-        offsets = np.array([o for _, o in piece_planes])
-        beyond = (inside @ normals.T - offsets).max(axis=1)
-        lost, depth = inside[beyond > tol], beyond[beyond > tol]
-        for kept in final_pieces:
-            if len(lost) == 0:
-                break
-            still = _inside(lost, kept, tol)
-            lost, depth = lost[~still], depth[~still]
-        if len(depth):
-            worst = max(worst, float(depth.max()))
-    return worst
 
 
 # ---------------------------------------------------------------------------------------------

@@ -23,12 +23,17 @@ from srsa_jax.tasks.overlap import insertion_overlap_details
 TOLERANCE_MM = 0.2
 
 
-def task_row(source: str, task_id: str, automate_dir: str | None = None) -> dict:
+def task_row(
+    source: str, task_id: str, automate_dir: str | None = None, cached_only: bool = False
+) -> dict:
     """Build one task and measure it: a dict of the report's columns."""
     start = time.perf_counter()
     row = {"id": task_id, "source": source}
     if source == "automate":
-        from srsa_jax.tasks.automate import build_automate_task
+        from srsa_jax.tasks.automate import build_automate_task, pieces_cached
+
+        if cached_only and not pieces_cached(task_id, automate_dir):
+            return {**row, "error": "not built: its convex pieces are not in the cache yet"}
 
         build = build_automate_task(task_id, automate_dir)
         task = build.task
@@ -61,9 +66,9 @@ def task_row(source: str, task_id: str, automate_dir: str | None = None) -> dict
     return row
 
 
-def _safe_row(source: str, task_id: str, automate_dir: str | None) -> dict:
+def _safe_row(source: str, task_id: str, automate_dir: str | None, cached_only: bool) -> dict:
     try:
-        return task_row(source, task_id, automate_dir)
+        return task_row(source, task_id, automate_dir, cached_only)
     except Exception as err:  # one broken task must not stop the report
         return {"id": task_id, "source": source, "error": f"{type(err).__name__}: {err}"}
 
@@ -79,13 +84,17 @@ def task_ids(source: str, automate_dir: str | None) -> list[tuple[str, str]]:
 
 
 def build_rows(
-    sources: list[str], workers: int, automate_dir: str | None, progress: bool = True
+    sources: list[str],
+    workers: int,
+    automate_dir: str | None,
+    progress: bool = True,
+    cached_only: bool = False,
 ) -> list[dict]:
     jobs = [job for source in sources for job in task_ids(source, automate_dir)]
     rows = []
     context = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
-        futures = {pool.submit(_safe_row, s, i, automate_dir): (s, i) for s, i in jobs}
+        futures = {pool.submit(_safe_row, s, i, automate_dir, cached_only): (s, i) for s, i in jobs}
         for n, future in enumerate(concurrent.futures.as_completed(futures), 1):
             row = future.result()
             rows.append(row)
@@ -121,8 +130,7 @@ def render_markdown(rows: list[dict], sources: list[str], seconds: float, worker
         "pieces (separating axes), with the plug at its assembled pose and lifted along the",
         "insertion path (20 lifts from 0 to the insertion depth). Hole opening: how deep the cuts",
         "that kept the hole open went into the real socket surface (0 when they removed only the",
-        "hulls' bulge into the hole). A task passes at or under "
-        f"{TOLERANCE_MM} mm of both.",
+        f"hulls' bulge into the hole). A task passes at or under {TOLERANCE_MM} mm of both.",
         "",
     ]
     for source in sources:
@@ -154,12 +162,20 @@ def render_markdown(rows: list[dict], sources: list[str], seconds: float, worker
                 cells = [r["id"], "error: " + r["error"].replace("|", "/")[:120]]
                 cells += [""] * (len(header) - 2)
             else:
-                cells = [r["id"], r["plug_pieces"], r["socket_pieces"], r["max_vertices"],
-                         _fmt(r["depth_mm"], 1)]
+                cells = [
+                    r["id"],
+                    r["plug_pieces"],
+                    r["socket_pieces"],
+                    r["max_vertices"],
+                    _fmt(r["depth_mm"], 1),
+                ]
                 if source == "automate":
                     cells += [_fmt(r["clearance_mm"]), _fmt(r["raw_overlap_mm"])]
-                cells += [_fmt(r["overlap_mm"]), _fmt(r["opening_mm"]),
-                          "pass" if r["passed"] else "FAIL"]
+                cells += [
+                    _fmt(r["overlap_mm"]),
+                    _fmt(r["opening_mm"]),
+                    "pass" if r["passed"] else "FAIL",
+                ]
             lines.append("| " + " | ".join(str(c) for c in cells) + " |")
         lines.append("")
     built = sum(1 for r in rows if not r.get("from_cache", False))
@@ -178,11 +194,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=None, help="markdown file to write (default: stdout)")
     parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
     parser.add_argument("--automate-dir", default=None)
+    parser.add_argument(
+        "--cached-only",
+        action="store_true",
+        help="skip AutoMate tasks whose convex pieces are not in the cache (no coacd runs)",
+    )
     args = parser.parse_args(argv)
     sources = ["procedural", "automate"] if args.source == "all" else [args.source]
     try:
         start = time.perf_counter()
-        rows = build_rows(sources, args.workers, args.automate_dir)
+        rows = build_rows(sources, args.workers, args.automate_dir, cached_only=args.cached_only)
         text = render_markdown(rows, sources, time.perf_counter() - start, args.workers)
     except SrsaError as err:
         print(f"error: {err}", file=sys.stderr)
