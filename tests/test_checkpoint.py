@@ -153,3 +153,19 @@ def test_resume_with_a_reseeded_env_and_no_saved_replay(tmp_path, env, trainer):
         np.testing.assert_array_equal(got, want)
     state, _ = trainer.iteration(state)
     assert int(np.asarray(state.iteration)[0]) == 3
+
+
+def test_policy_step_vmaps_over_stacked_policies(uninterrupted):
+    a = checkpoint.load_policy_params(uninterrupted / "checkpoints" / "1")
+    b = checkpoint.load_policy_params(uninterrupted / "checkpoints" / "3")
+    stacked = jax.tree.map(lambda x, y: jnp.stack([x, y]), a, b)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (2, 5, 6))
+    carry = jax.tree.map(lambda x: jnp.stack([x, x]), networks.init_policy_carry(5, 16))
+    start = jnp.ones((2, 5), bool)
+    _, actions = jax.vmap(networks.policy_step)(stacked, carry, obs, start)
+    for i, params in enumerate((a, b)):
+        _, single = networks.policy_step(
+            params, networks.init_policy_carry(5, 16), obs[i], start[i]
+        )
+        np.testing.assert_allclose(actions[i], single, atol=1e-6)
+    assert not np.allclose(actions[0], actions[1])

@@ -11,6 +11,7 @@ import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
 from srsa_jax.agents import checkpoint, evaluate, networks, point_mass, train
 from srsa_jax.agents.config import default_config
 from srsa_jax.config import apply_overrides
+from srsa_jax.errors import SrsaError
 
 SMALL = [
     "num_envs=64",
@@ -72,6 +73,7 @@ def test_point_mass_crosses_success_threshold(tmp_path, evaluator, sil_enabled):
         assert last["sil_replay_size"] > 0 and last["sil_active"] == 1.0
 
 
+@pytest.mark.slow  # the MJX env's first compile takes minutes on 2 CPU cores
 def test_one_iteration_on_the_insertion_env():
     envs = pytest.importorskip("envs")
     if not hasattr(envs, "make_env"):
@@ -102,3 +104,38 @@ def test_one_iteration_on_the_insertion_env():
     for name in ("policy_loss", "value_loss", "grad_norm", "reward_mean"):
         assert np.isfinite(metrics[name]).all(), name
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(jax.device_get(state.params)))
+
+
+def test_train_cli_flags_map_onto_the_learner_config():
+    from srsa_jax.cli import build_parser
+    from srsa_jax.cli.train import learner_config
+
+    parser = build_parser()
+    args = parser.parse_args(
+        [
+            "train",
+            "--task",
+            "t",
+            "--preset",
+            "cpu-smoke",
+            "--envs",
+            "4",
+            "--steps",
+            "999",
+            "--seed",
+            "3",
+            "--no-sil",
+            "--set",
+            "ppo.learning_rate=3e-4",
+            "--set",
+            "ppo.horizon=8",
+        ]
+    )
+    config = learner_config(args)
+    assert (config.num_envs, config.total_env_steps, config.seed) == (4, 999, 3)
+    assert config.sil.enabled is False and config.ppo.learning_rate == 3e-4
+    assert config.ppo.minibatch_size == 4 * 8  # clipped to one minibatch of the whole rollout
+    gpu = learner_config(parser.parse_args(["train", "--task", "t"]))
+    assert gpu.num_envs == 4096 and gpu.ppo.minibatch_size == 8192 and gpu.sil.enabled
+    with pytest.raises(SrsaError, match="unknown preset"):
+        learner_config(parser.parse_args(["train", "--task", "t", "--preset", "tpu"]))

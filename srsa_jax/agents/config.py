@@ -77,6 +77,6 @@ def presets() -> dict[str, dict]:
             "sil.capacity": 4096,
             "eval.interval": 0,
             "eval.episodes": 8,
-            "checkpoint.interval": 2,
+            "checkpoint.interval": 0,  # only at the end (each checkpoint is evaluated)
         },
     }
