@@ -13,7 +13,7 @@ its centroid and its vertices), which leave the hull, and so every support funct
 Every task of a set then compiles to models whose arrays have the same shapes; envs/insertion.py
 stacks the arrays that differ between tasks and picks one task's per env.
 
-Physics options (see PHYSICS_NOTES below for the measurements behind them) live in the env config
+Physics options (see PHYSICS_NOTES for the measurements behind them) live in the env config
 (`config.sim_dt`, `config.physics`), defaulted here by `default_physics_config()`.
 """
 
@@ -45,7 +45,24 @@ TABLE_GEOM = "table"
 PARK_DISTANCE = 10.0  # m, where spare piece slots wait
 _SPARE_HALF = 0.002  # m, half side of the spare cube
 
-PHYSICS_NOTES = """(filled in by measurement; see the module docstring of envs/insertion.py)"""
+PHYSICS_NOTES = """How the physics options were chosen (2026-12-13, 2-core CPU shared with others).
+
+Proxy runs in MuJoCo C (float64; same scene, same impedance controller and scripted insertion,
+8 episodes a setting, round8-w12-d15-c0.50-f0.5 and round8-w8-d10-c0.30-f1), then the MJX env:
+- sim_dt 1/120 (2 substeps at 60 Hz): the weld grasp let the plug sag 3-6 cm out of place under
+  the controller's pushes; 0/8 inserted. sim_dt 1/240 (4 substeps): 8/8 inserted. Kept 1/240.
+- Newton iterations at 1/240 (with the plug armature below): 1 -> 3/8 episodes blew up (qvel
+  > 1e3) and 3/8 lost the plug; 2 (ls 4) -> 2/8 lost it; 4 (ls 8) -> 0/8. Kept 4 / 8.
+- Plug free-joint armature 1e-4: without it a 20 g plug (rotational inertia ~2e-7 kg m^2) spun
+  up to 447 rad/s within 3 policy steps in float32 MJX and 2/8 C episodes blew up at 4 iterations.
+- Contact solimp (0.99, 0.999, 1 mm): penetration stays under 0.2 mm at the controller's 5 N
+  pushes (measured min contact distance -0.1 mm); the default (0.9, 0.95) let 2/8 drift at 2 iter.
+- Cone pyramidal, impratio 1, margin 0, eulerdamp off, implicitfast: the cheap MJX defaults; no
+  tunnelling seen: the controller's top speed is one 5 mm action step per 1/60 s (0.3 m/s), 1.25 mm
+  a substep, under the 3-4 mm walls of the procedural sockets.
+- max_contact_points 32: bounds the constraint rows whatever the task set's piece pairs (48 for
+  the procedural set, 4 contacts each).
+"""
 
 
 def default_physics_config() -> ml_collections.ConfigDict:

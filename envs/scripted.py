@@ -35,11 +35,12 @@ def scripted_insertion_action(env, state, align_tolerance: float = ALIGN_TOLERAN
     return jnp.clip(action, -1.0, 1.0)
 
 
-def rollout_scripted(env, task_index: int, episodes: int, seed: int):
-    """Final states of `episodes` scripted episodes of task `task_index`, all at once."""
-    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    runner = _runner(env)
-    return runner(keys, jnp.full((episodes,), task_index, dtype=jnp.int32))
+def rollout_scripted(env, task_indices, seed: int):
+    """Final states and per-step success (T, B) of scripted episodes, one per entry of
+    `task_indices` (B,), all at once."""
+    task_indices = jnp.asarray(task_indices, dtype=jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(seed), task_indices.shape[0])
+    return _runner(env)(keys, task_indices)
 
 
 _RUNNERS = {}
@@ -66,16 +67,24 @@ def _runner(env):
     return run
 
 
-def insertion_success_table(task_ids, episodes: int = 32, seed: int = 0, config=None) -> dict:
-    """Scripted success rate per task id: {task_id: fraction of episodes succeeded}.
+def insertion_success_table(
+    task_ids, episodes: int = 32, seed: int = 0, config=None, batch_size: int = 256
+) -> dict:
+    """Scripted success rate per task id: {task_id: fraction of `episodes` episodes succeeded}.
 
-    One multi-task env (one compile) serves every task; each task runs `episodes` episodes.
+    One multi-task env (one compile) runs every task's episodes side by side, `batch_size` envs
+    at a time (the last batch padded, so every batch has the same shape).
     """
     from envs.insertion import make_env
 
     env = make_env(list(task_ids), config)
-    table = {}
-    for k, task_id in enumerate(env.task_ids):
-        state, _ = rollout_scripted(env, k, episodes, seed + k)
-        table[task_id] = float(np.mean(np.asarray(state.metrics["success"])))
-    return table
+    order = np.repeat(np.arange(env.num_tasks), episodes)
+    successes = []
+    for start in range(0, len(order), batch_size):
+        chunk = order[start : start + batch_size]
+        padded = np.concatenate([chunk, np.zeros(batch_size - len(chunk), dtype=chunk.dtype)])
+        size = min(batch_size, len(order))
+        state, _ = rollout_scripted(env, padded[:size], seed + start)
+        successes.append(np.asarray(state.metrics["success"])[: len(chunk)])
+    success = np.concatenate(successes)
+    return {t: float(success[order == k].mean()) for k, t in enumerate(env.task_ids)}
