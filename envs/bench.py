@@ -28,6 +28,7 @@ from mujoco import mjx
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computation)
 from envs import controller as ctl
+from envs import scene
 from envs.insertion import default_config, make_env
 from srsa_jax.config import apply_overrides
 from srsa_jax.errors import SrsaError
@@ -144,11 +145,16 @@ def breakdown(env, batch: int, seed: int, warm_steps: int = 8) -> dict:
     def kinematics(m, d):
         return mjx.com_pos(m, mjx.kinematics(m, d))
 
+    # The env's own position stage and collision where envs.scene has them (its batched
+    # mesh-mesh collision), else MJX's.
+    collide = getattr(scene, "batched_collision", mjx.collision)
+    fwd_position = getattr(scene, "fwd_position", mjx.fwd_position)
+
     def collision(m, d):
-        return mjx.collision(m, d)
+        return collide(m, d)
 
     def position_stage(m, d):
-        return mjx.fwd_position(m, d)
+        return fwd_position(m, d)
 
     def controller(m, d):
         pos, quat = ctl.fingertip_pose(d, robot)
@@ -169,7 +175,7 @@ def breakdown(env, batch: int, seed: int, warm_steps: int = 8) -> dict:
 
     # Pieces later in the pipeline need the earlier stages' outputs as their input.
     staged = _block(
-        jax.jit(per_env(lambda m, d: mjx.fwd_velocity(m, mjx.fwd_position(m, d))))(task_index, data)
+        jax.jit(per_env(lambda m, d: mjx.fwd_velocity(m, fwd_position(m, d))))(task_index, data)
     )
     ctrl = jax.jit(per_env(controller))(task_index, staged)
     actuated = staged.replace(ctrl=ctrl)

@@ -339,7 +339,7 @@ def render_policy(
 
         strip = strip_image(frames[0], cfg.strip_frames, cfg.strip_downscale)
         strip_path = Path(png)
-        atomic_write_bytes(strip_path, imageio.imwrite("<bytes>", strip, extension=".png"))
+        atomic_write_bytes(strip_path, imageio.imwrite("<bytes>", strip, format="png"))
     return RenderResult(
         video=out,
         strip=strip_path,
