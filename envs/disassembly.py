@@ -15,8 +15,12 @@ recorded action is a valid policy action in [-1, 1] passed through the same impe
 
 Within a phase the waypoint follows a smoothstep in time over the first `move_fraction` of the
 phase and then holds. The action is the waypoint error over the action scales (a gain of 1 makes
-the impedance target the waypoint itself), its translation and rotation parts each scaled down as
-a whole when they exceed 1, so the direction is kept.
+the impedance target the waypoint itself), its translation and rotation parts each scaled down
+as a whole when they exceed 1, so the direction is kept. The env's controller puts its target one
+action scale ahead of the fingertip, which the damped impedance follows at about kp * scale / kd
+(about 1.3 mm and 0.1 deg a policy step at the default gains), so far waypoints saturate the
+action and are reached late, or, for the random pose, not within the phase. Measured on the easy
+procedural task (depth 15 mm, lift 45 mm): 42 mm of lift by the end of the lift phase.
 
 At every step t (before its action) the fingertip pose, joint positions, plug pose and the action
 a_t are recorded, so trajectory step t holds (s_t, a_t). A trajectory is kept when it succeeded:
@@ -69,7 +73,9 @@ def default_config() -> ml_collections.ConfigDict:
     cfg.hold_tolerance = 0.01  # m the plug may slip in the hand and still count as held
     cfg.oversample = 1.28  # envs per trajectory wanted (128 envs for 100 trajectories)
     cfg.max_rounds = 3  # rollouts per task at most while successes are short
-    cfg.tasks_per_call = 1  # tasks rolled out side by side in one call (raise on a GPU)
+    # Tasks rolled out side by side in one call; 0 = automatic (1 on CPU, 64 on an accelerator,
+    # i.e. 8192 envs for 100 trajectories a task).
+    cfg.tasks_per_call = 0
     cfg.env = disassembly_env_config()
     return cfg
 
@@ -367,7 +373,8 @@ def collect_disassembly(
         raise SrsaError(f"the env passed to collect_disassembly lacks tasks {missing[:3]}")
     rollout = make_rollout(env, cfg)
     per_task = envs_per_task(num_trajectories, cfg)
-    group = max(1, min(int(cfg.tasks_per_call), len(pending)))
+    group = int(cfg.tasks_per_call) or (1 if jax.default_backend() == "cpu" else 64)
+    group = max(1, min(group, len(pending)))
     started = time.perf_counter()
     finished = 0
 

@@ -21,7 +21,7 @@ def register(subparsers) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--tasks-per-call", type=int, default=None,
-        help="tasks rolled out side by side in one call (default 1; raise on a GPU)",
+        help="tasks rolled out side by side in one call (default: 1 on CPU, 64 on a GPU)",
     )  # fmt: skip
     parser.add_argument("--automate-dir", default=None, help="the AutoMate directory")
     parser.add_argument(
