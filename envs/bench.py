@@ -8,7 +8,7 @@ policy steps/s, physics steps/s (policy steps times substeps), compile times, de
 
   --profile DIR   a jax.profiler trace of one timed call at the largest batch (TensorBoard's
                   profile plugin or Perfetto read it)
-  --breakdown     times, separately and at the largest batch, the pieces of one physics substep
+  --breakdown     times, separately and at the last batch size, the pieces of one physics substep
                   (each jitted and vmapped like the env): kinematics, collision detection, the
                   rest of the position stage, the controller (Jacobian, mass matrix, torque),
                   the constraint solve with acceleration and integration, and the whole substep
@@ -22,7 +22,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
@@ -87,7 +86,10 @@ def make_runner(env, steps: int):
     return run
 
 
-def bench_batch(env, batch: int, steps: int, seed: int, profile_dir: str | None = None) -> dict:
+def bench_batch(
+    env, batch: int, steps: int, seed: int, profile_dir: str | None = None
+) -> tuple[dict, object]:
+    """(row of numbers, the env states after the last timed call)."""
     reset = jax.vmap(env.reset)
     keys = jax.random.split(jax.random.PRNGKey(seed), batch)
     reset_c, reset_compile = _compile(reset, keys)
@@ -97,12 +99,15 @@ def bench_batch(env, batch: int, steps: int, seed: int, profile_dir: str | None 
     _block(run_c(state, jax.random.PRNGKey(seed + 2)))  # warm
     seconds = _timed(run_c, state, jax.random.PRNGKey(seed + 3), repeats=2)
     if profile_dir:
-        with jax.profiler.trace(profile_dir):
-            _block(run_c(state, jax.random.PRNGKey(seed + 4)))
+        try:
+            with jax.profiler.trace(profile_dir):
+                _block(run_c(state, jax.random.PRNGKey(seed + 4)))
+        except Exception as err:  # the profiler is optional: keep the numbers
+            print(f"profile not written ({type(err).__name__}: {err})", file=sys.stderr)
     final = _block(run_c(state, jax.random.PRNGKey(seed + 5)))
     finite = bool(np.all(np.isfinite(np.asarray(final.obs["privileged_state"]))))
     policy_sps = batch * steps / seconds
-    return {
+    row = {
         "batch": batch,
         "steps": steps,
         "seconds": round(seconds, 4),
@@ -114,24 +119,20 @@ def bench_batch(env, batch: int, steps: int, seed: int, profile_dir: str | None 
         "finite": finite,
         "memory": memory_stats(),
     }
+    return row, final
 
 
 # ----------------------------------------------------------------------------- breakdown
 
 
-def breakdown(env, batch: int, seed: int, warm_steps: int = 8) -> dict:
-    """Seconds per vmapped call of each piece of one physics substep, at `batch` envs in contact.
+def breakdown(env, state) -> dict:
+    """Seconds per vmapped call of each piece of one physics substep on a batch of env states
+    (those the benchmark's random actions reached).
 
     Each piece is its own jitted function of the same batch of states, so the sum of the pieces
     need not equal the whole substep (XLA fuses across pieces inside one jit).
     """
-    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
-    state = jax.jit(jax.vmap(env.reset))(keys)
-    # A few steps pressing down, so the plug is in contact with the socket.
-    push = jnp.zeros((batch, 6)).at[:, 2].set(-1.0)
-    step = jax.jit(jax.vmap(env.step))
-    for _ in range(warm_steps):
-        state = step(state, push)
+    batch = int(state.reward.shape[0])
     data = _block(state.pipeline_state)
     task_index = state.info["task_index"]
     robot, gains = env.index.robot, env.gains
@@ -173,29 +174,25 @@ def breakdown(env, batch: int, seed: int, warm_steps: int = 8) -> dict:
             m, d, lambda mm, dd: ctl.control(mm, dd, robot, gains, pos + 0.001, quat)
         )
 
-    # Pieces later in the pipeline need the earlier stages' outputs as their input.
-    staged = _block(
-        jax.jit(per_env(lambda m, d: mjx.fwd_velocity(m, fwd_position(m, d))))(task_index, data)
-    )
-    ctrl = jax.jit(per_env(controller))(task_index, staged)
-    actuated = staged.replace(ctrl=ctrl)
-    pieces = {
-        "kinematics": (kinematics, data),
-        "collision": (collision, staged),
-        "position_stage": (position_stage, data),
-        "controller": (controller, staged),
-        "solve_integrate": (solve, actuated),
-        "substep": (substep, data),
-    }
     out = {"batch": batch, "contacts_active": None, "seconds": {}, "compile_s": {}}
-    ncon = np.asarray(staged._impl.contact.dist) if hasattr(staged, "_impl") else None
-    if ncon is not None:
-        out["contacts_active"] = round(float(np.mean(np.sum(ncon < 0.0, axis=-1))), 2)
-    for name, (fn, arg) in pieces.items():
+
+    def measure(name, fn, arg):
         compiled, compile_s = _compile(per_env(fn), task_index, arg)
-        _block(compiled(task_index, arg))
+        result = _block(compiled(task_index, arg))
         out["seconds"][name] = _timed(compiled, task_index, arg, repeats=5)
         out["compile_s"][name] = round(compile_s, 2)
+        return result
+
+    # In pipeline order: each piece's input is the output of the stages before it.
+    measure("kinematics", kinematics, data)
+    positioned = measure("position_stage", position_stage, data)
+    staged = _block(jax.jit(per_env(mjx.fwd_velocity))(task_index, positioned))
+    measure("collision", collision, staged)
+    ctrl = measure("controller", controller, staged)
+    measure("solve_integrate", solve, staged.replace(ctrl=ctrl))
+    measure("substep", substep, data)
+    dist = np.asarray(staged._impl.contact.dist)
+    out["contacts_active"] = round(float(np.mean(np.sum(dist < 0.0, axis=-1))), 2)
     whole = out["seconds"]["substep"]
     out["fraction_of_substep"] = {
         k: round(v / whole, 3) for k, v in out["seconds"].items() if k != "substep"
@@ -278,7 +275,7 @@ def main(argv=None) -> int:
     rows = []
     for k, batch in enumerate(batches):
         profile_dir = args.profile if (args.profile and k == len(batches) - 1) else None
-        row = bench_batch(env, batch, args.steps, args.seed, profile_dir)
+        row, final = bench_batch(env, batch, args.steps, args.seed, profile_dir)
         rows.append(row)
         print(
             f"batch {batch}: {row['physics_steps_per_s']:,.0f} physics steps/s "
@@ -301,7 +298,7 @@ def main(argv=None) -> int:
         "rows": rows,
     }
     if args.breakdown:
-        b = breakdown(env, max(batches), args.seed)
+        b = breakdown(env, final)  # at the last batch size
         print()
         print(_breakdown_table(b))
         result["breakdown"] = b
