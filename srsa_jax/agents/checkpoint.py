@@ -76,6 +76,16 @@ def _to_host(tree):
     return jax.tree.map(np.asarray, jax.device_get(tree))
 
 
+def _placeholder_empty(tree):
+    """Orbax cannot save zero-size arrays (mjx.Data has some): store a 1-element stand-in; the
+    real empty array comes back from a fresh state on restore."""
+    return jax.tree.map(lambda x: np.zeros((1,), x.dtype) if np.size(x) == 0 else x, tree)
+
+
+def _restore_empty(restored, reference):
+    return jax.tree.map(lambda r, f: f if np.size(f) == 0 else r, restored, reference)
+
+
 class CheckpointStore:
     """The checkpoints of one run: the last `keep` full states plus the best policy."""
 
@@ -129,7 +139,7 @@ class CheckpointStore:
         self._manager.save(
             step,
             args=ocp.args.Composite(
-                state=ocp.args.StandardSave(_to_host(saved)),
+                state=ocp.args.StandardSave(_placeholder_empty(_to_host(saved))),
                 policy=ocp.args.StandardSave(policy),
                 meta=ocp.args.JsonSave(_jsonable(full_meta)),
             ),
@@ -160,17 +170,18 @@ class CheckpointStore:
         saved come from a fresh init (env re-seeded from `seed` and the iteration)."""
         step = self.latest_step()
         fresh = trainer.init_state(seed)
-        target = self._saved_part(fresh)
+        target = _to_host(self._saved_part(fresh))
         try:
             restored = self._manager.restore(
                 step,
-                args=ocp.args.Composite(state=ocp.args.StandardRestore(_to_host(target))),
+                args=ocp.args.Composite(state=ocp.args.StandardRestore(_placeholder_empty(target))),
             ).state
         except (ValueError, KeyError, TypeError) as err:
             raise SrsaError(
                 f"checkpoint {self.directory / str(step)} does not match this run's config or "
                 f"device count ({err}); resume with the config it was saved with"
             ) from err
+        restored = _restore_empty(restored, target)
         iteration = int(np.asarray(restored.iteration)[0])
         if not self.save_env_state:
             restored = restored.replace(

@@ -33,6 +33,9 @@ class PointMassState:
     velocity: jax.Array  # [2]
     goal: jax.Array  # [2]
     success: jax.Array  # scalar float, latched
+    # [0]: empty, like mjx.Data.act of a model without actuator states, so that the learner's
+    # checkpoints are tested against zero-size arrays (orbax cannot save them as they are).
+    actuator_state: jax.Array
 
 
 class PointMass(Env):
@@ -48,6 +51,7 @@ class PointMass(Env):
             velocity=jnp.zeros(2),
             goal=jax.random.uniform(key_goal, (2,), minval=-arena, maxval=arena),
             success=jnp.zeros(()),
+            actuator_state=jnp.zeros((0,)),
         )
         zero = jnp.zeros(())
         metrics = {"success": zero, "distance": self._distance(sim)}
