@@ -22,7 +22,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -88,10 +87,6 @@ def preset_config(preset: str) -> ConfigDict:
         "full": (),
     }[preset]
     return cfg
-
-
-def gpu_hours(preset: str) -> str:
-    return "minutes (CPU)" if preset != "full" else "see docs/reproducing.md"
 
 
 # ----------------------------------------------------------------------------- the point-mass world
@@ -372,8 +367,7 @@ def disassembly_dataset(task_ids: Sequence[str], cache: Path, cfg: ConfigDict) -
     from envs.disassembly import collect_disassembly
 
     out = cache / "disassembly"
-    collect_disassembly(list(task_ids), out, num_trajectories=int(cfg.disassembly_trajectories),
-                        steps=32 if cfg.preset != "full" else 128)
+    collect_disassembly(list(task_ids), out, num_trajectories=int(cfg.disassembly_trajectories))
     return out
 
 
@@ -517,10 +511,6 @@ def run_main(fn, name: str, description: str, argv=None) -> int:
 
 def quiet(*_args, **_kwargs) -> None:
     pass
-
-
-def verbose() -> Callable:
-    return print if os.environ.get("SRSA_QUIET") != "1" else quiet
 
 
 def plot(fn, *args, **kwargs):

@@ -1,7 +1,8 @@
 """Every experiment runs end to end at the "test" size (the point-mass world: real learner,
 library, transfer matrix, predictor F and retrieval) and writes its table, raw numbers and plot;
-artefacts are built once and shared. The insertion-env smoke preset of one experiment is the slow
-test."""
+artefacts are built once per session (shared with test_adapt and test_continual). Retrieval and
+library size run by default; adaptation + ablations, continual and the insertion-env smoke preset
+are marked slow."""
 
 import json
 import sys
@@ -56,6 +57,7 @@ def test_retrieval(shared):
             assert all(v <= o + 1e-9 for v, o in zip(values, oracle[split], strict=True)), method
 
 
+@pytest.mark.slow  # ~10 adaptation runs: about 2 minutes of CPU
 def test_adaptation_and_ablations(shared):
     cache, out, art = shared
     adaptation.run("test", out, cache=cache, print_fn=common.quiet)
@@ -77,6 +79,7 @@ def test_adaptation_and_ablations(shared):
     ]
 
 
+@pytest.mark.slow  # two continual runs with a library transfer matrix: about 1 minute of CPU
 def test_continual(shared):
     cache, out, _ = shared
     continual.run("test", out, cache=cache, print_fn=common.quiet)
@@ -86,17 +89,17 @@ def test_continual(shared):
     assert {"geometry", "srsa"} <= methods
 
 
-def test_library_size(shared):
+def test_library_size_from_its_command_line(shared, capsys):
     cache, out, art = shared
-    library_size.run("test", out, cache=cache, print_fn=common.quiet)
-    text, data = _report(out, "library_size")
-    assert set(data["values"]) == {str(s) for s in art.world.preset.library_sizes}
-
-
-def test_main_parses_presets(shared, capsys):
-    cache, out, _ = shared
     assert library_size.main(["--preset", "test", "--out", str(out), "--cache", str(cache)]) == 0
     assert "library_size.md" in capsys.readouterr().out
+    text, data = _report(out, "library_size")
+    assert set(data["values"]) == {str(s) for s in art.world.preset.library_sizes}
+    # The retrieved skill's success never beats the best skill of the whole prior set.
+    (target,) = art.split(0).test
+    best = max(art.matrix.entry(s, target) for s in art.split(0).train)
+    assert all(v <= best + 1e-9 for by_target in data["values"].values()
+               for v in by_target[target])
 
 
 @pytest.mark.slow
