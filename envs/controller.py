@@ -115,7 +115,10 @@ def gains_from_config(config) -> ImpedanceGains:
         null_kd=jnp.float32(config.null_kd),
         nominal_qpos=jnp.asarray(panda.NOMINAL_QPOS, dtype=jnp.float32),
         torque_limit=jnp.asarray(panda.TORQUE_LIMITS, dtype=jnp.float32),
-        grip_squeeze=jnp.float32(config.grip_squeeze),
+        # With the weld grasp the pads do not collide: fingers rest at the plug's width.
+        grip_squeeze=jnp.float32(
+            config.grip_squeeze if config.physics.grasp == "friction" else 0.0
+        ),
     )
 
 
