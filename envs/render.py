@@ -13,6 +13,7 @@ imported before (`_use_gl_backend`). EGL works on GPU machines and, through Mesa
 driver, on CPU machines; OSMesa needs libosmesa6.
 """
 
+import copy
 import dataclasses
 import functools
 import importlib
@@ -45,9 +46,9 @@ def default_config() -> ml_collections.ConfigDict:
     cfg = ml_collections.ConfigDict()
     cfg.width = 640
     cfg.height = 480
-    cfg.camera_distance = 0.36  # m from the look-at point
+    cfg.camera_distance = 0.3  # m from the look-at point
     cfg.camera_azimuth = 140.0  # deg
-    cfg.camera_elevation = -22.0  # deg
+    cfg.camera_elevation = -18.0  # deg
     cfg.lookat_height = 0.04  # m above the socket origin
     cfg.strip_frames = STRIP_FRAMES
     cfg.strip_downscale = 2  # strip frames are this many times smaller than the video's
@@ -113,10 +114,15 @@ def gl_backend() -> str:
 
 
 def make_renderer(model, height: int, width: int):
-    """mujoco.Renderer of `model`, its offscreen buffer grown to the frame size if needed."""
+    """mujoco.Renderer of a copy of `model` with a brighter headlight and an offscreen buffer of
+    at least the frame size."""
     import mujoco
 
     backend = gl_backend()
+    model = copy.copy(model)  # the caller's model keeps its visual settings
+    headlight = model.vis.headlight
+    headlight.ambient[:] = np.maximum(headlight.ambient, 0.35)
+    headlight.diffuse[:] = np.maximum(headlight.diffuse, 0.55)
     model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), int(width))
     model.vis.global_.offheight = max(int(model.vis.global_.offheight), int(height))
     try:

@@ -51,7 +51,9 @@ def test_render_writes_a_video_of_every_step(rendered):
     import imageio.v2 as imageio
 
     assert rendered.video.is_file() and rendered.video.stat().st_size > 1000
-    frames = np.stack(list(imageio.get_reader(rendered.video)))
+    with imageio.get_reader(rendered.video) as reader:
+        # iter_data: list(reader) would size itself from the reader's length, which is inf.
+        frames = np.stack([frame for frame in reader.iter_data()])
     assert frames.shape == (STEPS + 1, HEIGHT, WIDTH, 3)
     # Not a blank image: the scene has texture and the robot.
     assert frames[0].std() > 10.0
