@@ -110,3 +110,14 @@ def test_resumes_between_batches(tmp_path, tmp_path_factory):
     cfg.batch = 2
     with pytest.raises(SrsaError, match="other tasks or settings"):
         run()
+
+
+def test_cli_needs_disassembly_paths_for_srsa(tmp_path):
+    from srsa_jax.cli import build_parser
+
+    args = build_parser().parse_args(
+        ["continual", "--tasks", "smoke", "--initial", "2", "--batch", "1", "--out",
+         str(tmp_path)]
+    )
+    with pytest.raises(SrsaError, match="--dataset"):
+        args.func(args)

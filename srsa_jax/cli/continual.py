@@ -28,6 +28,11 @@ def register(subparsers) -> None:
                         help="geometry retrieval while the library holds fewer skills")
     parser.add_argument("--dataset", type=Path, required=False, default=None,
                         help="disassembly paths of every task (<DIR>/<id>.npz), for features")
+    parser.add_argument("--features", type=Path, default=None,
+                        help="feature encoders trained on the same task set (srsa features "
+                             "train); default: trained here into <out>/features")
+    parser.add_argument("--features-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="feature config override when training them here (repeatable)")
     parser.add_argument("--transfer-episodes", type=int, default=100)
     parser.add_argument("--automate-dir", default=None)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -61,8 +66,13 @@ def run(args: argparse.Namespace) -> int:
         if args.dataset is None:
             raise SrsaError("--strategy srsa needs --dataset DIR with every task's disassembly "
                             "paths (srsa disassembly) for the task features")
-        features = adapt.PipelineFeatures(task_ids, args.dataset, cache_dir=args.out / "features",
-                                          automate_dir=args.automate_dir)
+        from srsa_jax.config import apply_overrides
+        from srsa_jax.features import pipeline
+
+        features = adapt.PipelineFeatures(
+            task_ids, args.dataset, apply_overrides(pipeline.default_config(), args.features_set),
+            cache_dir=args.features or args.out / "features", automate_dir=args.automate_dir,
+        )
     library = SkillLibrary(args.library) if args.library is not None else None
     result = continual.run_continual(task_ids, args.out, cfg, library=library,
                                      features=features)
