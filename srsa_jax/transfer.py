@@ -415,12 +415,14 @@ def evaluate_transfer(
     on_chunk: Callable[[int, TransferResult], None] | None = None,
     progress: Callable[[ProgressInfo], None] | None = None,
     write_outputs: bool = True,
+    target_indices: Sequence[int] | None = None,
 ) -> TransferResult:
     """Runs every source on every target for `episodes` episodes (resuming `out_dir`'s run).
 
-    `env` is a multi-task env over exactly `target_ids`, in that order (`reset_task(key, i)` for
-    target i). With `out_dir`, the matrix file is rewritten atomically after every chunk, then
-    `on_chunk(chunk_number, partial_result)` is called (a test hook; raising there interrupts).
+    `env` is a multi-task env whose task `target_indices[t]` (default t) is target t:
+    `reset_task(key, index)`. With `out_dir`, the matrix file is rewritten atomically after every
+    chunk, then `on_chunk(chunk_number, partial_result)` is called (a test hook; raising there
+    interrupts the run, which the next call resumes).
     """
     if not sources:
         raise SrsaError("no source policies to evaluate: the library has no usable entries")
@@ -429,10 +431,17 @@ def evaluate_transfer(
     if episodes < 1:
         raise SrsaError(f"episodes {episodes} must be at least 1")
     policy = policy or default_policy_fns()
+    env_task_index = np.arange(len(target_ids), dtype=np.int32)
+    if target_indices is not None:
+        env_task_index = np.asarray(target_indices, dtype=np.int32)
+        if env_task_index.shape != (len(target_ids),):
+            raise SrsaError(f"{len(target_indices)} target indices for {len(target_ids)} targets")
     episode_length = int(episode_length or episode_length_of(env))
     mesh = local_mesh(devices)
     num_sources, num_targets = len(sources), len(target_ids)
     identity = _run_identity(sources, target_ids, seed, episode_length, _env_config_of(env))
+    if target_indices is not None and env_task_index.tolist() != list(range(len(target_ids))):
+        identity["target_indices"] = env_task_index.tolist()
     matrix_path = Path(out_dir) / MATRIX_FILE if out_dir is not None else None
 
     success_sum = np.zeros((num_sources, num_targets), np.int64)
@@ -485,7 +494,7 @@ def evaluate_transfer(
             )
         outcome = rollout(
             params_cache[key],
-            jax.device_put(plan.target_index, slot_sharding),
+            jax.device_put(env_task_index[plan.target_index], slot_sharding),
             jax.device_put(plan.episode_index, slot_sharding),
             seed_array,
         )
@@ -706,9 +715,17 @@ def evaluate_single(
     chunk_size: int = 4096,
     **kwargs,
 ) -> PairEvaluation:
-    """One policy on one task, with the seeding of the transfer matrix (its diagonal entry)."""
+    """One policy on one task, with the seeding of the transfer matrix (its diagonal entry).
+
+    `env` may be a multi-task env holding `task_id` (in its `task_ids`); else it is taken to be a
+    single-task env of `task_id`. On the matrix's own env the result equals its diagonal entry
+    exactly; on a single-task env it can differ where the env's physics is not bitwise the same
+    for a task alone and among others.
+    """
     if env is None:
         env = (env_factory or default_env_factory)([task_id])
+    env_ids = list(getattr(env, "task_ids", None) or [])
+    target_indices = [env_ids.index(task_id)] if task_id in env_ids else [0]
     result = evaluate_transfer(
         [Source(task_id, params)],
         [task_id],
@@ -719,6 +736,7 @@ def evaluate_single(
         env=env,
         policy=policy,
         write_outputs=False,
+        target_indices=target_indices,
         **kwargs,
     )
     low, high = result.interval()

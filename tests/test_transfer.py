@@ -218,6 +218,12 @@ def test_diagonal_equals_single_pair_evaluation():
         assert single.episodes == 16
         assert single.mean_return == pytest.approx(matrix.mean_return[i, i], rel=1e-6)
         assert single.interval[0] <= single.rate <= single.interval[1]
+        # The same pair on the matrix's own multi-task env (the task found by id, not index 0).
+        on_matrix_env = transfer.evaluate_single(
+            toy_params(task_id), task_id, 16, 11, env=ToyMultiTaskEnv(TOY_IDS), policy=TOY_POLICY
+        )
+        assert on_matrix_env.successes == matrix.success_sum[i, i]
+        assert on_matrix_env.mean_return == pytest.approx(matrix.mean_return[i, i], rel=1e-6)
 
 
 def test_same_policy_twice_in_one_chunk_gives_identical_rows():
@@ -372,11 +378,12 @@ def test_transfer_matrix_from_a_library_skips_bad_entries(tmp_path):
 
 @pytest.mark.slow
 def test_real_env_and_learner_matrix_resume_and_diagonal(tmp_path):
-    """3 procedural smoke tasks x 3 random real policies (saved as real checkpoints), 8 episodes."""
+    """3 procedural smoke tasks x 3 random real policies (saved as real checkpoints), 8 episodes.
+
+    About 17 minutes on 2 busy CPU cores (three compiles of the real env's episode)."""
     from test_library import save_tiny_policy
 
     from envs import make_env
-    from srsa_jax.agents.evaluate import evaluate_policy
     from srsa_jax.library import SkillLibrary
     from srsa_jax.tasks import SMOKE_TASK_IDS
 
@@ -411,9 +418,19 @@ def test_real_env_and_learner_matrix_resume_and_diagonal(tmp_path):
     assert resumed.return_sum.tobytes() == whole.return_sum.tobytes()
     assert np.isfinite(whole.return_sum).all() and len(np.unique(whole.return_sum)) == 9
     for i, task_id in enumerate(ids):
-        single = evaluate_policy(make_env([task_id]), library.load_policy_params(task_id), 8, 0)
+        single = transfer.evaluate_single(
+            library.load_policy_params(task_id), task_id, 8, 0, env=env, chunk_size=8
+        )
         assert single.successes == whole.success_sum[i, i]
-        assert single.mean_return == pytest.approx(whole.mean_return[i, i], rel=1e-4, abs=1e-4)
+        assert single.mean_return == pytest.approx(whole.mean_return[i, i], rel=1e-5)
+    # evaluate_policy's single-task env starts every episode where the matrix does.
+    alone = make_env([ids[1]])
+    keys = jnp.stack([transfer.episode_reset_key(0, e) for e in range(2)])
+    among = jax.jit(jax.vmap(env.reset_task))(keys, jnp.array([1, 1]))
+    first = jax.jit(jax.vmap(alone.reset))(
+        jnp.stack([jax.random.fold_in(jax.random.PRNGKey(0), e) for e in range(2)])
+    )
+    np.testing.assert_allclose(among.pipeline_state.qpos, first.pipeline_state.qpos, atol=1e-5)
 
 
 def test_cli_transfer_matrix_writes_outputs_and_resumes(tmp_path, monkeypatch, capsys):
