@@ -112,6 +112,29 @@ def main(argv=None) -> int:
         args.seed,
     )
 
+    class _WarmedUp(Exception):
+        pass
+
+    def stop_after_first_chunk(chunk_number, partial):
+        raise _WarmedUp
+
+    # Warm-up: the first chunk compiles the rollout (cached per env), then the timed run.
+    warm_start = time.perf_counter()
+    try:
+        evaluate_transfer(
+            sources,
+            target_ids,
+            args.episodes,
+            args.seed,
+            args.chunk,
+            None,
+            env=env,
+            on_chunk=stop_after_first_chunk,
+            write_outputs=False,
+        )
+    except _WarmedUp:
+        pass
+    first_chunk_s = time.perf_counter() - warm_start
     progress = []
     result = evaluate_transfer(
         sources,
@@ -124,8 +147,7 @@ def main(argv=None) -> int:
         progress=progress.append,
         write_outputs=False,
     )
-    first_chunk_s = progress[0].elapsed_s if progress else float("nan")
-    steady = progress[-1].episodes_per_s if len(progress) > 1 else result.episodes_per_s
+    steady = result.episodes_per_s
     length = int(env_config.episode_length)
     hours = TARGET_EPISODES / steady / 3600.0 if steady > 0 else float("inf")
     device = jax.devices()[0]
@@ -141,7 +163,7 @@ def main(argv=None) -> int:
         "chunk": args.chunk,
         "chunks": len(progress),
         "env_build_s": round(build_s, 2),
-        "first_chunk_s": round(first_chunk_s, 2),
+        "compile_and_first_chunk_s": round(first_chunk_s, 2),
         "wall_s": round(result.wall_s, 2),
         "pair_episodes_per_s": round(steady, 2),
         "policy_steps_per_s": round(steady * length, 1),
@@ -154,7 +176,7 @@ def main(argv=None) -> int:
         f"transfer matrix {args.sources} x {args.targets} pairs x {args.episodes} episodes of "
         f"{length} steps on {record['devices']} {record['device']}: "
         f"{steady:,.1f} pair-episodes/s steady ({steady * length:,.0f} policy steps/s), "
-        f"first chunk {first_chunk_s:.1f} s (compile), wall {result.wall_s:.1f} s; "
+        f"compile + first chunk {first_chunk_s:.1f} s, timed run {result.wall_s:.1f} s; "
         f"100 x 100 x 1000 would take {hours:.2f} h"
     )
     print(json.dumps(record))
