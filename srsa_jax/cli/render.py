@@ -35,7 +35,10 @@ def run(args: argparse.Namespace) -> int:
     from envs.insertion import default_config, make_env
     from srsa_jax.tasks import get_task
 
-    render.gl_backend()  # a clear error before building and compiling the env
+    # Clear errors before building and compiling the env.
+    render.gl_backend()
+    if args.policy != "scripted" and not Path(args.policy).exists():
+        render.resolve_policy(None, args.policy)  # raises the no-such-checkpoint error
     cfg = render.default_config()
     if args.width:
         cfg.width = args.width
