@@ -107,7 +107,7 @@ def test_open_hole_reports_a_cut_into_real_material():
     opened = decompose.open_hole([peg.vertices], walls, 0.018, 1e-4, socket_points=real_surface)
     assert opened.overlap_after <= 1e-9
     assert opened.opening == pytest.approx(0.0003, abs=2e-5)
-    assert opened.cuts == 4  # the four walls; the floor is below the peg
+    assert opened.cuts >= 4  # the four walls (more when split); the floor is below the peg
 
 
 def test_clip_piece_keeps_the_half_space():
@@ -261,7 +261,7 @@ def test_importer_builds_a_task(fast_builds, asset_id):
     )
     assert 0.004 < task.insertion_depth < 0.08  # REFERENCES.md: 6-71 mm over the 100
     assert 1 <= len(task.plug_pieces) <= automate.MAX_PLUG_PIECES
-    assert 1 <= len(task.socket_pieces) <= automate.MAX_SOCKET_PIECES
+    assert 1 <= len(task.socket_pieces) <= automate.MAX_OPENED_SOCKET_PIECES
     assert all(4 <= len(p) <= 32 for p in task.plug_pieces + task.socket_pieces)
     worst = insertion_overlap(task.plug_pieces, task.socket_pieces, task.insertion_depth)
     assert worst <= 2e-4

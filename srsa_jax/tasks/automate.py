@@ -26,10 +26,11 @@ from srsa_jax.tasks.meshio import content_hash, mesh_from_obj_bytes, read_mesh_b
 from srsa_jax.tasks.overlap import insertion_overlap_details
 
 # Bump when anything below changes what a task contains: it is part of the cache key.
-AUTOMATE_VERSION = "2"
+AUTOMATE_VERSION = "4"
 FINGERTIP_OFFSET = 0.1034  # m along the hand's local z, hand frame to fingertip-centre frame
 MAX_PLUG_PIECES = 8
-MAX_SOCKET_PIECES = 16
+MAX_SOCKET_PIECES = 16  # from coacd; hole opening may split up to MAX_OPENED_SOCKET_PIECES
+MAX_OPENED_SOCKET_PIECES = 20
 OVERLAP_TOLERANCE = 2e-4  # m
 DEFAULT_DENSITY = 8000.0
 DEFAULT_FRICTION = 0.5
@@ -268,7 +269,7 @@ def _cache_key(plug_bytes: bytes, socket_bytes: bytes, grasp: np.ndarray, info: 
         {
             "grasp": [float(v) for v in grasp],
             "info": info,
-            "pieces": [MAX_PLUG_PIECES, MAX_SOCKET_PIECES],
+            "pieces": [MAX_PLUG_PIECES, MAX_SOCKET_PIECES, MAX_OPENED_SOCKET_PIECES],
             "tolerance": OVERLAP_TOLERANCE,
             "versions": [AUTOMATE_VERSION, DECOMPOSE_VERSION],
         },
@@ -277,8 +278,11 @@ def _cache_key(plug_bytes: bytes, socket_bytes: bytes, grasp: np.ndarray, info: 
     return content_hash(plug_bytes, socket_bytes, settings)
 
 
-def build_automate_task(asset_id: str, root: str | os.PathLike | None = None) -> AutomateBuild:
-    """The AutoMate task `asset_id` and its build record, from the cache when it is there."""
+def build_automate_task(
+    asset_id: str, root: str | os.PathLike | None = None, cached_only: bool = False
+) -> AutomateBuild:
+    """The AutoMate task `asset_id` and its build record, from the cache when it is there
+    (`cached_only`: SrsaError instead of building)."""
     start = time.perf_counter()
     root = resolve_root(root)
     plug_path, socket_path = _asset_paths(asset_id, root)
@@ -300,6 +304,8 @@ def build_automate_task(asset_id: str, root: str | os.PathLike | None = None) ->
     cached = _load_cached(asset_id, meta_path, npz_path, start)
     if cached is not None:
         return cached
+    if cached_only:
+        raise SrsaError(f"AutoMate task {asset_id} is not in the cache {folder} yet")
 
     plug = mesh_from_obj_bytes(plug_bytes, plug_path)
     socket = mesh_from_obj_bytes(socket_bytes, socket_path)
@@ -316,6 +322,7 @@ def build_automate_task(asset_id: str, root: str | os.PathLike | None = None) ->
         OVERLAP_TOLERANCE,
         socket_points=socket_points,
         plug_points=plug_points,
+        max_socket_pieces=MAX_OPENED_SOCKET_PIECES,
     )
     fingertip = fingertip_pose_from_hand(grasps[asset_id])
     volume = abs(float(plug.volume)) if plug.is_volume else float(plug.convex_hull.volume)

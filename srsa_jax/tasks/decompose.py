@@ -421,6 +421,28 @@ def _apply_cut(pieces, index, normal, offset) -> bool:
     return False
 
 
+def _lost_depth(original, final, points, tol: float = 1e-6) -> float:
+    """Real surface points covered by an original piece but by no final piece: how far the
+    deepest lies outside the final pieces (largest face-plane distance, a lower bound)."""
+    if points is None or len(points) == 0:
+        return 0.0
+    covered = np.zeros(len(points), bool)
+    for piece in original:
+        covered |= _inside(points, piece, tol)
+    lost = points[covered]
+    for piece in final:
+        if len(lost) == 0:
+            return 0.0
+        lost = lost[~_inside(lost, piece, tol)]
+    if len(lost) == 0:
+        return 0.0
+    distance = np.full(len(lost), np.inf)
+    for piece in final:
+        eq = _hull(piece).equations
+        distance = np.minimum(distance, (lost @ eq[:, :3].T + eq[:, 3]).max(axis=1))
+    return float(distance.max()) if np.isfinite(distance).all() else float("inf")
+
+
 def open_hole(
     plug_pieces: Sequence[np.ndarray],
     socket_pieces: Sequence[np.ndarray],
@@ -428,19 +450,23 @@ def open_hole(
     tolerance: float = 2e-4,
     socket_points: np.ndarray | None = None,
     plug_points: np.ndarray | None = None,
-    max_rounds: int = 4,
+    max_socket_pieces: int = 20,
+    max_rounds: int = 8,
     n_samples: int = 20,
 ) -> HoleOpening:
     """Cut pieces apart until no plug/socket pair overlaps by more than `tolerance` anywhere on
     the insertion path.
 
-    For an overlapping pair, two cuts would separate them: the socket piece cut by the plane of
-    the minimum-overlap separating axis against the volume the plug piece sweeps over the path,
-    or the plug piece cut against the socket piece swept the other way. `socket_points` and
-    `plug_points` (N, 3), samples of the real surfaces, price each cut: the depth of real
-    surface it removes that no other piece of the part still covers (0 when the cut takes only
-    a hull's bulge into the gap). The cheaper cut is made (the socket one on a tie or without
-    points). `opening` is the largest such price paid: how much the fit was loosened.
+    For an overlapping pair, the separating plane is that of the minimum-overlap axis between
+    the socket piece and the volume the plug piece sweeps over the path (or, on the plug side,
+    between the plug piece and the socket piece swept the other way). `socket_points` and
+    `plug_points` (N, 3), samples of the real surfaces, price a cut: the depth of real surface
+    it removes that no other piece still covers (0 when it takes only a hull's bulge into the
+    gap). A free cut is made; a costly one splits the socket piece at the plane instead (both
+    halves stay, later rounds cut the far half against the plug along other axes, which carves
+    a hole that a hull had filled) while there is room under `max_socket_pieces`; otherwise
+    the cheaper of the socket and plug cuts is made. `opening` is, at the end, how far real
+    surface that the original pieces covered lies outside every final piece.
     """
     from srsa_jax.tasks.overlap import hull_axes
 
@@ -451,46 +477,66 @@ def open_hole(
         )
     plugs: list[np.ndarray | None] = [np.asarray(p) for p in plug_pieces]
     sockets: list[np.ndarray | None] = [np.asarray(s) for s in socket_pieces]
-    points = {"plug": plug_points, "socket": socket_points}
-    opening = deepest = 0.0
+    deepest = 0.0
     cuts = plug_cuts = removed = 0
     for _ in range(max_rounds):
         changed = False
-        for i in range(len(plugs)):
-            for j in range(len(sockets)):
-                if plugs[i] is None:
-                    break
+        j = 0
+        while j < len(sockets):
+            for i in range(len(plugs)):
                 if sockets[j] is None:
-                    continue
-                if _boxes_apart(plugs[i], sockets[j], tolerance + insertion_depth):
+                    break
+                if plugs[i] is None or _boxes_apart(
+                    plugs[i], sockets[j], tolerance + insertion_depth
+                ):
                     continue
                 sweep_up = hull_axes(swept_piece(plugs[i], insertion_depth))
                 overlap, s_normal, s_offset = _separating_cut(sweep_up, sockets[j])
                 if overlap <= tolerance:
                     continue
-                socket_cost = _cut_cost(sockets, j, s_normal, s_offset, points["socket"])
-                plug_cost = np.inf
-                if plug_points is not None and socket_cost > 0.0:
-                    sweep_down = hull_axes(swept_piece(sockets[j], -insertion_depth))
-                    _, p_normal, p_offset = _separating_cut(sweep_down, plugs[i])
-                    plug_cost = _cut_cost(plugs, i, p_normal, p_offset, points["plug"])
-                if plug_cost < socket_cost:
-                    removed += _apply_cut(plugs, i, p_normal, p_offset)
-                    plug_cuts += 1
-                    opening = max(opening, plug_cost)
-                else:
-                    removed += _apply_cut(sockets, j, s_normal, s_offset)
-                    opening = max(opening, socket_cost)
                 deepest = max(deepest, overlap)
                 cuts += 1
                 changed = True
+                socket_cost = _cut_cost(sockets, j, s_normal, s_offset, socket_points)
+                alive = sum(s is not None for s in sockets)
+                if socket_cost > tolerance and alive < max_socket_pieces:
+                    kept = clip_piece(sockets[j], s_normal, s_offset)
+                    far = clip_piece(sockets[j], -s_normal, -s_offset)
+                    if (
+                        kept is not None
+                        and far is not None
+                        and min(piece_volume(kept), piece_volume(far)) > 1e-12
+                    ):
+                        sockets[j] = kept
+                        sockets.append(far)
+                        continue
+                plug_cost = np.inf
+                if plug_points is not None and socket_cost > tolerance:
+                    sweep_down = hull_axes(swept_piece(sockets[j], -insertion_depth))
+                    _, p_normal, p_offset = _separating_cut(sweep_down, plugs[i])
+                    plug_cost = _cut_cost(plugs, i, p_normal, p_offset, plug_points)
+                plug_kept = None
+                if plug_cost < socket_cost:
+                    plug_kept = clip_piece(plugs[i], p_normal, p_offset)
+                if plug_kept is not None and piece_volume(plug_kept) > 1e-12:
+                    # Never let a plug piece vanish: the plug would lose its shape.
+                    plugs[i] = plug_kept
+                    plug_cuts += 1
+                else:
+                    removed += _apply_cut(sockets, j, s_normal, s_offset)
+            j += 1
         if not changed:
             break
-    if socket_points is None and plug_points is None:
-        opening = deepest
     final_plugs = [simplify_hull(p).vertices for p in plugs if p is not None]
     final_sockets = [simplify_hull(s).vertices for s in sockets if s is not None]
     after = insertion_overlap_details(final_plugs, final_sockets, insertion_depth, n_samples)
+    if socket_points is None and plug_points is None:
+        opening = deepest
+    else:
+        opening = max(
+            _lost_depth(socket_pieces, final_sockets, socket_points),
+            _lost_depth(plug_pieces, final_plugs, plug_points),
+        )
     return HoleOpening(
         plug_pieces=tuple(final_plugs),
         socket_pieces=tuple(final_sockets),

@@ -24,7 +24,7 @@ TOLERANCE_MM = 0.2
 
 
 def task_row(
-    source: str, task_id: str, automate_dir: str | None = None, cached_only: bool = False
+    source: str, task_id: str, automate_dir: str | None = None, cached_only: str = ""
 ) -> dict:
     """Build one task and measure it: a dict of the report's columns."""
     start = time.perf_counter()
@@ -34,8 +34,10 @@ def task_row(
 
         if cached_only and not pieces_cached(task_id, automate_dir):
             return {**row, "error": "not built: its convex pieces are not in the cache yet"}
-
-        build = build_automate_task(task_id, automate_dir)
+        try:
+            build = build_automate_task(task_id, automate_dir, cached_only=cached_only == "tasks")
+        except SrsaError:
+            return {**row, "error": "not built: the task is not in the cache yet"}
         task = build.task
         row.update(
             raw_overlap_mm=build.raw_overlap * 1e3,
@@ -66,7 +68,7 @@ def task_row(
     return row
 
 
-def _safe_row(source: str, task_id: str, automate_dir: str | None, cached_only: bool) -> dict:
+def _safe_row(source: str, task_id: str, automate_dir: str | None, cached_only: str) -> dict:
     try:
         return task_row(source, task_id, automate_dir, cached_only)
     except Exception as err:  # one broken task must not stop the report
@@ -88,7 +90,7 @@ def build_rows(
     workers: int,
     automate_dir: str | None,
     progress: bool = True,
-    cached_only: bool = False,
+    cached_only: str = "",
 ) -> list[dict]:
     jobs = [job for source in sources for job in task_ids(source, automate_dir)]
     rows = []
@@ -151,6 +153,14 @@ def render_markdown(rows: list[dict], sources: list[str], seconds: float, worker
                 f"{raw_ok} of {len(ok)}. Insertion depth {min(depths):.1f}-{max(depths):.1f} mm, "
                 f"mean {sum(depths) / len(depths):.1f} mm."
             )
+        failing = sorted((r for r in ok if not r["passed"]), key=lambda r: -r["opening_mm"])
+        if failing:
+            worst = ", ".join(f"{r['id']} ({r['opening_mm']:.2f} mm)" for r in failing[:8])
+            lines.append(
+                f"Largest hole openings: {worst}. Those tasks keep the opened pieces (no piece "
+                "overlap along the path), recorded in Task.hole_opening: their fit is looser than "
+                "the real parts' by up to that much."
+            )
         lines.append("")
         header = ["id", "plug pieces", "socket pieces", "max vertices", "insertion depth mm"]
         if source == "automate":
@@ -196,8 +206,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--automate-dir", default=None)
     parser.add_argument(
         "--cached-only",
-        action="store_true",
-        help="skip AutoMate tasks whose convex pieces are not in the cache (no coacd runs)",
+        nargs="?",
+        const="pieces",
+        default="",
+        choices=("pieces", "tasks"),
+        help="skip AutoMate tasks whose convex pieces (or whole task) are not in the cache",
     )
     args = parser.parse_args(argv)
     sources = ["procedural", "automate"] if args.source == "all" else [args.source]
