@@ -18,7 +18,15 @@ frames, friction, plug mass and inertia, ...) are stacked along a task axis, and
 task's slice with info["task_index"] inside the jitted step, as do the per-task arrays of
 `TaskData` (grasp pose, depth, clearance, keypoints, surface points).
 
-Measured (this CPU, 2 cores, jax 0.10.2, mujoco-mjx 3.17.0): see MEASUREMENTS below.
+Reset: socket uniform over config.reset.socket_x x socket_y (20 x 20 cm in front of the robot,
+yaw optional), plug from first contact (lifted by its insertion depth) up to 2 cm higher with up to
+1 cm of lateral noise (curriculum: start_inserted_fraction starts it partly inserted, without
+noise), arm by damped least squares IK to the fingertip pose, plug placed in the achieved grasp.
+With the default weld grasp (envs/scene.py) the grasp is exact at reset, so no settling is needed
+(config.reset.settle_time > 0 adds settling substeps inside reset, for the friction grasp).
+
+Measured (2026-12-13, this repo's 2-core CPU shared with other jobs at load 12-17, jax 0.10.2,
+mujoco-mjx 3.17.0); see MEASUREMENTS.
 """
 
 import dataclasses
@@ -37,7 +45,21 @@ from envs import panda, scene
 from srsa_jax.errors import SrsaError
 from srsa_jax.tasks.base import Task
 
-MEASUREMENTS = """(filled in below by measurement)"""
+MEASUREMENTS = """
+- Compile (CPU, load ~15): reset 79 s, brax-wrapped batched step 180 s (tests/test_env.py:
+  EASY_TASK_ID + a square, batch 8). Collision alone on EASY_TASK_ID (1 x 9 pieces):
+  mjx.collision 163 s, envs.scene.batched_collision 78 s, same contacts.
+- Step cost (CPU, load ~15): 16 envs x 128 scripted steps in 15.9 s: 129 policy steps/s,
+  515 physics steps/s.
+- Scripted insertion: 16/16 on EASY_TASK_ID + square-w8-d8-c0.50-f0.5 side by side.
+- Procedural set in one env: 117 tasks, layout 4 plug x 12 socket slots (48 pairs), 100 model
+  arrays differ between tasks (8 MB stacked), building the env takes 157 s (scene compile and
+  mjx.put_model per task).
+- AutoMate (not measured here): same code path; the layout pads every task to the set's largest
+  piece counts (coacd gives up to ~30 pieces a part), so one compile still serves the set, and
+  max_mesh_pairs keeps the per-substep SAT work at the closest pairs; group tasks by piece count
+  into a few sets to limit padding if memory for the stacked hulls grows.
+"""
 
 STATE_OBS_SIZE = 28
 PRIVILEGED_OBS_SIZE = 44

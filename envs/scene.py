@@ -80,6 +80,10 @@ def default_physics_config() -> ml_collections.ConfigDict:
     # Contacts kept per step (the deepest), whatever the number of candidate piece pairs: bounds
     # the constraint solver's size for task sets with many pieces (-1: keep all).
     cfg.max_contact_points = 32
+    # Plug-piece x socket-piece pairs that go to the exact (SAT) collision each substep: the ones
+    # with the closest bounding spheres (-1: all). The procedural set pads to 4 x 12 = 48 pairs;
+    # a plug in a socket touches a few pieces at a time.
+    cfg.max_mesh_pairs = 8
     cfg.table_friction = 0.3
     cfg.pad_friction = 2.0
     cfg.plug_damping = 0.0  # free-joint damping of the plug
@@ -224,6 +228,15 @@ def build_spec(
     opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
     if int(phys.max_contact_points) > -1:
         spec.add_numeric(name="max_contact_points", data=[float(phys.max_contact_points)])
+    if int(phys.max_mesh_pairs) > -1:
+        # mjx sizes the contact array from all candidate pairs, capped by max_contact_points;
+        # the broad phase must still deliver that many.
+        if not 0 <= int(phys.max_contact_points) <= 4 * int(phys.max_mesh_pairs):
+            raise SrsaError(
+                f"physics.max_mesh_pairs={phys.max_mesh_pairs} needs 0 <= max_contact_points <= "
+                f"4 * max_mesh_pairs (got {phys.max_contact_points}); raise one or unset both"
+            )
+        spec.add_numeric(name="max_mesh_pairs", data=[float(phys.max_mesh_pairs)])
 
     if phys.grasp not in ("weld", "friction"):
         raise SrsaError(f"physics.grasp={phys.grasp!r}; use 'weld' or 'friction'")
@@ -395,7 +408,8 @@ def export_scene(task: Task, out_dir, config: ml_collections.ConfigDict | None =
 # group, so P plug pieces x S socket pieces cost P*S compiled mesh-mesh functions (48 for the
 # procedural set: tens of minutes of CPU compile). Every mesh here is padded to one shared convex
 # shape (ModelBank in envs/insertion.py), so all mesh-mesh pairs of a condim can run as ONE
-# vmapped call on gathered per-pair hull data, and all plane-mesh pairs as another. Other pairs
+# vmapped call on gathered per-pair hull data, and all plane-mesh pairs as another. With more
+# pairs than `max_mesh_pairs`, a bounding-sphere broad phase keeps the closest pairs. Other pairs
 # (pads-plug boxes in the friction grasp) use MJX's own functions. Same contacts, same order of
 # parameters as mjx.collision, one compiled function per kind.
 
@@ -458,9 +472,18 @@ def batched_collision(m, d):
             contact = jax.tree.map(lambda x, r=func.ncon: jnp.repeat(x, r, axis=0), contact)
         done.append((key.condim, contact.replace(dist=dist, pos=pos, frame=frame)))
 
+    max_pairs = _mjx_cd._numeric(m, "max_mesh_pairs")
     for (types, condim), parts in merged.items():
         contact = jax.tree.map(lambda *x: jnp.concatenate(x), *[p[0] for p in parts])
-        ids = np.concatenate([p[1] for p in parts])
+        ids = jnp.asarray(np.concatenate([p[1] for p in parts]))
+        if types == (_MESH, _MESH) and -1 < max_pairs < ids.shape[0]:
+            # Broad phase: only the pairs whose bounding spheres are closest go to the SAT.
+            g = contact.geom
+            gap = jnp.linalg.norm(d.geom_xpos[g[:, 0]] - d.geom_xpos[g[:, 1]], axis=-1)
+            gap = gap - m.geom_rbound[g[:, 0]] - m.geom_rbound[g[:, 1]]
+            _, keep = jax.lax.top_k(-gap, k=max_pairs)
+            contact = jax.tree.map(lambda x, keep=keep: x[keep], contact)
+            ids = ids[keep]
         geom = contact.geom
         if types == (_MESH, _MESH):
             c1 = jax.vmap(convex_info)(geom[:, 0], ids[:, 0])
