@@ -201,10 +201,6 @@ class ContinualResult:
         return [r for r in self.tasks.values() if r["batch"] == batch]
 
 
-class _Interrupt(Exception):
-    pass
-
-
 def _identity(task_ids: Sequence[str], config: ConfigDict) -> dict:
     return json.loads(json.dumps({"tasks": list(task_ids), "config": config.to_dict()},
                                  default=list))
