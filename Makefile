@@ -12,7 +12,7 @@ SEED ?= 0
 REWARD ?= dense
 INIT ?=
 PRESET ?= gpu
-OUT ?= runs
+OUT ?= runs/$(TASK)
 
 .PHONY: install test lint train eval library bench-env bench-train bench-matrix experiments clean-cache
 
