@@ -139,11 +139,16 @@ def breakdown(env, state) -> dict:
 
     def per_env(fn):
         def batched(task_index, d):
-            return jax.vmap(lambda i, di: fn(env.bank.model(i), di))(task_index, d)
+            return jax.vmap(lambda i, di: fn(env.bank.model(i), di, i))(task_index, d)
 
         return batched
 
-    def kinematics(m, d):
+    def control(m, d, i, target_pos, target_quat):
+        return ctl.control(
+            m, d, robot, gains, target_pos, target_quat, env.task_data.grasp_half_width[i]
+        )
+
+    def kinematics(m, d, i):
         return mjx.com_pos(m, mjx.kinematics(m, d))
 
     # The env's own position stage and collision where envs.scene has them (its batched
@@ -151,28 +156,26 @@ def breakdown(env, state) -> dict:
     collide = getattr(scene, "batched_collision", mjx.collision)
     fwd_position = getattr(scene, "fwd_position", mjx.fwd_position)
 
-    def collision(m, d):
+    def collision(m, d, i):
         return collide(m, d)
 
-    def position_stage(m, d):
+    def position_stage(m, d, i):
         return fwd_position(m, d)
 
-    def controller(m, d):
+    def controller(m, d, i):
         pos, quat = ctl.fingertip_pose(d, robot)
-        return ctl.control(m, d, robot, gains, pos + 0.001, quat)
+        return control(m, d, i, pos + 0.001, quat)
 
-    def solve(m, d):
+    def solve(m, d, i):
         d = mjx.fwd_acceleration(m, mjx.fwd_actuation(m, d))
         d = mjx.solve(m, d)
         if m.opt.integrator == mjx.IntegratorType.EULER:
             return mjx.euler(m, d)
         return mjx.implicit(m, d)
 
-    def substep(m, d):
+    def substep(m, d, i):
         pos, quat = ctl.fingertip_pose(d, robot)
-        return ctl.physics_substep(
-            m, d, lambda mm, dd: ctl.control(mm, dd, robot, gains, pos + 0.001, quat)
-        )
+        return ctl.physics_substep(m, d, lambda mm, dd: control(mm, dd, i, pos + 0.001, quat))
 
     out = {"batch": batch, "contacts_active": None, "seconds": {}, "compile_s": {}}
 
@@ -186,7 +189,8 @@ def breakdown(env, state) -> dict:
     # In pipeline order: each piece's input is the output of the stages before it.
     measure("kinematics", kinematics, data)
     positioned = measure("position_stage", position_stage, data)
-    staged = _block(jax.jit(per_env(mjx.fwd_velocity))(task_index, positioned))
+    velocity = jax.jit(per_env(lambda m, d, i: mjx.fwd_velocity(m, d)))
+    staged = _block(velocity(task_index, positioned))
     measure("collision", collision, staged)
     ctrl = measure("controller", controller, staged)
     measure("solve_integrate", solve, staged.replace(ctrl=ctrl))
@@ -242,6 +246,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--profile", default=None, metavar="DIR", help="write a jax trace here")
     parser.add_argument("--breakdown", action="store_true", help="time the substep's pieces")
+    parser.add_argument(
+        "--breakdown-only", action="store_true",
+        help="only the breakdown, on freshly reset states of the first batch size (no rollout "
+        "compile)",
+    )  # fmt: skip
     parser.add_argument("--automate-dir", default=None)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     return parser.parse_args(argv)
@@ -272,6 +281,13 @@ def main(argv=None) -> int:
         f"{env.n_substeps} substeps a policy step, env built in {build_s:.1f} s",
         flush=True,
     )
+    if args.breakdown_only:
+        reset = jax.jit(jax.vmap(env.reset))
+        state = _block(reset(jax.random.split(jax.random.PRNGKey(args.seed), batches[0])))
+        b = breakdown(env, state)
+        print(_breakdown_table(b))
+        print(json.dumps({"bench": "env-breakdown", "backend": backend, "breakdown": b}))
+        return 0
     rows = []
     for k, batch in enumerate(batches):
         profile_dir = args.profile if (args.profile and k == len(batches) - 1) else None
