@@ -17,6 +17,8 @@ from envs import disassembly as dis
 from envs.insertion import default_config as env_default_config
 from srsa_jax.tasks import EASY_TASK_ID, get_task
 
+# One env compile (reset + step scan): 659 s on 2 busy cores (load 16), so `-m slow`.
+SLOW = pytest.mark.slow
 TRAJECTORIES = 8
 STEPS = 64
 
@@ -115,6 +117,7 @@ def collected(tmp_path_factory):
     return {"out": out, "paths": paths, "reports": reports, "seconds": seconds, "summary": summary}
 
 
+@SLOW
 def test_most_trajectories_clear_the_socket(collected):
     s = collected["summary"]
     assert s["attempted"] >= TRAJECTORIES
@@ -122,6 +125,7 @@ def test_most_trajectories_clear_the_socket(collected):
     assert s["trajectories"] == TRAJECTORIES and s["complete"]
 
 
+@SLOW
 def test_saved_arrays_have_the_documented_shapes_and_ranges(collected):
     data = dis.load_disassembly(collected["paths"][EASY_TASK_ID])
     n, t = TRAJECTORIES, STEPS
@@ -143,6 +147,7 @@ def test_saved_arrays_have_the_documented_shapes_and_ranges(collected):
     assert data["action"][:, : STEPS // 2, 2].mean() > 0.1
 
 
+@SLOW
 def test_paths_start_assembled_and_lift_the_plug_out(collected):
     task = get_task(EASY_TASK_ID)
     data = dis.load_disassembly(collected["paths"][EASY_TASK_ID])
@@ -166,6 +171,7 @@ def test_paths_start_assembled_and_lift_the_plug_out(collected):
     assert np.std(data["fingertip_pos"][:, -1, 0] - socket[:, 0]) > 0.005
 
 
+@SLOW
 def test_the_features_loader_reads_the_saved_file(collected):
     from srsa_jax.features.data import load_trajectory_file
 
@@ -174,6 +180,7 @@ def test_the_features_loader_reads_the_saved_file(collected):
     assert arrays["action"].shape == (TRAJECTORIES, STEPS, 6)
 
 
+@SLOW
 def test_a_second_call_skips_the_present_task(collected):
     path = collected["paths"][EASY_TASK_ID]
     before = path.stat().st_mtime_ns

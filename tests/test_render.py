@@ -9,6 +9,8 @@ from envs import render
 from srsa_jax.errors import SrsaError
 from srsa_jax.tasks import EASY_TASK_ID
 
+# One env compile (reset + step scan): ~650 s on 2 busy cores (load 16), so `-m slow`.
+SLOW = pytest.mark.slow
 WIDTH, HEIGHT = 160, 120
 STEPS = 8
 
@@ -47,6 +49,7 @@ def rendered(tmp_path_factory):
     return result
 
 
+@SLOW
 def test_render_writes_a_video_of_every_step(rendered):
     import imageio.v2 as imageio
 
@@ -59,6 +62,7 @@ def test_render_writes_a_video_of_every_step(rendered):
     assert frames[0].std() > 10.0
 
 
+@SLOW
 def test_render_writes_a_strip_of_eight_frames(rendered):
     import imageio.v2 as imageio
 
