@@ -30,7 +30,9 @@ def apply_overrides(config: ConfigDict, overrides: Iterable[str]) -> ConfigDict:
         parts = key.strip().split(".")
         for part in parts[:-1]:
             if part not in node or not isinstance(node[part], ConfigDict):
-                raise SrsaError(f"unknown config key {key!r}; known: {', '.join(sorted(node.keys()))}")
+                raise SrsaError(
+                    f"unknown config key {key!r}; known: {', '.join(sorted(node.keys()))}"
+                )
             node = node[part]
         leaf = parts[-1]
         if leaf not in node:

@@ -24,7 +24,10 @@ def default_automate_dir() -> Path | None:
     env = os.environ.get(AUTOMATE_ENV)
     if env:
         return Path(env)
-    for candidate in (REPO_ROOT.parent / "shared" / "automate", Path.cwd().parent / "shared" / "automate"):
+    for candidate in (
+        REPO_ROOT.parent / "shared" / "automate",
+        Path.cwd().parent / "shared" / "automate",
+    ):
         if (candidate / "mesh").is_dir():
             return candidate
     return None
