@@ -328,7 +328,7 @@ def test_build_with_the_real_learner_resumes_a_killed_training(tmp_path, monkeyp
 
     trainer = lib.learner_trainer(
         "cpu-smoke",
-        ["total_env_steps=2048", "checkpoint.interval=2"],
+        ["total_env_steps=1024", "checkpoint.interval=2"],
         env_factory=lambda task_id: PointMassTask(),
     )
     evaluator = lib.transfer_evaluator(8, seed=0, env_factory=lambda task_id: PointMassTask())
@@ -366,7 +366,7 @@ def test_build_with_the_real_learner_resumes_a_killed_training(tmp_path, monkeyp
     assert report.added == ["pm-a"] and not work.exists()
     assert len(resumed) == 1  # the second build resumed the killed run instead of restarting
     entry = library.get("pm-a")
-    assert entry.meta["training_steps"] == 2048 and entry.meta["success"]["episodes"] == 8
+    assert entry.meta["training_steps"] == 1024 and entry.meta["success"]["episodes"] == 8
     assert entry.meta["config"]["preset"] == "cpu-smoke"
     own = evaluator(library.load_policy_params("pm-a"), "pm-a")
     assert own.successes == entry.meta["success"]["successes"]

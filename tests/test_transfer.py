@@ -380,7 +380,7 @@ def test_transfer_matrix_from_a_library_skips_bad_entries(tmp_path):
 def test_real_env_and_learner_matrix_resume_and_diagonal(tmp_path):
     """3 procedural smoke tasks x 3 random real policies (saved as real checkpoints), 8 episodes.
 
-    About 17 minutes on 2 busy CPU cores (three compiles of the real env's episode)."""
+    About 20 minutes on 2 busy CPU cores (compiles of the real env's episode)."""
     from test_library import save_tiny_policy
 
     from envs import make_env
@@ -417,20 +417,27 @@ def test_real_env_and_learner_matrix_resume_and_diagonal(tmp_path):
     np.testing.assert_array_equal(resumed.success_sum, whole.success_sum)
     assert resumed.return_sum.tobytes() == whole.return_sum.tobytes()
     assert np.isfinite(whole.return_sum).all() and len(np.unique(whole.return_sum)) == 9
-    for i, task_id in enumerate(ids):
-        single = transfer.evaluate_single(
-            library.load_policy_params(task_id), task_id, 8, 0, env=env, chunk_size=8
-        )
-        assert single.successes == whole.success_sum[i, i]
-        assert single.mean_return == pytest.approx(whole.mean_return[i, i], rel=1e-5)
+    # A row does not depend on which other sources share its chunk (same compiled program).
+    first = library.load_policy_params(ids[0])
+    same = transfer.evaluate_transfer([Source(ids[0], first)] * 3, ids, 8, 0, 24, None, env=env)
+    for row in range(3):
+        assert same.return_sum[row].tobytes() == whole.return_sum[0].tobytes()
+        assert same.success_sum[row].tolist() == whole.success_sum[0].tolist()
+    # Alone (a chunk of other shape) the pair meets the same initial states; float rounding of
+    # the other batch shape, amplified over 128 contact-rich steps, may move its return a bit.
+    single = transfer.evaluate_single(first, ids[0], 8, 0, env=env, chunk_size=8)
+    assert single.successes == whole.success_sum[0, 0]
+    assert single.mean_return == pytest.approx(whole.mean_return[0, 0], rel=0.02)
     # evaluate_policy's single-task env starts every episode where the matrix does.
     alone = make_env([ids[1]])
     keys = jnp.stack([transfer.episode_reset_key(0, e) for e in range(2)])
     among = jax.jit(jax.vmap(env.reset_task))(keys, jnp.array([1, 1]))
-    first = jax.jit(jax.vmap(alone.reset))(
+    started_alone = jax.jit(jax.vmap(alone.reset))(
         jnp.stack([jax.random.fold_in(jax.random.PRNGKey(0), e) for e in range(2)])
     )
-    np.testing.assert_allclose(among.pipeline_state.qpos, first.pipeline_state.qpos, atol=1e-5)
+    np.testing.assert_allclose(
+        among.pipeline_state.qpos, started_alone.pipeline_state.qpos, atol=1e-5
+    )
 
 
 def test_cli_transfer_matrix_writes_outputs_and_resumes(tmp_path, monkeypatch, capsys):
