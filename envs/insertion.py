@@ -51,6 +51,9 @@ MEASUREMENTS = """
   mjx.collision 163 s, envs.scene.batched_collision 78 s, same contacts.
 - Step cost (CPU, load ~15): 16 envs x 128 scripted steps in 15.9 s: 129 policy steps/s,
   515 physics steps/s.
+- Random actions, EASY_TASK_ID alone, 16-step jitted scans (CPU saturated by other jobs): batch
+  32: 127 policy / 507 physics steps/s (reset compile 125 s, scan compile 284 s); batch 128:
+  109 / 434 (compile 84 s / 315 s). Two cores are saturated at batch 32 already.
 - Scripted insertion: 16/16 on EASY_TASK_ID + square-w8-d8-c0.50-f0.5 side by side.
 - Procedural set in one env: 117 tasks, layout 4 plug x 12 socket slots (48 pairs), 100 model
   arrays differ between tasks (8 MB stacked), building the env takes 157 s (scene compile and
