@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 SRSA := $(BIN)/srsa
 
-TASK ?= proc-round8-w12-d15-c0.50-f0.5
+TASK ?= round8-w12-d15-c0.50-f0.5
 TASKS ?= procedural
 ENVS ?=
 STEPS ?=
@@ -13,17 +13,25 @@ REWARD ?= dense
 INIT ?=
 PRESET ?= gpu
 OUT ?= runs/$(TASK)
+LIBRARY ?= library
+POLICY ?= $(OUT)
+EPISODES ?= 100
+EXPERIMENT_PRESET ?= smoke
 
-.PHONY: install test lint train eval library bench-env bench-train bench-matrix experiments clean-cache
+.PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
+	features experiments bench-env bench-train bench-matrix decomposition-report
 
-install:  ## create .venv and install the package with its test tools
+install:  ## create .venv and install the package with its test tools (CPU jax)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev]'
 
-test:  ## ruff, then the CPU test suite
+test:  ## ruff, then the CPU test suite (slow tests excluded)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+test-slow:  ## the tests marked slow (env compiles on CPU take minutes each)
+	$(BIN)/python -m pytest -q -m slow
 
 lint:
 	$(BIN)/ruff check .
@@ -33,8 +41,28 @@ train:  ## make train TASK=<id> [ENVS= STEPS= SEED= REWARD=dense|sparse INIT= PR
 		$(if $(ENVS),--envs $(ENVS)) $(if $(STEPS),--steps $(STEPS)) $(if $(INIT),--init $(INIT)) \
 		--out $(OUT)
 
-library:  ## make library TASKS=<set>
-	$(SRSA) library build --tasks $(TASKS) --preset $(PRESET)
+eval:  ## make eval TASK=<id> POLICY=<run dir> [EPISODES=]
+	$(SRSA) eval --task $(TASK) --policy $(POLICY) --episodes $(EPISODES)
+
+render:  ## make render TASK=<id> [POLICY=scripted|<run dir>]
+	$(SRSA) render --task $(TASK) --policy $(if $(filter $(POLICY),$(OUT)),scripted,$(POLICY)) \
+		--out docs/rollout-$(TASK).mp4 --png docs/rollout-$(TASK).png
+
+library:  ## make library TASKS=<set> [PRESET=]
+	$(SRSA) library build --tasks $(TASKS) --preset $(PRESET) --library $(LIBRARY)
+
+transfer-matrix:  ## make transfer-matrix TASKS=<set> [EPISODES=]
+	$(SRSA) transfer-matrix --library $(LIBRARY) --targets $(TASKS) --episodes $(EPISODES)
+
+disassembly:  ## scripted disassembly paths for the features
+	$(SRSA) disassembly --tasks $(TASKS) --out datasets/disassembly
+
+features:
+	$(SRSA) features train --tasks $(TASKS) --dataset datasets/disassembly
+
+experiments:  ## every paper experiment at EXPERIMENT_PRESET=test|smoke|full
+	for e in retrieval adaptation ablations continual library_size; do \
+		$(BIN)/python -m experiments.$$e --preset $(EXPERIMENT_PRESET) --out results/ || exit 1; done
 
 bench-env:
 	$(BIN)/python -m envs.bench
@@ -44,3 +72,6 @@ bench-train:
 
 bench-matrix:
 	$(BIN)/python -m srsa_jax.transfer_bench
+
+decomposition-report:
+	$(BIN)/python -m srsa_jax.tasks.report --source all --out docs/decomposition.md
