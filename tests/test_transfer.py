@@ -417,14 +417,14 @@ def test_real_env_and_learner_matrix_resume_and_diagonal(tmp_path):
     np.testing.assert_array_equal(resumed.success_sum, whole.success_sum)
     assert resumed.return_sum.tobytes() == whole.return_sum.tobytes()
     assert np.isfinite(whole.return_sum).all() and len(np.unique(whole.return_sum)) == 9
-    # A row hardly depends on which other sources share its chunk (same compiled program): the
-    # rows of one policy are bitwise equal among themselves; against other companions XLA's CPU
-    # kernels were seen to move the last bits of a return (2026-12, jax 0.10.2).
+    # One policy in every row of a chunk: the same outcomes. On XLA's CPU backend a slot's
+    # position in the flat env batch (vector lanes vs the loop's tail) moved the last bits of the
+    # real env's returns (2026-12, jax 0.10.2), so returns are compared to 1e-5.
     first = library.load_policy_params(ids[0])
     same = transfer.evaluate_transfer([Source(ids[0], first)] * 3, ids, 8, 0, 24, None, env=env)
     for row in range(3):
-        assert same.return_sum[row].tobytes() == same.return_sum[0].tobytes()
         assert same.success_sum[row].tolist() == whole.success_sum[0].tolist()
+        np.testing.assert_allclose(same.return_sum[row], same.return_sum[0], rtol=1e-5)
         np.testing.assert_allclose(same.return_sum[row], whole.return_sum[0], rtol=1e-5)
     # Alone (a chunk of other shape) the pair meets the same initial states; float rounding of
     # the other batch shape, amplified over 128 contact-rich steps, may move its return a bit.
