@@ -55,6 +55,11 @@ MEASUREMENTS = """
   32: 127 policy / 507 physics steps/s (reset compile 125 s, scan compile 284 s); batch 128:
   109 / 434 (compile 84 s / 315 s). Two cores are saturated at batch 32 already.
 - Scripted insertion: 16/16 on EASY_TASK_ID + square-w8-d8-c0.50-f0.5 side by side.
+- Twelve procedural tasks, one per shape family, clearance >= 0.3 mm, in one env (layout 4 x 12
+  slots, the procedural set's): scripted insertion 96/96 (8 episodes a task, 100% on every task,
+  no NaN); one compile of reset + 128-step scan at batch 96 took 1343 s on the loaded CPU, and
+  the rollout 697 s (70 physics steps/s: every pair's hull is padded to the set's largest,
+  24 vertices / 18 faces / 40 edges, so the SAT costs ~7x the single-task env's).
 - Procedural set in one env: 117 tasks, layout 4 plug x 12 socket slots (48 pairs), 100 model
   arrays differ between tasks (8 MB stacked), building the env takes 157 s (scene compile and
   mjx.put_model per task).
