@@ -7,11 +7,10 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import optax
 from ml_collections import ConfigDict
 
-from srsa_jax.features import data, training
-from srsa_jax.features.dynamics import ContextEncoder
+from srsa_jax.features import data
+from srsa_jax.features.dynamics import ContextEncoder, train_segment_model
 from srsa_jax.features.mlp import MLP
 
 
@@ -71,27 +70,5 @@ def train_actions(
     key: jax.Array, trajectories: data.TrajectoryBatch, config: ConfigDict, on_chunk=None
 ):
     """Trains encoder and decoder over all tasks' normalised trajectories; (params, losses)."""
-    states, actions = trajectories.states, trajectories.actions
-    num_tasks, num_traj = states.shape[:2]
-    model = make_model(config, actions.shape[-1])
-    init_key, train_key = jax.random.split(key)
-    example = data.sample_segments(init_key, states, actions, 2, config.horizon)
-    params = model.init(init_key, example)
-    optimizer = optax.adam(config.learning_rate)
-
-    def loss_fn(params, batch_key):
-        segments = data.sample_segments(
-            batch_key, states, actions, config.batch_size, config.horizon
-        )
-        return reconstruction_loss(model, params, segments)
-
-    steps_per_epoch = max(1, -(-num_tasks * num_traj // config.batch_size))
-    state = training.init_train_state(params, optimizer, train_key)
-    state, losses = training.run_training(
-        training.make_sgd_step(loss_fn, optimizer),
-        state,
-        num_steps=config.epochs * steps_per_epoch,
-        steps_per_log=config.steps_per_log,
-        on_chunk=on_chunk,
-    )
-    return state.params, losses
+    model = make_model(config, trajectories.actions.shape[-1])
+    return train_segment_model(key, model, reconstruction_loss, trajectories, config, on_chunk)

@@ -104,9 +104,20 @@ def train_dynamics(
     One epoch = as many segments as there are trajectories (K * N), in minibatches.
     Returns (params, losses).
     """
+    model = make_model(config, trajectories.states.shape[-1])
+    return train_segment_model(key, model, forward_loss, trajectories, config, on_chunk)
+
+
+def train_segment_model(
+    key: jax.Array, model, segment_loss, trajectories: data.TrajectoryBatch, config, on_chunk=None
+):
+    """Fits `model` to `segment_loss(model, params, segments)` on segments sampled afresh each step.
+
+    Shared by the dynamics and action models. One epoch = as many segments as there are
+    trajectories (K * N). Returns (params, losses).
+    """
     states, actions = trajectories.states, trajectories.actions
     num_tasks, num_traj = states.shape[:2]
-    model = make_model(config, states.shape[-1])
     init_key, train_key = jax.random.split(key)
     example = data.sample_segments(init_key, states, actions, 2, config.horizon)
     params = model.init(init_key, example)
@@ -116,7 +127,7 @@ def train_dynamics(
         segments = data.sample_segments(
             batch_key, states, actions, config.batch_size, config.horizon
         )
-        return forward_loss(model, params, segments)
+        return segment_loss(model, params, segments)
 
     steps_per_epoch = max(1, -(-num_tasks * num_traj // config.batch_size))
     state = training.init_train_state(params, optimizer, train_key)
