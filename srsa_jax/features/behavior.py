@@ -92,15 +92,7 @@ def train_behavior(
         return elbo_loss(model, params, pairs, noise_key, config.kl_weight)
 
     steps_per_epoch = max(1, -(-states.shape[0] * states.shape[1] // config.batch_size))
-    state = training.init_train_state(params, optimizer, train_key)
-    state, losses = training.run_training(
-        training.make_sgd_step(loss_fn, optimizer),
-        state,
-        num_steps=config.epochs * steps_per_epoch,
-        steps_per_log=config.steps_per_log,
-        on_chunk=on_chunk,
-    )
-    return state.params, losses
+    return training.fit(loss_fn, params, optimizer, train_key, steps_per_epoch, config, on_chunk)
 
 
 def embed_pairs(params, pairs: jax.Array, config: ConfigDict) -> jax.Array:

@@ -130,12 +130,4 @@ def train_segment_model(
         return segment_loss(model, params, segments)
 
     steps_per_epoch = max(1, -(-num_tasks * num_traj // config.batch_size))
-    state = training.init_train_state(params, optimizer, train_key)
-    state, losses = training.run_training(
-        training.make_sgd_step(loss_fn, optimizer),
-        state,
-        num_steps=config.epochs * steps_per_epoch,
-        steps_per_log=config.steps_per_log,
-        on_chunk=on_chunk,
-    )
-    return state.params, losses
+    return training.fit(loss_fn, params, optimizer, train_key, steps_per_epoch, config, on_chunk)

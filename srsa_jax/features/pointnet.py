@@ -132,15 +132,7 @@ def train_geometry(key: jax.Array, pools: np.ndarray, config: ConfigDict, on_chu
         return reconstruction_loss(model, params, clouds, config.chamfer_chunk)
 
     steps_per_epoch = max(1, -(-pools.shape[0] // config.batch_size))
-    state = training.init_train_state(params, optimizer, train_key)
-    state, losses = training.run_training(
-        training.make_sgd_step(loss_fn, optimizer),
-        state,
-        num_steps=config.epochs * steps_per_epoch,
-        steps_per_log=config.steps_per_log,
-        on_chunk=on_chunk,
-    )
-    return state.params, losses
+    return training.fit(loss_fn, params, optimizer, train_key, steps_per_epoch, config, on_chunk)
 
 
 def encode_clouds(params, clouds: jax.Array, config: ConfigDict) -> jax.Array:

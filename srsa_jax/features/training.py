@@ -68,3 +68,19 @@ def run_training(
         if on_chunk is not None:
             on_chunk(index, num_chunks, history[-1])
     return state, np.stack(history) if history else np.zeros((0,))
+
+
+def fit(loss_fn, params, optimizer, key: jax.Array, steps_per_epoch: int, config, on_chunk=None):
+    """SGD on `loss_fn(params, batch_key)` for `config.epochs * steps_per_epoch` steps.
+
+    The shared tail of the encoders' trainers; returns (params, losses).
+    """
+    state = init_train_state(params, optimizer, key)
+    state, losses = run_training(
+        make_sgd_step(loss_fn, optimizer),
+        state,
+        num_steps=config.epochs * steps_per_epoch,
+        steps_per_log=config.steps_per_log,
+        on_chunk=on_chunk,
+    )
+    return state.params, losses
