@@ -8,6 +8,7 @@ TASK ?= round8-w12-d15-c0.50-f0.5
 TASKS ?= procedural
 ENVS ?=
 STEPS ?=
+MINUTES ?=
 SEED ?= 0
 REWARD ?= dense
 INIT ?=
@@ -36,9 +37,9 @@ test-slow:  ## the tests marked slow (env compiles on CPU take minutes each)
 lint:
 	$(BIN)/ruff check .
 
-train:  ## make train TASK=<id> [ENVS= STEPS= SEED= REWARD=dense|sparse INIT= PRESET=gpu|cpu-smoke]
+train:  ## make train TASK=<id> [ENVS= STEPS= MINUTES= SEED= REWARD=dense|sparse INIT= PRESET=gpu|cpu-smoke]
 	$(SRSA) train --task $(TASK) --preset $(PRESET) --seed $(SEED) --reward $(REWARD) \
-		$(if $(ENVS),--envs $(ENVS)) $(if $(STEPS),--steps $(STEPS)) $(if $(INIT),--init $(INIT)) \
+		$(if $(ENVS),--envs $(ENVS)) $(if $(STEPS),--steps $(STEPS)) $(if $(MINUTES),--minutes $(MINUTES)) $(if $(INIT),--init $(INIT)) \
 		--out $(OUT)
 
 eval:  ## make eval TASK=<id> POLICY=<run dir> [EPISODES=]

@@ -88,3 +88,68 @@ def insertion_success_table(
         successes.append(np.asarray(state.metrics["success"])[: len(chunk)])
     success = np.concatenate(successes)
     return {t: float(success[order == k].mean()) for k, t in enumerate(env.task_ids)}
+
+
+def success_table_markdown(rates: dict, tasks, episodes: int) -> str:
+    """A markdown table of scripted success per task (tasks: Task objects keyed like rates)."""
+    lines = [
+        "| task | source | clearance mm | depth mm | success | episodes |",
+        "|---|---|---|---|---|---|",
+    ]
+    for task in tasks:
+        rate = rates[task.id]
+        lines.append(
+            f"| {task.id} | {task.source} | {1000 * task.clearance:.2f} | "
+            f"{1000 * task.insertion_depth:.1f} | {rate:.3f} | {episodes} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """`python -m envs.scripted --tasks SET --episodes N [--out FILE.md]`: the per-task table."""
+    import argparse
+    import json
+    import time
+
+    from srsa_jax.tasks import get_task, task_set
+
+    parser = argparse.ArgumentParser(prog="python -m envs.scripted", description=main.__doc__)
+    parser.add_argument("--tasks", default="procedural", help="task set or comma-separated ids")
+    parser.add_argument("--episodes", type=int, default=16)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--batch", type=int, default=0, help="envs a call (0: all episodes)")
+    parser.add_argument("--automate-dir", default=None)
+    parser.add_argument("--out", default=None, help="write the markdown table here too")
+    args = parser.parse_args(argv)
+    ids = task_set(args.tasks, args.automate_dir)
+    tasks = [get_task(t, args.automate_dir) for t in ids]
+    t0 = time.perf_counter()
+    batch = args.batch or len(ids) * args.episodes
+    rates = insertion_success_table(tasks, args.episodes, args.seed, batch_size=batch)
+    wall = time.perf_counter() - t0
+    table = success_table_markdown(rates, tasks, args.episodes)
+    wide = [t for t in tasks if t.clearance >= 0.0003 - 1e-9 and t.source == "procedural"]
+    summary = {
+        "tasks": len(tasks),
+        "episodes_per_task": args.episodes,
+        "mean_success": float(np.mean(list(rates.values()))),
+        "procedural_clearance_ge_0.3mm_mean": (
+            float(np.mean([rates[t.id] for t in wide])) if wide else None
+        ),
+        "tasks_below_0.9": [t for t, r in rates.items() if r < 0.9],
+        "wall_s": round(wall, 1),
+        "backend": jax.default_backend(),
+    }
+    print(table)
+    print(json.dumps(summary))
+    if args.out:
+        from srsa_jax.io import atomic_write_text
+
+        atomic_write_text(args.out, table + "\n\n" + json.dumps(summary) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

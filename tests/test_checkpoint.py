@@ -169,3 +169,15 @@ def test_policy_step_vmaps_over_stacked_policies(uninterrupted):
         )
         np.testing.assert_allclose(actions[i], single, atol=1e-6)
     assert not np.allclose(actions[0], actions[1])
+
+
+def test_time_limit_stops_early_with_an_evaluated_checkpoint(tmp_path, env, trainer):
+    lines = []
+    summary = train.train(
+        env, config_for(3, "time_limit_s=1e-6"), tmp_path, trainer=trainer, print_fn=lines.append
+    )
+    assert summary.iterations == 1
+    assert summary.env_steps == STEPS_PER_ITERATION
+    assert summary.eval_success_rate is not None
+    assert checkpoint.CheckpointStore(tmp_path).latest_step() == 1
+    assert any("time limit" in line for line in lines)

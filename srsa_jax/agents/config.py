@@ -12,6 +12,9 @@ def default_config() -> ConfigDict:
     cfg.seed = 0
     cfg.num_envs = 4096
     cfg.total_env_steps = 50_000_000
+    # Wall-clock budget in seconds from the start of train(), compilation included; when it runs
+    # out the run evaluates, checkpoints and stops as if it had reached total_env_steps. 0 = none.
+    cfg.time_limit_s = 0.0
     # None: take the episode length from the env (its `episode_length` attribute or config).
     cfg.episode_length = None
     # Auto-reset (agents/wrappers.py): "batch" = a fresh randomised reset of all envs when they

@@ -609,7 +609,8 @@ def train(
         recent = counts if recent is None else jax.tree.map(jnp.add, recent, counts)
         done = iteration + 1
         steps_window += steps_per_iteration
-        is_last = done == num_iterations
+        out_of_time = bool(config.time_limit_s) and time.time() - t_start >= config.time_limit_s
+        is_last = done == num_iterations or out_of_time
         log_now = done % max(1, config.log_interval) == 0 or is_last
         ckpt_now = is_last or (
             config.checkpoint.interval and done % config.checkpoint.interval == 0
@@ -664,13 +665,17 @@ def train(
                 "success_rate": eval_success,
             }
             store.save(state, done, {**meta_base, "metrics": metrics_for_ckpt}, history)
+        if out_of_time:
+            print_fn(f"time limit of {config.time_limit_s:.0f} s reached after {done} iterations")
+            break
     writer.close()
     wall = time.time() - t_start
-    steps_done = (num_iterations - start_iteration) * steps_per_iteration
+    done = int(np.asarray(state.iteration)[0])
+    steps_done = (done - start_iteration) * steps_per_iteration
     summary = TrainSummary(
         out_dir=str(out),
-        iterations=num_iterations,
-        env_steps=num_iterations * steps_per_iteration,
+        iterations=done,
+        env_steps=done * steps_per_iteration,
         wall_time_s=wall,
         env_steps_per_s=steps_done / max(wall, 1e-9),
         train_success_rate=last_train_success,
@@ -705,7 +710,10 @@ def _tensorboard(path: Path):
 def _plot_curve(history: list[dict], path: Path) -> None:
     if not history:
         return
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:  # a bare accelerator image; metrics.jsonl holds the same numbers
+        return
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

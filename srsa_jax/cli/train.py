@@ -16,6 +16,9 @@ def register(subparsers) -> None:
     p.add_argument("--envs", type=int, help="number of parallel envs (overrides the preset)")
     p.add_argument("--steps", type=int, help="total env steps")
     p.add_argument("--seed", type=int, help="random seed")
+    p.add_argument(
+        "--minutes", type=float, help="wall-clock budget, compilation included (then eval + save)"
+    )
     p.add_argument("--reward", choices=("dense", "sparse"), default="dense")
     p.add_argument("--init", help="start from this policy checkpoint (run or step folder)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -49,6 +52,8 @@ def learner_config(args: argparse.Namespace):
         config.total_env_steps = args.steps
     if args.seed is not None:
         config.seed = args.seed
+    if args.minutes is not None:
+        config.time_limit_s = 60.0 * args.minutes
     if args.no_sil:
         config.sil.enabled = False
     return config
