@@ -24,6 +24,7 @@ import numpy as np
 
 import srsa_jax  # noqa: F401  (XLA flags before jax)
 
+MODULE = "test_multidevice_learner"
 DEVICES = 4
 ITERATIONS = 3
 LEARNING_RATE = 1e-3
@@ -43,13 +44,15 @@ TINY = [
 ]
 
 
-def run_in_subprocess(function: str, *args, devices: int = DEVICES, timeout: int = 600) -> dict:
-    """`<this module>.<function>(*args)` run with `devices` virtual CPU devices: its JSON result."""
+def run_in_subprocess(
+    module: str, function: str, *args, devices: int = DEVICES, timeout: int = 600
+) -> dict:
+    """`module.function(*args)` (a module in tests/) run in a fresh Python with `devices` virtual
+    CPU devices: its JSON-able result."""
     env = dict(os.environ)
     flag = f"--xla_force_host_platform_device_count={devices}"
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + flag).strip()
     env["JAX_PLATFORMS"] = "cpu"
-    module = os.path.splitext(os.path.basename(__file__))[0]
     script = (
         f"import sys, json; sys.path.insert(0, {os.path.dirname(__file__)!r}); "
         f"import {module} as m; print('RESULT ' + json.dumps(m.{function}(*{args!r})))"
@@ -174,7 +177,7 @@ def _learner_runs(shim: bool, sil: bool) -> dict:
 
 
 def test_four_devices_match_one_device_with_slot_noise():
-    r = run_in_subprocess("_learner_runs", True, False)
+    r = run_in_subprocess(MODULE, "_learner_runs", True, False)
     print(json.dumps(r))
     assert r["envs_per_device"] == 4
     assert r["initial_obs_equal"] and r["initial_params_equal"]
@@ -197,7 +200,7 @@ def test_four_devices_without_the_shim_differ_but_stay_replicated_with_sil():
     """The learner as it is: SIL on, per-device noise. Replicas stay bitwise identical, env slots
     start identically, and the result differs from 1 device by a whole optimiser step (the
     per-device RNG), which is what the shim above removes."""
-    r = run_in_subprocess("_learner_runs", False, True)
+    r = run_in_subprocess(MODULE, "_learner_runs", False, True)
     print(json.dumps(r))
     assert r["initial_obs_equal"] and r["initial_params_equal"]
     assert r["replica_spread"] == 0.0
