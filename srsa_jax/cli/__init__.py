@@ -20,11 +20,39 @@ SUBCOMMAND_MODULES = (
     "transfer_matrix",
     "adapt",
     "continual",
+    "cluster",
 )
+
+
+def _add_distributed_flags(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group(
+        "several hosts", "jax.distributed for one run over several processes (docs/multi-gpu.md)"
+    )
+    group.add_argument(
+        "--distributed",
+        action="store_true",
+        help="initialise jax.distributed first (also SRSA_DISTRIBUTED=1)",
+    )
+    group.add_argument("--coordinator", default=None, help="host:port of process 0")
+    group.add_argument("--num-processes", default=None, help="number of processes")
+    group.add_argument("--process-id", default=None, help="this process's index, 0..N-1")
+    group.add_argument("--local-device-ids", default=None, help="GPUs this process uses, e.g. 0,1")
+
+
+def _maybe_initialize_distributed(args) -> None:
+    from srsa_jax import distributed
+
+    if not distributed.enabled(args.distributed):
+        return
+    settings = distributed.settings_from(
+        args.coordinator, args.num_processes, args.process_id, args.local_device_ids
+    )
+    print(f"srsa: {distributed.initialize(settings).describe()}", file=sys.stderr)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="srsa", description=__doc__)
+    _add_distributed_flags(parser)
     subparsers = parser.add_subparsers(dest="command", required=True)
     for name in SUBCOMMAND_MODULES:
         try:
@@ -41,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        _maybe_initialize_distributed(args)
         return int(args.func(args) or 0)
     except SrsaError as err:
         print(f"srsa: error: {err}", file=sys.stderr)

@@ -1,0 +1,136 @@
+"""jax.distributed behind `srsa --distributed`: settings from flags and environment, and a real
+two-process run on CPU (gloo collectives), where a pmapped psum adds over both processes."""
+
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from srsa_jax import distributed
+from srsa_jax.cli import build_parser
+from srsa_jax.errors import SrsaError
+
+TASK = "round8-w12-d15-c0.50-f0.5"
+
+
+def test_flags_override_srsa_then_jax_environment():
+    environ = {
+        "SRSA_COORDINATOR_ADDRESS": "10.0.0.1:1234",
+        "JAX_COORDINATOR_ADDRESS": "10.0.0.9:9",
+        "JAX_NUM_PROCESSES": "4",
+        "SRSA_PROCESS_ID": "3",
+        "JAX_LOCAL_DEVICE_IDS": "0,1",
+    }
+    settings = distributed.settings_from(environ=environ)
+    assert settings == distributed.DistributedSettings("10.0.0.1:1234", 4, 3, (0, 1))
+    settings = distributed.settings_from("h:5", 2, "1", "3", environ=environ)
+    assert settings == distributed.DistributedSettings("h:5", 2, 1, (3,))
+    assert distributed.settings_from(environ={}) == distributed.DistributedSettings()
+
+
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        ({"coordinator_address": "nohost"}, "--coordinator-address 'nohost' is not host:port"),
+        ({"num_processes": "two"}, "--num-processes 'two' is not an integer"),
+        ({"num_processes": 0}, "must be at least 1"),
+        ({"num_processes": 2, "process_id": 2}, "out of range for 2 processes"),
+        ({"local_device_ids": "0,x"}, "comma-separated list"),
+    ],
+)
+def test_bad_settings_name_the_flag(kwargs, words):
+    with pytest.raises(SrsaError, match=words):
+        distributed.settings_from(environ={}, **kwargs)
+
+
+def test_bad_environment_names_the_variable():
+    with pytest.raises(SrsaError, match="JAX_PROCESS_ID '-1'|JAX_PROCESS_ID -1"):
+        distributed.settings_from(environ={"JAX_PROCESS_ID": "-1"})
+    with pytest.raises(SrsaError, match="SRSA_DISTRIBUTED='maybe'"):
+        distributed.enabled(environ={"SRSA_DISTRIBUTED": "maybe"})
+    assert distributed.enabled(environ={"SRSA_DISTRIBUTED": "1"})
+    assert not distributed.enabled(environ={"SRSA_DISTRIBUTED": "0"})
+    assert distributed.enabled(True, environ={})
+
+
+def test_cli_global_flags_parse():
+    args = build_parser().parse_args(
+        ["--distributed", "--coordinator", "h:1", "--num-processes", "2", "--process-id", "1"]
+        + ["tasks", "show", TASK]
+    )
+    assert (args.distributed, args.coordinator, args.num_processes, args.process_id) == (
+        True,
+        "h:1",
+        "2",
+        "1",
+    )
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+WORKER = """
+import sys
+from srsa_jax.cli import main
+rc = main(sys.argv[1:])
+assert rc == 0, rc
+import jax, jax.numpy as jnp
+x = jnp.full((jax.local_device_count(),), float(jax.process_index() + 1))
+total = jax.pmap(lambda v: jax.lax.psum(v, "p"), axis_name="p")(x)
+print("PSUM", float(total[0]), jax.device_count(), flush=True)
+"""
+
+
+def _clean_env() -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SRSA_", "JAX_"))}
+    env["JAX_PLATFORMS"] = "cpu"
+    return env
+
+
+def test_two_processes_see_each_other_through_the_cli():
+    port = _free_port()
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", WORKER, "--distributed", "--coordinator", f"127.0.0.1:{port}"]
+            + ["--num-processes", "2", "--process-id", str(i), "tasks", "show", TASK],
+            env=_clean_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    outputs = []
+    try:
+        for proc in procs:
+            out, err = proc.communicate(timeout=180)
+            outputs.append((proc.returncode, out, err))
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+    for i, (rc, out, err) in enumerate(outputs):
+        assert rc == 0, err[-3000:]
+        assert f"jax.distributed: process {i} of 2, 1 local of 2 devices" in err
+        assert TASK in out  # the subcommand itself ran
+        assert "PSUM 3.0 2" in out  # 1 + 2: the collective spans both processes
+
+
+def test_cli_without_a_coordinator_is_a_one_line_error():
+    env = _clean_env()
+    env["SRSA_DISTRIBUTED"] = "1"
+    done = subprocess.run(
+        [sys.executable, "-m", "srsa_jax", "tasks", "show", TASK],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 2
+    assert done.stderr.startswith("srsa: error: jax.distributed could not start")
+    assert len(done.stderr.strip().splitlines()) == 1
