@@ -41,6 +41,19 @@ def quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
     )
 
 
+# The fingertip points down: its quaternion has w ~ 0, so "w >= 0" would flip the sign of the
+# observed quaternion at random between two nearby poses. Fingertip-like quaternions take the
+# sign whose x is positive instead (the half-space of a yaw-free downward fingertip, (0, 1, 0, 0)),
+# which stays continuous for yaws within +-180 degrees of it.
+FINGERTIP_DOWN_QUAT = (0.0, 1.0, 0.0, 0.0)
+
+
+def canonical_quat(q: jax.Array, reference=(1.0, 0.0, 0.0, 0.0)) -> jax.Array:
+    """(..., 4) q or -q (one rotation), whichever lies on the side of `reference` (4,)."""
+    side = jnp.sum(q * jnp.asarray(reference, dtype=q.dtype), axis=-1, keepdims=True)
+    return jnp.where(side < 0.0, -q, q)
+
+
 def quat_conj(q: jax.Array) -> jax.Array:
     return q * jnp.array([1.0, -1.0, -1.0, -1.0])
 

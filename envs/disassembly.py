@@ -205,10 +205,6 @@ def disassembly_action(
     return jnp.clip(jnp.concatenate([_norm_clip(move), _norm_clip(turn)]), -1.0, 1.0)
 
 
-def _canonical(q: jax.Array) -> jax.Array:
-    return jnp.where(q[..., :1] < 0.0, -q, q)
-
-
 def _plug_in_hand(ft_pos, ft_quat, plug_pos):
     """Plug position in the fingertip frame."""
     return ctl.quat_rotate(ctl.quat_conj(ft_quat), plug_pos - ft_pos)
@@ -255,10 +251,10 @@ def make_rollout(env: insertion.InsertionEnv, cfg: ml_collections.ConfigDict) ->
             action = disassembly_action(env_cfg, pos, quat, plan, t, cfg)
             record = Trajectory(
                 fingertip_pos=pos,
-                fingertip_quat=_canonical(quat),
+                fingertip_quat=ctl.canonical_quat(quat, ctl.FINGERTIP_DOWN_QUAT),
                 joint_pos=d.qpos[:7],
                 action=action,
-                plug_pose=jnp.concatenate([plug_pos, _canonical(plug_quat)]),
+                plug_pose=jnp.concatenate([plug_pos, ctl.canonical_quat(plug_quat)]),
             )
             state = env.step(carry.state, action)
             at_lift_end = t == cfg.lift_steps - 1

@@ -597,9 +597,10 @@ class InsertionEnv(Env):
 
     def _observe(self, d, info) -> dict:
         ft_pos, ft_quat = ctl.fingertip_pose(d, self.index.robot)
-        ft_quat = _canonical(ft_quat)
-        goal_pos, goal_quat = info["goal_pos"], _canonical(info["goal_quat"])
-        rel_quat = _canonical(ctl.quat_mul(ctl.quat_conj(goal_quat), ft_quat))
+        ft_quat = ctl.canonical_quat(ft_quat, ctl.FINGERTIP_DOWN_QUAT)
+        goal_pos = info["goal_pos"]
+        goal_quat = ctl.canonical_quat(info["goal_quat"], ctl.FINGERTIP_DOWN_QUAT)
+        rel_quat = ctl.canonical_quat(ctl.quat_mul(ctl.quat_conj(goal_quat), ft_quat))
         jacp, jacr = mjx.jac(
             self.bank.base, d, ft_pos, self.index.robot.hand_body
         )  # the Jacobian's structure is shared by every task
@@ -621,16 +622,11 @@ class InsertionEnv(Env):
                 goal_pos,
                 goal_quat,
                 plug_pos,
-                _canonical(plug_quat),
+                ctl.canonical_quat(plug_quat),
                 goal_pos - ft_pos,
             ]
         )
         return {"state": state, "privileged_state": privileged}
-
-
-def _canonical(q):
-    """Quaternion with w >= 0 (q and -q are one rotation)."""
-    return jnp.where(q[..., :1] < 0.0, -q, q)
 
 
 def make_env(

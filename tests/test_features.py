@@ -215,13 +215,14 @@ def test_segments_are_the_right_steps():
 
 def test_states_are_relative_and_quaternions_canonical():
     pos = np.array([[[1.0, 2, 3], [1.5, 2, 3]]], np.float32)
-    quat = np.array([[[-1.0, 0, 0, 0], [0.6, 0.8, 0, 0]]], np.float32)
+    quat = np.array([[[0.001, -1.0, 0, 0], [0.6, 0.8, 0, 0]]], np.float32)
     joints = np.ones((1, 2, 7), np.float32)
     states = data.trajectory_states(
         {"fingertip_pos": pos, "fingertip_quat": quat, "joint_pos": joints}, include_joint_pos=True
     )
     np.testing.assert_allclose(states[0, :, :3], [[0, 0, 0], [0.5, 0, 0]])
-    np.testing.assert_allclose(states[0, 0, 3:7], [1, 0, 0, 0])
+    np.testing.assert_allclose(states[0, 0, 3:7], [-0.001, 1, 0, 0])
+    np.testing.assert_allclose(states[0, 1, 3:7], [0.6, 0.8, 0, 0])
     assert states.shape == (1, 2, 14)
 
 

@@ -101,3 +101,19 @@ def test_mjx_compiles_and_agrees(model):
     dx = jax.jit(mjx.kinematics)(mx, dx)
     site = model.site(panda.FINGERTIP_SITE).id
     np.testing.assert_allclose(np.asarray(dx.site_xpos[site]), dh_fingertip(q)[:3, 3], atol=1e-5)
+
+
+def test_fingertip_quaternions_keep_one_sign_across_w_zero():
+    import jax.numpy as jnp
+
+    from envs import controller as ctl
+
+    # two nearby downward fingertip orientations on either side of w = 0, each given with
+    # either sign: all four must come out as (nearly) the same 4-vector
+    a = jnp.array([0.002, 1.0, 0.01, 0.0])
+    b = jnp.array([-0.002, 1.0, -0.01, 0.0])
+    out = ctl.canonical_quat(jnp.stack([a, -a, b, -b]), ctl.FINGERTIP_DOWN_QUAT)
+    assert float(jnp.max(jnp.abs(out - out[0]))) < 0.03
+    assert float(out[0, 1]) > 0.99
+    upright = ctl.canonical_quat(jnp.array([-0.99, 0.0, 0.0, 0.14]))
+    assert float(upright[0]) > 0

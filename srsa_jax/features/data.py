@@ -8,7 +8,7 @@ the cloud's own size, so absolute part size (which matters for insertion) stays 
 Trajectories (`<dataset>/<task_id>.npz`: fingertip_pos (N,T,3), fingertip_quat (N,T,4) wxyz,
 joint_pos (N,T,7), action (N,T,6), plug_pose (N,T,7)) become states s = fingertip position relative
 to the trajectory's first fingertip position (the assembled grasp, so the socket's placement drops
-out) and the fingertip quaternion with w >= 0 (7-D), plus the 7 joint positions when
+out) and the fingertip quaternion with x >= 0 (7-D), plus the 7 joint positions when
 `include_joint_pos`. States and actions are z-scored with statistics of the training data, kept with
 the trained encoders.
 """
@@ -138,10 +138,13 @@ def load_trajectories(dataset_dir: str | os.PathLike, task_ids: Sequence[str]):
 
 
 def trajectory_states(arrays: dict[str, np.ndarray], include_joint_pos: bool) -> np.ndarray:
-    """(N, T, 7 or 14): fingertip position minus its first value, quaternion (w >= 0), joints."""
+    """(N, T, 7 or 14): fingertip position minus its first value, quaternion (x >= 0), joints.
+
+    The fingertip points down (w ~ 0), so the sign is chosen on x, as envs.controller does.
+    """
     pos = arrays["fingertip_pos"] - arrays["fingertip_pos"][:, :1]
     quat = arrays["fingertip_quat"]
-    quat = quat * np.where(quat[..., :1] < 0, -1.0, 1.0).astype(np.float32)
+    quat = quat * np.where(quat[..., 1:2] < 0, -1.0, 1.0).astype(np.float32)
     parts = [pos, quat]
     if include_joint_pos:
         if "joint_pos" not in arrays:

@@ -123,7 +123,7 @@ def describe_task_data(task_data: TaskData, dataset_dir) -> dict:
         "dataset_dir": str(dataset_dir) if dataset_dir is not None else None,
         "trajectories_per_task": num_traj,
         "steps_per_trajectory": steps,
-        "state": "fingertip position minus its first value (3), quaternion wxyz with w >= 0 (4)"
+        "state": "fingertip position minus its first value (3), quaternion wxyz with x >= 0 (4)"
         + (", joint positions (7)" if state_dim > 7 else ""),
         "state_dim": state_dim,
         "action_dim": int(task_data.actions.shape[-1]),
