@@ -273,23 +273,11 @@ def build_spec(
     solimp = [float(v) for v in phys.contact_solimp]
 
     socket = world.add_body(name=SOCKET_BODY, mocap=True, pos=[0.5, 0.0, 0.0])
-    for k, verts in enumerate(
-        slot_pieces(task.socket_pieces, layout.socket_vertices, -PARK_DISTANCE)
-    ):
-        name = f"socket_piece{k}"
-        _add_mesh(spec, name, verts, mesh_files)
-        socket.add_geom(
-            name=name,
-            type=mujoco.mjtGeom.mjGEOM_MESH,
-            meshname=name,
-            contype=0,
-            conaffinity=1,
-            friction=friction,
-            solref=solref,
-            solimp=solimp,
-            margin=float(phys.margin),
-            rgba=[0.35, 0.45, 0.8, 1.0],
-        )
+    # plug pieces collide with socket pieces (contype 1 -> conaffinity 1), never among themselves
+    contact = dict(friction=friction, solref=solref, solimp=solimp, margin=float(phys.margin))
+    socket_slots = slot_pieces(task.socket_pieces, layout.socket_vertices, -PARK_DISTANCE)
+    _add_piece_geoms(spec, socket, "socket_piece", socket_slots, mesh_files, contact,
+                     contype=0, conaffinity=1, rgba=[0.35, 0.45, 0.8, 1.0])  # fmt: skip
     socket.add_site(name="socket_origin", size=[0.003, 0, 0], group=2)
 
     com, inertia = _plug_inertia(task)
@@ -304,25 +292,29 @@ def build_spec(
     free = plug.add_freejoint(name="plug_free")
     free.damping = [float(phys.plug_damping), 0.0, 0.0]
     free.armature = float(phys.plug_armature)
-    for k, verts in enumerate(slot_pieces(task.plug_pieces, layout.plug_vertices, PARK_DISTANCE)):
-        name = f"plug_piece{k}"
-        _add_mesh(spec, name, verts, mesh_files)
-        plug.add_geom(
-            name=name,
-            type=mujoco.mjtGeom.mjGEOM_MESH,
-            meshname=name,
-            contype=1,
-            conaffinity=0,
-            friction=friction,
-            solref=solref,
-            solimp=solimp,
-            margin=float(phys.margin),
-            rgba=[0.9, 0.55, 0.2, 1.0],
-        )
+    plug_slots = slot_pieces(task.plug_pieces, layout.plug_vertices, PARK_DISTANCE)
+    _add_piece_geoms(spec, plug, "plug_piece", plug_slots, mesh_files, contact,
+                     contype=1, conaffinity=0, rgba=[0.9, 0.55, 0.2, 1.0])  # fmt: skip
     plug.add_site(name="plug_origin", size=[0.003, 0, 0], group=2)
     if phys.grasp == "weld":
         _add_grasp_weld(spec, task, phys)
     return spec
+
+
+def _add_piece_geoms(spec, body, prefix, slots, mesh_files, contact, contype, conaffinity, rgba):
+    """One mesh geom per convex piece slot, named prefix0, prefix1, ..."""
+    for k, verts in enumerate(slots):
+        name = f"{prefix}{k}"
+        _add_mesh(spec, name, verts, mesh_files)
+        body.add_geom(
+            name=name,
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=name,
+            contype=contype,
+            conaffinity=conaffinity,
+            rgba=rgba,
+            **contact,
+        )
 
 
 def _add_grasp_weld(spec: mujoco.MjSpec, task: Task, phys) -> None:
@@ -388,7 +380,8 @@ def export_scene(task: Task, out_dir, config: ml_collections.ConfigDict | None =
         ("socket_piece", task.socket_pieces, layout.socket_vertices, -PARK_DISTANCE),
     ):
         for k, verts in enumerate(slot_pieces(pieces, counts, park)):
-            path = mesh_dir / f"{prefix}{k}.obj"
+            # task-unique names: several tasks exported to one folder keep their own meshes
+            path = mesh_dir / f"{task.id}-{prefix}{k}.obj"
             hull = trimesh.convex.convex_hull(verts)
             path.write_text(trimesh.exchange.obj.export_obj(hull, include_normals=False))
             files[f"{prefix}{k}"] = Path("meshes") / path.name

@@ -116,3 +116,19 @@ def test_automate_listing_numbers_come_from_cache_records(monkeypatch, tmp_path)
     (folder / "01036-abc.json").write_text("{not json")
     numbers = _automate_cached_numbers(["01029", "01036", "01041"])
     assert numbers == {"01029": record}
+
+
+def test_two_tasks_exported_to_one_folder_keep_their_own_meshes(tmp_path):
+    mujoco = pytest.importorskip("mujoco")
+    from envs.scene import export_scene
+
+    def mesh_vertices(path):
+        return mujoco.MjModel.from_xml_path(str(path)).mesh_vert.copy()
+
+    first = export_scene(get_task(EASY_TASK_ID), tmp_path)
+    before = mesh_vertices(first)
+    second = export_scene(get_task("hex-w9-d8-c0.50-f0.5"), tmp_path)
+    np.testing.assert_array_equal(mesh_vertices(first), before)
+    assert mesh_vertices(second).shape != before.shape or not np.allclose(
+        mesh_vertices(second), before
+    )
