@@ -1,5 +1,8 @@
-"""jax.distributed behind `srsa --distributed`: settings from flags and environment, and a real
-two-process run on CPU (gloo collectives), where a pmapped psum adds over both processes."""
+"""jax.distributed behind `srsa --distributed`: settings from flags and environment, a real
+two-process run on CPU (gloo collectives) where a pmapped psum adds over both processes, and the
+learner over two processes equal to one process with two devices once each process takes its
+slice of the env keys (the train.py change docs/multi-gpu.md proposes, applied here in a test
+subclass; without it both processes run the same envs and the result differs by 1.4e-3)."""
 
 import os
 import socket
@@ -134,3 +137,96 @@ def test_cli_without_a_coordinator_is_a_one_line_error():
     assert done.returncode == 2
     assert done.stderr.startswith("srsa: error: jax.distributed could not start")
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+# ----- the learner over two processes, with the seeding changes docs/multi-gpu.md proposes -----
+
+LEARNER = [
+    "ppo.horizon=8",
+    "episode_length=12",
+    "ppo.num_epochs=2",
+    "ppo.learning_rate=1e-3",
+    "sil.enabled=False",
+    "network.lstm_size=8",
+    "network.actor_hidden_sizes=(16,)",
+    "network.critic_hidden_sizes=(16,)",
+]
+ENVS_PER_DEVICE = 8
+
+
+def _learner_params(processes: int) -> list:
+    """3 iterations on 2 devices in all: one process with 2 devices, or (under jax.distributed)
+    this process's 1 of 2. Env keys: this process's slice of the global keys; noise per global
+    env slot from one shared loop key (test_multidevice_learner's shim)."""
+    import jax
+    import numpy as np
+    import test_multidevice_learner as m
+
+    from srsa_jax.agents import point_mass, train
+    from srsa_jax.agents.config import default_config
+    from srsa_jax.config import apply_overrides
+
+    shared_key_trainer = m._slot_noise_shim(train)
+
+    class ProcessSlicedTrainer(shared_key_trainer):
+        def env_keys(self, key):
+            per_process = self.num_devices * self.layout.envs_per_device
+            keys = jax.random.split(key, jax.process_count() * per_process)
+            mine = keys.reshape(jax.process_count(), per_process, -1)[jax.process_index()]
+            return mine.reshape(self.num_devices, self.layout.envs_per_device, -1)
+
+    local = 2 // processes
+    envs = ENVS_PER_DEVICE * local
+    config = apply_overrides(
+        default_config(), LEARNER + [f"num_envs={envs}", f"ppo.minibatch_size={envs * 8}"]
+    )
+    assert jax.device_count() == 2 and jax.local_device_count() == local, jax.devices()
+    trainer = ProcessSlicedTrainer(point_mass.PointMass(), config)
+    state = trainer.init_state(0)
+    for _ in range(3):
+        state, _ = trainer.iteration(state)
+    return [
+        np.asarray(x).ravel().tolist() for x in jax.tree.leaves(train.unreplicate(state.params))
+    ]
+
+
+def test_learner_on_two_processes_equals_one_process_with_two_devices():
+    import json
+
+    from test_multidevice_learner import run_in_subprocess
+
+    reference = run_in_subprocess("test_distributed", "_learner_params", 1, devices=2)
+    port = _free_port()
+    script = (
+        f"import sys, json; sys.path.insert(0, {os.path.dirname(__file__)!r}); import srsa_jax; "
+        "from srsa_jax import distributed as d; "
+        f"d.initialize(d.settings_from('127.0.0.1:{port}', 2, sys.argv[1])); "
+        "import test_distributed as t; print('RESULT ' + json.dumps(t._learner_params(2)))"
+    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", script, str(i)],
+            env=_clean_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    outputs = []
+    try:
+        for proc in procs:
+            out, err = proc.communicate(timeout=300)
+            assert proc.returncode == 0, err[-3000:]
+            line = [x for x in out.splitlines() if x.startswith("RESULT ")][-1]
+            outputs.append(json.loads(line[len("RESULT ") :]))
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+    import numpy as np
+
+    for params in outputs:
+        for a, b in zip(params, reference, strict=True):
+            # the tolerance of test_multidevice_learner: a thousandth of one Adam step
+            np.testing.assert_allclose(a, b, atol=1e-6, rtol=0)
