@@ -152,9 +152,12 @@ def info() -> DistributedInfo:
 
 
 def is_initialized() -> bool:
-    from jax._src import distributed as jax_distributed  # no public query in jax 0.10
+    try:  # jax 0.10 has no public query; a moved private API reads as "not yet"
+        from jax._src import distributed as jax_distributed
 
-    return getattr(jax_distributed.global_state, "client", None) is not None
+        return getattr(jax_distributed.global_state, "client", None) is not None
+    except (ImportError, AttributeError):
+        return False
 
 
 def initialize(settings: DistributedSettings | None = None) -> DistributedInfo:
