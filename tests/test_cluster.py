@@ -161,6 +161,15 @@ def test_job_lists_for_specialists_seeds_and_transfer_shards(tmp_path, capsys):
     )
     listed = json.loads(capsys.readouterr().out)
     assert [j["command"] for j in listed] == [["echo", "1"], ["echo", "2"]]
+    # Shards take the sources in the order one transfer-matrix run would (by target position).
+    argv = ["cluster", "jobs", "transfer", "--targets", ",".join(TASKS), "--shards", "2"]
+    sources = ",".join(reversed(TASKS))
+    assert main(argv + ["--sources", sources, "--shard-root", "s", "--episodes", "4"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert [j["command"][j["command"].index("--sources") + 1] for j in listed] == [
+        ",".join(TASKS[:2]),
+        TASKS[2],
+    ]
 
 
 def test_merged_transfer_shards_equal_the_one_run_matrix(tmp_path, capsys):

@@ -46,6 +46,7 @@ def register(subparsers) -> None:
     transfer.add_argument("--episodes", type=int, default=1000)
     transfer.add_argument("--seed", type=int, default=0)
     transfer.add_argument("--chunk", type=int, default=None)
+    transfer.add_argument("--automate-dir", default=None)
     _output(transfer)
     transfer.set_defaults(func=run_transfer)
 
@@ -126,6 +127,11 @@ def run_transfer(args: argparse.Namespace) -> int:
         sources = SkillLibrary(args.library).task_ids()
     if not sources:
         raise SrsaError(f"the library {args.library} has no skills to shard")
+    # The order one `srsa transfer-matrix` run uses, so the merged shards resume as that run.
+    from srsa_jax.tasks import task_set
+    from srsa_jax.transfer import order_sources
+
+    sources = order_sources(sources, task_set(args.targets, args.automate_dir))
     jobs = transfer_shard_jobs(
         args.library,
         args.targets,
