@@ -156,24 +156,14 @@ ENVS_PER_DEVICE = 8
 
 def _learner_params(processes: int) -> list:
     """3 iterations on 2 devices in all: one process with 2 devices, or (under jax.distributed)
-    this process's 1 of 2. Env keys: this process's slice of the global keys; noise per global
-    env slot from one shared loop key (test_multidevice_learner's shim)."""
+    this process's 1 of 2. train.Trainer gives each process its slice of the global env keys and
+    draws the action noise per global env slot from one shared loop key."""
     import jax
     import numpy as np
-    import test_multidevice_learner as m
 
     from srsa_jax.agents import point_mass, train
     from srsa_jax.agents.config import default_config
     from srsa_jax.config import apply_overrides
-
-    shared_key_trainer = m._slot_noise_shim(train)
-
-    class ProcessSlicedTrainer(shared_key_trainer):
-        def env_keys(self, key):
-            per_process = self.num_devices * self.layout.envs_per_device
-            keys = jax.random.split(key, jax.process_count() * per_process)
-            mine = keys.reshape(jax.process_count(), per_process, -1)[jax.process_index()]
-            return mine.reshape(self.num_devices, self.layout.envs_per_device, -1)
 
     local = 2 // processes
     envs = ENVS_PER_DEVICE * local
@@ -181,7 +171,7 @@ def _learner_params(processes: int) -> list:
         default_config(), LEARNER + [f"num_envs={envs}", f"ppo.minibatch_size={envs * 8}"]
     )
     assert jax.device_count() == 2 and jax.local_device_count() == local, jax.devices()
-    trainer = ProcessSlicedTrainer(point_mass.PointMass(), config)
+    trainer = train.Trainer(point_mass.PointMass(), config)
     state = trainer.init_state(0)
     for _ in range(3):
         state, _ = trainer.iteration(state)

@@ -6,13 +6,11 @@ check runs `_worker` in a subprocess (appending to the caller's XLA_FLAGS) and c
 What is the same by construction in train.py: env slot i gets `split(key, num_envs)[i]` for any
 device count (so every env starts and auto-resets identically), gradients and advantage / normaliser
 statistics are averaged over equal device shards (the global mean), parameters are replicated.
-What is not: (a) the action noise is drawn per device, `normal(device_key, [E / D, A])`, from
-per-device keys `split(key_loop, D)`; (b) PPO minibatches take `S / D` sequences from each device,
+The action noise is drawn per global env slot, `normal(fold_in(step_key, slot), [A])`, from one loop
+key on every device. What is not: (b) PPO minibatches take `S / D` sequences from each device,
 so with more than one minibatch the grouping depends on D; (c) SIL's replay is sharded and sampled
-per device. The equality check therefore uses one minibatch per epoch, SIL off, and a test shim
-for (a): one loop key on every device and noise drawn per global env slot,
-`normal(fold_in(step_key, slot), [A])`, which is the change proposed for train.py. A control run
-without the shim shows that the check is sensitive (it differs by orders of magnitude more).
+per device. The equality check therefore uses one minibatch per epoch and SIL off. Before the action
+noise was drawn per global env slot (one loop key on every device), it differed by 1.5e-2 here.
 """
 
 import json
@@ -68,49 +66,13 @@ def run_in_subprocess(
 # ----- inside the subprocess -----
 
 
-def _slot_noise_shim(train_module):
-    """Makes train.py's one `jax.random.normal` call (the action noise, shape [E_local, A]) draw
-    per global env slot, and every device start from the same loop key: the noise of slot i is
-    then the same for any device count."""
-    import jax
-    import jax.numpy as jnp
-
-    def slot_normal(key, shape, dtype=jnp.float32):
-        local = shape[0]
-        first = jax.lax.axis_index(train_module.DEVICE_AXIS) * local
-        slots = first + jnp.arange(local)
-        return jax.vmap(lambda s: jax.random.normal(jax.random.fold_in(key, s), shape[1:], dtype))(
-            slots
-        )
-
-    class RandomProxy:
-        normal = staticmethod(slot_normal)
-
-        def __getattr__(self, name):
-            return getattr(jax.random, name)
-
-    class JaxProxy:
-        random = RandomProxy()
-
-        def __getattr__(self, name):
-            return getattr(jax, name)
-
-    train_module.jax = JaxProxy()
-
-    class SharedKeyTrainer(train_module.Trainer):
-        def device_keys(self, key):
-            return jnp.broadcast_to(key, (self.num_devices, *key.shape))
-
-    return SharedKeyTrainer
-
-
 def _flat(tree) -> list:
     import jax
 
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
-def _learner_runs(shim: bool, sil: bool) -> dict:
+def _learner_runs(sil: bool) -> dict:
     """Trains ITERATIONS iterations on 1 and on DEVICES devices; differences and checks."""
     import jax
 
@@ -119,12 +81,11 @@ def _learner_runs(shim: bool, sil: bool) -> dict:
     from srsa_jax.config import apply_overrides
 
     assert jax.local_device_count() == DEVICES, jax.devices()
-    trainer_class = _slot_noise_shim(train) if shim else train.Trainer
     config = apply_overrides(default_config(), TINY + [f"sil.enabled={sil}"])
     env = point_mass.PointMass()
     results = {}
     for devices in (1, DEVICES):
-        trainer = trainer_class(env, config, devices)
+        trainer = train.Trainer(env, config, devices)
         state = trainer.init_state(config.seed)
         initial = state
         for _ in range(ITERATIONS):
@@ -176,8 +137,8 @@ def _learner_runs(shim: bool, sil: bool) -> dict:
 # ----- the tests -----
 
 
-def test_four_devices_match_one_device_with_slot_noise():
-    r = run_in_subprocess(MODULE, "_learner_runs", True, False)
+def test_four_devices_match_one_device():
+    r = run_in_subprocess(MODULE, "_learner_runs", False)
     print(json.dumps(r))
     assert r["envs_per_device"] == 4
     assert r["initial_obs_equal"] and r["initial_params_equal"]
@@ -196,13 +157,11 @@ def test_four_devices_match_one_device_with_slot_noise():
     assert abs(r["reward_mean"][0] - r["reward_mean"][1]) < 1e-5
 
 
-def test_four_devices_without_the_shim_differ_but_stay_replicated_with_sil():
-    """The learner as it is: SIL on, per-device noise. Replicas stay bitwise identical, env slots
-    start identically, and the result differs from 1 device by a whole optimiser step (the
-    per-device RNG), which is what the shim above removes."""
-    r = run_in_subprocess(MODULE, "_learner_runs", False, True)
+def test_four_devices_with_sil_stay_replicated_and_sample_their_own_shards():
+    """SIL on: each device samples its own replay shard, so the result differs from 1 device,
+    but the replicas stay bitwise identical and env slots start identically."""
+    r = run_in_subprocess(MODULE, "_learner_runs", True)
     print(json.dumps(r))
     assert r["initial_obs_equal"] and r["initial_params_equal"]
     assert r["replica_spread"] == 0.0
     assert r["finite"]
-    assert r["param_diff"] > 0.2 * LEARNING_RATE, r

@@ -243,13 +243,24 @@ class Trainer:
         )
 
     def device_keys(self, key: jax.Array) -> jax.Array:
-        """[num_devices, 2] keys, one per device."""
-        return jax.random.split(key, self.num_devices)
+        """[num_devices, 2]: the same loop key on every device. Randomness that must differ per
+        env is drawn per global env slot, so the result does not depend on the device count."""
+        return jnp.broadcast_to(key, (self.num_devices, *key.shape))
 
     def env_keys(self, key: jax.Array) -> jax.Array:
-        """[num_devices, envs_per_device, 2]."""
-        keys = jax.random.split(key, self.num_devices * self.layout.envs_per_device)
-        return keys.reshape(self.num_devices, self.layout.envs_per_device, -1)
+        """[num_devices, envs_per_device, 2]: env slot i of this process gets split(key, N)[i]
+        of all N envs over every process (one process: N = num_envs)."""
+        per_process = self.num_devices * self.layout.envs_per_device
+        keys = jax.random.split(key, jax.process_count() * per_process)
+        mine = keys.reshape(jax.process_count(), per_process, -1)[jax.process_index()]
+        return mine.reshape(self.num_devices, self.layout.envs_per_device, -1)
+
+    def _slot_normal(self, key: jax.Array, shape) -> jax.Array:
+        """normal(shape) with row i drawn from fold_in(key, global env slot of row i)."""
+        local = shape[0]
+        # under a multi-process pmap axis_index already counts the devices of every process
+        slots = jax.lax.axis_index(DEVICE_AXIS) * local + jnp.arange(local)
+        return jax.vmap(lambda s: jax.random.normal(jax.random.fold_in(key, s), shape[1:]))(slots)
 
     def init_state(
         self, seed: int, params: AgentParams | None = None, normalizer=None
@@ -292,7 +303,7 @@ class Trainer:
             next_carry, mean, log_std = networks.actor_step(
                 params.actor, actor_norm, carry_in, obs[ACTOR_OBS_KEY], no_reset
             )
-            action = mean + jnp.exp(log_std) * jax.random.normal(key_noise, mean.shape)
+            action = mean + jnp.exp(log_std) * self._slot_normal(key_noise, mean.shape)
             log_prob = losses.gaussian_log_prob(action, mean, log_std)
             value = networks.critic_value(params.critic, critic_norm, obs[CRITIC_OBS_KEY])
             next_env = self.env.step(c.env_state, jnp.clip(action, -1.0, 1.0))
@@ -418,6 +429,9 @@ class Trainer:
     def _iteration(self, state: TrainingState) -> tuple[TrainingState, dict]:
         ppo = self.config.ppo
         key_rollout, key_ppo, key_sil, key_next = jax.random.split(state.rng, 4)
+        # minibatch shuffles and SIL samples are per device shard: distinct keys per device
+        device = jax.lax.axis_index(DEVICE_AXIS)
+        key_ppo, key_sil = jax.random.fold_in(key_ppo, device), jax.random.fold_in(key_sil, device)
         final, rollout = self._rollout(state, key_rollout)
         normalizer = running_statistics.update(
             state.normalizer,
