@@ -20,7 +20,7 @@ EPISODES ?= 100
 EXPERIMENT_PRESET ?= smoke
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
-	features experiments bench-env bench-train bench-matrix decomposition-report
+	features experiments bench-env bench-train bench-matrix bench-scaling scripted-table decomposition-report
 
 install:  ## create .venv and install the package with its test tools (CPU jax)
 	$(PYTHON) -m venv $(VENV)
@@ -73,6 +73,12 @@ bench-train:
 
 bench-matrix:
 	$(BIN)/python -m srsa_jax.transfer_bench
+
+bench-scaling:  ## learner and transfer-matrix throughput on 1, 2, 4, 8 local GPUs
+	$(BIN)/python -m srsa_jax.scaling_bench --markdown scaling.md
+
+scripted-table:  ## scripted insertion success per task of TASKS
+	$(BIN)/python -m envs.scripted --tasks $(TASKS) --episodes 16
 
 decomposition-report:
 	$(BIN)/python -m srsa_jax.tasks.report --source all --out docs/decomposition.md
