@@ -101,7 +101,8 @@ def test_observation_shapes_and_values(env, start):
     site = env.index.robot.fingertip_site
     tip_pos = np.asarray(d.site_xpos[:, site])
     tip_quat = np.asarray(d.xquat[:, env.index.robot.hand_body])
-    tip_quat = np.where(tip_quat[:, :1] < 0, -tip_quat, tip_quat)
+    # the downward fingertip's sign is chosen on x (w ~ 0 would flip between nearby poses)
+    tip_quat = np.where(tip_quat[:, 1:2] < 0, -tip_quat, tip_quat)
     np.testing.assert_allclose(obs["state"][:, :7], np.asarray(d.qpos[:, :7]), atol=1e-6)
     np.testing.assert_allclose(obs["state"][:, 7:10], tip_pos, atol=1e-6)
     np.testing.assert_allclose(obs["state"][:, 10:14], tip_quat, atol=1e-6)
