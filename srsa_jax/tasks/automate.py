@@ -21,16 +21,17 @@ from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_save_npz, atomic_write_json
 from srsa_jax.paths import AUTOMATE_ENV, automate_dir, cache_dir
 from srsa_jax.tasks.base import Task
-from srsa_jax.tasks.decompose import DECOMPOSE_VERSION, cached_decompose, open_hole
+from srsa_jax.tasks.carve import keep_hole_open
+from srsa_jax.tasks.decompose import DECOMPOSE_VERSION, cached_decompose
 from srsa_jax.tasks.meshio import content_hash, mesh_from_obj_bytes, read_mesh_bytes
 from srsa_jax.tasks.overlap import insertion_overlap_details
 
 # Bump when anything below changes what a task contains: it is part of the cache key.
-AUTOMATE_VERSION = "4"
+AUTOMATE_VERSION = "5"  # 5: carved pieces (srsa_jax.tasks.carve)
 FINGERTIP_OFFSET = 0.1034  # m along the hand's local z, hand frame to fingertip-centre frame
 MAX_PLUG_PIECES = 8
-MAX_SOCKET_PIECES = 16  # from coacd; hole opening may split up to MAX_OPENED_SOCKET_PIECES
-MAX_OPENED_SOCKET_PIECES = 20
+MAX_SOCKET_PIECES = 16  # from coacd; carving may split up to MAX_OPENED_SOCKET_PIECES
+MAX_OPENED_SOCKET_PIECES = 24
 OVERLAP_TOLERANCE = 2e-4  # m
 DEFAULT_DENSITY = 8000.0
 DEFAULT_FRICTION = 0.5
@@ -315,13 +316,14 @@ def build_automate_task(
     socket_dec = cached_decompose(socket, socket_bytes, MAX_SOCKET_PIECES)
     socket_points, _ = surface_points(socket, 3e-4, seed=4, max_points=300_000)
     plug_points, _ = surface_points(plug, 3e-4, seed=5, max_points=300_000)
-    opening = open_hole(
+    opening = keep_hole_open(
         plug_dec.pieces,
         socket_dec.pieces,
         depth,
+        socket_points,
+        plug_points,
         OVERLAP_TOLERANCE,
-        socket_points=socket_points,
-        plug_points=plug_points,
+        max_plug_pieces=MAX_PLUG_PIECES,
         max_socket_pieces=MAX_OPENED_SOCKET_PIECES,
     )
     fingertip = fingertip_pose_from_hand(grasps[asset_id])
@@ -338,6 +340,7 @@ def build_automate_task(
         "grasp_pose": fingertip.tolist(),
         "hand_pose": grasps[asset_id].tolist(),
         "hole_opening": opening.opening,
+        "surface_loss": opening.surface_loss,
         "raw_overlap": opening.overlap_before,
         "final_overlap": opening.overlap_after,
         "cuts": opening.cuts,

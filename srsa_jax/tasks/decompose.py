@@ -360,6 +360,7 @@ class HoleOpening:
     removed_pieces: int
     overlap_before: float  # m
     overlap_after: float  # m
+    surface_loss: float = 0.0  # m, like opening but over the whole surface (not only the fit)
 
 
 def swept_piece(vertices: np.ndarray, lift: float) -> np.ndarray:
