@@ -246,6 +246,7 @@ class AutomateBuild:
     fingertip_below_top: float  # m, plug top z minus fingertip z
     build_seconds: float
     from_cache: bool
+    surface_loss: float = 0.0  # m, hole_opening measured over the whole surface, not the fit
 
 
 def _asset_paths(asset_id: str, root: Path) -> tuple[Path, Path]:
@@ -451,6 +452,7 @@ def _from_parts(meta, plug, socket, plug_pieces, socket_pieces, start, from_cach
             float(meta["build_seconds"]) if not from_cache else time.perf_counter() - start
         ),
         from_cache=from_cache,
+        surface_loss=float(meta.get("surface_loss", 0.0)),
     )
 
 

@@ -38,6 +38,8 @@ MIN_GROUP_POINTS = 4
 WORK_VERTICES = 48
 # m: real surface this close to the other part's path counts towards the hole opening.
 NEAR_PATH = 3e-3
+# m: only pieces whose bounding boxes come this close are tried as a merge.
+NEIGHBOUR_GAP = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,45 +216,65 @@ def carve_piece(
 def merge_groups(
     hulls: list[np.ndarray], sweeps: Sequence[Sweep], tolerance: float
 ) -> list[np.ndarray]:
-    """Greedily merge convex pieces (lists of hull vertices) while the merged hull overlaps no
-    sweep by more than `tolerance`: the pair whose hull grows least past their own volumes
-    goes first."""
-    hulls = list(hulls)
-    volumes = [_hull(h).volume for h in hulls]
-    cache: dict[tuple[int, int], tuple[float, np.ndarray] | None] = {}
-    ids = list(range(len(hulls)))
-    store = dict(enumerate(hulls))
-    vol = dict(enumerate(volumes))
-    next_id = len(hulls)
+    """Greedily merge convex pieces (hull vertices) while the merged hull overlaps no sweep by
+    more than `tolerance`."""
+    return greedy_merge(hulls, lambda v: fits(v, sweeps, tolerance), budget=1)
 
-    def candidate(a: int, b: int):
-        key = (min(a, b), max(a, b))
-        if key not in cache:
-            joined = _hull_vertices(np.concatenate([store[a], store[b]]))
-            if joined is not None:
-                joined = simplify_hull(joined, WORK_VERTICES).vertices
-            if joined is None or not fits(joined, sweeps, tolerance):
-                cache[key] = None
-            else:
-                growth = _hull(joined).volume - vol[a] - vol[b]
-                cache[key] = (growth, joined)
-        return cache[key]
 
-    while len(ids) > 1:
-        best = None
-        for i, a in enumerate(ids):
-            for b in ids[i + 1 :]:
-                found = candidate(a, b)
-                if found is not None and (best is None or found[0] < best[0]):
-                    best = (found[0], a, b, found[1])
-        if best is None:
+def _boxes_near(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
+    return bool(
+        np.all(a.min(axis=0) - b.max(axis=0) <= gap)
+        and np.all(b.min(axis=0) - a.max(axis=0) <= gap)
+    )
+
+
+def greedy_merge(
+    pieces: Sequence[np.ndarray],
+    accept: Callable[[np.ndarray], bool],
+    budget: int,
+    gap: float = NEIGHBOUR_GAP,
+) -> list[np.ndarray]:
+    """Merge neighbouring pieces (bounding boxes within `gap`) pairwise, the pair whose hull
+    grows least past their own volumes first, until at most `budget` remain or no merged hull
+    passes `accept` (hull vertices -> bool). A merged hull covers both pieces, so no real
+    surface is lost; it may fill a gap of the part away from the other part's path. The
+    acceptance test runs lazily, in growth order, at most once per pair."""
+    store = {k: np.asarray(p, np.float64) for k, p in enumerate(pieces)}
+    vol = {k: _hull(p).volume for k, p in store.items()}
+    growth: dict[tuple[int, int], float] = {}
+    verdict: dict[tuple[int, int], np.ndarray | None] = {}
+
+    def add_pairs(new: int) -> None:
+        for other in store:
+            if other != new and _boxes_near(store[new], store[other], gap):
+                key = (min(new, other), max(new, other))
+                joined = np.concatenate([store[key[0]], store[key[1]]])
+                growth[key] = _hull(joined).volume - vol[key[0]] - vol[key[1]]
+
+    for k in list(store):
+        add_pairs(k)
+    next_id = len(store)
+    while len(store) > budget and growth:
+        merged = None
+        for key in sorted(growth, key=growth.get):
+            if key not in verdict:
+                joined = _hull_vertices(np.concatenate([store[key[0]], store[key[1]]]))
+                if joined is not None:
+                    joined = simplify_hull(joined, WORK_VERTICES).vertices
+                verdict[key] = joined if joined is not None and accept(joined) else None
+            if verdict[key] is not None:
+                merged = key
+                break
+        if merged is None:
             break
-        _, a, b, joined = best
-        ids = [k for k in ids if k not in (a, b)]
+        joined = verdict[merged]
+        for k in merged:
+            del store[k]
+        growth = {key: g for key, g in growth.items() if not set(key) & set(merged)}
         store[next_id], vol[next_id] = joined, _hull(joined).volume
-        ids.append(next_id)
+        add_pairs(next_id)
         next_id += 1
-    return [store[k] for k in ids]
+    return [store[k] for k in sorted(store)]
 
 
 def carve_socket(
@@ -290,36 +312,10 @@ def carve_socket(
 def merge_to_budget(
     pieces: Sequence[np.ndarray], accept: Callable[[np.ndarray], bool], budget: int
 ) -> list[np.ndarray]:
-    """Merge pieces pairwise (least hull growth first) until at most `budget` remain or no
-    merged hull passes `accept` (hull vertices -> bool). A merged hull covers both pieces, so no
-    real surface is lost; it may fill a gap of the part away from the other part's path."""
-    store = {k: np.asarray(p, np.float64) for k, p in enumerate(pieces)}
-    vol = {k: _hull(p).volume for k, p in store.items()}
-    cache: dict[tuple[int, int], tuple[float, np.ndarray] | None] = {}
-    next_id = len(store)
-    while len(store) > budget:
-        best = None
-        keys = sorted(store)
-        for i, a in enumerate(keys):
-            for b in keys[i + 1 :]:
-                if (a, b) not in cache:
-                    joined = _hull_vertices(np.concatenate([store[a], store[b]]))
-                    if joined is not None:
-                        joined = simplify_hull(joined, WORK_VERTICES).vertices
-                    if joined is None or not accept(joined):
-                        cache[(a, b)] = None
-                    else:
-                        cache[(a, b)] = (_hull(joined).volume - vol[a] - vol[b], joined)
-                found = cache[(a, b)]
-                if found is not None and (best is None or found[0] < best[0]):
-                    best = (found[0], a, b, found[1])
-        if best is None:
-            break
-        _, a, b, joined = best
-        del store[a], store[b]
-        store[next_id], vol[next_id] = joined, _hull(joined).volume
-        next_id += 1
-    return [store[k] for k in sorted(store)]
+    """greedy_merge down to `budget` pieces (what is left when no merge passes `accept`)."""
+    if len(pieces) <= budget:
+        return [np.asarray(p, np.float64) for p in pieces]
+    return greedy_merge(pieces, accept, budget)
 
 
 # ---------------------------------------------------------------------------------------------
