@@ -40,6 +40,8 @@ WORK_VERTICES = 48
 NEAR_PATH = 3e-3
 # m: only pieces whose bounding boxes come this close are tried as a merge.
 NEIGHBOUR_GAP = 1e-3
+# How much more a hull vertex near the other part's path counts in the last simplification.
+FIT_WEIGHT = 10.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -429,10 +431,12 @@ def carve_plug(
         out.extend(parts)
         lost.append(dropped)
     if len(out) > budget:
-        out = merge_to_budget(
+        # Any two plug pieces may merge (the test is exact on the samples): the plug is small.
+        out = greedy_merge(
             out,
             lambda v: sweep_holds_no_points(v, insertion_depth, socket_points, tolerance),
             budget,
+            gap=np.inf,
         )
     depths = np.concatenate(lost) if lost else np.zeros(0)
     return Carving(
@@ -480,6 +484,52 @@ def near_path(
     return (points[:, 2] >= bottom[at] - radius) & (points[:, 2] <= top[at] + radius)
 
 
+def simplify_for_fit(
+    piece: np.ndarray,
+    fit_points: np.ndarray,
+    other_points: np.ndarray,
+    lift: float,
+    tolerance: float,
+    max_vertices: int = 32,
+    splits: int = 2,
+) -> list[np.ndarray]:
+    """The piece (V, 3) as one or more hulls of at most `max_vertices` of its vertices, keeping
+    the real samples near the fit (`fit_points`, (N, 3)) within `tolerance` when it can.
+
+    Tries the plain greedy subset and one that favours vertices near the other part's path
+    (`other_points` swept by `lift`); when both lose more than `tolerance` of the fit, halves
+    the piece across its longest extent (up to `splits` times) and simplifies the halves.
+    """
+    from srsa_jax.tasks.decompose import _lost_depth, clip_piece
+
+    piece = np.asarray(piece, np.float64)
+    held = fit_points[_inside(fit_points, piece, 1e-6)] if len(fit_points) else fit_points
+    near = near_path(piece, other_points, lift, 1e-3) if len(other_points) else None
+    best, best_loss = None, np.inf
+    for weights in (None, None if near is None else 1.0 + FIT_WEIGHT * near):
+        simple = simplify_hull(piece, max_vertices, weights).vertices
+        loss = _lost_depth([piece], [simple], held) if len(held) else 0.0
+        if loss < best_loss:
+            best, best_loss = simple, loss
+        if loss <= tolerance / 2:
+            break
+    if best_loss <= tolerance / 2 or splits == 0:
+        return [best]
+    axis = np.zeros(3)
+    axis[int(np.argmax(np.ptp(piece, axis=0)))] = 1.0
+    middle = float(np.median(piece @ axis))
+    halves = [clip_piece(piece, axis, middle), clip_piece(piece, -axis, -middle)]
+    if any(h is None for h in halves):
+        return [best]
+    return [
+        v
+        for h in halves
+        for v in simplify_for_fit(
+            h, fit_points, other_points, lift, tolerance, max_vertices, splits - 1
+        )
+    ]
+
+
 def keep_hole_open(
     plug_pieces: Sequence[np.ndarray],
     socket_pieces: Sequence[np.ndarray],
@@ -507,11 +557,20 @@ def keep_hole_open(
     plug = carve_plug(
         plug_pieces, socket_points, plug_points, insertion_depth, tolerance, max_plug_pieces
     )
-    plugs = [simplify_hull(p, max_vertices).vertices for p in plug.pieces]
+    # A plug carved away entirely (its samples all inside socket material) keeps its hulls.
+    plugs = [simplify_hull(p, max_vertices).vertices for p in plug.pieces or plug_pieces]
     socket = carve_socket(socket_pieces, plugs, insertion_depth, socket_points, tolerance)
     sweeps = make_sweeps(plugs, insertion_depth)
     merged = merge_to_budget(socket.pieces, lambda v: fits(v, sweeps, tolerance), max_socket_pieces)
-    sockets = [simplify_hull(p, max_vertices).vertices for p in merged]
+    socket_near = near_path(socket_points, plug_points, insertion_depth, NEAR_PATH)
+    fit_points = socket_points[socket_near]
+    sockets = [
+        v
+        for p in merged
+        for v in simplify_for_fit(
+            p, fit_points, plug_points, insertion_depth, tolerance, max_vertices
+        )
+    ]
     cut = open_hole(
         plugs,
         sockets,
@@ -523,7 +582,6 @@ def keep_hole_open(
     )
     # The fit: real surface near the other part's path (the hole's walls, floor and rim; the
     # plug's sides and tip), not the outside of the socket or the plug's top.
-    socket_near = near_path(socket_points, plug_points, insertion_depth, NEAR_PATH)
     plug_near = near_path(plug_points, socket_points, -insertion_depth, NEAR_PATH)
     opening = max(
         _lost_depth(socket_pieces, cut.socket_pieces, socket_points[socket_near]),

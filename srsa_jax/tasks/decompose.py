@@ -177,14 +177,21 @@ class SimplifiedHull:
     volume_ratio: float  # kept volume / original volume
 
 
-def simplify_hull(points: np.ndarray, max_vertices: int = MAX_PIECE_VERTICES) -> SimplifiedHull:
+def simplify_hull(
+    points: np.ndarray, max_vertices: int = MAX_PIECE_VERTICES, weights: np.ndarray | None = None
+) -> SimplifiedHull:
     """Greedy vertex subset of the hull of `points` with at most `max_vertices` vertices.
 
     Starts from the extreme points along the axes and diagonals, then repeatedly adds the vertex
     farthest outside the current hull, so the kept hull tracks the support extent in every
     direction. The result lies inside the original hull (a subset's hull always does).
+    `weights` (N,), one per point, scale how far outside a vertex counts when choosing the next
+    one (where the fit matters, a vertex is kept sooner); max_shrink stays unweighted.
     """
-    verts = hull_vertices(points)
+    points = np.asarray(points, np.float64)
+    hull_ids = _hull(points).vertices
+    verts = points[hull_ids]
+    vertex_weights = np.ones(len(verts)) if weights is None else np.asarray(weights)[hull_ids]
     original_volume = _hull(verts).volume
     if len(verts) <= max_vertices:
         return SimplifiedHull(verts, 0.0, 1.0)
@@ -205,11 +212,10 @@ def simplify_hull(points: np.ndarray, max_vertices: int = MAX_PIECE_VERTICES) ->
         outside = verts @ hull.equations[:, :3].T + hull.equations[:, 3]  # (V, F)
         dist = outside.max(axis=1)
         dist[chosen] = -np.inf
-        far = int(np.argmax(dist))
-        max_out = max(float(dist[far]), 0.0)
+        max_out = max(float(dist.max()), 0.0)
         if len(chosen) >= max_vertices or max_out <= 1e-9:
             break
-        chosen.append(far)
+        chosen.append(int(np.argmax(np.where(dist > 0, dist * vertex_weights, dist))))
     kept = verts[sorted(chosen)]
     kept = kept[_hull(kept).vertices]
     return SimplifiedHull(kept, max_out, float(_hull(kept).volume / original_volume))
