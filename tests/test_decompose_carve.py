@@ -102,3 +102,19 @@ def test_fits_agrees_with_the_exact_overlap(lift):
     assert carve.fits(cube + [0.0101, 0, 0], sweeps, TOL)
     assert carve.fits(cube + [0.0099, 0, 0], sweeps, TOL)  # 0.1 mm overlap
     assert not carve.fits(cube + [0.0095, 0, 0], sweeps, TOL)
+
+
+def test_simplify_for_fit_keeps_a_curved_wall():
+    """A thick tube quarter with 64 sections per turn: 32 vertices cannot hold its inner wall
+    to 0.1 mm in one hull, so the piece is halved (each half <= 32 vertices, wall kept)."""
+    r = 0.02
+    tube = trimesh.creation.annulus(r_min=r, r_max=r + 0.004, height=0.01, sections=256)
+    v = tube.vertices
+    quarter = v[(v[:, 0] >= -1e-9) & (v[:, 1] >= -1e-9)]
+    wall = quarter[np.linalg.norm(quarter[:, :2], axis=1) < r + 1e-6]
+    peg = trimesh.creation.cylinder(radius=r - 3e-4, height=0.01, sections=64).vertices
+    parts = carve.simplify_for_fit(quarter, wall, peg, 0.0, TOL, max_vertices=32)
+    assert all(len(p) <= 32 for p in parts)
+    from srsa_jax.tasks.decompose import _lost_depth
+
+    assert _lost_depth([quarter], parts, wall) <= TOL
