@@ -23,6 +23,7 @@ the hull except the dropped ones.
 """
 
 import dataclasses
+import itertools
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -35,7 +36,7 @@ THICKNESS = 2e-3  # m, how far behind a carved wall a piece reaches (inside the 
 MIN_GROUP_POINTS = 4
 # Pieces are kept at most this many vertices while carving and merging (the exact overlap test
 # costs edges x edges); the final simplification takes them to 32.
-WORK_VERTICES = 48
+WORK_VERTICES = 96
 # m: real surface this close to the other part's path counts towards the hole opening.
 NEAR_PATH = 3e-3
 # m: only pieces whose bounding boxes come this close are tried as a merge.
@@ -159,11 +160,33 @@ def _split(
     best = signed.argmax(axis=1)
     outside = signed.max(axis=1)
     keep = outside >= -tolerance
+    # A face that a few samples alone lie farthest outside of would give a piece of no volume:
+    # those samples go to the best face that many samples share, when they clear it too.
+    faces, counts = np.unique(best[keep], return_counts=True)
+    big = faces[counts >= MIN_GROUP_POINTS]
+    small = keep & ~np.isin(best, big)
+    if len(big) and small.any():
+        on_big = signed[np.ix_(np.flatnonzero(small), big)]
+        fits_big = on_big.max(axis=1) >= -tolerance
+        rows = np.flatnonzero(small)[fits_big]
+        best[rows] = big[on_big[fits_big].argmax(axis=1)]
     parts = [(np.flatnonzero(keep & (best == f)), eq[f, :3]) for f in np.unique(best[keep])]
     return parts, -outside[~keep]
 
 
 THICKEN_FACTORS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.0)
+
+
+def _thicken_direction(points: np.ndarray, normal: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Unit directions (N, 3) to thicken surface samples along: towards the piece's centre
+    (into the material), less any component against the face's outward normal, so a sample
+    only moves farther outside that face; the normal itself where little is left."""
+    towards = centre - points
+    towards /= np.maximum(np.linalg.norm(towards, axis=1, keepdims=True), 1e-12)
+    along = towards @ normal
+    direction = towards - np.minimum(along, 0.0)[:, None] * normal
+    length = np.linalg.norm(direction, axis=1, keepdims=True)
+    return np.where(length > 0.1, direction / np.maximum(length, 1e-12), normal)
 
 
 def carve_piece(
@@ -177,33 +200,36 @@ def carve_piece(
     (V, 3) and overlap every sweep by at most `tolerance`; (pieces as hull vertices, depths of
     the dropped real samples)."""
     piece_eq = _hull(piece).equations
+    centre = piece.mean(axis=0)
     conflicts = [s for s in sweeps if not fits(piece, [s], tolerance)]
     inside = points[_inside(points, piece, 1e-6)]
     # A group: real samples (M, 3) and each one's thickening offset (M, 3), away from the face
     # of the last sweep that split it.
-    groups = [(inside, np.zeros_like(inside))]
+    groups = [(inside, np.zeros_like(inside), np.zeros_like(inside))]
     dropped: list[np.ndarray] = []
     for sweep in conflicts:
         next_groups = []
-        for group, offsets in groups:
+        for group, offsets, alt in groups:
             if len(group) < MIN_GROUP_POINTS:
                 continue
             if _box_clear(group, sweep, tolerance) or clear_by_face(group, sweep, tolerance):
-                next_groups.append((group, offsets))
+                next_groups.append((group, offsets, alt))
                 continue
             parts, lost = _split(group, sweep, tolerance)
             dropped.append(lost)
             for members, normal in parts:
                 part = group[members]
-                direction = np.broadcast_to(normal, part.shape)
+                direction = _thicken_direction(part, normal, centre)
                 reach = _reach(part, direction, piece_eq, thickness)[:, None]
-                next_groups.append((part, direction * reach))
+                normals = np.broadcast_to(normal, part.shape)
+                alt_reach = _reach(part, normals, piece_eq, thickness)[:, None]
+                next_groups.append((part, direction * reach, normals * alt_reach))
         groups = next_groups
     hulls = []
-    for group, offsets in groups:
-        # A thickening along one sweep's face can reach into another sweep: shorten it.
-        for factor in THICKEN_FACTORS:
-            verts = _hull_vertices(np.concatenate([group, group + factor * offsets]))
+    for group, offsets, alt in groups:
+        # A thickening for one sweep can reach into another: try the other direction, shorter.
+        for factor, shift in itertools.product(THICKEN_FACTORS, (offsets, alt)):
+            verts = _hull_vertices(np.concatenate([group, group + factor * shift]))
             if verts is not None and all(
                 _box_clear(verts, s, tolerance) or clear_by_face(verts, s, tolerance)
                 for s in conflicts
@@ -558,7 +584,14 @@ def keep_hole_open(
         plug_pieces, socket_points, plug_points, insertion_depth, tolerance, max_plug_pieces
     )
     # A plug carved away entirely (its samples all inside socket material) keeps its hulls.
-    plugs = [simplify_hull(p, max_vertices).vertices for p in plug.pieces or plug_pieces]
+    plug_fit = plug_points[near_path(plug_points, socket_points, -insertion_depth, NEAR_PATH)]
+    plugs = [
+        v
+        for p in plug.pieces or plug_pieces
+        for v in simplify_for_fit(
+            p, plug_fit, socket_points, -insertion_depth, tolerance, max_vertices
+        )
+    ]
     socket = carve_socket(socket_pieces, plugs, insertion_depth, socket_points, tolerance)
     sweeps = make_sweeps(plugs, insertion_depth)
     merged = merge_to_budget(socket.pieces, lambda v: fits(v, sweeps, tolerance), max_socket_pieces)
