@@ -1,6 +1,7 @@
 """The decomposition report: pieces and worst piece overlap along the insertion path, per task.
 
     python -m srsa_jax.tasks.report --source automate|procedural|all [--out FILE] [--workers N]
+        [--ids 00014,00042]
 
 Builds every task of the source (in worker processes; AutoMate builds fill the cache) and writes
 a markdown table with numbers only (no mesh data).
@@ -77,11 +78,22 @@ def _safe_row(source: str, task_id: str, automate_dir: str | None, cached_only: 
         return {"id": task_id, "source": source, "error": f"{type(err).__name__}: {err}"}
 
 
-def task_ids(source: str, automate_dir: str | None) -> list[tuple[str, str]]:
+def task_ids(
+    source: str, automate_dir: str | None, only: list[str] | None = None
+) -> list[tuple[str, str]]:
     if source == "automate":
         from srsa_jax.tasks.automate import list_automate_ids
 
-        return [("automate", i) for i in list_automate_ids(automate_dir)]
+        known = list_automate_ids(automate_dir)
+        if only:
+            unknown = sorted(set(only) - set(known))
+            if unknown:
+                raise SrsaError(
+                    f"--ids: no AutoMate task {', '.join(unknown)}; `srsa tasks list --source "
+                    "automate` lists them"
+                )
+            known = [i for i in known if i in only]
+        return [("automate", i) for i in known]
     from srsa_jax.tasks import registry
 
     return [("procedural", i) for i in registry.list_task_ids(source="procedural")]
@@ -93,8 +105,9 @@ def build_rows(
     automate_dir: str | None,
     progress: bool = True,
     cached_only: str = "",
+    only: list[str] | None = None,
 ) -> list[dict]:
-    jobs = [job for source in sources for job in task_ids(source, automate_dir)]
+    jobs = [job for source in sources for job in task_ids(source, automate_dir, only)]
     rows = []
     context = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
@@ -229,11 +242,19 @@ def main(argv: list[str] | None = None) -> int:
         choices=("pieces", "tasks"),
         help="skip AutoMate tasks whose convex pieces (or whole task) are not in the cache",
     )
+    parser.add_argument(
+        "--ids",
+        default=None,
+        help="comma-separated AutoMate ids to build and report (default: all of them)",
+    )
     args = parser.parse_args(argv)
+    only = [i.strip() for i in args.ids.split(",") if i.strip()] if args.ids else None
     sources = ["procedural", "automate"] if args.source == "all" else [args.source]
     try:
         start = time.perf_counter()
-        rows = build_rows(sources, args.workers, args.automate_dir, cached_only=args.cached_only)
+        rows = build_rows(
+            sources, args.workers, args.automate_dir, cached_only=args.cached_only, only=only
+        )
         text = render_markdown(rows, sources, time.perf_counter() - start, args.workers)
     except SrsaError as err:
         print(f"error: {err}", file=sys.stderr)
