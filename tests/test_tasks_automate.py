@@ -262,8 +262,8 @@ def test_importer_builds_a_task(fast_builds, asset_id):
     assert 0.004 < task.insertion_depth < 0.08  # REFERENCES.md: 6-71 mm over the 100
     # Carving may leave more pieces than the merge budgets when no merge keeps the path clear
     # (00190's plug: 12).
-    assert 1 <= len(task.plug_pieces) <= 2 * automate.MAX_PLUG_PIECES
-    assert 1 <= len(task.socket_pieces) <= automate.MAX_OPENED_SOCKET_PIECES + 8
+    assert 1 <= len(task.plug_pieces) <= automate.HARD_PLUG_PIECES
+    assert 1 <= len(task.socket_pieces) <= automate.HARD_SOCKET_PIECES
     assert all(4 <= len(p) <= 32 for p in task.plug_pieces + task.socket_pieces)
     worst = insertion_overlap(task.plug_pieces, task.socket_pieces, task.insertion_depth)
     assert worst <= 2e-4

@@ -32,6 +32,10 @@ FINGERTIP_OFFSET = 0.1034  # m along the hand's local z, hand frame to fingertip
 MAX_PLUG_PIECES = 8
 MAX_SOCKET_PIECES = 16  # from coacd; carving may split up to MAX_OPENED_SOCKET_PIECES
 MAX_OPENED_SOCKET_PIECES = 24
+# Carving merges down to MAX_PLUG_PIECES / MAX_OPENED_SOCKET_PIECES while the path stays clear;
+# past these it merges regardless (the cuts of open_hole then pay for it in hole opening).
+HARD_PLUG_PIECES = 16
+HARD_SOCKET_PIECES = 32
 OVERLAP_TOLERANCE = 2e-4  # m
 DEFAULT_DENSITY = 8000.0
 DEFAULT_FRICTION = 0.5
@@ -271,7 +275,13 @@ def _cache_key(plug_bytes: bytes, socket_bytes: bytes, grasp: np.ndarray, info: 
         {
             "grasp": [float(v) for v in grasp],
             "info": info,
-            "pieces": [MAX_PLUG_PIECES, MAX_SOCKET_PIECES, MAX_OPENED_SOCKET_PIECES],
+            "pieces": [
+                MAX_PLUG_PIECES,
+                MAX_SOCKET_PIECES,
+                MAX_OPENED_SOCKET_PIECES,
+                HARD_PLUG_PIECES,
+                HARD_SOCKET_PIECES,
+            ],
             "tolerance": OVERLAP_TOLERANCE,
             "versions": [AUTOMATE_VERSION, DECOMPOSE_VERSION],
         },
@@ -326,6 +336,8 @@ def build_automate_task(
         OVERLAP_TOLERANCE,
         max_plug_pieces=MAX_PLUG_PIECES,
         max_socket_pieces=MAX_OPENED_SOCKET_PIECES,
+        hard_plug_pieces=HARD_PLUG_PIECES,
+        hard_socket_pieces=HARD_SOCKET_PIECES,
     )
     fingertip = fingertip_pose_from_hand(grasps[asset_id])
     volume = abs(float(plug.volume)) if plug.is_volume else float(plug.convex_hull.volume)

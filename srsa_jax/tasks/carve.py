@@ -556,6 +556,28 @@ def simplify_for_fit(
     ]
 
 
+def _any(vertices: np.ndarray) -> bool:
+    return True
+
+
+def _simplify_all(pieces, fit_points, other_points, lift, tolerance, max_vertices, cap):
+    """simplify_for_fit of every piece; without halving when that would pass `cap` pieces."""
+    out = [
+        v
+        for p in pieces
+        for v in simplify_for_fit(p, fit_points, other_points, lift, tolerance, max_vertices)
+    ]
+    if len(out) <= cap:
+        return out
+    return [
+        v
+        for p in pieces
+        for v in simplify_for_fit(
+            p, fit_points, other_points, lift, tolerance, max_vertices, splits=0
+        )
+    ]
+
+
 def keep_hole_open(
     plug_pieces: Sequence[np.ndarray],
     socket_pieces: Sequence[np.ndarray],
@@ -566,6 +588,8 @@ def keep_hole_open(
     max_plug_pieces: int = 8,
     max_socket_pieces: int = 24,
     max_vertices: int = 32,
+    hard_plug_pieces: int = 16,
+    hard_socket_pieces: int = 32,
 ):
     """Plug and socket pieces that overlap by at most `tolerance` along the insertion path.
 
@@ -584,26 +608,35 @@ def keep_hole_open(
         plug_pieces, socket_points, plug_points, insertion_depth, tolerance, max_plug_pieces
     )
     # A plug carved away entirely (its samples all inside socket material) keeps its hulls.
+    carved_plugs = list(plug.pieces or plug_pieces)
+    if len(carved_plugs) > hard_plug_pieces:
+        # Too many to simulate: merge regardless, and let the cuts below pay for it.
+        carved_plugs = greedy_merge(carved_plugs, _any, hard_plug_pieces, gap=np.inf)
     plug_fit = plug_points[near_path(plug_points, socket_points, -insertion_depth, NEAR_PATH)]
-    plugs = [
-        v
-        for p in plug.pieces or plug_pieces
-        for v in simplify_for_fit(
-            p, plug_fit, socket_points, -insertion_depth, tolerance, max_vertices
-        )
-    ]
+    plugs = _simplify_all(
+        carved_plugs,
+        plug_fit,
+        socket_points,
+        -insertion_depth,
+        tolerance,
+        max_vertices,
+        hard_plug_pieces,
+    )
     socket = carve_socket(socket_pieces, plugs, insertion_depth, socket_points, tolerance)
     sweeps = make_sweeps(plugs, insertion_depth)
     merged = merge_to_budget(socket.pieces, lambda v: fits(v, sweeps, tolerance), max_socket_pieces)
-    socket_near = near_path(socket_points, plug_points, insertion_depth, NEAR_PATH)
-    fit_points = socket_points[socket_near]
-    sockets = [
-        v
-        for p in merged
-        for v in simplify_for_fit(
-            p, fit_points, plug_points, insertion_depth, tolerance, max_vertices
-        )
-    ]
+    if len(merged) > hard_socket_pieces:
+        merged = greedy_merge(merged, _any, hard_socket_pieces, gap=np.inf)
+    fit_points = socket_points[near_path(socket_points, plug_points, insertion_depth, NEAR_PATH)]
+    sockets = _simplify_all(
+        merged,
+        fit_points,
+        plug_points,
+        insertion_depth,
+        tolerance,
+        max_vertices,
+        hard_socket_pieces,
+    )
     cut = open_hole(
         plugs,
         sockets,
@@ -615,6 +648,7 @@ def keep_hole_open(
     )
     # The fit: real surface near the other part's path (the hole's walls, floor and rim; the
     # plug's sides and tip), not the outside of the socket or the plug's top.
+    socket_near = near_path(socket_points, plug_points, insertion_depth, NEAR_PATH)
     plug_near = near_path(plug_points, socket_points, -insertion_depth, NEAR_PATH)
     opening = max(
         _lost_depth(socket_pieces, cut.socket_pieces, socket_points[socket_near]),
