@@ -541,15 +541,28 @@ def simplify_for_fit(
             break
     if best_loss <= tolerance / 2 or splits == 0:
         return [best]
-    axis = np.zeros(3)
-    axis[int(np.argmax(np.ptp(piece, axis=0)))] = 1.0
-    middle = float(np.median(piece @ axis))
-    halves = [clip_piece(piece, axis, middle), clip_piece(piece, -axis, -middle)]
-    if any(h is None for h in halves):
+    # Halve where it helps most: across x, y or z, whichever leaves the halves' worst loss least
+    # (a tall cylinder needs a vertical cut, not one across its height).
+    choice, choice_loss = None, np.inf
+    for k in range(3):
+        axis = np.zeros(3)
+        axis[k] = 1.0
+        middle = float(np.median(piece @ axis))
+        halves = [clip_piece(piece, axis, middle), clip_piece(piece, -axis, -middle)]
+        if any(h is None for h in halves):
+            continue
+        loss = 0.0
+        for h in halves:
+            inner = held[_inside(held, h, 1e-6)] if len(held) else held
+            if len(inner):
+                loss = max(loss, _lost_depth([h], [simplify_hull(h, max_vertices).vertices], inner))
+        if loss < choice_loss:
+            choice, choice_loss = halves, loss
+    if choice is None:
         return [best]
     return [
         v
-        for h in halves
+        for h in choice
         for v in simplify_for_fit(
             h, fit_points, other_points, lift, tolerance, max_vertices, splits - 1
         )
@@ -561,20 +574,22 @@ def _any(vertices: np.ndarray) -> bool:
 
 
 def _simplify_all(pieces, fit_points, other_points, lift, tolerance, max_vertices, cap):
-    """simplify_for_fit of every piece; without halving when that would pass `cap` pieces."""
-    out = [
-        v
-        for p in pieces
-        for v in simplify_for_fit(p, fit_points, other_points, lift, tolerance, max_vertices)
-    ]
-    if len(out) <= cap:
-        return out
+    """simplify_for_fit of every piece, halving at most 3 times, fewer when that would pass
+    `cap` pieces."""
+    for splits in (3, 2, 1):
+        out = [
+            v
+            for p in pieces
+            for v in simplify_for_fit(
+                p, fit_points, other_points, lift, tolerance, max_vertices, splits
+            )
+        ]
+        if len(out) <= cap:
+            return out
     return [
         v
         for p in pieces
-        for v in simplify_for_fit(
-            p, fit_points, other_points, lift, tolerance, max_vertices, splits=0
-        )
+        for v in simplify_for_fit(p, fit_points, other_points, lift, tolerance, max_vertices, 0)
     ]
 
 
