@@ -315,14 +315,10 @@ def run_child(
     )
 
 
-def _commit() -> str | None:
-    try:
-        done = subprocess.run(
-            ["git", "describe", "--always", "--dirty"], capture_output=True, text=True, timeout=10
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return done.stdout.strip() or None
+def _commit() -> str:
+    from srsa_jax.library import code_version
+
+    return code_version()
 
 
 def report(rows: list[Row], sizes: Sizes, point_mass_env: bool, virtual_cpu: bool) -> str:

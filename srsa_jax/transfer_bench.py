@@ -10,7 +10,6 @@ H100, i.e. at least 2,778 pair-episodes per second.
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 
@@ -45,14 +44,10 @@ def random_sources(
     return sources
 
 
-def _commit() -> str | None:
-    try:
-        done = subprocess.run(
-            ["git", "describe", "--always", "--dirty"], capture_output=True, text=True, timeout=10
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return done.stdout.strip() or None
+def _commit() -> str:
+    from srsa_jax.library import code_version
+
+    return code_version()
 
 
 def main(argv=None) -> int:
