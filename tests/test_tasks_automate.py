@@ -15,6 +15,7 @@ from srsa_jax.tasks.overlap import insertion_overlap
 
 # Small meshes whose cold decomposition is quick (a few CPU seconds each).
 FAST_IDS = ("00437", "00190", "00446", "00141", "00855")
+LOOSENED_IDS = ("00855",)  # its plug and socket need more carved pieces than the caps
 
 
 def automate_root():
@@ -267,7 +268,11 @@ def test_importer_builds_a_task(fast_builds, asset_id):
     assert all(4 <= len(p) <= 32 for p in task.plug_pieces + task.socket_pieces)
     worst = insertion_overlap(task.plug_pieces, task.socket_pieces, task.insertion_depth)
     assert worst <= 2e-4
-    assert 0.0 <= task.hole_opening <= 2e-4  # carving keeps the fit
+    if asset_id in LOOSENED_IDS:
+        # Carving would need more pieces than the caps: the fit is loosened, and recorded.
+        assert 2e-4 < task.hole_opening < 5e-3
+    else:
+        assert 0.0 <= task.hole_opening <= 2e-4  # carving keeps the fit
     assert task.hole_opening <= build.surface_loss + 1e-12
     assert task.friction == 0.5
     assert task.plug_mass == pytest.approx(8000.0 * task.plug_mesh.volume, rel=1e-6)
