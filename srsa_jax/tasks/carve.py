@@ -1,25 +1,29 @@
-"""Carving socket pieces around the plug's insertion sweep, from samples of the real surface.
+"""Carving plug and socket hulls around the insertion path, from samples of the real surface.
 
 A coacd hull of a socket region bridges the hole wherever the hole's concavity is under coacd's
-threshold, so it overlaps the plug by up to a few mm. A single plane cut through such a hull
-either keeps the bridge or throws real wall away. Here a hull that overlaps the volume a plug
-piece sweeps on its way out (a convex set Q) is rebuilt from the real socket surface samples it
-holds instead:
+threshold, so it overlaps the plug by up to a few mm (and a plug hull can bridge a groove that a
+socket rib runs in). A single plane cut through such a hull either keeps the bridge or throws
+real wall away. Here a hull that overlaps a convex obstacle Q (on the socket side: the volume a
+plug piece sweeps on its way out; on the plug side: a cluster of real socket samples inside the
+plug piece's sweep, swept down) is rebuilt from the real surface samples it holds instead:
 
-1. split: each sample goes to the face of Q it lies farthest outside of; a sample more than
-   `tolerance` inside every face (real socket inside the plug's sweep: a plug piece bulges)
-   is dropped, and its depth is the hole opening that costs;
-2. thicken: each sample is copied along its face's outward normal, away from the plug, as far
-   as the coacd hull reaches (at most `thickness`), so pieces have volume behind the wall;
-3. merge: groups are merged greedily (smallest hull growth first) while the merged hull still
-   overlaps every plug sweep by at most `tolerance`, which for a round hole leaves about as many
-   pieces around the hole as its curvature needs;
-4. simplify each group's hull to at most 32 of its own vertices (a subset: it only shrinks).
+1. split: each sample goes to the face of Q it lies farthest outside of (samples of a face few
+   share join a shared face they also clear); a sample more than `tolerance` inside every face
+   (real material inside the other part's path) is dropped, and shows up as hole opening;
+2. thicken: each sample is copied into the hull's material, moving only farther outside its
+   face (at most THICKNESS), so pieces have volume behind the wall;
+3. merge: groups are merged greedily (least hull growth first) while the merged hull still
+   overlaps every Q by at most `tolerance`, which for a round hole leaves about as many pieces
+   around the hole as its curvature needs;
+4. simplify to at most 32 of each hull's own vertices (a subset: it only shrinks), favouring
+   vertices near the other part's path and halving a piece that would still lose more than
+   half the tolerance of the fit (simplify_for_fit).
 
 Every piece is the hull of points that are each at most `tolerance` inside one face of each Q,
-all of them on the same face, so by that face's axis it overlaps Q by at most `tolerance`: the
-carved pieces keep the hole open by construction, and they cover every real surface sample of
-the hull except the dropped ones.
+all on the same face, so by that face's axis it overlaps Q by at most `tolerance`: the carved
+pieces keep the hole open by construction and cover every real sample of the hull except the
+dropped ones. keep_hole_open runs both sides, the piece budgets and caps, and the cut-based
+decompose.open_hole as a last resort (a no-op when carving succeeded).
 """
 
 import dataclasses
