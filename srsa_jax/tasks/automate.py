@@ -251,6 +251,7 @@ class AutomateBuild:
     build_seconds: float
     from_cache: bool
     surface_loss: float = 0.0  # m, hole_opening measured over the whole surface, not the fit
+    first_build_seconds: float = 0.0  # s the build took when it was not in the cache
 
 
 def _asset_paths(asset_id: str, root: Path) -> tuple[Path, Path]:
@@ -465,6 +466,7 @@ def _from_parts(meta, plug, socket, plug_pieces, socket_pieces, start, from_cach
         ),
         from_cache=from_cache,
         surface_loss=float(meta.get("surface_loss", 0.0)),
+        first_build_seconds=float(meta.get("build_seconds", 0.0)),
     )
 
 

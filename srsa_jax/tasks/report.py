@@ -48,7 +48,7 @@ def task_row(
             clearance_mm=task.clearance * 1e3,
             methods="/".join(build.methods),
             from_cache=build.from_cache,
-            build_seconds=build.build_seconds,
+            build_seconds=build.first_build_seconds,
         )
     else:
         from srsa_jax.tasks import registry
