@@ -33,7 +33,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from srsa_jax.tasks.decompose import simplify_hull
+from srsa_jax.tasks.decompose import _hull, _inside, simplify_hull
 from srsa_jax.tasks.overlap import HullAxes, _penetration_along_path, hull_axes
 
 THICKNESS = 2e-3  # m, how far behind a carved wall a piece reaches (inside the coacd hull)
@@ -64,12 +64,16 @@ class Carving:
     dropped_depth: float  # m, deepest real sample inside a plug sweep (0: none dropped)
     dropped_points: int
 
-
-def _hull(points: np.ndarray) -> ConvexHull:
-    try:
-        return ConvexHull(points)
-    except QhullError:
-        return ConvexHull(points, qhull_options="QJ")
+    @classmethod
+    def of(cls, pieces, carved: int, dropped: list[np.ndarray]) -> "Carving":
+        """From the pieces and the depths (each (K,)) of the samples each carving dropped."""
+        depths = np.concatenate(dropped) if dropped else np.zeros(0)
+        return cls(
+            pieces=tuple(pieces),
+            carved=carved,
+            dropped_depth=float(depths.max()) if len(depths) else 0.0,
+            dropped_points=int(len(depths)),
+        )
 
 
 def _hull_vertices(points: np.ndarray) -> np.ndarray | None:
@@ -130,15 +134,6 @@ def fits(vertices: np.ndarray, sweeps: Sequence[Sweep], tolerance: float) -> boo
         or penetration(vertices, s) <= tolerance
         for s in sweeps
     )
-
-
-def _inside(points: np.ndarray, vertices: np.ndarray, tol: float) -> np.ndarray:
-    eq = _hull(vertices).equations
-    lo, hi = vertices.min(axis=0) - tol, vertices.max(axis=0) + tol
-    mask = np.all((points >= lo) & (points <= hi), axis=1)
-    if mask.any():
-        mask[mask] = (points[mask] @ eq[:, :3].T + eq[:, 3]).max(axis=1) <= tol
-    return mask
 
 
 def _reach(points: np.ndarray, directions: np.ndarray, equations: np.ndarray, cap: float):
@@ -332,13 +327,7 @@ def carve_socket(
         parts, dropped = carve_piece(piece, socket_points, sweeps, tolerance, thickness)
         out.extend(parts)
         lost.append(dropped)
-    depths = np.concatenate(lost) if lost else np.zeros(0)
-    return Carving(
-        pieces=tuple(out),
-        carved=carved,
-        dropped_depth=float(depths.max()) if len(depths) else 0.0,
-        dropped_points=int(len(depths)),
-    )
+    return Carving.of(out, carved, lost)
 
 
 def merge_to_budget(
@@ -468,13 +457,7 @@ def carve_plug(
             budget,
             gap=np.inf,
         )
-    depths = np.concatenate(lost) if lost else np.zeros(0)
-    return Carving(
-        pieces=tuple(out),
-        carved=carved,
-        dropped_depth=float(depths.max()) if len(depths) else 0.0,
-        dropped_points=int(len(depths)),
-    )
+    return Carving.of(out, carved, lost)
 
 
 # ---------------------------------------------------------------------------------------------
