@@ -95,12 +95,12 @@ def _clean_env() -> dict:
     return env
 
 
-def test_two_processes_see_each_other_through_the_cli():
-    port = _free_port()
+def _run_two_processes(argv_for, timeout: int) -> list[tuple[int, str, str]]:
+    """Starts processes 0 and 1 with argv_for(i) at once (they meet at the coordinator); their
+    (returncode, stdout, stderr), killing any still running when one fails or times out."""
     procs = [
         subprocess.Popen(
-            [sys.executable, "-c", WORKER, "--distributed", "--coordinator", f"127.0.0.1:{port}"]
-            + ["--num-processes", "2", "--process-id", str(i), "tasks", "show", TASK],
+            argv_for(i),
             env=_clean_env(),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -111,12 +111,25 @@ def test_two_processes_see_each_other_through_the_cli():
     outputs = []
     try:
         for proc in procs:
-            out, err = proc.communicate(timeout=180)
+            out, err = proc.communicate(timeout=timeout)
             outputs.append((proc.returncode, out, err))
     finally:
         for proc in procs:
             if proc.poll() is None:
                 proc.kill()
+    return outputs
+
+
+def test_two_processes_see_each_other_through_the_cli():
+    port = _free_port()
+    outputs = _run_two_processes(
+        lambda i: (
+            [sys.executable, "-c", WORKER, "--distributed", "--coordinator"]
+            + [f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)]
+            + ["tasks", "show", TASK]
+        ),
+        timeout=180,
+    )
     for i, (rc, out, err) in enumerate(outputs):
         assert rc == 0, err[-3000:]
         assert f"jax.distributed: process {i} of 2, 1 local of 2 devices" in err
@@ -193,27 +206,13 @@ def test_learner_on_two_processes_equals_one_process_with_two_devices():
         f"d.initialize(d.settings_from('127.0.0.1:{port}', 2, sys.argv[1])); "
         "import test_distributed as t; print('RESULT ' + json.dumps(t._learner_params(2)))"
     )
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", script, str(i)],
-            env=_clean_env(),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        for i in range(2)
-    ]
     outputs = []
-    try:
-        for proc in procs:
-            out, err = proc.communicate(timeout=300)
-            assert proc.returncode == 0, err[-3000:]
-            line = [x for x in out.splitlines() if x.startswith("RESULT ")][-1]
-            outputs.append(json.loads(line[len("RESULT ") :]))
-    finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.kill()
+    for rc, out, err in _run_two_processes(
+        lambda i: [sys.executable, "-c", script, str(i)], timeout=300
+    ):
+        assert rc == 0, err[-3000:]
+        line = [x for x in out.splitlines() if x.startswith("RESULT ")][-1]
+        outputs.append(json.loads(line[len("RESULT ") :]))
     import numpy as np
 
     for params in outputs:
