@@ -9,6 +9,9 @@ which with the impedance controller is a compliant push of about kp * action_sca
 defaults) rather than a position command, so the plug slides into the chamfer-free hole.
 """
 
+import sys
+import time
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -68,7 +71,12 @@ def _runner(env):
 
 
 def insertion_success_table(
-    task_ids, episodes: int = 32, seed: int = 0, config=None, batch_size: int = 256
+    task_ids,
+    episodes: int = 32,
+    seed: int = 0,
+    config=None,
+    batch_size: int = 256,
+    progress: bool = False,
 ) -> dict:
     """Scripted success rate per task id: {task_id: fraction of `episodes` episodes succeeded}.
 
@@ -80,12 +88,24 @@ def insertion_success_table(
     env = make_env(list(task_ids), config)
     order = np.repeat(np.arange(env.num_tasks), episodes)
     successes = []
-    for start in range(0, len(order), batch_size):
+    t0 = time.perf_counter()
+    starts = range(0, len(order), batch_size)
+    for done, start in enumerate(starts, 1):
         chunk = order[start : start + batch_size]
         padded = np.concatenate([chunk, np.zeros(batch_size - len(chunk), dtype=chunk.dtype)])
         size = min(batch_size, len(order))
         state, _ = rollout_scripted(env, padded[:size], seed + start)
         successes.append(np.asarray(state.metrics["success"])[: len(chunk)])
+        if progress:
+            elapsed = time.perf_counter() - t0
+            rate = float(np.concatenate(successes).mean())
+            left = elapsed / done * (len(starts) - done)
+            print(
+                f"batch {done}/{len(starts)}: success so far {rate:.3f}, "
+                f"{elapsed:.0f} s elapsed, about {left:.0f} s left",
+                file=sys.stderr,
+                flush=True,
+            )
     success = np.concatenate(successes)
     return {t: float(success[order == k].mean()) for k, t in enumerate(env.task_ids)}
 
@@ -109,7 +129,6 @@ def main(argv=None) -> int:
     """`python -m envs.scripted --tasks SET --episodes N [--out FILE.md]`: the per-task table."""
     import argparse
     import json
-    import time
 
     from srsa_jax.tasks import get_task, task_set
 
@@ -125,7 +144,9 @@ def main(argv=None) -> int:
     tasks = [get_task(t, args.automate_dir) for t in ids]
     t0 = time.perf_counter()
     batch = args.batch or len(ids) * args.episodes
-    rates = insertion_success_table(tasks, args.episodes, args.seed, batch_size=batch)
+    rates = insertion_success_table(
+        tasks, args.episodes, args.seed, batch_size=batch, progress=True
+    )
     wall = time.perf_counter() - t0
     table = success_table_markdown(rates, tasks, args.episodes)
     wide = [t for t in tasks if t.clearance >= 0.0003 - 1e-9 and t.source == "procedural"]
