@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import controller
 from srsa_jax.errors import SrsaError
 
 PARTS = ("plug", "socket", "assembled")
@@ -138,13 +139,17 @@ def load_trajectories(dataset_dir: str | os.PathLike, task_ids: Sequence[str]):
 
 
 def trajectory_states(arrays: dict[str, np.ndarray], include_joint_pos: bool) -> np.ndarray:
-    """(N, T, 7 or 14): fingertip position minus its first value, quaternion (x >= 0), joints.
+    """(N, T, 7 or 14): fingertip position minus its first value, quaternion, joints.
 
-    The fingertip points down (w ~ 0), so the sign is chosen on x, as envs.controller does.
+    The quaternion's sign is the env's (on the fingertip-down side), so a pose near w = 0 keeps
+    one sign.
     """
     pos = arrays["fingertip_pos"] - arrays["fingertip_pos"][:, :1]
-    quat = arrays["fingertip_quat"]
-    quat = quat * np.where(quat[..., 1:2] < 0, -1.0, 1.0).astype(np.float32)
+    quat = np.asarray(
+        controller.canonical_quat(
+            jnp.asarray(arrays["fingertip_quat"]), controller.FINGERTIP_DOWN_QUAT
+        )
+    )
     parts = [pos, quat]
     if include_joint_pos:
         if "joint_pos" not in arrays:
