@@ -19,10 +19,13 @@ import numpy as np
 from envs import controller as ctl
 
 ALIGN_TOLERANCE = 0.0003  # m; at 1 mm the plug landed on the rim of 0.5 mm-clearance holes
+LATERAL_GAIN = 3.0  # x the error: cuts the impedance loop's ~0.3 mm steady-state lateral error
 LIFT_ABOVE = 0.003  # m lateral error beyond which the plug rises a little while it aligns
 
 
-def scripted_insertion_action(env, state, align_tolerance: float = ALIGN_TOLERANCE) -> jax.Array:
+def scripted_insertion_action(
+    env, state, align_tolerance: float = ALIGN_TOLERANCE, lateral_gain: float = LATERAL_GAIN
+) -> jax.Array:
     """(…, 6) actions in [-1, 1] from state.obs["state"] (…, 28)."""
     obs = state.obs["state"]
     cfg = env.config
@@ -30,7 +33,7 @@ def scripted_insertion_action(env, state, align_tolerance: float = ALIGN_TOLERAN
     goal_pos, goal_quat = obs[..., 14:17], obs[..., 17:21]
     error = goal_pos - ft_pos
     lateral = jnp.linalg.norm(error[..., :2], axis=-1, keepdims=True)
-    move_xy = error[..., :2] / cfg.action_scale_pos
+    move_xy = lateral_gain * error[..., :2] / cfg.action_scale_pos
     aligned = lateral < align_tolerance
     descend = jnp.where(aligned, -1.0, jnp.where(lateral > LIFT_ABOVE, 0.3, 0.0))
     rot = ctl.rotation_error(goal_quat, ft_quat) / cfg.action_scale_rot
