@@ -23,7 +23,8 @@ def test_misaligned_moves_sideways_without_descending():
     env, state = _fake(tip_pos=(0.5, 0.0, 0.06), goal_pos=(0.5 + 0.002, -0.001, 0.03))
     a = np.asarray(scripted.scripted_insertion_action(env, state))
     scale = env.config.action_scale_pos
-    np.testing.assert_allclose(a[:2], [0.002 / scale, -0.001 / scale], rtol=1e-4)
+    expected = np.clip(scripted.LATERAL_GAIN * np.array([0.002, -0.001]) / scale, -1.0, 1.0)
+    np.testing.assert_allclose(a[:2], expected, rtol=1e-4)
     assert a[2] == 0.0  # 2.2 mm off: hold height (below the 3 mm lift threshold)
     np.testing.assert_allclose(a[3:], 0.0, atol=1e-6)
 
@@ -49,6 +50,15 @@ def test_batched():
     obs = obs.at[..., 17:21].set(jnp.array([0.0, 1.0, 0.0, 0.0]))
     a = scripted.scripted_insertion_action(env, types.SimpleNamespace(obs={"state": obs}))
     assert a.shape == (3, 5, 6)
+
+
+def test_tight_wide_plug_goes_in_instead_of_resting_on_the_rim():
+    # 24 mm wide, 0.2 mm clearance, friction 0.8: with the lateral error left by the impedance
+    # loop alone (~0.3 mm) the plug rested on the rim in 8 of 8 episodes of the full table.
+    table = scripted.insertion_success_table(
+        ["rect60-w24-d20-c0.20-f0.8"], episodes=4, seed=0, batch_size=4
+    )
+    assert table["rect60-w24-d20-c0.20-f0.8"] >= 0.75, table
 
 
 @pytest.mark.slow
