@@ -2,11 +2,13 @@
 
 Uses only the actor observation (fingertip pose and goal fingertip pose), so it is a policy like
 any other: `scripted_insertion_action(env, state)` works on one state or a batch (leading axes).
-Lateral and rotation errors are driven to zero each step (clipped to the action range); once the
-fingertip is within `align_tolerance` of the goal's vertical line it pushes down by one action step
-(otherwise it holds its height, so a plug resting on the rim slides instead of being pressed),
-which with the impedance controller is a compliant push of about kp * action_scale_pos (5 N at the
-defaults) rather than a position command, so the plug slides into the chamfer-free hole.
+The rotation error is commanded away each step and the lateral error `lateral_gain` times over
+(the impedance loop alone leaves ~0.3 mm, enough to land on the rim of a 0.2 mm-clearance hole),
+both clipped to the action range. Once the fingertip is within `align_tolerance` of the goal's
+vertical line it pushes down by one action step (otherwise it holds its height, so a plug resting
+on the rim slides instead of being pressed), which with the impedance controller is a compliant
+push of about kp * action_scale_pos (5 N at the defaults) rather than a position command, so the
+plug slides into the chamfer-free hole.
 """
 
 import sys
