@@ -35,6 +35,7 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 import ml_collections
+import mujoco
 import numpy as np
 from brax.envs.base import Env, State
 from flax import struct
@@ -236,20 +237,39 @@ class ModelBank:
         return jax.tree.unflatten(self.treedef, leaves)
 
 
-def _pad_convex(model: mjx.Model, models: Sequence[mjx.Model]) -> mjx.Model:
-    """Pads every mesh's convex data to one shape (the largest of all meshes of all `models`) by
-    repeating entries, so envs/scene.py's batched_collision can stack them.
+def _mesh_bodies(model: mjx.Model) -> dict[int, int]:
+    """Mesh id -> id of the body whose geom uses it (the plug's or the socket's pieces)."""
+    is_mesh = np.asarray(model.geom_type) == int(mujoco.mjtGeom.mjGEOM_MESH)
+    ids = np.asarray(model.geom_dataid)[is_mesh]
+    bodies = np.asarray(model.geom_bodyid)[is_mesh]
+    return {int(i): int(b) for i, b in zip(ids, bodies, strict=True)}
 
+
+def _pad_convex(
+    model: mjx.Model, models: Sequence[mjx.Model], by_body: bool = True
+) -> mjx.Model:
+    """Pads every mesh's convex data to the largest shape among the meshes of the same body in
+    all `models` (repeating entries), so every task has one structure and envs/scene.py's
+    batched_collision can stack the meshes of each side of the plug-socket pairs. With
+    `by_body=False` every mesh gets the one largest shape (what the env did before; kept for the
+    test that both give the same contacts).
+
+    Padding per body rather than to one shape for all meshes keeps the socket's small pieces
+    small: the separating-axis test costs plug edges x socket edges, and one shared shape made
+    every 12-edge socket piece pay for the 40 edges of the largest plug piece.
     Repeated vertices, faces (with their normals) and edges change no support function, no
     separating-axis maximum and no contact face choice; MJX itself pads faces this way.
     """
-    others = [c for m in models for c in m._impl.mesh_convex]
-    nvert = max(o.vert.shape[0] for o in others)
-    nface = max(o.face.shape[0] for o in others)
-    width = max(o.face.shape[1] for o in others)
-    nedge = max(o.edge.shape[0] for o in others)
+    bodies = _mesh_bodies(model) if by_body else {}
+    size: dict[int, tuple[int, int, int, int]] = {}
+    for other in models:
+        for mesh_id, c in enumerate(other._impl.mesh_convex):
+            body = bodies.get(mesh_id, -1)
+            shape = (c.vert.shape[0], c.face.shape[0], c.face.shape[1], c.edge.shape[0])
+            size[body] = tuple(max(a, b) for a, b in zip(size.get(body, shape), shape, strict=True))
     convex = []
-    for mesh in model._impl.mesh_convex:
+    for mesh_id, mesh in enumerate(model._impl.mesh_convex):
+        nvert, nface, width, nedge = size[bodies.get(mesh_id, -1)]
         face = _repeat_last(mesh.face, width, axis=1)
         convex.append(
             mesh.replace(

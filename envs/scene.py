@@ -399,9 +399,10 @@ def export_scene(task: Task, out_dir, config: ml_collections.ConfigDict | None =
 #
 # MJX groups candidate pairs by (geom types, mesh ids) and compiles one collision function per
 # group, so P plug pieces x S socket pieces cost P*S compiled mesh-mesh functions (48 for the
-# procedural set: tens of minutes of CPU compile). Every mesh here is padded to one shared convex
-# shape (ModelBank in envs/insertion.py), so all mesh-mesh pairs of a condim can run as ONE
-# vmapped call on gathered per-pair hull data, and all plane-mesh pairs as another. With more
+# procedural set: tens of minutes of CPU compile). The meshes of one body share one padded convex
+# shape (ModelBank in envs/insertion.py), so all mesh-mesh pairs of a condim (socket piece x plug
+# piece) can run as ONE vmapped call on hull data gathered per side, and all plane-mesh pairs as
+# another. With more
 # pairs than `max_mesh_pairs`, a bounding-sphere broad phase keeps the closest pairs. Other pairs
 # (pads-plug boxes in the friction grasp) use MJX's own functions. Same contacts, same order of
 # parameters as mjx.collision, one compiled function per kind.
@@ -436,10 +437,21 @@ def batched_collision(m, d):
     if d._impl.ncon == 0:
         return d
     groups = _mjx_cd._contact_groups(m, d)
-    stack = jax.tree.map(lambda *x: jnp.stack(x), *m._impl.mesh_convex)
 
-    def convex_info(geom, mesh_id):
-        c = jax.tree.map(lambda x: x[mesh_id], stack)
+    def side(mesh_ids: np.ndarray):
+        """Hull data of the meshes on one side of the pairs, stacked, and each pair's row in it."""
+        unique = np.unique(mesh_ids)
+        hulls = [m._impl.mesh_convex[i] for i in unique]
+        if len({tuple(x.shape for x in jax.tree.leaves(h)) for h in hulls}) > 1:
+            raise SrsaError(
+                "batched_collision: the meshes on one side of the mesh pairs differ in padded "
+                "convex shape; build the models through envs.insertion.ModelBank"
+            )
+        stack = jax.tree.map(lambda *x: jnp.stack(x), *hulls)
+        return stack, np.searchsorted(unique, mesh_ids)
+
+    def convex_info(stack, geom, row):
+        c = jax.tree.map(lambda x: x[row], stack)
         return _ConvexInfo(
             pos=d.geom_xpos[geom],
             mat=d.geom_xmat[geom],
@@ -468,7 +480,13 @@ def batched_collision(m, d):
     max_pairs = _mjx_cd._numeric(m, "max_mesh_pairs")
     for (types, condim), parts in merged.items():
         contact = jax.tree.map(lambda *x: jnp.concatenate(x), *[p[0] for p in parts])
-        ids = jnp.asarray(np.concatenate([p[1] for p in parts]))
+        mesh_ids = np.concatenate([p[1] for p in parts])
+        stack1, rows1 = side(mesh_ids[:, 1])
+        if types == (_MESH, _MESH):
+            stack0, rows0 = side(mesh_ids[:, 0])
+            ids = jnp.asarray(np.stack([rows0, rows1], axis=1))
+        else:
+            ids = jnp.asarray(np.stack([rows1, rows1], axis=1))  # column 0 (the plane) unused
         if types == (_MESH, _MESH) and -1 < max_pairs < ids.shape[0]:
             # Broad phase: only the pairs whose bounding spheres are closest go to the SAT.
             g = contact.geom
@@ -479,11 +497,11 @@ def batched_collision(m, d):
             ids = ids[keep]
         geom = contact.geom
         if types == (_MESH, _MESH):
-            c1 = jax.vmap(convex_info)(geom[:, 0], ids[:, 0])
-            c2 = jax.vmap(convex_info)(geom[:, 1], ids[:, 1])
+            c1 = jax.vmap(convex_info, in_axes=(None, 0, 0))(stack0, geom[:, 0], ids[:, 0])
+            c2 = jax.vmap(convex_info, in_axes=(None, 0, 0))(stack1, geom[:, 1], ids[:, 1])
             dist, pos, frame = jax.vmap(_convex_convex)(c1, c2)
         else:
-            c2 = jax.vmap(convex_info)(geom[:, 1], ids[:, 1])
+            c2 = jax.vmap(convex_info, in_axes=(None, 0, 0))(stack1, geom[:, 1], ids[:, 1])
             dist, pos, frame = jax.vmap(_plane_convex)(
                 d.geom_xpos[geom[:, 0]], d.geom_xmat[geom[:, 0]], c2
             )

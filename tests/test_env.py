@@ -12,7 +12,7 @@ from brax.envs.base import Env, State
 from brax.envs.wrappers import training as brax_training
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
-from envs import insertion, scripted, wrappers
+from envs import insertion, scene, scripted, wrappers
 from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS
 
 BATCH = 8
@@ -306,3 +306,30 @@ def test_training_env_on_the_real_env():
     assert np.all(np.asarray(s.info["step"]) == 0)
     assert not np.allclose(np.asarray(s.info["socket_pos"]), np.asarray(s0.info["socket_pos"]))
     assert np.isfinite(np.asarray(s.obs["state"])).all()
+
+
+def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, wrapped, start):
+    """The env pads socket pieces and plug pieces to two shapes (one per body); padding every mesh
+    to the one largest shape, as before, must give the same contacts."""
+    keys = jax.random.split(jax.random.PRNGKey(11), 30)
+
+    def down(state, i):  # random actions pushing down, so the plugs meet their sockets
+        a = jax.random.uniform(keys[i], (BATCH, 6), minval=-1.0, maxval=1.0)
+        return a.at[:, 2].set(-1.0)
+
+    final, rec = _rollout(wrapped, start, down, 30)
+    assert (rec["min_dist"][-1] < 0).sum() >= 2  # plug-socket contacts in several envs
+    d = final.pipeline_state
+    models = [env.bank.model(k) for k in range(len(env.tasks))]
+    shape = lambda m: [c.edge.shape[0] for c in m._impl.mesh_convex]  # noqa: E731
+    assert len(set(shape(models[0]))) == 2  # socket pieces and plug pieces differ
+    collide = jax.jit(scene.batched_collision)
+    for b, task in enumerate(_task(env, final)):
+        d_b = jax.tree.map(lambda x, b=b: x[b], d)
+        one_shape = insertion._pad_convex(models[task], models, by_body=False)
+        assert len(set(shape(one_shape))) == 1
+        got = collide(models[task], d_b)._impl.contact
+        want = collide(one_shape, d_b)._impl.contact
+        np.testing.assert_allclose(np.asarray(got.dist), np.asarray(want.dist), atol=1e-7)
+        np.testing.assert_allclose(np.asarray(got.pos), np.asarray(want.pos), atol=1e-7)
+        np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
