@@ -402,10 +402,9 @@ def export_scene(task: Task, out_dir, config: ml_collections.ConfigDict | None =
 # procedural set: tens of minutes of CPU compile). The meshes of one body share one padded convex
 # shape (ModelBank in envs/insertion.py), so all mesh-mesh pairs of a condim (socket piece x plug
 # piece) can run as ONE vmapped call on hull data gathered per side, and all plane-mesh pairs as
-# another. With more
-# pairs than `max_mesh_pairs`, a bounding-sphere broad phase keeps the closest pairs. Other pairs
-# (pads-plug boxes in the friction grasp) use MJX's own functions. Same contacts, same order of
-# parameters as mjx.collision, one compiled function per kind.
+# another. With more pairs than `max_mesh_pairs`, a bounding-sphere broad phase keeps the closest
+# pairs. Other pairs (pads-plug boxes in the friction grasp) use MJX's own functions. Same
+# contacts, same order of parameters as mjx.collision, one compiled function per kind.
 
 _MESH = mujoco.mjtGeom.mjGEOM_MESH
 _PLANE = mujoco.mjtGeom.mjGEOM_PLANE
