@@ -209,7 +209,7 @@ class ModelBank:
     """One mjx.Model per task, stored as a shared model plus the leaves that differ, stacked."""
 
     def __init__(self, models: Sequence[mjx.Model]):
-        models = [_pad_convex(m, models) for m in models]
+        models = _pad_convex(models)
         leaves0, self.treedef = jax.tree.flatten(models[0])
         all_leaves = [jax.tree.flatten(m)[0] for m in models]
         if any(len(leaves) != len(leaves0) for leaves in all_leaves):
@@ -245,14 +245,13 @@ def _mesh_bodies(model: mjx.Model) -> dict[int, int]:
     return {int(i): int(b) for i, b in zip(ids, bodies, strict=True)}
 
 
-def _pad_convex(
-    model: mjx.Model, models: Sequence[mjx.Model], by_body: bool = True
-) -> mjx.Model:
+def _pad_convex(models: Sequence[mjx.Model], by_body: bool = True) -> list[mjx.Model]:
     """Pads every mesh's convex data to the largest shape among the meshes of the same body in
     all `models` (repeating entries), so every task has one structure and envs/scene.py's
     batched_collision can stack the meshes of each side of the plug-socket pairs. With
     `by_body=False` every mesh gets the one largest shape (what the env did before; kept for the
-    test that both give the same contacts).
+    test that both give the same contacts). The models share one scene layout, so the mesh ->
+    body map of the first holds for all.
 
     Padding per body rather than to one shape for all meshes keeps the socket's small pieces
     small: the separating-axis test costs plug edges x socket edges, and one shared shape made
@@ -260,27 +259,31 @@ def _pad_convex(
     Repeated vertices, faces (with their normals) and edges change no support function, no
     separating-axis maximum and no contact face choice; MJX itself pads faces this way.
     """
-    bodies = _mesh_bodies(model) if by_body else {}
+    bodies = _mesh_bodies(models[0]) if by_body else {}
     size: dict[int, tuple[int, int, int, int]] = {}
-    for other in models:
-        for mesh_id, c in enumerate(other._impl.mesh_convex):
+    for model in models:
+        for mesh_id, c in enumerate(model._impl.mesh_convex):
             body = bodies.get(mesh_id, -1)
             shape = (c.vert.shape[0], c.face.shape[0], c.face.shape[1], c.edge.shape[0])
             size[body] = tuple(max(a, b) for a, b in zip(size.get(body, shape), shape, strict=True))
-    convex = []
-    for mesh_id, mesh in enumerate(model._impl.mesh_convex):
-        nvert, nface, width, nedge = size[bodies.get(mesh_id, -1)]
-        face = _repeat_last(mesh.face, width, axis=1)
-        convex.append(
-            mesh.replace(
-                vert=_repeat_last(mesh.vert, nvert, 0),
-                face=_repeat_last(face, nface, 0),
-                face_normal=_repeat_last(mesh.face_normal, nface, 0),
-                edge=_repeat_last(mesh.edge, nedge, 0),
-                edge_face_normal=_repeat_last(mesh.edge_face_normal, nedge, 0),
+
+    def pad(model: mjx.Model) -> mjx.Model:
+        convex = []
+        for mesh_id, mesh in enumerate(model._impl.mesh_convex):
+            nvert, nface, width, nedge = size[bodies.get(mesh_id, -1)]
+            face = _repeat_last(mesh.face, width, axis=1)
+            convex.append(
+                mesh.replace(
+                    vert=_repeat_last(mesh.vert, nvert, 0),
+                    face=_repeat_last(face, nface, 0),
+                    face_normal=_repeat_last(mesh.face_normal, nface, 0),
+                    edge=_repeat_last(mesh.edge, nedge, 0),
+                    edge_face_normal=_repeat_last(mesh.edge_face_normal, nedge, 0),
+                )
             )
-        )
-    return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+        return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+
+    return [pad(model) for model in models]
 
 
 def _repeat_last(x, size, axis):

@@ -321,15 +321,18 @@ def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, wrapped, start
     assert (rec["min_dist"][-1] < 0).sum() >= 2  # plug-socket contacts in several envs
     d = final.pipeline_state
     models = [env.bank.model(k) for k in range(len(env.tasks))]
-    shape = lambda m: [c.edge.shape[0] for c in m._impl.mesh_convex]  # noqa: E731
-    assert len(set(shape(models[0]))) == 2  # socket pieces and plug pieces differ
+    one_shape = insertion._pad_convex(models, by_body=False)
+
+    def edge_counts(m):
+        return {c.edge.shape[0] for c in m._impl.mesh_convex}
+
+    assert len(edge_counts(models[0])) == 2  # socket pieces and plug pieces differ
+    assert all(len(edge_counts(m)) == 1 for m in one_shape)
     collide = jax.jit(scene.batched_collision)
     for b, task in enumerate(_task(env, final)):
         d_b = jax.tree.map(lambda x, b=b: x[b], d)
-        one_shape = insertion._pad_convex(models[task], models, by_body=False)
-        assert len(set(shape(one_shape))) == 1
         got = collide(models[task], d_b)._impl.contact
-        want = collide(one_shape, d_b)._impl.contact
+        want = collide(one_shape[task], d_b)._impl.contact
         np.testing.assert_allclose(np.asarray(got.dist), np.asarray(want.dist), atol=1e-7)
         np.testing.assert_allclose(np.asarray(got.pos), np.asarray(want.pos), atol=1e-7)
         np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
