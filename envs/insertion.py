@@ -329,7 +329,22 @@ class InsertionEnv(Env):
         self.layout = scene.layout_for(self.tasks)
         self.mj_models = [scene.build_scene(t, config, self.layout) for t in self.tasks]
         self.mj_model = self.mj_models[0]
-        self.bank = ModelBank([mjx.put_model(m, impl=config.impl) for m in self.mj_models])
+        self.path_interference = np.array(
+            [
+                scene.path_interference(mm, t) if config.physics.allow_path_interference else 0.0
+                for mm, t in zip(self.mj_models, self.tasks, strict=True)
+            ]
+        )
+        socket_geoms = [
+            self.mj_models[0].geom(f"socket_piece{k}").id
+            for k in range(self.layout.num_socket_pieces)
+        ]
+        self.bank = ModelBank(
+            [
+                scene.allow_interference(mjx.put_model(mm, impl=config.impl), socket_geoms, depth)
+                for mm, depth in zip(self.mj_models, self.path_interference, strict=True)
+            ]
+        )
         arrays = [_task_arrays(t, config) for t in self.tasks]
         self.task_data = TaskData(
             **{k: jnp.asarray(np.stack([a[k] for a in arrays])) for k in arrays[0]}

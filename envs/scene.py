@@ -43,6 +43,7 @@ PLUG_BODY = "plug"
 SOCKET_BODY = "socket"
 TABLE_GEOM = "table"
 PARK_DISTANCE = 10.0  # m, where spare piece slots wait
+INTERFERENCE_FLOOR = 1e-6  # m; path interference below it is round-off (procedural: <= 1e-9)
 _SPARE_HALF = 0.002  # m, half side of the spare cube
 
 PHYSICS_NOTES = """How the physics options were chosen (2026-12-13, 2-core CPU shared with others).
@@ -62,6 +63,11 @@ Proxy runs in MuJoCo C (float64; same scene, same impedance controller and scrip
   a substep, under the 3-4 mm walls of the procedural sockets.
 - max_contact_points 32: bounds the constraint rows whatever the task set's piece pairs (48 for
   the procedural set, 4 contacts each).
+- allow_path_interference (2026-12-15): with the plug on its straight insertion path, MuJoCo finds
+  plug-socket penetration of up to 0.20 mm on 94 of the 100 AutoMate tasks (the decomposition's
+  residual overlap; 0 on every procedural task). With stiff contacts that is a press fit: on
+  01029 (0.16 mm) the scripted insertion stopped on the hole's mouth in 4/4 episodes; with the
+  socket pieces' MJX margin at -0.16 mm, 4/4 went in.
 """
 
 
@@ -77,6 +83,10 @@ def default_physics_config() -> ml_collections.ConfigDict:
     cfg.contact_solref = (0.01, 1.0)  # timeconst, dampratio of plug contacts
     cfg.contact_solimp = (0.99, 0.999, 0.001, 0.5, 2.0)
     cfg.margin = 0.0
+    # Plug-socket contacts push only beyond the pieces' overlap along the insertion path
+    # (`path_interference`; 0 on the procedural set, up to 0.2 mm on AutoMate's decomposed
+    # parts, which would otherwise be press fits), as if the pieces were that much smaller.
+    cfg.allow_path_interference = True
     # Contacts kept per step (the deepest), whatever the number of candidate piece pairs: bounds
     # the constraint solver's size for task sets with many pieces (-1: keep all).
     cfg.max_contact_points = 32
@@ -363,6 +373,47 @@ def build_scene(
         return build_spec(task, config, layout).compile()
     except ValueError as err:
         raise SrsaError(f"task {task.id}: scene does not compile ({err})") from err
+
+
+def path_interference(mj_model: mujoco.MjModel, task: Task, lifts: int = 64) -> float:
+    """Deepest plug-socket penetration (m, >= 0) with the plug at its assembled orientation at
+    `lifts` heights from fully inserted (the assembled pose is the identity in the socket frame)
+    to `task.insertion_depth` above, by MuJoCo's own collision of the scene's convex pieces.
+
+    Real parts slide along that path with clearance; convex pieces that overlap on it (coacd's
+    hulls and the carving's tolerance on AutoMate parts, up to ~0.2 mm) make a press fit of it,
+    which stiff contacts and friction turn into a wall at the hole's mouth.
+    """
+    d = mujoco.MjData(mj_model)
+    plug = mj_model.body(PLUG_BODY)
+    socket = mj_model.body(SOCKET_BODY)
+    qpos = int(mj_model.jnt_qposadr[plug.jntadr[0]])
+    mocap = int(mj_model.body_mocapid[socket.id])
+    deepest = 0.0
+    for lift in np.linspace(0.0, float(task.insertion_depth), lifts):
+        d.qpos[qpos : qpos + 7] = [*(d.mocap_pos[mocap] + [0.0, 0.0, lift]), *d.mocap_quat[mocap]]
+        mujoco.mj_kinematics(mj_model, d)
+        mujoco.mj_collision(mj_model, d)
+        for c in d.contact[: d.ncon]:
+            bodies = {int(mj_model.geom_bodyid[c.geom1]), int(mj_model.geom_bodyid[c.geom2])}
+            if bodies == {plug.id, socket.id}:
+                deepest = max(deepest, -float(c.dist))
+    return deepest if deepest > INTERFERENCE_FLOOR else 0.0
+
+
+def allow_interference(model: mjx.Model, socket_geoms: Sequence[int], depth: float) -> mjx.Model:
+    """`model` whose plug-socket contacts start pushing at `depth` m of penetration, not 0.
+
+    MJX subtracts a contact's margin (the sum of its geoms') from its distance wherever the
+    constraint uses it, so a margin of -depth on the socket pieces (the plug's other contacts,
+    with the table, keep theirs) acts as though the pieces were eroded by `depth`. MJX refuses
+    nonzero mesh margins when it converts a model, so the margin is set on the converted one.
+    """
+    if depth == 0.0:
+        return model
+    margin = np.array(model.geom_margin)
+    margin[list(socket_geoms)] -= depth
+    return model.replace(geom_margin=margin)
 
 
 def export_scene(task: Task, out_dir, config: ml_collections.ConfigDict | None = None) -> Path:

@@ -82,14 +82,35 @@ def insertion_success_table(
     config=None,
     batch_size: int = 256,
     progress: bool = False,
+    per_task: bool = False,
 ) -> dict:
     """Scripted success rate per task id: {task_id: fraction of `episodes` episodes succeeded}.
 
     One multi-task env (one compile) runs every task's episodes side by side, `batch_size` envs
-    at a time (the last batch padded, so every batch has the same shape).
+    at a time (the last batch padded, so every batch has the same shape). With `per_task`, each
+    task gets its own env and compile instead: slower for many small tasks, but the only way on a
+    CPU for AutoMate tasks, whose ten-task env exhausts 24 GB while compiling (one task compiles
+    in about 70 s).
     """
     from envs.insertion import make_env
 
+    if per_task:
+        rates = {}
+        for k, task in enumerate(task_ids, 1):
+            t0 = time.perf_counter()
+            rates.update(
+                insertion_success_table([task], episodes, seed, config, min(batch_size, episodes))
+            )
+            _RUNNERS.clear()  # frees the task's env and compiled rollout before the next one
+            if progress:
+                name = getattr(task, "id", task)
+                print(
+                    f"task {k}/{len(task_ids)} {name}: success {rates[name]:.3f} "
+                    f"({time.perf_counter() - t0:.0f} s)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+        return rates
     env = make_env(list(task_ids), config)
     order = np.repeat(np.arange(env.num_tasks), episodes)
     successes = []
@@ -142,6 +163,10 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=16)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--batch", type=int, default=0, help="envs a call (0: all episodes)")
+    parser.add_argument(
+        "--per-task", action="store_true",
+        help="one env and compile per task (AutoMate tasks on a CPU)",
+    )  # fmt: skip
     parser.add_argument("--automate-dir", default=None)
     parser.add_argument("--out", default=None, help="write the markdown table here too")
     args = parser.parse_args(argv)
@@ -150,7 +175,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     batch = args.batch or len(ids) * args.episodes
     rates = insertion_success_table(
-        tasks, args.episodes, args.seed, batch_size=batch, progress=True
+        tasks, args.episodes, args.seed, batch_size=batch, progress=True, per_task=args.per_task
     )
     wall = time.perf_counter() - t0
     table = success_table_markdown(rates, tasks, args.episodes)
