@@ -83,6 +83,7 @@ def insertion_success_table(
     batch_size: int = 256,
     progress: bool = False,
     per_task: bool = False,
+    on_task=None,
 ) -> dict:
     """Scripted success rate per task id: {task_id: fraction of `episodes` episodes succeeded}.
 
@@ -90,7 +91,7 @@ def insertion_success_table(
     at a time (the last batch padded, so every batch has the same shape). With `per_task`, each
     task gets its own env and compile instead: slower for many small tasks, but the only way on a
     CPU for AutoMate tasks, whose ten-task env exhausts 24 GB while compiling (one task compiles
-    in about 70 s).
+    in about 70 s); `on_task(rates so far)` is called after each task.
     """
     from envs.insertion import make_env
 
@@ -102,6 +103,8 @@ def insertion_success_table(
                 insertion_success_table([task], episodes, seed, config, min(batch_size, episodes))
             )
             _RUNNERS.clear()  # frees the task's env and compiled rollout before the next one
+            if on_task is not None:
+                on_task(rates)
             if progress:
                 name = getattr(task, "id", task)
                 print(
@@ -156,6 +159,7 @@ def main(argv=None) -> int:
     import argparse
     import json
 
+    from srsa_jax.io import atomic_write_text
     from srsa_jax.tasks import get_task, task_set
 
     parser = argparse.ArgumentParser(prog="python -m envs.scripted", description=main.__doc__)
@@ -174,9 +178,16 @@ def main(argv=None) -> int:
     tasks = [get_task(t, args.automate_dir) for t in ids]
     t0 = time.perf_counter()
     batch = args.batch or len(ids) * args.episodes
+
+    def write_partial(rates):  # a killed per-task run keeps the tasks it finished
+        if args.out:
+            done = [t for t in tasks if t.id in rates]
+            atomic_write_text(args.out, success_table_markdown(rates, done, args.episodes) + "\n")
+
     rates = insertion_success_table(
-        tasks, args.episodes, args.seed, batch_size=batch, progress=True, per_task=args.per_task
-    )
+        tasks, args.episodes, args.seed, batch_size=batch, progress=True, per_task=args.per_task,
+        on_task=write_partial,
+    )  # fmt: skip
     wall = time.perf_counter() - t0
     table = success_table_markdown(rates, tasks, args.episodes)
     wide = [t for t in tasks if t.clearance >= 0.0003 - 1e-9 and t.source == "procedural"]
@@ -194,8 +205,6 @@ def main(argv=None) -> int:
     print(table)
     print(json.dumps(summary))
     if args.out:
-        from srsa_jax.io import atomic_write_text
-
         atomic_write_text(args.out, table + "\n\n" + json.dumps(summary) + "\n")
     return 0
 
