@@ -152,7 +152,9 @@ def render_markdown(rows: list[dict], sources: list[str], seconds: float, worker
         "Hulls that cross the path are rebuilt from the real surface samples they hold",
         "(srsa_jax.tasks.carve): split by the face of the other part's sweep, thickened away",
         f"from it, merged back while they stay clear. A task passes at or under {TOLERANCE_MM} mm",
-        "of both overlap and hole opening.",
+        "of both overlap and hole opening. The overlap left is a press fit in the physics; the",
+        "env measures it per task with MuJoCo's collision (envs.scene.path_interference) and",
+        "lets plug-socket contacts push only beyond it (physics.allow_path_interference).",
         "",
     ]
     for source in sources:
