@@ -91,9 +91,11 @@ def default_physics_config() -> ml_collections.ConfigDict:
     # the constraint solver's size for task sets with many pieces (-1: keep all).
     cfg.max_contact_points = 32
     # Plug-piece x socket-piece pairs that go to the exact (SAT) collision each substep: the ones
-    # with the closest bounding spheres (-1: all). The procedural set pads to 4 x 12 = 48 pairs;
-    # a plug in a socket touches a few pieces at a time.
-    cfg.max_mesh_pairs = 8
+    # with the closest bounding spheres (-1: all). The procedural set pads to 4 x 12 = 48 pairs.
+    # All, because every scripted table was measured so (the cap never applied before the fix of
+    # 2026-12-15 in batched_collision) and the spheres of a plug in its socket overlap up to 27
+    # of the 48 pairs (scripted insertion, 117 tasks), so a cap of 8 would drop real contacts.
+    cfg.max_mesh_pairs = -1
     cfg.table_friction = 0.3
     cfg.pad_friction = 2.0
     cfg.plug_damping = 0.0  # free-joint damping of the plug
@@ -457,8 +459,10 @@ def export_scene(task: Task, out_dir, config: ml_collections.ConfigDict | None =
 # pairs. Other pairs (pads-plug boxes in the friction grasp) use MJX's own functions. Same
 # contacts, same order of parameters as mjx.collision, one compiled function per kind.
 
-_MESH = mujoco.mjtGeom.mjGEOM_MESH
-_PLANE = mujoco.mjtGeom.mjGEOM_PLANE
+# As ints: MJX's group keys hold numpy ints, and `mjtGeom == np.int32` is False in mujoco 4.0,
+# so a `key.types in ((mjtGeom, mjtGeom),)` test never matched and every pair took MJX's path.
+_MESH = int(mujoco.mjtGeom.mjGEOM_MESH)
+_PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
 
 
 def _plane_convex(plane_pos, plane_mat, convex: _ConvexInfo):
@@ -516,10 +520,11 @@ def batched_collision(m, d):
     merged: dict = {}
     done = []
     for key, contact in groups.items():
-        if key.types in ((_MESH, _MESH), (_PLANE, _MESH)):
+        types = tuple(int(t) for t in key.types)
+        if types in ((_MESH, _MESH), (_PLANE, _MESH)):
             n = contact.geom.shape[0]
             ids = np.stack([np.full(n, key.data_ids[0]), np.full(n, key.data_ids[1])], axis=1)
-            merged.setdefault((key.types, key.condim), []).append((contact, ids))
+            merged.setdefault((types, key.condim), []).append((contact, ids))
             continue
         func = _mjx_cd._COLLISION_FUNC[key.types]
         dist, pos, frame = func(m, d, key, contact.geom)

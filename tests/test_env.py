@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from brax.envs.base import Env, State
 from brax.envs.wrappers import training as brax_training
+from mujoco import mjx
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
 from envs import insertion, scene, scripted, wrappers
@@ -336,3 +337,33 @@ def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, wrapped, start
         np.testing.assert_allclose(np.asarray(got.dist), np.asarray(want.dist), atol=1e-7)
         np.testing.assert_allclose(np.asarray(got.pos), np.asarray(want.pos), atol=1e-7)
         np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
+
+
+def test_batched_collision_batches_the_mesh_pairs_and_matches_mjx(env, wrapped, start, monkeypatch):
+    """All plug x socket pairs go through ONE vmapped convex-convex call (not MJX's function per
+    mesh pair, which once happened silently because mujoco 4's enums do not equal numpy ints),
+    with the same active contacts as mjx.collision's own path."""
+    keys = jax.random.split(jax.random.PRNGKey(12), 30)
+
+    def down(state, i):
+        a = jax.random.uniform(keys[i], (BATCH, 6), minval=-1.0, maxval=1.0)
+        return a.at[:, 2].set(-1.0)
+
+    final, _ = _rollout(wrapped, start, down, 30)
+    d = final.pipeline_state
+    calls = []
+    traced = scene._convex_convex
+    monkeypatch.setattr(scene, "_convex_convex", lambda c1, c2: calls.append(1) or traced(c1, c2))
+    d_0 = jax.tree.map(lambda x: x[0], d)
+    jax.make_jaxpr(scene.batched_collision)(env.bank.model(0), d_0)
+    assert len(calls) == 1
+    ours, theirs = jax.jit(scene.batched_collision), jax.jit(mjx.collision)
+    checked = 0
+    for b, task in enumerate(_task(env, final)):
+        m = env.bank.model(task)
+        d_b = jax.tree.map(lambda x, b=b: x[b], d)
+        got = np.asarray(ours(m, d_b)._impl.contact.dist)
+        want = np.asarray(theirs(m, d_b)._impl.contact.dist)
+        np.testing.assert_allclose(np.sort(got[got < 0]), np.sort(want[want < 0]), atol=1e-6)
+        checked += int((got < 0).sum())
+    assert checked > 0
