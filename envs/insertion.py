@@ -64,10 +64,15 @@ MEASUREMENTS = """
 - Procedural set in one env: 117 tasks, layout 4 plug x 12 socket slots (48 pairs), 100 model
   arrays differ between tasks (8 MB stacked), building the env takes 157 s (scene compile and
   mjx.put_model per task).
-- AutoMate (not measured here): same code path; the layout pads every task to the set's largest
-  piece counts (coacd gives up to ~30 pieces a part), so one compile still serves the set, and
-  max_mesh_pairs keeps the per-substep SAT work at the closest pairs; group tasks by piece count
-  into a few sets to limit padding if memory for the stacked hulls grows.
+- The batched collision was not taken from the pin to mujoco 4.0 (2026-12-13) to commit f86c686
+  (2026-12-15): every figure above the next line is of MJX's own function per mesh pair.
+- Since f86c686 (2-core CPU, alone): 117 tasks, batch 64, `python -m envs.bench --tasks procedural
+  --batches 64 --steps 32`: step compile 34 s (136 s before), 432 physics steps/s (387 before).
+- AutoMate: one task an env compiles in about 1-13 min on the CPU before f86c686 (2 x 12 pieces
+  to 15 x 32: one SAT program per pair); ten tasks in one env ran out of 24 GB compiling. The
+  layout pads every task to the set's largest piece counts (up to 16 x 32 = 512 pairs), so one
+  compile serves a set, at the SAT cost of its largest task for every env; group tasks by piece
+  count to limit that.
 """
 
 STATE_OBS_SIZE = 28
