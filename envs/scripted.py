@@ -89,9 +89,9 @@ def insertion_success_table(
 
     One multi-task env (one compile) runs every task's episodes side by side, `batch_size` envs
     at a time (the last batch padded, so every batch has the same shape). With `per_task`, each
-    task gets its own env and compile instead: slower for many small tasks, but the only way on a
-    CPU for AutoMate tasks, whose ten-task env exhausts 24 GB while compiling (one task compiles
-    in about 70 s); `on_task(rates so far)` is called after each task.
+    task gets its own env and compile instead: slower for many small tasks, but it keeps an
+    AutoMate task's padding and memory to its own pieces (ten of them in one env exhausted 24 GB
+    compiling on the CPU); `on_task(rates so far)` is called after each task.
     """
     from envs.insertion import make_env
 
