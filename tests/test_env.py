@@ -355,7 +355,8 @@ def test_batched_collision_batches_the_mesh_pairs_and_matches_mjx(env, wrapped, 
     traced = scene._convex_convex
     monkeypatch.setattr(scene, "_convex_convex", lambda c1, c2: calls.append(1) or traced(c1, c2))
     d_0 = jax.tree.map(lambda x: x[0], d)
-    jax.make_jaxpr(scene.batched_collision)(env.bank.model(0), d_0)
+    # A fresh function: jax caches traces of batched_collision itself (the padding test jits it).
+    jax.make_jaxpr(lambda m, dd: scene.batched_collision(m, dd))(env.bank.model(0), d_0)
     assert len(calls) == 1
     ours, theirs = jax.jit(scene.batched_collision), jax.jit(mjx.collision)
     checked = 0
