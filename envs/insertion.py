@@ -334,26 +334,6 @@ class InsertionEnv(Env):
         self.layout = scene.layout_for(self.tasks)
         self.mj_models = [scene.build_scene(t, config, self.layout) for t in self.tasks]
         self.mj_model = self.mj_models[0]
-        self.path_interference = np.array(
-            [
-                scene.path_interference(mm, t) if config.physics.allow_path_interference else 0.0
-                for mm, t in zip(self.mj_models, self.tasks, strict=True)
-            ]
-        )
-        socket_geoms = [
-            self.mj_models[0].geom(f"socket_piece{k}").id
-            for k in range(self.layout.num_socket_pieces)
-        ]
-        self.bank = ModelBank(
-            [
-                scene.allow_interference(mjx.put_model(mm, impl=config.impl), socket_geoms, depth)
-                for mm, depth in zip(self.mj_models, self.path_interference, strict=True)
-            ]
-        )
-        arrays = [_task_arrays(t, config) for t in self.tasks]
-        self.task_data = TaskData(
-            **{k: jnp.asarray(np.stack([a[k] for a in arrays])) for k in arrays[0]}
-        )
         m = self.mj_model
         plug_joint = m.body(scene.PLUG_BODY).jntadr[0]
         self.index = SceneIndex(
@@ -368,6 +348,23 @@ class InsertionEnv(Env):
             socket_geoms=tuple(
                 m.geom(f"socket_piece{k}").id for k in range(self.layout.num_socket_pieces)
             ),
+        )
+        self.path_interference = np.array(
+            [
+                scene.path_interference(mm, t) if config.physics.allow_path_interference else 0.0
+                for mm, t in zip(self.mj_models, self.tasks, strict=True)
+            ]
+        )
+        socket_geoms = self.index.socket_geoms
+        self.bank = ModelBank(
+            [
+                scene.allow_interference(mjx.put_model(mm, impl=config.impl), socket_geoms, depth)
+                for mm, depth in zip(self.mj_models, self.path_interference, strict=True)
+            ]
+        )
+        arrays = [_task_arrays(t, config) for t in self.tasks]
+        self.task_data = TaskData(
+            **{k: jnp.asarray(np.stack([a[k] for a in arrays])) for k in arrays[0]}
         )
         self.gains = ctl.gains_from_config(config)
         self.n_substeps = max(1, int(round(config.ctrl_dt / config.sim_dt)))
