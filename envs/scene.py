@@ -481,6 +481,21 @@ def _plane_convex(plane_pos, plane_mat, convex: _ConvexInfo):
     return dist, pos, frame
 
 
+def _face_separation(c1: _ConvexInfo, c2: _ConvexInfo) -> jax.Array:
+    """Largest gap (m) between two convex hulls along any face normal of either: a lower bound
+    on their distance, so a pair whose gap exceeds its contact margin has no active contact.
+
+    The separating-axis test's face axes only; its edge-edge axes (plug edges x socket edges,
+    most of its cost) are left to the exact test of the pairs that pass.
+    """
+    rel_mat = c1.mat.T @ c2.mat
+    vert2 = c1.mat.T @ (c2.pos - c1.pos) + c2.vert @ rel_mat.T  # c2's vertices in c1's frame
+    normal2 = c2.face_normal @ rel_mat.T
+    gap1 = (vert2 @ c1.face_normal.T).min(0) - (c1.vert @ c1.face_normal.T).max(0)
+    gap2 = (c1.vert @ normal2.T).min(0) - (vert2 @ normal2.T).max(0)
+    return jnp.maximum(gap1.max(), gap2.max())
+
+
 def _convex_convex(c1: _ConvexInfo, c2: _ConvexInfo):
     dist, pos, n = _mjx_cc._convex_convex(c1, c2)
     return dist, pos, jax.vmap(_mjx_math.make_frame)(n)
@@ -542,18 +557,15 @@ def batched_collision(m, d):
             ids = jnp.asarray(np.stack([rows0, rows1], axis=1))
         else:
             ids = jnp.asarray(np.stack([rows1, rows1], axis=1))  # column 0 (the plane) unused
-        if types == (_MESH, _MESH) and -1 < max_pairs < ids.shape[0]:
-            # Broad phase: only the pairs whose bounding spheres are closest go to the SAT.
-            g = contact.geom
-            gap = jnp.linalg.norm(d.geom_xpos[g[:, 0]] - d.geom_xpos[g[:, 1]], axis=-1)
-            gap = gap - m.geom_rbound[g[:, 0]] - m.geom_rbound[g[:, 1]]
-            _, keep = jax.lax.top_k(-gap, k=max_pairs)
-            contact = jax.tree.map(lambda x, keep=keep: x[keep], contact)
-            ids = ids[keep]
         geom = contact.geom
         if types == (_MESH, _MESH):
             c1 = jax.vmap(convex_info, in_axes=(None, 0, 0))(stack0, geom[:, 0], ids[:, 0])
             c2 = jax.vmap(convex_info, in_axes=(None, 0, 0))(stack1, geom[:, 1], ids[:, 1])
+            if -1 < max_pairs < ids.shape[0]:
+                # Broad phase: the pairs closest to touching along a face axis go to the SAT.
+                gap = jax.vmap(_face_separation)(c1, c2) - contact.includemargin
+                _, keep = jax.lax.top_k(-gap, k=max_pairs)
+                contact, c1, c2 = jax.tree.map(lambda x, k=keep: x[k], (contact, c1, c2))
             dist, pos, frame = jax.vmap(_convex_convex)(c1, c2)
         else:
             c2 = jax.vmap(convex_info, in_axes=(None, 0, 0))(stack1, geom[:, 1], ids[:, 1])

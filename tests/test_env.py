@@ -368,3 +368,58 @@ def test_batched_collision_batches_the_mesh_pairs_and_matches_mjx(env, wrapped, 
         np.testing.assert_allclose(np.sort(got[got < 0]), np.sort(want[want < 0]), atol=1e-6)
         checked += int((got < 0).sum())
     assert checked > 0
+
+
+def test_face_separation_of_two_cubes_by_hand():
+    """Unit cubes, the second turned 45 degrees about z with its centre 1.5 m along x: along
+    the first cube's x face the gap is 1.5 - 0.5 - sqrt(2)/2; the turned cube's face normals see
+    them overlap; the lower bound is the larger. Moved to 0.9 m the cubes overlap."""
+    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+    normals = np.concatenate([np.eye(3), -np.eye(3)])
+    turn = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, np.sqrt(2.0)]]) / np.sqrt(2.0)
+
+    def cube(x, mat):
+        return scene._ConvexInfo(
+            pos=jnp.array([x, 0.0, 0.0]),
+            mat=jnp.asarray(mat),
+            size=None,
+            vert=jnp.asarray(corners),
+            face=None,
+            face_normal=jnp.asarray(normals),
+            edge=None,
+            edge_face_normal=None,
+        )
+
+    gap = scene._face_separation(cube(0.0, np.eye(3)), cube(1.5, turn))
+    np.testing.assert_allclose(float(gap), 1.0 - np.sqrt(0.5), atol=1e-6)
+    gap_swapped = scene._face_separation(cube(1.5, turn), cube(0.0, np.eye(3)))
+    np.testing.assert_allclose(float(gap_swapped), float(gap), atol=1e-6)
+    assert float(scene._face_separation(cube(0.0, np.eye(3)), cube(0.9, turn))) < 0.0
+
+
+def test_face_axis_broad_phase_keeps_every_active_contact(env, wrapped, start):
+    """With fewer exact tests than plug x socket pairs (4 of 9 here), the pairs chosen by their
+    face-axis gap hold every active contact that mjx.collision finds among all pairs."""
+    keys = jax.random.split(jax.random.PRNGKey(13), 30)
+
+    def down(state, i):
+        a = jax.random.uniform(keys[i], (BATCH, 6), minval=-1.0, maxval=1.0)
+        return a.at[:, 2].set(-1.0)
+
+    final, _ = _rollout(wrapped, start, down, 30)
+    config = insertion.default_config()
+    config.physics.max_mesh_pairs = 4
+    config.physics.max_contact_points = 16
+    capped = insertion.make_env([EASY_TASK_ID, SMOKE_TASK_IDS[0]], config)
+    pairs = len(capped.index.plug_geoms) * len(capped.index.socket_geoms)
+    assert pairs > 4
+    ours, theirs = jax.jit(scene.batched_collision), jax.jit(mjx.collision)
+    checked = 0
+    for b, task in enumerate(_task(env, final)):
+        m = capped.bank.model(task)
+        d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
+        got = np.asarray(ours(m, d_b)._impl.contact.dist)
+        want = np.asarray(theirs(m, d_b)._impl.contact.dist)
+        np.testing.assert_allclose(np.sort(got[got < 0]), np.sort(want[want < 0]), atol=1e-6)
+        checked += int((got < 0).sum())
+    assert checked > 0
