@@ -90,11 +90,13 @@ def default_physics_config() -> ml_collections.ConfigDict:
     # Contacts kept per step (the deepest), whatever the number of candidate piece pairs: bounds
     # the constraint solver's size for task sets with many pieces (-1: keep all).
     cfg.max_contact_points = 32
-    # Plug-piece x socket-piece pairs that go to the exact (SAT) collision each substep: the ones
-    # with the closest bounding spheres (-1: all). The procedural set pads to 4 x 12 = 48 pairs.
-    # All, because every scripted table was measured so (the cap never applied before the fix of
-    # 2026-12-15 in batched_collision) and the spheres of a plug in its socket overlap up to 27
-    # of the 48 pairs (scripted insertion, 117 tasks), so a cap of 8 would drop real contacts.
+    # Plug-piece x socket-piece pairs that go to the exact (SAT) collision each substep: those
+    # closest to touching along a face axis (`_face_separation`). By default 4 per plug piece
+    # slot (16 of the procedural set's 48 pairs): a scripted or random rollout had at most 7
+    # pairs within their margin on the procedural set and 15 on AutoMate 01053 (10 x 10
+    # pieces), so a pair with a contact is never left out there. max_mesh_pairs > -1 sets the
+    # number outright; both off (-1, 0): every pair.
+    cfg.mesh_pairs_per_plug_piece = 4
     cfg.max_mesh_pairs = -1
     cfg.table_friction = 0.3
     cfg.pad_friction = 2.0
@@ -174,6 +176,27 @@ def slot_pieces(pieces: Sequence[np.ndarray], counts: Sequence[int], park_z: flo
     return out
 
 
+def exact_mesh_pairs(phys: ml_collections.ConfigDict, layout: SceneLayout) -> int:
+    """Plug x socket piece pairs a substep sends to the exact collision test (-1: all of them)."""
+    pairs = layout.num_plug_pieces * layout.num_socket_pieces
+    contacts = int(phys.max_contact_points)
+    if int(phys.max_mesh_pairs) > -1:
+        chosen = int(phys.max_mesh_pairs)
+        # mjx sizes the contact array from all candidate pairs, capped by max_contact_points;
+        # the broad phase must still deliver that many.
+        if not 0 <= contacts <= 4 * chosen:
+            raise SrsaError(
+                f"physics.max_mesh_pairs={chosen} needs 0 <= max_contact_points <= "
+                f"4 * max_mesh_pairs (got {contacts}); raise one or unset both"
+            )
+    elif int(phys.mesh_pairs_per_plug_piece) > 0 and contacts > -1:
+        per_piece = int(phys.mesh_pairs_per_plug_piece) * layout.num_plug_pieces
+        chosen = max(per_piece, -(-contacts // 4))
+    else:
+        return -1
+    return chosen if chosen < pairs else -1
+
+
 def _plug_inertia(task: Task) -> tuple[np.ndarray, np.ndarray]:
     """Centre of mass and full inertia (xx yy zz xy xz yz) of the plug at task.plug_mass."""
     mesh = task.plug_mesh
@@ -240,15 +263,9 @@ def build_spec(
     opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
     if int(phys.max_contact_points) > -1:
         spec.add_numeric(name="max_contact_points", data=[float(phys.max_contact_points)])
-    if int(phys.max_mesh_pairs) > -1:
-        # mjx sizes the contact array from all candidate pairs, capped by max_contact_points;
-        # the broad phase must still deliver that many.
-        if not 0 <= int(phys.max_contact_points) <= 4 * int(phys.max_mesh_pairs):
-            raise SrsaError(
-                f"physics.max_mesh_pairs={phys.max_mesh_pairs} needs 0 <= max_contact_points <= "
-                f"4 * max_mesh_pairs (got {phys.max_contact_points}); raise one or unset both"
-            )
-        spec.add_numeric(name="max_mesh_pairs", data=[float(phys.max_mesh_pairs)])
+    exact_pairs = exact_mesh_pairs(phys, layout)
+    if exact_pairs > -1:
+        spec.add_numeric(name="max_mesh_pairs", data=[float(exact_pairs)])
 
     if phys.grasp not in ("weld", "friction"):
         raise SrsaError(f"physics.grasp={phys.grasp!r}; use 'weld' or 'friction'")
@@ -455,9 +472,11 @@ def export_scene(task: Task, out_dir, config: ml_collections.ConfigDict | None =
 # procedural set: tens of minutes of CPU compile). The meshes of one body share one padded convex
 # shape (ModelBank in envs/insertion.py), so all mesh-mesh pairs of a condim (socket piece x plug
 # piece) can run as ONE vmapped call on hull data gathered per side, and all plane-mesh pairs as
-# another. With more pairs than `max_mesh_pairs`, a bounding-sphere broad phase keeps the closest
-# pairs. Other pairs (pads-plug boxes in the friction grasp) use MJX's own functions. Same
-# contacts, same order of parameters as mjx.collision, one compiled function per kind.
+# another. With more pairs than `exact_mesh_pairs`, a broad phase keeps the pairs with the
+# smallest face-axis gap (cheap: faces x vertices; the SAT's edge x edge axes are its cost) and
+# only those run the SAT; a pair whose gap exceeds its margin has no active contact. Other
+# pairs (pads-plug boxes in the friction grasp) use MJX's own functions. Same contacts, same
+# order of parameters as mjx.collision, one compiled function per kind.
 
 # As ints: MJX's group keys hold numpy ints, and `mjtGeom == np.int32` is False in mujoco 4.0,
 # so a `key.types in ((mjtGeom, mjtGeom),)` test never matched and every pair took MJX's path.
