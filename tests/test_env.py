@@ -423,3 +423,22 @@ def test_face_axis_broad_phase_keeps_every_active_contact(env, wrapped, start):
         np.testing.assert_allclose(np.sort(got[got < 0]), np.sort(want[want < 0]), atol=1e-6)
         checked += int((got < 0).sum())
     assert checked > 0
+
+
+def test_exact_mesh_pairs_per_plug_piece_explicit_and_all():
+    """4 pairs per plug piece slot, at least enough for max_contact_points, -1 when that is
+    every pair; an explicit max_mesh_pairs wins and is checked against max_contact_points."""
+    phys = scene.default_physics_config()
+    procedural = scene.SceneLayout(plug_vertices=(8,) * 4, socket_vertices=(8,) * 12)
+    one_plug_piece = scene.SceneLayout(plug_vertices=(8,), socket_vertices=(8,) * 9)
+    assert scene.exact_mesh_pairs(phys, procedural) == 16
+    assert scene.exact_mesh_pairs(phys, one_plug_piece) == 8  # 4 pairs hold < 32 contacts
+    phys.mesh_pairs_per_plug_piece = 12
+    assert scene.exact_mesh_pairs(phys, procedural) == -1  # 48 = every pair
+    phys.mesh_pairs_per_plug_piece = 0
+    assert scene.exact_mesh_pairs(phys, procedural) == -1
+    phys.max_mesh_pairs = 10
+    assert scene.exact_mesh_pairs(phys, procedural) == 10
+    phys.max_mesh_pairs = 4
+    with pytest.raises(srsa_jax.errors.SrsaError, match="max_contact_points <= 4 \\* max_mesh"):
+        scene.exact_mesh_pairs(phys, procedural)
