@@ -442,3 +442,29 @@ def test_exact_mesh_pairs_per_plug_piece_explicit_and_all():
     phys.max_mesh_pairs = 4
     with pytest.raises(srsa_jax.errors.SrsaError, match="max_contact_points <= 4 \\* max_mesh"):
         scene.exact_mesh_pairs(phys, procedural)
+
+
+def test_pair_count_finds_the_pairs_in_contact(env, wrapped, start):
+    """envs.pair_count: every pair with an active plug-socket contact is within its margin
+    along the face axes, and far pieces are not."""
+    from envs import pair_count
+
+    keys = jax.random.split(jax.random.PRNGKey(14), 30)
+
+    def down(state, i):
+        a = jax.random.uniform(keys[i], (BATCH, 6), minval=-1.0, maxval=1.0)
+        return a.at[:, 2].set(-1.0)
+
+    final, rec = _rollout(wrapped, start, down, 30)
+    within, spheres = jax.jit(jax.vmap(lambda d, t: pair_count._pair_counts(env, d, t)))(
+        final.pipeline_state, final.info["task_index"]
+    )
+    within, spheres = np.asarray(within), np.asarray(spheres)
+    contact = _plug_socket_mask(final) & (np.asarray(final.pipeline_state._impl.contact.dist) < 0)
+    geom = np.asarray(final.pipeline_state._impl.contact.geom)
+    for b in range(BATCH):
+        pairs_in_contact = {tuple(sorted(g)) for g in geom[b][contact[b]]}
+        assert within[b] >= len(pairs_in_contact)
+    assert contact.any()
+    assert (within < len(env.index.plug_geoms) * len(env.index.socket_geoms)).all()
+    assert within.sum() < spheres.sum()

@@ -1,0 +1,119 @@
+"""How many plug x socket piece pairs could hold an active contact: `python -m envs.pair_count`.
+
+The measurement behind `physics.mesh_pairs_per_plug_piece` (envs/scene.py). Rolls out
+`--batch` envs of `--tasks` for one episode, even envs under the scripted insertion, odd ones
+under uniform random actions, and after every policy step counts per env the pairs whose
+face-axis gap (`scene._face_separation`) is within their contact margin, and for comparison the
+pairs whose bounding spheres overlap. Prints the maxima and histograms, and the number of pairs
+the env sends to the exact test; a maximum above that number means contacts are dropped.
+"""
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computation)
+from envs import scene
+from envs.insertion import default_config, make_env
+from envs.scripted import scripted_insertion_action
+from srsa_jax.config import apply_overrides
+
+
+def _pair_counts(env, d, task_index):
+    """(pairs within their margin along a face axis, pairs with overlapping spheres) of one env."""
+    m = env.bank.model(task_index)
+    plug = np.sort(np.asarray(env.index.plug_geoms))
+    socket = np.sort(np.asarray(env.index.socket_geoms))
+    pp, ss = (g.ravel() for g in np.meshgrid(plug, socket, indexing="ij"))
+    dataid = np.asarray(env.bank.base.geom_dataid)
+
+    def hulls(geoms, pair_geoms):
+        stack = jax.tree.map(
+            lambda *x: jnp.stack(x), *[m._impl.mesh_convex[int(dataid[g])] for g in geoms]
+        )
+        rows = np.searchsorted(geoms, pair_geoms)
+        c = jax.tree.map(lambda x: x[rows], stack)
+        return scene._ConvexInfo(
+            pos=d.geom_xpos[pair_geoms],
+            mat=d.geom_xmat[pair_geoms],
+            size=m.geom_size[pair_geoms],
+            vert=c.vert,
+            face=c.face,
+            face_normal=c.face_normal,
+            edge=c.edge,
+            edge_face_normal=c.edge_face_normal,
+        )
+
+    gap = jax.vmap(scene._face_separation)(hulls(plug, pp), hulls(socket, ss))
+    within = gap <= m.geom_margin[pp] + m.geom_margin[ss]
+    centres = jnp.linalg.norm(d.geom_xpos[pp] - d.geom_xpos[ss], axis=-1)
+    spheres = centres < m.geom_rbound[pp] + m.geom_rbound[ss]
+    return within.sum(), spheres.sum()
+
+
+def count_pairs(env, batch: int, seed: int = 0) -> dict:
+    """Per-step pair counts over one episode of `batch` envs (half scripted, half random)."""
+    scripted = jnp.arange(batch) % 2 == 0
+    reset_key, action_key = jax.random.split(jax.random.PRNGKey(seed))
+
+    @jax.jit
+    def run():
+        state = jax.vmap(env.reset)(jax.random.split(reset_key, batch))
+
+        def body(state, key):
+            noise = jax.random.uniform(key, (batch, 6), minval=-1.0, maxval=1.0)
+            action = jnp.where(scripted[:, None], scripted_insertion_action(env, state), noise)
+            state = jax.vmap(env.step)(state, action)
+            counts = jax.vmap(lambda d, t: _pair_counts(env, d, t))(
+                state.pipeline_state, state.info["task_index"]
+            )
+            return state, counts
+
+        keys = jax.random.split(action_key, env.config.episode_length)
+        return jax.lax.scan(body, state, keys)[1]
+
+    within, spheres = (np.asarray(x) for x in run())
+    out = {}
+    for name, cols in (("scripted", slice(0, None, 2)), ("random", slice(1, None, 2))):
+        out[name] = {
+            "max_within_margin": int(within[:, cols].max()),
+            "max_spheres_overlapping": int(spheres[:, cols].max()),
+            "histogram_within_margin": np.bincount(within[:, cols].ravel()).tolist(),
+        }
+    return out
+
+
+def main(argv=None) -> int:
+    from srsa_jax.tasks import get_task, task_set
+
+    parser = argparse.ArgumentParser(prog="python -m envs.pair_count", description=__doc__)
+    parser.add_argument("--tasks", default="procedural", help="task set or comma-separated ids")
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--automate-dir", default=None)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    args = parser.parse_args(argv)
+    ids = task_set(args.tasks, args.automate_dir)
+    config = apply_overrides(default_config(), args.set)
+    env = make_env([get_task(t, args.automate_dir) for t in ids], config)
+    t0 = time.perf_counter()
+    result = count_pairs(env, args.batch, args.seed)
+    layout = env.layout
+    result.update(
+        tasks=len(ids),
+        pairs=layout.num_plug_pieces * layout.num_socket_pieces,
+        exact_pairs=scene.exact_mesh_pairs(config.physics, layout),
+        wall_s=round(time.perf_counter() - t0, 1),
+    )
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
