@@ -68,6 +68,9 @@ MEASUREMENTS = """
   (2026-12-15): every figure above the next line is of MJX's own function per mesh pair.
 - Since f86c686 (2-core CPU, alone): 117 tasks, batch 64, `python -m envs.bench --tasks procedural
   --batches 64 --steps 32`: step compile 34 s (136 s before), 432 physics steps/s (387 before).
+- Face-axis broad phase (f96a107; 2-core CPU, alone, same command): 16 of the 48 pairs to the
+  SAT (the default, 4 per plug piece slot) 948 physics steps/s, all 48: 441; at most 7 pairs
+  within their margin per env and step on the procedural set, 15 on 01053 (envs.pair_count).
 - AutoMate: one task an env compiles in about 1-13 min on the CPU before f86c686 (2 x 12 pieces
   to 15 x 32: one SAT program per pair); ten tasks in one env ran out of 24 GB compiling. The
   layout pads every task to the set's largest piece counts (up to 16 x 32 = 512 pairs), so one
