@@ -35,18 +35,7 @@ def _pair_counts(env, d, task_index):
         stack = jax.tree.map(
             lambda *x: jnp.stack(x), *[m._impl.mesh_convex[int(dataid[g])] for g in geoms]
         )
-        rows = np.searchsorted(geoms, pair_geoms)
-        c = jax.tree.map(lambda x: x[rows], stack)
-        return scene._ConvexInfo(
-            pos=d.geom_xpos[pair_geoms],
-            mat=d.geom_xmat[pair_geoms],
-            size=m.geom_size[pair_geoms],
-            vert=c.vert,
-            face=c.face,
-            face_normal=c.face_normal,
-            edge=c.edge,
-            edge_face_normal=c.edge_face_normal,
-        )
+        return scene.convex_info(m, d, stack, pair_geoms, np.searchsorted(geoms, pair_geoms))
 
     gap = jax.vmap(scene._face_separation)(hulls(plug, pp), hulls(socket, ss))
     within = gap <= m.geom_margin[pp] + m.geom_margin[ss]

@@ -520,6 +520,22 @@ def _convex_convex(c1: _ConvexInfo, c2: _ConvexInfo):
     return dist, pos, jax.vmap(_mjx_math.make_frame)(n)
 
 
+def convex_info(m, d, stack, geom, row) -> _ConvexInfo:
+    """Hull `row` of the stacked hull data `stack`, placed at geom `geom`'s pose (or arrays of
+    rows and geoms, giving stacked infos)."""
+    c = jax.tree.map(lambda x: x[row], stack)
+    return _ConvexInfo(
+        pos=d.geom_xpos[geom],
+        mat=d.geom_xmat[geom],
+        size=m.geom_size[geom],
+        vert=c.vert,
+        face=c.face,
+        face_normal=c.face_normal,
+        edge=c.edge,
+        edge_face_normal=c.edge_face_normal,
+    )
+
+
 def batched_collision(m, d):
     """mjx.collision with all mesh-mesh pairs (and all plane-mesh pairs) batched per condim."""
     if d._impl.ncon == 0:
@@ -538,19 +554,7 @@ def batched_collision(m, d):
         stack = jax.tree.map(lambda *x: jnp.stack(x), *hulls)
         return stack, np.searchsorted(unique, mesh_ids)
 
-    def convex_info(stack, geom, row):
-        c = jax.tree.map(lambda x: x[row], stack)
-        return _ConvexInfo(
-            pos=d.geom_xpos[geom],
-            mat=d.geom_xmat[geom],
-            size=m.geom_size[geom],
-            vert=c.vert,
-            face=c.face,
-            face_normal=c.face_normal,
-            edge=c.edge,
-            edge_face_normal=c.edge_face_normal,
-        )
-
+    place = jax.vmap(convex_info, in_axes=(None, None, None, 0, 0))  # one hull a pair
     merged: dict = {}
     done = []
     for key, contact in groups.items():
@@ -578,8 +582,8 @@ def batched_collision(m, d):
             ids = jnp.asarray(np.stack([rows1, rows1], axis=1))  # column 0 (the plane) unused
         geom = contact.geom
         if types == (_MESH, _MESH):
-            c1 = jax.vmap(convex_info, in_axes=(None, 0, 0))(stack0, geom[:, 0], ids[:, 0])
-            c2 = jax.vmap(convex_info, in_axes=(None, 0, 0))(stack1, geom[:, 1], ids[:, 1])
+            c1 = place(m, d, stack0, geom[:, 0], ids[:, 0])
+            c2 = place(m, d, stack1, geom[:, 1], ids[:, 1])
             if -1 < max_pairs < ids.shape[0]:
                 # Broad phase: the pairs closest to touching along a face axis go to the SAT.
                 gap = jax.vmap(_face_separation)(c1, c2) - contact.includemargin
@@ -587,7 +591,7 @@ def batched_collision(m, d):
                 contact, c1, c2 = jax.tree.map(lambda x, k=keep: x[k], (contact, c1, c2))
             dist, pos, frame = jax.vmap(_convex_convex)(c1, c2)
         else:
-            c2 = jax.vmap(convex_info, in_axes=(None, 0, 0))(stack1, geom[:, 1], ids[:, 1])
+            c2 = place(m, d, stack1, geom[:, 1], ids[:, 1])
             dist, pos, frame = jax.vmap(_plane_convex)(
                 d.geom_xpos[geom[:, 0]], d.geom_xmat[geom[:, 0]], c2
             )

@@ -339,6 +339,21 @@ def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, wrapped, start
         np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
 
 
+def _assert_same_active_contacts_as_mjx(bank, final):
+    """batched_collision under `bank`'s models finds mjx.collision's active contact distances
+    in every env of `final` (and some are active)."""
+    ours, theirs = jax.jit(scene.batched_collision), jax.jit(mjx.collision)
+    checked = 0
+    for b, task in enumerate(_task(None, final)):
+        m = bank.model(task)
+        d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
+        got = np.asarray(ours(m, d_b)._impl.contact.dist)
+        want = np.asarray(theirs(m, d_b)._impl.contact.dist)
+        np.testing.assert_allclose(np.sort(got[got < 0]), np.sort(want[want < 0]), atol=1e-6)
+        checked += int((got < 0).sum())
+    assert checked > 0
+
+
 def test_batched_collision_batches_the_mesh_pairs_and_matches_mjx(env, wrapped, start, monkeypatch):
     """All plug x socket pairs go through ONE vmapped convex-convex call (not MJX's function per
     mesh pair, which once happened silently because mujoco 4's enums do not equal numpy ints),
@@ -358,16 +373,7 @@ def test_batched_collision_batches_the_mesh_pairs_and_matches_mjx(env, wrapped, 
     # A fresh function: jax caches traces of batched_collision itself (the padding test jits it).
     jax.make_jaxpr(lambda m, dd: scene.batched_collision(m, dd))(env.bank.model(0), d_0)
     assert len(calls) == 1
-    ours, theirs = jax.jit(scene.batched_collision), jax.jit(mjx.collision)
-    checked = 0
-    for b, task in enumerate(_task(env, final)):
-        m = env.bank.model(task)
-        d_b = jax.tree.map(lambda x, b=b: x[b], d)
-        got = np.asarray(ours(m, d_b)._impl.contact.dist)
-        want = np.asarray(theirs(m, d_b)._impl.contact.dist)
-        np.testing.assert_allclose(np.sort(got[got < 0]), np.sort(want[want < 0]), atol=1e-6)
-        checked += int((got < 0).sum())
-    assert checked > 0
+    _assert_same_active_contacts_as_mjx(env.bank, final)
 
 
 def test_face_separation_of_two_cubes_by_hand():
@@ -413,16 +419,7 @@ def test_face_axis_broad_phase_keeps_every_active_contact(env, wrapped, start):
     capped = insertion.make_env([EASY_TASK_ID, SMOKE_TASK_IDS[0]], config)
     pairs = len(capped.index.plug_geoms) * len(capped.index.socket_geoms)
     assert pairs > 4
-    ours, theirs = jax.jit(scene.batched_collision), jax.jit(mjx.collision)
-    checked = 0
-    for b, task in enumerate(_task(env, final)):
-        m = capped.bank.model(task)
-        d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
-        got = np.asarray(ours(m, d_b)._impl.contact.dist)
-        want = np.asarray(theirs(m, d_b)._impl.contact.dist)
-        np.testing.assert_allclose(np.sort(got[got < 0]), np.sort(want[want < 0]), atol=1e-6)
-        checked += int((got < 0).sum())
-    assert checked > 0
+    _assert_same_active_contacts_as_mjx(capped.bank, final)
 
 
 def test_exact_mesh_pairs_per_plug_piece_explicit_and_all():
