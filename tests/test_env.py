@@ -339,16 +339,15 @@ def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, wrapped, start
         np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
 
 
-def _assert_same_active_contacts_as_mjx(bank, final):
-    """batched_collision under `bank`'s models finds mjx.collision's active contact distances
-    in every env of `final` (and some are active)."""
+def _assert_same_active_contacts_as_mjx(bank, final, reference_bank=None):
+    """batched_collision under `bank`'s models finds the active contact distances of
+    mjx.collision (under `reference_bank`'s, default the same) in every env of `final`."""
     ours, theirs = jax.jit(scene.batched_collision), jax.jit(mjx.collision)
     checked = 0
     for b, task in enumerate(_task(None, final)):
-        m = bank.model(task)
         d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
-        got = np.asarray(ours(m, d_b)._impl.contact.dist)
-        want = np.asarray(theirs(m, d_b)._impl.contact.dist)
+        got = np.asarray(ours(bank.model(task), d_b)._impl.contact.dist)
+        want = np.asarray(theirs((reference_bank or bank).model(task), d_b)._impl.contact.dist)
         np.testing.assert_allclose(np.sort(got[got < 0]), np.sort(want[want < 0]), atol=1e-6)
         checked += int((got < 0).sum())
     assert checked > 0
@@ -419,7 +418,8 @@ def test_face_axis_broad_phase_keeps_every_active_contact(env, wrapped, start):
     capped = insertion.make_env([EASY_TASK_ID, SMOKE_TASK_IDS[0]], config)
     pairs = len(capped.index.plug_geoms) * len(capped.index.socket_geoms)
     assert pairs > 4
-    _assert_same_active_contacts_as_mjx(capped.bank, final)
+    # mjx.collision ignores the pair cap; the env's model of the same tasks is its reference.
+    _assert_same_active_contacts_as_mjx(capped.bank, final, reference_bank=env.bank)
 
 
 def test_exact_mesh_pairs_per_plug_piece_explicit_and_all():
