@@ -26,18 +26,15 @@ from srsa_jax.config import apply_overrides
 def _pair_counts(env, d, task_index):
     """(pairs within their margin along a face axis, pairs with overlapping spheres) of one env."""
     m = env.bank.model(task_index)
-    plug = np.sort(np.asarray(env.index.plug_geoms))
-    socket = np.sort(np.asarray(env.index.socket_geoms))
+    plug, socket = np.asarray(env.index.plug_geoms), np.asarray(env.index.socket_geoms)
     pp, ss = (g.ravel() for g in np.meshgrid(plug, socket, indexing="ij"))
     dataid = np.asarray(env.bank.base.geom_dataid)
 
-    def hulls(geoms, pair_geoms):
-        stack = jax.tree.map(
-            lambda *x: jnp.stack(x), *[m._impl.mesh_convex[int(dataid[g])] for g in geoms]
-        )
-        return scene.convex_info(m, d, stack, pair_geoms, np.searchsorted(geoms, pair_geoms))
+    def hulls(pair_geoms):
+        stack, rows = scene.stack_hulls(m, dataid[pair_geoms])
+        return scene.convex_info(m, d, stack, pair_geoms, rows)
 
-    gap = jax.vmap(scene._face_separation)(hulls(plug, pp), hulls(socket, ss))
+    gap = jax.vmap(scene._face_separation)(hulls(pp), hulls(ss))
     within = gap <= m.geom_margin[pp] + m.geom_margin[ss]
     centres = jnp.linalg.norm(d.geom_xpos[pp] - d.geom_xpos[ss], axis=-1)
     spheres = centres < m.geom_rbound[pp] + m.geom_rbound[ss]

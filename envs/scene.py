@@ -177,7 +177,9 @@ def slot_pieces(pieces: Sequence[np.ndarray], counts: Sequence[int], park_z: flo
 
 
 def exact_mesh_pairs(phys: ml_collections.ConfigDict, layout: SceneLayout) -> int:
-    """Plug x socket piece pairs a substep sends to the exact collision test (-1: all of them)."""
+    """Plug x socket piece pairs a substep sends to the exact collision test (-1: all of them).
+    The per-plug-piece rule needs max_contact_points > -1 (else MJX keeps every contact and the
+    contact array's size would change with the cap)."""
     pairs = layout.num_plug_pieces * layout.num_socket_pieces
     contacts = int(phys.max_contact_points)
     if int(phys.max_mesh_pairs) > -1:
@@ -520,6 +522,20 @@ def _convex_convex(c1: _ConvexInfo, c2: _ConvexInfo):
     return dist, pos, jax.vmap(_mjx_math.make_frame)(n)
 
 
+def stack_hulls(m, mesh_ids: np.ndarray):
+    """Hull data of the meshes `mesh_ids` (one side of some pairs), stacked, and each pair's row
+    in the stack."""
+    unique = np.unique(mesh_ids)
+    hulls = [m._impl.mesh_convex[i] for i in unique]
+    if len({tuple(x.shape for x in jax.tree.leaves(h)) for h in hulls}) > 1:
+        raise SrsaError(
+            "batched_collision: the meshes on one side of the mesh pairs differ in padded "
+            "convex shape; build the models through envs.insertion.ModelBank"
+        )
+    stack = jax.tree.map(lambda *x: jnp.stack(x), *hulls)
+    return stack, np.searchsorted(unique, mesh_ids)
+
+
 def convex_info(m, d, stack, geom, row) -> _ConvexInfo:
     """Hull `row` of the stacked hull data `stack`, placed at geom `geom`'s pose (or arrays of
     rows and geoms, giving stacked infos)."""
@@ -542,18 +558,6 @@ def batched_collision(m, d):
         return d
     groups = _mjx_cd._contact_groups(m, d)
 
-    def side(mesh_ids: np.ndarray):
-        """Hull data of the meshes on one side of the pairs, stacked, and each pair's row in it."""
-        unique = np.unique(mesh_ids)
-        hulls = [m._impl.mesh_convex[i] for i in unique]
-        if len({tuple(x.shape for x in jax.tree.leaves(h)) for h in hulls}) > 1:
-            raise SrsaError(
-                "batched_collision: the meshes on one side of the mesh pairs differ in padded "
-                "convex shape; build the models through envs.insertion.ModelBank"
-            )
-        stack = jax.tree.map(lambda *x: jnp.stack(x), *hulls)
-        return stack, np.searchsorted(unique, mesh_ids)
-
     place = jax.vmap(convex_info, in_axes=(None, None, None, 0, 0))  # one hull a pair
     merged: dict = {}
     done = []
@@ -574,9 +578,9 @@ def batched_collision(m, d):
     for (types, condim), parts in merged.items():
         contact = jax.tree.map(lambda *x: jnp.concatenate(x), *[p[0] for p in parts])
         mesh_ids = np.concatenate([p[1] for p in parts])
-        stack1, rows1 = side(mesh_ids[:, 1])
+        stack1, rows1 = stack_hulls(m, mesh_ids[:, 1])
         if types == (_MESH, _MESH):
-            stack0, rows0 = side(mesh_ids[:, 0])
+            stack0, rows0 = stack_hulls(m, mesh_ids[:, 0])
             ids = jnp.asarray(np.stack([rows0, rows1], axis=1))
         else:
             ids = jnp.asarray(np.stack([rows1, rows1], axis=1))  # column 0 (the plane) unused
