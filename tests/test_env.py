@@ -309,16 +309,23 @@ def test_training_env_on_the_real_env():
     assert np.isfinite(np.asarray(s.obs["state"])).all()
 
 
-def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, wrapped, start):
-    """The env pads socket pieces and plug pieces to two shapes (one per body); padding every mesh
-    to the one largest shape, as before, must give the same contacts."""
+@pytest.fixture(scope="module")
+def pushed_down(wrapped, start):
+    """(final state, records) of 30 random actions pushing down, so the plugs meet their
+    sockets; the collision tests compare contacts on its final state."""
     keys = jax.random.split(jax.random.PRNGKey(11), 30)
 
-    def down(state, i):  # random actions pushing down, so the plugs meet their sockets
+    def down(state, i):
         a = jax.random.uniform(keys[i], (BATCH, 6), minval=-1.0, maxval=1.0)
         return a.at[:, 2].set(-1.0)
 
-    final, rec = _rollout(wrapped, start, down, 30)
+    return _rollout(wrapped, start, down, 30)
+
+
+def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, pushed_down):
+    """The env pads socket pieces and plug pieces to two shapes (one per body); padding every mesh
+    to the one largest shape, as before, must give the same contacts."""
+    final, rec = pushed_down
     assert (rec["min_dist"][-1] < 0).sum() >= 2  # plug-socket contacts in several envs
     d = final.pipeline_state
     models = [env.bank.model(k) for k in range(len(env.tasks))]
@@ -353,17 +360,11 @@ def _assert_same_active_contacts_as_mjx(bank, final, reference_bank=None):
     assert checked > 0
 
 
-def test_batched_collision_batches_the_mesh_pairs_and_matches_mjx(env, wrapped, start, monkeypatch):
+def test_batched_collision_batches_the_mesh_pairs_and_matches_mjx(env, pushed_down, monkeypatch):
     """All plug x socket pairs go through ONE vmapped convex-convex call (not MJX's function per
     mesh pair, which once happened silently because mujoco 4's enums do not equal numpy ints),
     with the same active contacts as mjx.collision's own path."""
-    keys = jax.random.split(jax.random.PRNGKey(12), 30)
-
-    def down(state, i):
-        a = jax.random.uniform(keys[i], (BATCH, 6), minval=-1.0, maxval=1.0)
-        return a.at[:, 2].set(-1.0)
-
-    final, _ = _rollout(wrapped, start, down, 30)
+    final, _ = pushed_down
     d = final.pipeline_state
     calls = []
     traced = scene._convex_convex
@@ -402,16 +403,10 @@ def test_face_separation_of_two_cubes_by_hand():
     assert float(scene._face_separation(cube(0.0, np.eye(3)), cube(0.9, turn))) < 0.0
 
 
-def test_face_axis_broad_phase_keeps_every_active_contact(env, wrapped, start):
+def test_face_axis_broad_phase_keeps_every_active_contact(env, pushed_down):
     """With fewer exact tests than plug x socket pairs (4 of 9 here), the pairs chosen by their
     face-axis gap hold every active contact that mjx.collision finds among all pairs."""
-    keys = jax.random.split(jax.random.PRNGKey(13), 30)
-
-    def down(state, i):
-        a = jax.random.uniform(keys[i], (BATCH, 6), minval=-1.0, maxval=1.0)
-        return a.at[:, 2].set(-1.0)
-
-    final, _ = _rollout(wrapped, start, down, 30)
+    final, _ = pushed_down
     config = insertion.default_config()
     config.physics.max_mesh_pairs = 4
     config.physics.max_contact_points = 16
@@ -441,27 +436,31 @@ def test_exact_mesh_pairs_per_plug_piece_explicit_and_all():
         scene.exact_mesh_pairs(phys, procedural)
 
 
-def test_pair_count_finds_the_pairs_in_contact(env, wrapped, start):
+def test_pair_count_finds_the_pairs_in_contact(env, pushed_down):
     """envs.pair_count: every pair with an active plug-socket contact is within its margin
-    along the face axes, and far pieces are not."""
+    along the face axes, and far pieces are not. The contacts are mjx.collision's at the
+    state's positions (the state's own contacts are of its last substep's start)."""
     from envs import pair_count
 
-    keys = jax.random.split(jax.random.PRNGKey(14), 30)
-
-    def down(state, i):
-        a = jax.random.uniform(keys[i], (BATCH, 6), minval=-1.0, maxval=1.0)
-        return a.at[:, 2].set(-1.0)
-
-    final, rec = _rollout(wrapped, start, down, 30)
+    final, _ = pushed_down
     within, spheres = jax.jit(jax.vmap(lambda d, t: pair_count._pair_counts(env, d, t)))(
         final.pipeline_state, final.info["task_index"]
     )
     within, spheres = np.asarray(within), np.asarray(spheres)
-    contact = _plug_socket_mask(final) & (np.asarray(final.pipeline_state._impl.contact.dist) < 0)
-    geom = np.asarray(final.pipeline_state._impl.contact.geom)
-    for b in range(BATCH):
-        pairs_in_contact = {tuple(sorted(g)) for g in geom[b][contact[b]]}
+    plug, socket = set(env.index.plug_geoms), set(env.index.socket_geoms)
+    collide = jax.jit(mjx.collision)
+    found = 0
+    for b, task in enumerate(_task(env, final)):
+        d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
+        c = collide(env.bank.model(task), d_b)._impl.contact
+        active = np.asarray(c.dist) < np.asarray(c.includemargin)
+        pairs_in_contact = {
+            tuple(sorted(g))
+            for g in np.asarray(c.geom)[active].tolist()
+            if (g[0] in plug and g[1] in socket) or (g[1] in plug and g[0] in socket)
+        }
         assert within[b] >= len(pairs_in_contact)
-    assert contact.any()
+        found += len(pairs_in_contact)
+    assert found > 0
     assert (within < len(env.index.plug_geoms) * len(env.index.socket_geoms)).all()
     assert within.sum() < spheres.sum()
