@@ -18,6 +18,8 @@ Physics options (see PHYSICS_NOTES for the measurements behind them) live in the
 """
 
 import dataclasses
+import functools
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -33,6 +35,7 @@ from mujoco import mjx
 from mujoco.mjx._src import collision_convex as _mjx_cc
 from mujoco.mjx._src import collision_driver as _mjx_cd
 from mujoco.mjx._src import math as _mjx_math
+from mujoco.mjx._src import support as _mjx_support
 from mujoco.mjx._src.collision_types import ConvexInfo as _ConvexInfo
 
 from envs import panda
@@ -71,6 +74,9 @@ Proxy runs in MuJoCo C (float64; same scene, same impedance controller and scrip
 """
 
 
+SAT_PAIRS_PER_ENV = 4.0
+
+
 def default_physics_config() -> ml_collections.ConfigDict:
     """Solver options of the scene; `sim_dt` (the timestep) sits in the env config."""
     cfg = ml_collections.ConfigDict()
@@ -98,6 +104,11 @@ def default_physics_config() -> ml_collections.ConfigDict:
     # number outright; both off (-1, 0): every pair.
     cfg.mesh_pairs_per_plug_piece = 4
     cfg.max_mesh_pairs = -1
+    # Under jax.vmap over envs, the SAT runs only on the kept pairs that touch along every face
+    # axis (within the margin), gathered over the whole batch into this many slots per env
+    # (`_touching_pairs_sat`); a substep whose batch has more touching pairs runs every kept
+    # pair instead. <= 0: every kept pair, always.
+    cfg.sat_pairs_per_env = SAT_PAIRS_PER_ENV
     cfg.table_friction = 0.3
     cfg.pad_friction = 2.0
     cfg.plug_damping = 0.0  # free-joint damping of the plug
@@ -268,6 +279,8 @@ def build_spec(
     exact_pairs = exact_mesh_pairs(phys, layout)
     if exact_pairs > -1:
         spec.add_numeric(name="max_mesh_pairs", data=[float(exact_pairs)])
+    if float(phys.sat_pairs_per_env) > 0:
+        spec.add_numeric(name="sat_pairs_per_env", data=[float(phys.sat_pairs_per_env)])
 
     if phys.grasp not in ("weld", "friction"):
         raise SrsaError(f"physics.grasp={phys.grasp!r}; use 'weld' or 'friction'")
@@ -517,9 +530,145 @@ def _face_separation(c1: _ConvexInfo, c2: _ConvexInfo) -> jax.Array:
     return jnp.maximum(gap1.max(), gap2.max())
 
 
+def _pair_dots(x: jax.Array, y: jax.Array) -> jax.Array:
+    """[M, N] dot products of x [M, 3] with y [N, 3] (elementwise, full float32 on every
+    backend; a matmul may run in TF32 on a GPU)."""
+    return jnp.sum(x[:, None, :] * y[None, :, :], axis=-1)
+
+
+def _unit(x: jax.Array) -> jax.Array:
+    """x [..., 3] over its length; zero stays zero."""
+    n = jnp.sqrt(jnp.sum(x * x, axis=-1, keepdims=True))
+    return x / jnp.where(n == 0.0, 1e-6, n)
+
+
+def _best_edge_axis(centroid1, edges1, edges2, edge_normals1, edge_normals2):
+    """The edge x edge separating axis of two hulls (one frame) with the largest separation.
+
+    The same test as MJX's `_sat_gaussmap` (Gauss-map arcs crossing, degenerate axes out, axis
+    pointing away from hull 1's centroid) but written as [E2, E1] broadcasts, where MJX gathers
+    E1 * E2 copies of each edge first: XLA fuses the broadcasts into the argmax, so nothing of
+    size E1 * E2 x 3 is written to memory (at 16 pairs x 720 edge pairs x 8192 envs those
+    copies were gigabytes a substep on the GPU). Ties go to the same flat index as MJX's.
+
+    Args:
+      centroid1: [3] hull 1's origin in the common frame.
+      edges1, edges2: [E1, 2, 3], [E2, 2, 3] edge end points.
+      edge_normals1, edge_normals2: [E1, 2, 3], [E2, 2, 3] normals of each edge's two faces.
+    Returns:
+      (separation, unit axis [3], the two edges' end points [2, 2, 3]).
+    """
+    a0, b0 = edges1[:, 0], edges2[:, 0]
+    # The pair spans a face of the Minkowski difference iff arc (n1, n1') crosses (-n2, -n2').
+    n1, n1b = edge_normals1[:, 0], edge_normals1[:, 1]
+    n2, n2b = -edge_normals2[:, 0], -edge_normals2[:, 1]
+    arc1, arc2 = jnp.cross(n1b, n1), jnp.cross(n2b, n2)
+    c_on_1, d_on_1 = _pair_dots(n2, arc1), _pair_dots(n2b, arc1)  # [E2, E1]
+    a_on_2, b_on_2 = _pair_dots(arc2, n1), _pair_dots(arc2, n1b)
+    spans_face = (c_on_1 * d_on_1 < 0) & (a_on_2 * b_on_2 < 0) & (c_on_1 * b_on_2 > 0)
+
+    dir1, dir2 = _unit(a0 - edges1[:, 1]), _unit(b0 - edges2[:, 1])
+    axis = jnp.cross(dir1[None, :, :], dir2[:, None, :])  # [E2, E1, 3]
+    degenerate = jnp.sum(axis * axis, axis=-1) < 1e-6
+    axis = _unit(axis)
+    outward = jnp.sum(axis * (a0 - centroid1)[None], axis=-1) > 0.0
+    sep = jnp.sum(axis * (b0[:, None, :] - a0[None, :, :]), axis=-1)
+    sep = jnp.where(outward, sep, -sep)
+    sep = jnp.where(degenerate | ~spans_face, -jnp.inf, sep).reshape(-1)
+    best = jnp.argmax(sep)
+    j2, j1 = best // edges1.shape[0], best % edges1.shape[0]
+    best_axis = _unit(jnp.cross(dir1[j1], dir2[j2]))
+    best_axis = jnp.where(jnp.dot(best_axis, a0[j1] - centroid1) > 0.0, best_axis, -best_axis)
+    return sep[best], best_axis, jnp.stack([edges1[j1], edges2[j2]])
+
+
+def _hull_contact(
+    faces1,
+    faces2,
+    verts1,
+    verts2,
+    normals1,
+    normals2,
+    centroid1,
+    edges1,
+    edges2,
+    edge_normals1,
+    edge_normals2,
+):
+    """Up to 4 contacts of two hulls in hull 2's frame (MJX's SAT + face clipping, with the
+    edge axes of `_best_edge_axis`): (dist [4], pos [4, 3], normal [3])."""
+    axes = jnp.concatenate([normals1, -normals2])
+    # Per axis, vertex by vertex, as MJX computes it: parallel faces of plug and socket tie
+    # exactly, and a matmul's other summation order would break the tie the other way (a
+    # different reference face, different contact points).
+    dot = jax.vmap(functools.partial(jnp.dot, precision=jax.lax.Precision.HIGH), (None, 0))
+    face_sep = jax.vmap(lambda axis: dot(axis, verts1).max() - dot(axis, verts2).min())(axes)
+    face_separating = jnp.any(face_sep < 0)
+    best = jnp.argmin(jnp.where(face_sep < 0, 1e6, face_sep))
+    best_axis = axes[best]
+    f1, f2 = jnp.argmax(normals1 @ best_axis), jnp.argmax(normals2 @ -best_axis)
+    on1 = best < normals1.shape[0]
+    dist, pos, normal = _mjx_cc._create_contact_manifold(
+        jnp.where(on1, faces1[f1], faces2[f2]),
+        jnp.where(on1, faces2[f2], faces1[f1]),
+        jnp.where(on1, normals1[f1], normals2[f2]),
+        jnp.where(on1, normals2[f2], normals1[f1]),
+        -best_axis,
+    )
+    dist = jnp.where(face_separating, 1.0, dist)
+
+    edge_sep, edge_axis, edge_pts = _best_edge_axis(
+        centroid1, edges1, edges2, edge_normals1, edge_normals2
+    )
+    deepest = dist.max()
+    edge_wins = jnp.where(
+        deepest < 0.0, edge_sep > deepest - 1e-6, (edge_sep < 0) & ~jnp.isinf(edge_sep)
+    )
+    edge_wins = edge_wins & ~face_separating
+    p1, p2 = _mjx_math.closest_segment_to_segment_points(
+        edge_pts[0, 0], edge_pts[0, 1], edge_pts[1, 0], edge_pts[1, 1]
+    )
+    normal = jnp.where(edge_wins, edge_axis, normal[0])
+    dist = jnp.where(edge_wins, jnp.array([1.0, 1.0, 1.0, 1.0]).at[0].set(edge_sep), dist)
+    pos = jnp.where(edge_wins, jnp.tile(0.5 * (p1 + p2), (4, 1)), pos)
+    return dist, pos, normal
+
+
 def _convex_convex(c1: _ConvexInfo, c2: _ConvexInfo):
-    dist, pos, n = _mjx_cc._convex_convex(c1, c2)
-    return dist, pos, jax.vmap(_mjx_math.make_frame)(n)
+    """Contacts of two convex hulls: (dist [4], pos [4, 3], frame [4, 3, 3]), as MJX's
+    convex-convex collider (same frames, padding and order), with its edge test fused."""
+    nvert1, nvert2 = c1.face.shape[1], c2.face.shape[1]
+    if nvert1 != nvert2:  # the face polygons must broadcast against each other
+        pad = ((0, 0), (0, abs(nvert1 - nvert2)), (0, 0))
+        if nvert1 < nvert2:
+            c1 = c1.replace(face=jnp.pad(c1.face, pad, "edge"))
+        else:
+            c2 = c2.replace(face=jnp.pad(c2.face, pad, "edge"))
+    swapped = c1.vert.shape[0] > c2.vert.shape[0]  # the hull with fewer vertices goes first
+    if swapped:
+        c1, c2 = c2, c1
+    rel_pos = c2.mat.T @ (c1.pos - c2.pos)  # hull 1 in hull 2's frame
+    rel_mat = c2.mat.T @ c1.mat
+    verts1 = rel_pos + c1.vert @ rel_mat.T
+    dist, pos, normal = _hull_contact(
+        rel_pos + c1.face @ rel_mat.T,
+        c2.face,
+        verts1,
+        c2.vert,
+        c1.face_normal @ rel_mat.T,
+        c2.face_normal,
+        rel_pos,
+        jnp.take(verts1, c1.edge, axis=0),
+        jnp.take(c2.vert, c2.edge, axis=0),
+        c1.edge_face_normal @ rel_mat.T,
+        c2.edge_face_normal,
+    )
+    pos = c2.pos + pos @ c2.mat.T
+    n = normal @ c2.mat.T
+    n = -n if swapped else n
+    dist = jnp.where(jnp.isinf(dist), jnp.finfo(dist.dtype).max, dist)
+    frame = _mjx_math.make_frame(n)
+    return dist, pos, jnp.stack([frame] * 4)
 
 
 def stack_hulls(m, mesh_ids: np.ndarray):
@@ -550,6 +699,77 @@ def convex_info(m, d, stack, geom, row) -> _ConvexInfo:
         edge=c.edge,
         edge_face_normal=c.edge_face_normal,
     )
+
+
+# A pair whose face-axis gap exceeds its margin by more than this (m) skips the SAT; the slack
+# covers the gap being computed in the other hull's frame (float32 rounding) than MJX's SAT.
+_GAP_SLACK = 1e-6
+
+
+def _numeric_value(m, name: str) -> float:
+    """The model's numeric `name` as a float (-1 when absent; MJX's own reader rounds to int)."""
+    i = _mjx_support.name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, name)
+    return float(m.numeric_data[i]) if i >= 0 else -1.0
+
+
+def _skipped_as_separate(touching, dist, pos, frame):
+    """The SAT results [K, 4, ...] with the pairs not `touching` [K] set to MJX's output for
+    separate hulls (distance 1 at every point; the position and frame, unused, fixed)."""
+    dist = jnp.where(touching[:, None], dist, 1.0)
+    pos = jnp.where(touching[:, None, None], pos, 0.0)
+    frame = jnp.where(touching[:, None, None, None], frame, jnp.eye(3, dtype=frame.dtype))
+    return dist, pos, frame
+
+
+@functools.cache
+def _touching_pairs_sat(per_env: float):
+    """fn(c1 [K], c2 [K], touching [K]) -> (dist [K, 4], pos [K, 4, 3], frame [K, 4, 3, 3]):
+    the SAT of one env's kept pairs, those not touching (face-axis gap beyond the margin)
+    reported separate, as MJX reports them.
+
+    Under jax.vmap over B envs the kept pairs of a substep are mostly apart (on the procedural
+    set 1.2 of 16 touch on average), and the SAT is the collision's cost, so the touching pairs
+    of the whole batch are gathered into ceil(per_env * B) slots and only those run it. When
+    more pairs touch, every kept pair runs it (a lax.cond on the batch's count), so the result
+    never depends on the rest of the batch. Nested vmaps gather over the innermost only (and an
+    outer vmap turns the cond into computing both branches).
+    """
+
+    def every_pair(c1, c2, touching):
+        return _skipped_as_separate(touching, *jax.vmap(_convex_convex)(c1, c2))
+
+    one_env = jax.custom_batching.custom_vmap(every_pair)
+
+    @one_env.def_vmap
+    def batch_of_envs(axis_size, in_batched, c1, c2, touching):
+        args = [
+            jax.tree.map(
+                lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + x.shape), a, ab
+            )
+            for a, ab in zip((c1, c2, touching), in_batched, strict=True)
+        ]
+        batch, pairs = args[2].shape
+        total = batch * pairs
+        flat = jax.tree.map(lambda x: x.reshape((total,) + x.shape[2:]), args)
+        slots = max(pairs, math.ceil(per_env * batch))
+
+        def gathered(c1, c2, touching):
+            (index,) = jnp.nonzero(touching, size=slots, fill_value=total)  # total: empty slot
+            picked = jax.tree.map(lambda x: x[jnp.minimum(index, total - 1)], (c1, c2))
+            dist, pos, frame = jax.vmap(_convex_convex)(*picked)
+            dist = jnp.ones((total, 4), dist.dtype).at[index].set(dist, mode="drop")
+            pos = jnp.zeros((total, 4, 3), pos.dtype).at[index].set(pos, mode="drop")
+            eye = jnp.broadcast_to(jnp.eye(3, dtype=frame.dtype), (total, 4, 3, 3))
+            return dist, pos, eye.at[index].set(frame, mode="drop")
+
+        if slots >= total:
+            out = every_pair(*flat)
+        else:
+            out = jax.lax.cond(flat[2].sum() <= slots, gathered, every_pair, *flat)
+        out = jax.tree.map(lambda x: x.reshape((batch, pairs) + x.shape[1:]), out)
+        return out, (True, True, True)
+
+    return one_env
 
 
 def batched_collision(m, d):
@@ -588,12 +808,17 @@ def batched_collision(m, d):
         if types == (_MESH, _MESH):
             c1 = place(m, d, stack0, geom[:, 0], ids[:, 0])
             c2 = place(m, d, stack1, geom[:, 1], ids[:, 1])
+            per_env = _numeric_value(m, "sat_pairs_per_env")
+            if -1 < max_pairs < ids.shape[0] or per_env > 0:
+                gap = jax.vmap(_face_separation)(c1, c2) - contact.includemargin
             if -1 < max_pairs < ids.shape[0]:
                 # Broad phase: the pairs closest to touching along a face axis go to the SAT.
-                gap = jax.vmap(_face_separation)(c1, c2) - contact.includemargin
                 _, keep = jax.lax.top_k(-gap, k=max_pairs)
-                contact, c1, c2 = jax.tree.map(lambda x, k=keep: x[k], (contact, c1, c2))
-            dist, pos, frame = jax.vmap(_convex_convex)(c1, c2)
+                contact, c1, c2, gap = jax.tree.map(lambda x, k=keep: x[k], (contact, c1, c2, gap))
+            if per_env > 0:
+                dist, pos, frame = _touching_pairs_sat(per_env)(c1, c2, gap <= _GAP_SLACK)
+            else:
+                dist, pos, frame = jax.vmap(_convex_convex)(c1, c2)
         else:
             c2 = place(m, d, stack1, geom[:, 1], ids[:, 1])
             dist, pos, frame = jax.vmap(_plane_convex)(

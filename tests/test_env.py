@@ -346,17 +346,33 @@ def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, pushed_down):
         np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
 
 
+def _active_by_pair(contact) -> dict:
+    """{(geom, geom): (active points, deepest distance)} of a contact set."""
+    dist, geom = np.asarray(contact.dist), np.asarray(contact.geom)
+    out = {}
+    for g, x in zip(map(tuple, geom[dist < 0].tolist()), dist[dist < 0], strict=True):
+        count, deepest = out.get(g, (0, 0.0))
+        out[g] = (count + 1, min(deepest, float(x)))
+    return out
+
+
 def _assert_same_active_contacts_as_mjx(bank, final, reference_bank=None):
-    """batched_collision under `bank`'s models finds the active contact distances of
-    mjx.collision (under `reference_bank`'s, default the same) in every env of `final`."""
+    """batched_collision under `bank`'s models finds, in every env of `final`, the geom pairs
+    in contact of mjx.collision (under `reference_bank`'s, default the same), each with as
+    many active points and the same deepest distance. (Which points of a face contact are
+    kept can differ: where a plug face and a socket face are parallel, the SAT's two face
+    axes tie exactly and float rounding picks the reference face.)"""
     ours, theirs = jax.jit(scene.batched_collision), jax.jit(mjx.collision)
     checked = 0
     for b, task in enumerate(_task(None, final)):
         d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
-        got = np.asarray(ours(bank.model(task), d_b)._impl.contact.dist)
-        want = np.asarray(theirs((reference_bank or bank).model(task), d_b)._impl.contact.dist)
-        np.testing.assert_allclose(np.sort(got[got < 0]), np.sort(want[want < 0]), atol=1e-6)
-        checked += int((got < 0).sum())
+        got = _active_by_pair(ours(bank.model(task), d_b)._impl.contact)
+        want = _active_by_pair(theirs((reference_bank or bank).model(task), d_b)._impl.contact)
+        assert got.keys() == want.keys()
+        for pair, (count, deepest) in want.items():
+            assert got[pair][0] == count
+            np.testing.assert_allclose(got[pair][1], deepest, atol=1e-6)
+        checked += len(want)
     assert checked > 0
 
 
@@ -401,6 +417,85 @@ def test_face_separation_of_two_cubes_by_hand():
     gap_swapped = scene._face_separation(cube(1.5, turn), cube(0.0, np.eye(3)))
     np.testing.assert_allclose(float(gap_swapped), float(gap), atol=1e-6)
     assert float(scene._face_separation(cube(0.0, np.eye(3)), cube(0.9, turn))) < 0.0
+
+
+def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
+    """envs.scene._convex_convex (the SAT with its edge x edge axes as fused broadcasts) returns
+    what MJX's convex-convex collider does, contact for contact, on the env's own plug and
+    socket hulls at 512 random poses near contact; both face and edge contacts occur."""
+    from mujoco.mjx._src import collision_convex as mjx_convex
+    from mujoco.mjx._src import math as mjx_math
+
+    m = env.bank.model(0)
+    hulls = m._impl.mesh_convex
+    plug = hulls[m.geom_dataid[env.index.plug_geoms[0]]]
+    socket = hulls[m.geom_dataid[env.index.socket_geoms[0]]]
+    rng = np.random.default_rng(5)
+    n = 512
+    quats = rng.normal(size=(2, n, 4))
+    mats = jax.vmap(jax.vmap(mjx_math.quat_to_mat))(jnp.asarray(quats / np.linalg.norm(
+        quats, axis=-1, keepdims=True), jnp.float32))  # fmt: skip
+    reach = float(np.abs(np.asarray(plug.vert)).max() + np.abs(np.asarray(socket.vert)).max())
+    offsets = jnp.asarray(rng.normal(size=(n, 3)) * 0.4 * reach, jnp.float32)
+
+    def placed(hull, pos, mat):
+        return scene._ConvexInfo(
+            pos=pos, mat=mat, size=None, vert=hull.vert, face=hull.face,
+            face_normal=hull.face_normal, edge=hull.edge, edge_face_normal=hull.edge_face_normal,
+        )  # fmt: skip
+
+    def theirs(c1, c2):
+        dist, pos, normal = mjx_convex._convex_convex(c1, c2)
+        return dist, pos, jax.vmap(mjx_math.make_frame)(normal)
+
+    def run(collider):
+        def one(offset, mat1, mat2):
+            return collider(placed(plug, offset, mat1), placed(socket, jnp.zeros(3), mat2))
+
+        return jax.jit(jax.vmap(one))(offsets, mats[0], mats[1])
+
+    got, want = run(scene._convex_convex), run(theirs)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=1e-6)
+    dist = np.asarray(want[0])
+    edge = (dist[:, 0] < 0) & np.all(dist[:, 1:] == 1.0, axis=1)  # one deepest point
+    face = np.sum(dist < 0, axis=1) >= 2
+    assert edge.sum() > 10 and face.sum() > 10
+
+
+def test_batch_gathered_sat_gives_the_contacts_of_every_pair(env, pushed_down, monkeypatch):
+    """Under vmap the SAT runs only on the batch's touching pairs, gathered into
+    sat_pairs_per_env slots an env; with room for them (4 an env) and without (0.5 an env: the
+    lax.cond falls back to every pair) the contacts equal those of the SAT on every kept pair."""
+    from envs import pair_count
+
+    final, _ = pushed_down
+    d, task = final.pipeline_state, final.info["task_index"]
+    kept = scene.exact_mesh_pairs(env.config.physics, env.layout)
+    touching = int(jax.jit(jax.vmap(lambda dd, t: pair_count._pair_counts(env, dd, t)[0]))(
+        d, task).sum())  # fmt: skip
+    assert BATCH * 0.5 < touching <= BATCH * 4 < BATCH * kept  # both branches are taken
+    numeric = scene._numeric_value
+    contacts = {}
+    for per_env in (-1.0, 4.0, 0.5):
+        monkeypatch.setattr(
+            scene, "_numeric_value",
+            lambda m, name, v=per_env: v if name == "sat_pairs_per_env" else numeric(m, name),
+        )  # fmt: skip
+        collide = jax.jit(jax.vmap(lambda t, dd: scene.batched_collision(env.bank.model(t), dd)))
+        contacts[per_env] = collide(task, d)._impl.contact
+    want = contacts[-1.0]
+    active = np.asarray(want.dist) < 0
+    assert active.sum() >= 8
+    for per_env in (4.0, 0.5):
+        got = contacts[per_env]
+        np.testing.assert_array_equal(np.asarray(got.dist) < 0, active)
+        for field in ("dist", "pos", "frame"):
+            np.testing.assert_allclose(
+                np.asarray(getattr(got, field))[active],
+                np.asarray(getattr(want, field))[active],
+                atol=1e-6,
+            )
 
 
 def test_face_axis_broad_phase_keeps_every_active_contact(env, pushed_down):
