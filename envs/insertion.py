@@ -71,6 +71,9 @@ MEASUREMENTS = """
 - Face-axis broad phase (f96a107; 2-core CPU, alone, same command): 16 of the 48 pairs to the
   SAT (the default, 4 per plug piece slot) 948 physics steps/s, all 48: 441; at most 7 pairs
   within their margin per env and step on the procedural set, 15 on 01053 (envs.pair_count).
+- SAT only on the batch's touching pairs (5da0838; same command, on a CPU that ran f96a107's code
+  at 549): 1,505 physics steps/s; on an H200, batch 16384: 773k physics steps/s (the H100 ran
+  e9bdade at 303k at 8192). Mean pairs within their margin an env: 1.22 scripted, 0.36 random.
 - AutoMate: one task an env compiles in about 1-13 min on the CPU before f86c686 (2 x 12 pieces
   to 15 x 32: one SAT program per pair); ten tasks in one env ran out of 24 GB compiling. The
   layout pads every task to the set's largest piece counts (up to 16 x 32 = 512 pairs), so one

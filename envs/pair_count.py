@@ -5,7 +5,9 @@ The measurement behind `physics.mesh_pairs_per_plug_piece` (envs/scene.py). Roll
 under uniform random actions, and after every policy step counts per env the pairs whose
 face-axis gap (`scene._face_separation`) is within their contact margin, and for comparison the
 pairs whose bounding spheres overlap. Prints the maxima and histograms, and the number of pairs
-the env sends to the exact test; a maximum above that number means contacts are dropped.
+the env sends to the exact test; a maximum above that number means contacts are dropped. The
+largest batch mean, against `sat_pairs_per_env`, says whether the batch-wide SAT gather fits
+(else that substep runs the SAT on every kept pair: slower, same contacts).
 """
 
 import argparse
@@ -63,7 +65,10 @@ def count_pairs(env, batch: int, seed: int = 0) -> dict:
         return jax.lax.scan(body, state, keys)[1]
 
     within, spheres = (np.asarray(x) for x in run())
-    out = {}
+    # The batch-wide gather of touching pairs (scene._touching_pairs_sat) falls back to every
+    # kept pair when the batch's mean exceeds sat_pairs_per_env (these counts are over all
+    # pairs, so an upper bound on the kept ones).
+    out = {"max_batch_mean_within_margin": round(float(within.mean(axis=1).max()), 3)}
     for name, cols in (("scripted", slice(0, None, 2)), ("random", slice(1, None, 2))):
         out[name] = {
             "max_within_margin": int(within[:, cols].max()),
@@ -93,6 +98,7 @@ def main(argv=None) -> int:
         tasks=len(ids),
         pairs=layout.num_plug_pieces * layout.num_socket_pieces,
         exact_pairs=scene.exact_mesh_pairs(config.physics, layout),
+        sat_pairs_per_env=float(config.physics.sat_pairs_per_env),
         wall_s=round(time.perf_counter() - t0, 1),
     )
     print(json.dumps(result))

@@ -106,8 +106,8 @@ def default_physics_config() -> ml_collections.ConfigDict:
     cfg.max_mesh_pairs = -1
     # Under jax.vmap over envs, the SAT runs only on the kept pairs that touch along every face
     # axis (within the margin), gathered over the whole batch into this many slots per env
-    # (`_touching_pairs_sat`); a substep whose batch has more touching pairs runs every kept
-    # pair instead. <= 0: every kept pair, always.
+    # (`_touching_pairs_sat`); a substep whose batch has more touching pairs runs the SAT in
+    # more rounds. <= 0: every kept pair, always.
     cfg.sat_pairs_per_env = SAT_PAIRS_PER_ENV
     cfg.table_friction = 0.3
     cfg.pad_friction = 2.0
@@ -489,9 +489,11 @@ def export_scene(task: Task, out_dir, config: ml_collections.ConfigDict | None =
 # piece) can run as ONE vmapped call on hull data gathered per side, and all plane-mesh pairs as
 # another. With more pairs than `exact_mesh_pairs`, a broad phase keeps the pairs with the
 # smallest face-axis gap (cheap: faces x vertices; the SAT's edge x edge axes are its cost) and
-# only those run the SAT; a pair whose gap exceeds its margin has no active contact. Other
-# pairs (pads-plug boxes in the friction grasp) use MJX's own functions. Same contacts, same
-# order of parameters as mjx.collision, one compiled function per kind.
+# only those run the SAT; a pair whose gap exceeds its margin has no active contact. Under
+# jax.vmap over envs, only the kept pairs that touch run it, gathered over the batch
+# (`_touching_pairs_sat`). Other pairs (pads-plug boxes in the friction grasp) use MJX's own
+# functions. Same contacts, same order of parameters as mjx.collision, one compiled function
+# per kind.
 
 # As ints: MJX's group keys hold numpy ints, and `mjtGeom == np.int32` is False in mujoco 4.0,
 # so a `key.types in ((mjtGeom, mjtGeom),)` test never matched and every pair took MJX's path.
@@ -729,10 +731,10 @@ def _touching_pairs_sat(per_env: float):
 
     Under jax.vmap over B envs the kept pairs of a substep are mostly apart (on the procedural
     set 1.2 of 16 touch on average), and the SAT is the collision's cost, so the touching pairs
-    of the whole batch are gathered into ceil(per_env * B) slots and only those run it. When
-    more pairs touch, every kept pair runs it (a lax.cond on the batch's count), so the result
-    never depends on the rest of the batch. Nested vmaps gather over the innermost only (and an
-    outer vmap turns the cond into computing both branches).
+    of the whole batch are gathered into ceil(per_env * B) slots and only those run it, in as
+    many rounds as it takes (one, while no more than that many touch). So no contact is dropped
+    and an env's contacts do not depend on the rest of its batch. Nested vmaps gather over the
+    innermost only (an outer vmap runs the rounds of its slowest member).
     """
 
     def every_pair(c1, c2, touching):
@@ -742,30 +744,33 @@ def _touching_pairs_sat(per_env: float):
 
     @one_env.def_vmap
     def batch_of_envs(axis_size, in_batched, c1, c2, touching):
+        def batched(x, is_batched):
+            return x if is_batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+
         args = [
-            jax.tree.map(
-                lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + x.shape), a, ab
-            )
+            jax.tree.map(batched, a, ab)
             for a, ab in zip((c1, c2, touching), in_batched, strict=True)
         ]
         batch, pairs = args[2].shape
         total = batch * pairs
-        flat = jax.tree.map(lambda x: x.reshape((total,) + x.shape[2:]), args)
-        slots = max(pairs, math.ceil(per_env * batch))
+        c1, c2, touching = jax.tree.map(lambda x: x.reshape((total,) + x.shape[2:]), args)
+        slots = min(total, max(pairs, math.ceil(per_env * batch)))
+        rank = jnp.cumsum(touching) - 1  # of each touching pair among the batch's
+        rounds = (touching.sum() + slots - 1) // slots
 
-        def gathered(c1, c2, touching):
-            (index,) = jnp.nonzero(touching, size=slots, fill_value=total)  # total: empty slot
+        def one_round(r, out):
+            in_round = touching & (rank // slots == r)
+            (index,) = jnp.nonzero(in_round, size=slots, fill_value=total)  # total: empty
             picked = jax.tree.map(lambda x: x[jnp.minimum(index, total - 1)], (c1, c2))
-            dist, pos, frame = jax.vmap(_convex_convex)(*picked)
-            dist = jnp.ones((total, 4), dist.dtype).at[index].set(dist, mode="drop")
-            pos = jnp.zeros((total, 4, 3), pos.dtype).at[index].set(pos, mode="drop")
-            eye = jnp.broadcast_to(jnp.eye(3, dtype=frame.dtype), (total, 4, 3, 3))
-            return dist, pos, eye.at[index].set(frame, mode="drop")
+            found = jax.vmap(_convex_convex)(*picked)
+            return tuple(o.at[index].set(f, mode="drop") for o, f in zip(out, found, strict=True))
 
-        if slots >= total:
-            out = every_pair(*flat)
-        else:
-            out = jax.lax.cond(flat[2].sum() <= slots, gathered, every_pair, *flat)
+        separate = (
+            jnp.ones((total, 4), c1.pos.dtype),
+            jnp.zeros((total, 4, 3), c1.pos.dtype),
+            jnp.broadcast_to(jnp.eye(3, dtype=c1.pos.dtype), (total, 4, 3, 3)),
+        )
+        out = jax.lax.fori_loop(0, rounds, one_round, separate)
         out = jax.tree.map(lambda x: x.reshape((batch, pairs) + x.shape[1:]), out)
         return out, (True, True, True)
 

@@ -465,8 +465,8 @@ def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
 
 def test_batch_gathered_sat_gives_the_contacts_of_every_pair(env, pushed_down, monkeypatch):
     """Under vmap the SAT runs only on the batch's touching pairs, gathered into
-    sat_pairs_per_env slots an env; with room for them (4 an env) and without (0.5 an env: the
-    lax.cond falls back to every pair) the contacts equal those of the SAT on every kept pair."""
+    sat_pairs_per_env slots an env; with room for them in one round (4 an env) and in several
+    (0.5 an env) the contacts equal those of the SAT on every kept pair."""
     from envs import pair_count
 
     final, _ = pushed_down
@@ -474,7 +474,7 @@ def test_batch_gathered_sat_gives_the_contacts_of_every_pair(env, pushed_down, m
     kept = scene.exact_mesh_pairs(env.config.physics, env.layout)
     touching = int(jax.jit(jax.vmap(lambda dd, t: pair_count._pair_counts(env, dd, t)[0]))(
         d, task).sum())  # fmt: skip
-    assert BATCH * 0.5 < touching <= BATCH * 4 < BATCH * kept  # both branches are taken
+    assert kept < touching <= BATCH * 4 < BATCH * kept  # 1 round at 4 an env, 2+ at 0.5
     numeric = scene._numeric_value
     contacts = {}
     for per_env in (-1.0, 4.0, 0.5):

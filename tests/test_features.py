@@ -66,7 +66,7 @@ def test_autoencoder_separates_cube_from_cylinder():
     clouds, labels = [], []
     for label, surface in enumerate((cube_surface, cylinder_surface)):
         for sample in range(6):  # fresh samplings, random yaw rotations
-            points = data.normalize_cloud(surface(rng, 128), config.cloud_scale)
+            points = data.normalize_cloud(surface(rng, 256), config.cloud_scale)
             key = jax.random.PRNGKey(100 + 10 * label + sample)
             rotation = np.asarray(data.random_rotations(key, (), "yaw"))
             clouds.append(points @ rotation.T)
