@@ -550,8 +550,8 @@ def _best_edge_axis(centroid1, edges1, edges2, edge_normals1, edge_normals2):
     The same test as MJX's `_sat_gaussmap` (Gauss-map arcs crossing, degenerate axes out, axis
     pointing away from hull 1's centroid) but written as [E2, E1] broadcasts, where MJX gathers
     E1 * E2 copies of each edge first: XLA fuses the broadcasts into the argmax, so nothing of
-    size E1 * E2 x 3 is written to memory (at 16 pairs x 720 edge pairs x 8192 envs those
-    copies were gigabytes a substep on the GPU). Ties go to the same flat index as MJX's.
+    size E1 * E2 x 3 is written to memory (at 16 pairs x 720 edge pairs x 8192 envs each such
+    copy is 1.1 GB). Ties go to the same flat index as MJX's.
 
     Args:
       centroid1: [3] hull 1's origin in the common frame.
@@ -703,8 +703,8 @@ def convex_info(m, d, stack, geom, row) -> _ConvexInfo:
     )
 
 
-# A pair whose face-axis gap exceeds its margin by more than this (m) skips the SAT; the slack
-# covers the gap being computed in the other hull's frame (float32 rounding) than MJX's SAT.
+# A pair whose face-axis gap exceeds its margin by more than this (m) skips the SAT. The slack
+# covers float32 rounding: the gap is computed in the other hull's frame than the SAT's.
 _GAP_SLACK = 1e-6
 
 
