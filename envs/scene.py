@@ -601,8 +601,8 @@ def _hull_contact(
     edge axes of `_best_edge_axis`): (dist [4], pos [4, 3], normal [3])."""
     axes = jnp.concatenate([normals1, -normals2])
     # Per axis, vertex by vertex, as MJX computes it: parallel faces of plug and socket tie
-    # exactly, and a matmul's other summation order would break the tie the other way (a
-    # different reference face, different contact points).
+    # exactly, and a matmul, summing in another order, could break such a tie the other way
+    # (another reference face, other contact points).
     dot = jax.vmap(functools.partial(jnp.dot, precision=jax.lax.Precision.HIGH), (None, 0))
     face_sep = jax.vmap(lambda axis: dot(axis, verts1).max() - dot(axis, verts2).min())(axes)
     face_separating = jnp.any(face_sep < 0)
