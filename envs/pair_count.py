@@ -7,7 +7,7 @@ face-axis gap (`scene._face_separation`) is within their contact margin, and for
 pairs whose bounding spheres overlap. Prints the maxima and histograms, and the number of pairs
 the env sends to the exact test; a maximum above that number means contacts are dropped. The
 largest batch mean, against `sat_pairs_per_env`, says whether the batch-wide SAT gather fits
-(else that substep runs the SAT on every kept pair: slower, same contacts).
+in one round (else that substep runs the SAT in more rounds: slower, same contacts).
 """
 
 import argparse
@@ -65,9 +65,9 @@ def count_pairs(env, batch: int, seed: int = 0) -> dict:
         return jax.lax.scan(body, state, keys)[1]
 
     within, spheres = (np.asarray(x) for x in run())
-    # The batch-wide gather of touching pairs (scene._touching_pairs_sat) falls back to every
-    # kept pair when the batch's mean exceeds sat_pairs_per_env (these counts are over all
-    # pairs, so an upper bound on the kept ones).
+    # The batch-wide gather of touching pairs (scene._touching_pairs_sat) takes more than one
+    # round when the batch's mean exceeds sat_pairs_per_env (these counts are over all pairs,
+    # so an upper bound on the kept ones).
     out = {"max_batch_mean_within_margin": round(float(within.mean(axis=1).max()), 3)}
     for name, cols in (("scripted", slice(0, None, 2)), ("random", slice(1, None, 2))):
         out[name] = {

@@ -74,9 +74,6 @@ Proxy runs in MuJoCo C (float64; same scene, same impedance controller and scrip
 """
 
 
-SAT_PAIRS_PER_ENV = 4.0
-
-
 def default_physics_config() -> ml_collections.ConfigDict:
     """Solver options of the scene; `sim_dt` (the timestep) sits in the env config."""
     cfg = ml_collections.ConfigDict()
@@ -108,7 +105,7 @@ def default_physics_config() -> ml_collections.ConfigDict:
     # axis (within the margin), gathered over the whole batch into this many slots per env
     # (`_touching_pairs_sat`); a substep whose batch has more touching pairs runs the SAT in
     # more rounds. <= 0: every kept pair, always.
-    cfg.sat_pairs_per_env = SAT_PAIRS_PER_ENV
+    cfg.sat_pairs_per_env = 4.0
     cfg.table_friction = 0.3
     cfg.pad_friction = 2.0
     cfg.plug_damping = 0.0  # free-joint damping of the plug
