@@ -166,9 +166,14 @@ def breakdown(env, state) -> dict:
         pos, quat = ctl.fingertip_pose(d, robot)
         return control(m, d, i, pos + 0.001, quat)
 
+    def accelerate(m, d, i):
+        return mjx.fwd_acceleration(m, mjx.fwd_actuation(m, d))
+
+    def solver(m, d, i):
+        return mjx.solve(m, d)
+
     def solve(m, d, i):
-        d = mjx.fwd_acceleration(m, mjx.fwd_actuation(m, d))
-        d = mjx.solve(m, d)
+        d = mjx.solve(m, accelerate(m, d, i))
         if m.opt.integrator == mjx.IntegratorType.EULER:
             return mjx.euler(m, d)
         return mjx.implicit(m, d)
@@ -194,6 +199,8 @@ def breakdown(env, state) -> dict:
     measure("collision", collision, staged)
     ctrl = measure("controller", controller, staged)
     measure("solve_integrate", solve, staged.replace(ctrl=ctrl))
+    accelerated = jax.jit(per_env(accelerate))(task_index, staged.replace(ctrl=ctrl))
+    measure("solver", solver, _block(accelerated))
     measure("substep", substep, data)
     dist = np.asarray(staged._impl.contact.dist)
     out["contacts_active"] = round(float(np.mean(np.sum(dist < 0.0, axis=-1))), 2)

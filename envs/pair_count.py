@@ -5,8 +5,9 @@ The measurement behind `physics.mesh_pairs_per_plug_piece` (envs/scene.py). Roll
 under uniform random actions, and after every policy step counts per env the pairs whose
 face-axis gap (`scene._face_separation`) is within their contact margin, and for comparison the
 pairs whose bounding spheres overlap. Prints the maxima and histograms, and the number of pairs
-the env sends to the exact test; a maximum above that number means contacts are dropped. The
-largest batch mean, against `sat_pairs_per_env`, says whether the batch-wide SAT gather fits
+the env sends to the exact test; a maximum above that number means contacts are dropped. It
+also counts the env's contacts inside their margin (the constraint rows that can push) against
+`max_contact_points`, the contacts the env keeps. The largest batch mean, against `sat_pairs_per_env`, says whether the batch-wide SAT gather fits
 in one round (else that substep runs the SAT in more rounds: slower, same contacts).
 """
 
@@ -43,6 +44,13 @@ def _pair_counts(env, d, task_index):
     return within.sum(), spheres.sum()
 
 
+def _active_contacts(d):
+    """Contacts of one env inside their margin (dist < includemargin): the constraint rows that
+    can push. `physics.max_contact_points` keeps the deepest that many; a count above it means
+    a contact is dropped."""
+    return (d._impl.contact.dist < d._impl.contact.includemargin).sum()
+
+
 def count_pairs(env, batch: int, seed: int = 0) -> dict:
     """Per-step pair counts over one episode of `batch` envs (half scripted, half random)."""
     scripted = jnp.arange(batch) % 2 == 0
@@ -59,12 +67,12 @@ def count_pairs(env, batch: int, seed: int = 0) -> dict:
             counts = jax.vmap(lambda d, t: _pair_counts(env, d, t))(
                 state.pipeline_state, state.info["task_index"]
             )
-            return state, counts
+            return state, (*counts, jax.vmap(_active_contacts)(state.pipeline_state))
 
         keys = jax.random.split(action_key, env.config.episode_length)
         return jax.lax.scan(body, state, keys)[1]
 
-    within, spheres = (np.asarray(x) for x in run())
+    within, spheres, active = (np.asarray(x) for x in run())
     # The batch-wide gather of touching pairs (scene._touching_pairs_sat) takes more than one
     # round when the batch's mean exceeds sat_pairs_per_env (these counts are over all pairs,
     # so an upper bound on the kept ones).
@@ -74,6 +82,8 @@ def count_pairs(env, batch: int, seed: int = 0) -> dict:
             "max_within_margin": int(within[:, cols].max()),
             "max_spheres_overlapping": int(spheres[:, cols].max()),
             "histogram_within_margin": np.bincount(within[:, cols].ravel()).tolist(),
+            "max_active_contacts": int(active[:, cols].max()),
+            "histogram_active_contacts": np.bincount(active[:, cols].ravel()).tolist(),
         }
     return out
 
@@ -99,6 +109,7 @@ def main(argv=None) -> int:
         pairs=layout.num_plug_pieces * layout.num_socket_pieces,
         exact_pairs=scene.exact_mesh_pairs(config.physics, layout),
         sat_pairs_per_env=float(config.physics.sat_pairs_per_env),
+        max_contact_points=int(config.physics.max_contact_points),
         wall_s=round(time.perf_counter() - t0, 1),
     )
     print(json.dumps(result))
