@@ -7,8 +7,9 @@ face-axis gap (`scene._face_separation`) is within their contact margin, and for
 pairs whose bounding spheres overlap. Prints the maxima and histograms, and the number of pairs
 the env sends to the exact test; a maximum above that number means contacts are dropped. It
 also counts the env's contacts inside their margin (the constraint rows that can push) against
-`max_contact_points`, the contacts the env keeps. The largest batch mean, against `sat_pairs_per_env`, says whether the batch-wide SAT gather fits
-in one round (else that substep runs the SAT in more rounds: slower, same contacts).
+`max_contact_points`, the contacts the env keeps. The largest batch mean, against
+`sat_pairs_per_env`, says whether the batch-wide SAT gather fits in one round (else that
+substep runs the SAT in more rounds: slower, same contacts).
 """
 
 import argparse
