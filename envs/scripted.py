@@ -139,17 +139,42 @@ def insertion_success_table(
     return {t: float(success[order == k].mean()) for k, t in enumerate(env.task_ids)}
 
 
-def success_table_markdown(rates: dict, tasks, episodes: int) -> str:
-    """A markdown table of scripted success per task (tasks: Task objects keyed like rates)."""
+def task_details(task, config=None) -> dict:
+    """The columns `--details` adds for `task` in its own scene: piece counts, the pieces'
+    overlap along the insertion path (`scene.path_interference`) and the plug x socket pairs
+    sent to the exact collision test (`scene.exact_mesh_pairs`)."""
+    from envs import scene
+    from envs.insertion import default_config
+
+    config = config or default_config()
+    layout = scene.layout_for([task])
+    pairs = len(task.plug_pieces) * len(task.socket_pieces)
+    exact = scene.exact_mesh_pairs(config.physics, layout)
+    interference = scene.path_interference(scene.build_scene(task, config, layout), task)
+    return {
+        "pieces": f"{len(task.plug_pieces)} x {len(task.socket_pieces)}",
+        "path_interference_mm": round(1000 * interference, 3),
+        "exact_pairs": f"all {pairs}" if exact == -1 else f"{exact} of {pairs}",
+    }
+
+
+def success_table_markdown(rates: dict, tasks, episodes: int, details: dict | None = None) -> str:
+    """A markdown table of scripted success per task (tasks: Task objects keyed like rates);
+    `details` ({task id: task_details(task)}) adds their columns."""
+    extra = " plug x socket pieces | path interference mm | exact pairs |" if details else ""
     lines = [
-        "| task | source | clearance mm | depth mm | success | episodes |",
-        "|---|---|---|---|---|---|",
+        f"| task | source | clearance mm | depth mm |{extra} success | episodes |",
+        "|---|---|---|---|" + ("---|---|---|" if details else "") + "---|---|",
     ]
     for task in tasks:
         rate = rates[task.id]
+        cells = ""
+        if details:
+            d = details[task.id]
+            cells = f" {d['pieces']} | {d['path_interference_mm']:.3f} | {d['exact_pairs']} |"
         lines.append(
             f"| {task.id} | {task.source} | {1000 * task.clearance:.2f} | "
-            f"{1000 * task.insertion_depth:.1f} | {rate:.3f} | {episodes} |"
+            f"{1000 * task.insertion_depth:.1f} |{cells} {rate:.3f} | {episodes} |"
         )
     return "\n".join(lines)
 
@@ -171,25 +196,31 @@ def main(argv=None) -> int:
         "--per-task", action="store_true",
         help="one env and compile per task (AutoMate tasks on a CPU)",
     )  # fmt: skip
+    parser.add_argument(
+        "--details", action="store_true",
+        help="add piece counts, path interference and exact pairs (each task's own scene)",
+    )  # fmt: skip
     parser.add_argument("--automate-dir", default=None)
     parser.add_argument("--out", default=None, help="write the markdown table here too")
     args = parser.parse_args(argv)
     ids = task_set(args.tasks, args.automate_dir)
     tasks = [get_task(t, args.automate_dir) for t in ids]
+    details = {t.id: task_details(t) for t in tasks} if args.details else None
     t0 = time.perf_counter()
     batch = args.batch or len(ids) * args.episodes
 
     def write_partial(rates):  # a killed per-task run keeps the tasks it finished
         if args.out:
             done = [t for t in tasks if t.id in rates]
-            atomic_write_text(args.out, success_table_markdown(rates, done, args.episodes) + "\n")
+            table = success_table_markdown(rates, done, args.episodes, details)
+            atomic_write_text(args.out, table + "\n")
 
     rates = insertion_success_table(
         tasks, args.episodes, args.seed, batch_size=batch, progress=True, per_task=args.per_task,
         on_task=write_partial,
     )  # fmt: skip
     wall = time.perf_counter() - t0
-    table = success_table_markdown(rates, tasks, args.episodes)
+    table = success_table_markdown(rates, tasks, args.episodes, details)
     wide = [t for t in tasks if t.clearance >= 0.0003 - 1e-9 and t.source == "procedural"]
     summary = {
         "tasks": len(tasks),

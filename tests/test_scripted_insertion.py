@@ -67,3 +67,21 @@ def test_scripted_success_rate_on_smoke_tasks():
     table = scripted.insertion_success_table(ids, episodes=16, seed=0)
     assert set(table) == set(ids)
     assert all(rate >= 0.9 for rate in table.values()), table
+
+
+def test_details_table_columns_of_a_procedural_task():
+    """`--details`: a procedural task's own scene has 1 plug piece, no overlap on the insertion
+    path (the pieces are exact), and the exact test gets max(4 a plug piece, contacts / 4) of
+    its pairs."""
+    task = get_task("round8-w12-d15-c0.50-f0.5")
+    d = scripted.task_details(task)
+    sockets = len(task.socket_pieces)
+    assert d["pieces"] == f"1 x {sockets}"
+    assert d["path_interference_mm"] == 0.0
+    phys = insertion.default_config().physics
+    kept = max(phys.mesh_pairs_per_plug_piece, -(-phys.max_contact_points // 4))
+    assert d["exact_pairs"] == (f"{kept} of {sockets}" if kept < sockets else f"all {sockets}")
+    table = scripted.success_table_markdown({task.id: 0.5}, [task], 8, {task.id: d})
+    header, _, row = table.splitlines()
+    assert header.count("|") == row.count("|") == 10
+    assert f"| {d['pieces']} | 0.000 | {d['exact_pairs']} | 0.500 | 8 |" in row
