@@ -220,7 +220,7 @@ class ModelBank:
     """One mjx.Model per task, stored as a shared model plus the leaves that differ, stacked."""
 
     def __init__(self, models: Sequence[mjx.Model]):
-        models = _pad_convex(models)
+        models = _pad_convex([_without_degenerate_faces(m) for m in models])
         leaves0, self.treedef = jax.tree.flatten(models[0])
         all_leaves = [jax.tree.flatten(m)[0] for m in models]
         if any(len(leaves) != len(leaves0) for leaves in all_leaves):
@@ -295,6 +295,48 @@ def _pad_convex(models: Sequence[mjx.Model], by_body: bool = True) -> list[mjx.M
         return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
 
     return [pad(model) for model in models]
+
+
+def _without_degenerate_faces(model: mjx.Model) -> mjx.Model:
+    """`model` whose convex meshes have no face or edge with a non-finite normal.
+
+    MJX takes a face's normal from the cross product of two of its edges at its first vertex
+    (mjx/_src/mesh.py); a face polygon with fewer than three distinct vertices there (seen on
+    decomposed AutoMate pieces: 00320's socket_piece3 has two) gets 0/0, a NaN normal, and a
+    separating-axis test that meets it returns NaN contacts: the physics went NaN mid-insertion
+    in 5 of 8 scripted episodes of 00320. Such a face has no area and so no separating axis; it
+    and any edge with a NaN adjacent normal become copies of the mesh's first sound one, which,
+    like the padding, changes no support function, SAT maximum or contact face.
+    """
+    convex, changed = [], False
+    for mesh_id, mesh in enumerate(model._impl.mesh_convex):
+        sound_face = np.isfinite(np.asarray(mesh.face_normal)).all(axis=1)
+        efn = np.asarray(mesh.edge_face_normal)
+        sound_edge = np.isfinite(efn.reshape(efn.shape[0], -1)).all(axis=1)
+        if sound_face.all() and sound_edge.all():
+            convex.append(mesh)
+            continue
+        if not sound_face.any() or (sound_edge.size and not sound_edge.any()):
+            raise SrsaError(
+                f"mesh {mesh_id}: no face or edge of its convex hull has a finite normal "
+                "(a degenerate piece: check the task's decomposition)"
+            )
+        faces = np.where(sound_face, np.arange(sound_face.size), np.argmax(sound_face))
+        edges = np.arange(sound_edge.size)
+        if sound_edge.size:
+            edges = np.where(sound_edge, edges, np.argmax(sound_edge))
+        convex.append(
+            mesh.replace(
+                face=jnp.asarray(mesh.face)[faces],
+                face_normal=jnp.asarray(mesh.face_normal)[faces],
+                edge=jnp.asarray(mesh.edge)[edges],
+                edge_face_normal=jnp.asarray(mesh.edge_face_normal)[edges],
+            )
+        )
+        changed = True
+    if not changed:
+        return model
+    return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
 
 
 def _repeat_last(x, size, axis):

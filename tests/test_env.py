@@ -346,6 +346,54 @@ def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, pushed_down):
         np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
 
 
+def test_degenerate_hull_faces_are_replaced_so_contacts_stay_those_of_the_sound_hull(
+    env, pushed_down
+):
+    """A face with fewer than three distinct vertices gets a NaN normal from MJX (00320's
+    socket_piece3 has two; its physics went NaN mid-insertion). Appended to every socket piece
+    with such a face and an edge with NaN normals, the hulls give other contacts (NaN or
+    missing); `_without_degenerate_faces` makes them the sound hulls' contacts again."""
+    final, _ = pushed_down
+    socket_meshes = {
+        int(env.bank.base.geom_dataid[g]) for g in np.asarray(env.index.socket_geoms)
+    }
+
+    def degenerate(model):
+        convex = list(model._impl.mesh_convex)
+        for i in socket_meshes:
+            c = convex[i]
+            face = jnp.asarray(c.face)
+            bad_face = face[0].at[2:].set(face[0, 0])  # vertices A, B, A, A, ...
+            convex[i] = c.replace(
+                face=jnp.concatenate([face, bad_face[None]]),
+                face_normal=jnp.concatenate([c.face_normal, jnp.full((1, 3), jnp.nan)]),
+                edge=jnp.concatenate([c.edge, c.edge[:1]]),
+                edge_face_normal=jnp.concatenate(
+                    [c.edge_face_normal, jnp.full((1, 2, 3), jnp.nan)]
+                ),
+            )
+        return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+
+    collide = jax.jit(scene.batched_collision)
+    differed = 0
+    for b, task in enumerate(_task(env, final)):
+        d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
+        sound = env.bank.model(task)
+        bad = degenerate(sound)
+        fixed = insertion._without_degenerate_faces(bad)
+        assert all(np.isfinite(np.asarray(c.face_normal)).all() for c in fixed._impl.mesh_convex)
+        want = collide(sound, d_b)._impl.contact
+        got = collide(fixed, d_b)._impl.contact
+        np.testing.assert_allclose(np.asarray(got.dist), np.asarray(want.dist), atol=1e-7)
+        np.testing.assert_allclose(np.asarray(got.pos), np.asarray(want.pos), atol=1e-7)
+        np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
+        broken = collide(bad, d_b)._impl.contact
+        differed += not np.array_equal(np.asarray(broken.dist), np.asarray(want.dist))
+    assert differed > 0  # the degenerate faces do change contacts: the test can fail
+    clean = env.bank.model(0)
+    assert insertion._without_degenerate_faces(clean) is clean  # sound hulls are left as they are
+
+
 def _active_by_pair(contact) -> dict:
     """{(geom, geom): (active points, deepest distance)} of a contact set."""
     dist, geom = np.asarray(contact.dist), np.asarray(contact.geom)
