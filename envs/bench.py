@@ -202,8 +202,11 @@ def breakdown(env, state) -> dict:
     accelerated = jax.jit(per_env(accelerate))(task_index, staged.replace(ctrl=ctrl))
     measure("solver", solver, _block(accelerated))
     measure("substep", substep, data)
-    dist = np.asarray(staged._impl.contact.dist)
-    out["contacts_active"] = round(float(np.mean(np.sum(dist < 0.0, axis=-1))), 2)
+    # Within their margin, as envs.pair_count counts them: the rows that can push (on AutoMate
+    # tasks the socket margin is minus the path interference, so dist < 0 would count others).
+    contact = staged._impl.contact
+    active = np.asarray(contact.dist) < np.asarray(contact.includemargin)
+    out["contacts_active"] = round(float(np.mean(np.sum(active, axis=-1))), 2)
     whole = out["seconds"]["substep"]
     out["fraction_of_substep"] = {
         k: round(v / whole, 3) for k, v in out["seconds"].items() if k != "substep"

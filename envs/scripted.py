@@ -184,6 +184,8 @@ def main(argv=None) -> int:
     import argparse
     import json
 
+    from envs.insertion import default_config
+    from srsa_jax.config import apply_overrides
     from srsa_jax.io import atomic_write_text
     from srsa_jax.tasks import get_task, task_set
 
@@ -202,7 +204,12 @@ def main(argv=None) -> int:
     )  # fmt: skip
     parser.add_argument("--automate-dir", default=None)
     parser.add_argument("--out", default=None, help="write the markdown table here too")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="env config override, e.g. physics.ls_iterations=4 (repeatable)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    config = apply_overrides(default_config(), args.set) if args.set else None
     ids = task_set(args.tasks, args.automate_dir)
     tasks = [get_task(t, args.automate_dir) for t in ids]
     details = {t.id: task_details(t) for t in tasks} if args.details else None
@@ -216,7 +223,7 @@ def main(argv=None) -> int:
             atomic_write_text(args.out, table + "\n")
 
     rates = insertion_success_table(
-        tasks, args.episodes, args.seed, batch_size=batch, progress=True, per_task=args.per_task,
+        tasks, args.episodes, args.seed, config, batch, progress=True, per_task=args.per_task,
         on_task=write_partial,
     )  # fmt: skip
     wall = time.perf_counter() - t0
@@ -232,6 +239,7 @@ def main(argv=None) -> int:
         "tasks_below_0.9": [t for t, r in rates.items() if r < 0.9],
         "wall_s": round(wall, 1),
         "backend": jax.default_backend(),
+        "overrides": args.set,
     }
     print(table)
     print(json.dumps(summary))
