@@ -74,6 +74,9 @@ MEASUREMENTS = """
 - SAT only on the batch's touching pairs (5da0838; same command, on a CPU that ran f96a107's code
   at 549): 1,505 physics steps/s; on an H200, batch 16384: 773k physics steps/s (the H100 ran
   e9bdade at 303k at 8192). Mean pairs within their margin an env: 1.22 scripted, 0.36 random.
+- One SAT slot an env instead of four (2026-12-18, 2-core CPU, batch 128, random actions):
+  4,409 physics steps/s against 2,872 (0.5 slots: 4,580); scripted table of the 117 procedural
+  tasks, batch 117: 222 s against 287 s wall, the same rate on every task.
 - AutoMate: one task an env compiles in about 1-13 min on the CPU before f86c686 (2 x 12 pieces
   to 15 x 32: one SAT program per pair); ten tasks in one env ran out of 24 GB compiling. The
   layout pads every task to the set's largest piece counts (up to 16 x 32 = 512 pairs), so one

@@ -104,8 +104,12 @@ def default_physics_config() -> ml_collections.ConfigDict:
     # Under jax.vmap over envs, the SAT runs only on the kept pairs that touch along every face
     # axis (within the margin), gathered over the whole batch into this many slots per env
     # (`_touching_pairs_sat`); a substep whose batch has more touching pairs runs the SAT in
-    # more rounds. <= 0: every kept pair, always.
-    cfg.sat_pairs_per_env = 4.0
+    # more rounds. <= 0: every kept pair, always. Slots cost SAT work whether filled or not, and
+    # 1.22 pairs an env touch under the scripted insertion, 0.36 under random actions
+    # (envs.pair_count), so 1 (2026-12-18, 2-core CPU: random actions at batch 128 4,409 physics
+    # steps/s against 2,872 at 4; the scripted table of the 117 procedural tasks 222 s against
+    # 287, every rate the same).
+    cfg.sat_pairs_per_env = 1.0
     cfg.table_friction = 0.3
     cfg.pad_friction = 2.0
     cfg.plug_damping = 0.0  # free-joint damping of the plug
