@@ -162,6 +162,10 @@ class TaskData(struct.PyTreeNode):
     grasp_half_width: jax.Array  # (T,) finger opening at the grasp, m
     keypoints: jax.Array  # (T, K, 3) along the plug axis, plug frame
     surface_points: jax.Array  # (T, N, 3) on the plug surface, plug frame
+    # (T,) height of the socket frame above the table, m: 0 unless a piece of the assembly
+    # reaches below the socket frame's base (AutoMate 00471's plug, 3.1 mm), which would then
+    # rest on the table short of full insertion.
+    socket_lift: jax.Array
 
 
 def _quat_np(q):
@@ -188,6 +192,7 @@ def _grasp_half_width(task: Task) -> float:
 def _task_arrays(task: Task, config) -> dict:
     verts = np.concatenate(task.plug_pieces, axis=0)
     lo, hi = verts.min(axis=0), verts.max(axis=0)
+    lowest = min(float(lo[2]), min(float(np.min(p[:, 2])) for p in task.socket_pieces))
     centre = 0.5 * (lo + hi)
     zs = np.linspace(lo[2], hi[2], config.num_keypoints)
     keypoints = np.stack([np.full_like(zs, centre[0]), np.full_like(zs, centre[1]), zs], axis=1)
@@ -201,6 +206,7 @@ def _task_arrays(task: Task, config) -> dict:
         grasp_half_width=np.float32(_grasp_half_width(task)),
         keypoints=keypoints.astype(np.float32),
         surface_points=points.astype(np.float32),
+        socket_lift=np.float32(max(0.0, -lowest)),
     )
 
 
@@ -470,7 +476,7 @@ class InsertionEnv(Env):
                     minval=cfg.socket_y[0],
                     maxval=cfg.socket_y[1],
                 ),
-                0.0,
+                td.socket_lift,
             ]
         )
         yaw = jax.random.uniform(yaw_rng, (), minval=-cfg.socket_yaw, maxval=cfg.socket_yaw)
