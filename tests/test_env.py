@@ -4,6 +4,8 @@ The env holds EASY_TASK_ID (1 plug piece, 9 socket pieces) and SMOKE_TASK_IDS[0]
 1 x 5 pieces, so its spare socket slots are parked), side by side in one batch.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,10 +16,24 @@ from mujoco import mjx
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
 from envs import insertion, scene, scripted, wrappers
-from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS
+from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS, get_task
 
 BATCH = 8
 SEED = 3
+
+
+def test_socket_is_raised_when_the_assembled_plug_reaches_below_its_base():
+    task = get_task(EASY_TASK_ID)
+    config = insertion.default_config()
+    assert insertion._task_arrays(task, config)["socket_lift"] == 0.0
+    # Lower the plug's pieces until its bottom is 3 mm under the socket frame's base (as on
+    # AutoMate 00471): the socket must rise 3 mm so the assembled plug clears the table.
+    drop = min(float(p[:, 2].min()) for p in task.plug_pieces) + 0.003
+    through = dataclasses.replace(
+        task, plug_pieces=tuple(p - np.array([0.0, 0.0, drop]) for p in task.plug_pieces)
+    )
+    lift = insertion._task_arrays(through, config)["socket_lift"]
+    assert lift == pytest.approx(0.003, abs=1e-7)
 
 
 @pytest.fixture(scope="module")
@@ -134,6 +150,7 @@ def test_reset_distribution(env, start):
     sock = np.asarray(start.info["socket_pos"])
     assert np.all((sock[:, 0] >= cfg.socket_x[0]) & (sock[:, 0] <= cfg.socket_x[1]))
     assert np.all((sock[:, 1] >= cfg.socket_y[0]) & (sock[:, 1] <= cfg.socket_y[1]))
+    assert np.all(sock[:, 2] == 0.0)  # no piece of these assemblies reaches below the table
     depth = np.array([env.tasks[k].insertion_depth for k in _task(env, start)])
     height = np.asarray(start.metrics["plug_height"])
     lateral = np.asarray(start.metrics["plug_lateral_error"])
