@@ -29,6 +29,7 @@ import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computatio
 from envs import controller as ctl
 from envs import scene
 from envs.insertion import default_config, make_env
+from envs.pair_count import active_contacts
 from srsa_jax.config import apply_overrides
 from srsa_jax.errors import SrsaError
 
@@ -202,11 +203,10 @@ def breakdown(env, state) -> dict:
     accelerated = jax.jit(per_env(accelerate))(task_index, staged.replace(ctrl=ctrl))
     measure("solver", solver, _block(accelerated))
     measure("substep", substep, data)
-    # Within their margin, as envs.pair_count counts them: the rows that can push (on AutoMate
-    # tasks the socket margin is minus the path interference, so dist < 0 would count others).
-    contact = staged._impl.contact
-    active = np.asarray(contact.dist) < np.asarray(contact.includemargin)
-    out["contacts_active"] = round(float(np.mean(np.sum(active, axis=-1))), 2)
+    # Within their margin (on AutoMate tasks the socket margin is minus the path interference,
+    # so dist < 0 would count contacts that do not push).
+    active = np.asarray(jax.vmap(active_contacts)(staged))
+    out["contacts_active"] = round(float(np.mean(active)), 2)
     whole = out["seconds"]["substep"]
     out["fraction_of_substep"] = {
         k: round(v / whole, 3) for k, v in out["seconds"].items() if k != "substep"

@@ -45,7 +45,7 @@ def _pair_counts(env, d, task_index):
     return within.sum(), spheres.sum()
 
 
-def _active_contacts(d):
+def active_contacts(d):
     """Contacts of one env inside their margin (dist < includemargin): the constraint rows that
     can push. `physics.max_contact_points` keeps the deepest that many; a count above it means
     a contact is dropped."""
@@ -68,7 +68,7 @@ def count_pairs(env, batch: int, seed: int = 0) -> dict:
             counts = jax.vmap(lambda d, t: _pair_counts(env, d, t))(
                 state.pipeline_state, state.info["task_index"]
             )
-            return state, (*counts, jax.vmap(_active_contacts)(state.pipeline_state))
+            return state, (*counts, jax.vmap(active_contacts)(state.pipeline_state))
 
         keys = jax.random.split(action_key, env.config.episode_length)
         return jax.lax.scan(body, state, keys)[1]
