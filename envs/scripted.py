@@ -209,10 +209,10 @@ def main(argv=None) -> int:
         help="env config override, e.g. physics.ls_iterations=4 (repeatable)",
     )  # fmt: skip
     args = parser.parse_args(argv)
-    config = apply_overrides(default_config(), args.set) if args.set else None
+    config = apply_overrides(default_config(), args.set)
     ids = task_set(args.tasks, args.automate_dir)
     tasks = [get_task(t, args.automate_dir) for t in ids]
-    details = {t.id: task_details(t) for t in tasks} if args.details else None
+    details = {t.id: task_details(t, config) for t in tasks} if args.details else None
     t0 = time.perf_counter()
     batch = args.batch or len(ids) * args.episodes
 
