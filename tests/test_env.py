@@ -15,7 +15,7 @@ from brax.envs.wrappers import training as brax_training
 from mujoco import mjx
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
-from envs import insertion, scene, scripted, wrappers
+from envs import diagnose, insertion, pair_count, scene, scripted, wrappers
 from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS, get_task
 
 BATCH = 8
@@ -76,6 +76,8 @@ def _rollout(wrapped, state, policy, steps):
                 & np.isfinite(np.asarray(state.obs["privileged_state"])).all(axis=1),
                 done=np.asarray(state.done),
                 truncation=np.asarray(state.info["truncation"]),
+                spin=np.asarray(diagnose.plug_spin(_ENV[0], d)),
+                active=np.asarray(jax.vmap(pair_count.active_contacts)(d)),
             )
         )
     stacked = {k: np.stack([r[k] for r in records]) for k in records[0]}
@@ -175,12 +177,23 @@ def test_determinism(wrapped, start):
     assert not np.allclose(np.asarray(other.obs["state"]), np.asarray(start.obs["state"]))
 
 
-def test_scripted_insertion_succeeds_and_success_flips_only_at_insertion(env, wrapped, start):
+@pytest.fixture(scope="module")
+def scripted_run(env, wrapped, start):
     def policy(state, _):
         return scripted.scripted_insertion_action(env, state)
 
     steps = env.config.episode_length - 1  # stop before brax's auto-reset
-    _, rec = _rollout(wrapped, start, policy, steps)
+    return _rollout(wrapped, start, policy, steps)
+
+
+@pytest.fixture(scope="module")
+def zero_run(wrapped, start):
+    zero = jnp.zeros((BATCH, 6))
+    return _rollout(wrapped, start, lambda s, i: zero, 64)
+
+
+def test_scripted_insertion_succeeds_and_success_flips_only_at_insertion(env, scripted_run, start):
+    _, rec = scripted_run
     assert rec["finite"].all()
     easy = _task(env, start) == 0
     assert easy.sum() >= 3
@@ -204,13 +217,43 @@ def test_scripted_insertion_succeeds_and_success_flips_only_at_insertion(env, wr
     assert rec["min_dist"].min() > -1e-3
 
 
-def test_zero_action_does_not_succeed(env, wrapped, start):
-    zero = jnp.zeros((BATCH, 6))
-    _, rec = _rollout(wrapped, start, lambda s, i: zero, 64)
+def test_zero_action_does_not_succeed(env, zero_run, start):
+    _, rec = zero_run
     assert rec["finite"].all()
     assert not rec["success"].any()
     depth = np.array([env.tasks[k].insertion_depth for k in _task(env, start)])
     assert np.all(rec["height"][-1] > 0.5 * depth)
+
+
+def test_diagnosis_names_scripted_insertions_inserted_and_held_plugs_by_where_they_are(
+    env, scripted_run, zero_run
+):
+    final, rec = scripted_run
+    rows = diagnose.diagnose(env, final, rec["spin"], rec["active"])
+    inserted = np.asarray(final.metrics["success"]) > 0
+    assert [r.outcome == "inserted" for r in rows] == inserted.tolist()
+    for r, peak in zip(rows, rec["active"].max(0), strict=True):
+        assert r.slip_mm < 1.0  # still held at the grasp pose (the weld)
+        assert r.contacts["plug-table"][0] == 0
+        assert 0 <= r.peak_angular_step < len(rec["spin"])
+        assert r.peak_active_contacts == peak
+    # The zero action holds the plug where it started, upright, and the start's lateral noise
+    # (up to 1 cm) put it off the socket's axis: on the rim where it touches the socket.
+    final, rec = zero_run
+    rows = diagnose.diagnose(env, final, rec["spin"], rec["active"])
+    clearance = np.array([env.tasks[k].clearance for k in _task(env, final)])
+    off = np.asarray(final.metrics["plug_lateral_error"]) >= clearance + 0.002
+    c = final.pipeline_state._impl.contact
+    active = np.asarray(c.dist) < np.asarray(c.includemargin)
+    touching = (_plug_socket_mask(final) & active).any(1)
+    expected = [
+        ("on the rim" if t else "off axis") if o else ("jammed" if t else "hovering")
+        for o, t in zip(off, touching, strict=True)
+    ]
+    assert [r.outcome for r in rows] == expected
+    heights = 1000 * np.asarray(final.metrics["plug_height"])
+    np.testing.assert_allclose([r.height_mm for r in rows], heights, atol=1e-2)
+    assert max(r.tilt_deg for r in rows) < 1.0
 
 
 def test_random_actions_no_nan_or_penetration_and_brax_auto_reset(env, wrapped, start):
@@ -371,9 +414,7 @@ def test_degenerate_hull_faces_are_replaced_so_contacts_stay_those_of_the_sound_
     with such a face and an edge with NaN normals, the hulls give other contacts (NaN or
     missing); `_without_degenerate_faces` makes them the sound hulls' contacts again."""
     final, _ = pushed_down
-    socket_meshes = {
-        int(env.bank.base.geom_dataid[g]) for g in np.asarray(env.index.socket_geoms)
-    }
+    socket_meshes = {int(env.bank.base.geom_dataid[g]) for g in np.asarray(env.index.socket_geoms)}
 
     def degenerate(model):
         convex = list(model._impl.mesh_convex)

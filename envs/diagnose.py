@@ -1,0 +1,242 @@
+"""Why a policy's insertions fail: `python -m envs.diagnose --tasks IDS --episodes 8`.
+
+Rolls out episodes of one task at a time (the scripted insertion unless told otherwise) and
+names each episode's outcome from its final state: inserted; NaN (the physics blew up);
+slipped (the fingertip left its grasp pose on the plug); on the table; tilted; on the
+socket's rim (or off its axis, touching nothing); jammed short of the goal while touching the
+socket; or hovering above it. With it come the numbers behind the name (height above the
+goal, lateral error, tilt, slip) and the plug's peak angular speed with the step it came at:
+tens of rad/s within a step is a blow-up, the contact solver pushing the plug out of a wedge.
+The contacts active at the end are counted by what they touch (plug-socket, plug-table,
+plug-pad: the pads touch the plug only under the friction grasp) with the deepest penetration.
+"""
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computation)
+from envs import controller as ctl
+from envs import panda, scene
+from envs.pair_count import active_contacts
+from envs.scripted import scripted_insertion_action
+
+TILT_LIMIT_DEG = 5.0  # a plug tilted beyond this in the socket frame was knocked over
+SLIP_LIMIT = 0.003  # m: a fingertip this far from its grasp pose on the plug lost its grasp
+PAIR_KINDS = ("plug-socket", "plug-table", "plug-pad")
+
+
+@dataclass(frozen=True)
+class EpisodeDiagnosis:
+    outcome: str
+    height_mm: float  # plug above its assembled pose along the socket axis, at the end
+    lateral_mm: float  # plug off the socket axis, at the end
+    tilt_deg: float  # plug z axis against the socket's, at the end
+    slip_mm: float  # fingertip from its grasp pose in the plug frame, at the end
+    peak_angular_speed: float  # rad/s, over the episode
+    peak_angular_step: int  # the policy step it came at
+    peak_active_contacts: int  # over the episode (physics.max_contact_points caps it)
+    contacts: dict  # {pair kind: [active count, deepest penetration mm]} at the end
+
+
+def classify(
+    success: bool,
+    finite: bool,
+    slip: float,
+    contact_counts: dict,
+    lateral: float,
+    tilt_deg: float,
+    lateral_tol: float,
+) -> str:
+    """The outcome's name from an episode's end: the first of the checks below that holds.
+    An aligned, upright plug that did not succeed is short of the goal: jammed if it touches
+    the socket, else hovering.
+
+    contact_counts: {pair kind: active contacts}; slip, lateral and lateral_tol in m.
+    """
+    if success:
+        return "inserted"
+    if not finite:
+        return "nan"
+    if slip > SLIP_LIMIT:
+        return "slipped"
+    if contact_counts.get("plug-table", 0) > 0:
+        return "on table"
+    if tilt_deg > TILT_LIMIT_DEG:
+        return "tilted"
+    touching = contact_counts.get("plug-socket", 0) > 0
+    if lateral >= lateral_tol:
+        return "on the rim" if touching else "off axis"
+    return "jammed" if touching else "hovering"
+
+
+def geom_kinds(env) -> np.ndarray:
+    """Per geom of the env's scene: 0 other, 1 plug, 2 socket, 3 table, 4 pad."""
+    m = env.mj_model
+    kinds = np.zeros(m.ngeom, np.int32)
+    kinds[list(env.index.plug_geoms)] = 1
+    kinds[list(env.index.socket_geoms)] = 2
+    kinds[m.geom(scene.TABLE_GEOM).id] = 3
+    kinds[[m.geom(name).id for name in panda.PAD_GEOMS]] = 4
+    return kinds
+
+
+def _pair_kind_index(kinds: np.ndarray, geom: np.ndarray) -> np.ndarray:
+    """Per contact (geom [..., 2]): the index into PAIR_KINDS of its pair, -1 for others."""
+    a, b = kinds[geom[..., 0]], kinds[geom[..., 1]]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    out = np.full(lo.shape, -1)
+    for i, other in enumerate((2, 3, 4)):  # the plug (1) with socket, table, pad
+        out[(lo == 1) & (hi == other)] = i
+    return out
+
+
+def plug_spin(env, d) -> jax.Array:
+    """The plug's angular speed (rad/s) in pipeline state `d` (any leading batch axes)."""
+    dof = env.index.plug_qvel
+    return jnp.linalg.norm(d.qvel[..., dof + 3 : dof + 6], axis=-1)
+
+
+def rollout_for_diagnosis(env, task_index: int, episodes: int, seed: int, policy=None):
+    """The final state of `episodes` episodes of one task and two per-step traces (T, B): the
+    plug's angular speed and the active contacts."""
+    policy = policy or scripted_insertion_action
+
+    @jax.jit
+    def run(keys):
+        state = jax.vmap(env.reset_task, in_axes=(0, None))(keys, task_index)
+
+        def body(state, _):
+            state = jax.vmap(env.step)(state, policy(env, state))
+            d = state.pipeline_state
+            return state, (plug_spin(env, d), jax.vmap(active_contacts)(d))
+
+        return jax.lax.scan(body, state, None, length=env.config.episode_length)
+
+    return run(jax.random.split(jax.random.PRNGKey(seed), episodes))
+
+
+def diagnose(env, state, spin, active) -> list:
+    """EpisodeDiagnosis of each episode of a batch from its final `state` (B envs) and its
+    traces `spin` and `active` (T, B), as `rollout_for_diagnosis` returns them."""
+    d = state.pipeline_state
+    plug_pos, plug_quat = jax.vmap(env.plug_pose)(d)
+    s_pos, s_quat = state.info["socket_pos"], state.info["socket_quat"]
+    rel = ctl.quat_rotate(ctl.quat_conj(s_quat), plug_pos - s_pos)  # (B, 3) socket frame
+    rel_quat = ctl.quat_mul(ctl.quat_conj(s_quat), plug_quat)
+    plug_z = ctl.quat_rotate(rel_quat, jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), rel.shape))
+    tilt = np.degrees(np.arccos(np.clip(np.asarray(plug_z[:, 2]), -1.0, 1.0)))
+    rel, spin, active = np.asarray(rel), np.asarray(spin), np.asarray(active)
+    finite = np.isfinite(np.asarray(d.qpos)).all(-1)
+    task_index = np.asarray(state.info["task_index"])
+    ft_pos = d.site_xpos[:, env.index.robot.fingertip_site]
+    tip_in_plug = ctl.quat_rotate(ctl.quat_conj(plug_quat), ft_pos - plug_pos)
+    slip = np.linalg.norm(np.asarray(tip_in_plug - env.task_data.grasp_pos[task_index]), axis=-1)
+
+    contact = d._impl.contact
+    kind = _pair_kind_index(geom_kinds(env), np.asarray(contact.geom))
+    dist = np.asarray(contact.dist)
+    is_active = dist < np.asarray(contact.includemargin)
+    success = np.asarray(state.metrics["success"]) > 0
+
+    out = []
+    for e in range(len(task_index)):
+        contacts = {}
+        for i, name in enumerate(PAIR_KINDS):
+            sel = is_active[e] & (kind[e] == i)
+            deepest = float(-dist[e][sel].min()) * 1000 if sel.any() else 0.0
+            contacts[name] = [int(sel.sum()), round(deepest, 3)]
+        lateral = float(np.linalg.norm(rel[e, :2]))
+        lateral_tol = env.config.success.lateral_tolerance + env.tasks[task_index[e]].clearance
+        peak_step = int(np.argmax(np.where(np.isfinite(spin[:, e]), spin[:, e], np.inf)))
+        outcome = classify(
+            bool(success[e]),
+            bool(finite[e]),
+            float(slip[e]),
+            {k: v[0] for k, v in contacts.items()},
+            lateral,
+            float(tilt[e]),
+            lateral_tol,
+        )
+        out.append(
+            EpisodeDiagnosis(
+                outcome=outcome,
+                height_mm=round(float(rel[e, 2]) * 1000, 3),
+                lateral_mm=round(lateral * 1000, 3),
+                tilt_deg=round(float(tilt[e]), 2),
+                slip_mm=round(float(slip[e]) * 1000, 3),
+                peak_angular_speed=round(float(spin[peak_step, e]), 2),
+                peak_angular_step=peak_step,
+                peak_active_contacts=int(active[:, e].max()),
+                contacts=contacts,
+            )
+        )
+    return out
+
+
+def format_task(task_id: str, rows: list) -> str:
+    """A task's diagnosis as a markdown table, one row an episode, and its outcome counts."""
+    lines = [
+        f"### {task_id}",
+        "",
+        "| ep | outcome | height mm | lateral mm | tilt deg | slip mm | peak spin rad/s (step) | "
+        "peak contacts | plug-socket | plug-table | plug-pad |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for e, r in enumerate(rows):
+        pairs = " | ".join(f"{n} ({p:.2f} mm)" for n, p in (r.contacts[k] for k in PAIR_KINDS))
+        lines.append(
+            f"| {e} | {r.outcome} | {r.height_mm:.2f} | {r.lateral_mm:.2f} | {r.tilt_deg:.1f} | "
+            f"{r.slip_mm:.2f} | "
+            f"{r.peak_angular_speed:.1f} ({r.peak_angular_step}) | {r.peak_active_contacts} | "
+            f"{pairs} |"
+        )
+    counts = {}
+    for r in rows:
+        counts[r.outcome] = counts.get(r.outcome, 0) + 1
+    lines += ["", ", ".join(f"{n} {k}" for k, n in counts.items())]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    from envs.insertion import default_config, make_env
+    from srsa_jax.config import apply_overrides
+    from srsa_jax.io import atomic_write_text
+    from srsa_jax.tasks import get_task, task_set
+
+    parser = argparse.ArgumentParser(prog="python -m envs.diagnose", description=__doc__)
+    parser.add_argument("--tasks", required=True, help="task set or comma-separated ids")
+    parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--automate-dir", default=None)
+    parser.add_argument("--out", default=None, help="write the tables and a JSON file here")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="env config override, e.g. physics.max_contact_points=64 (repeatable)",
+    )  # fmt: skip
+    args = parser.parse_args(argv)
+    config = apply_overrides(default_config(), args.set)
+    ids = task_set(args.tasks, args.automate_dir)
+    tables, result = [], {"episodes": args.episodes, "seed": args.seed, "overrides": args.set}
+    for k, task_id in enumerate(ids, 1):
+        t0 = time.perf_counter()
+        env = make_env([get_task(task_id, args.automate_dir)], config)
+        rows = diagnose(env, *rollout_for_diagnosis(env, 0, args.episodes, args.seed))
+        tables.append(format_task(task_id, rows))
+        result[task_id] = [asdict(r) for r in rows]
+        print(tables[-1] + "\n", flush=True)
+        print(f"task {k}/{len(ids)}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        if args.out:  # after each task, so a stopped run keeps the tasks it finished
+            atomic_write_text(args.out, "\n\n".join(tables) + "\n")
+            atomic_write_text(args.out + ".json", json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

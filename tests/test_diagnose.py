@@ -1,0 +1,32 @@
+"""envs.diagnose: the outcome names by hand, and the pair kinds of contacts by geom."""
+
+import numpy as np
+
+from envs import diagnose
+
+TOL = 0.0025  # m: lateral tolerance of a 0.5 mm-clearance task
+
+
+def _classify(success=False, finite=True, slip=0.0, socket=0, table=0, lateral=0.0, tilt=0.0):
+    counts = {"plug-socket": socket, "plug-table": table, "plug-pad": 0}
+    return diagnose.classify(success, finite, slip, counts, lateral, tilt, TOL)
+
+
+def test_outcomes_by_hand():
+    assert _classify(success=True, finite=False) == "inserted"  # latched before a blow-up
+    assert _classify(finite=False) == "nan"
+    assert _classify(slip=0.004, table=3) == "slipped"
+    assert _classify(slip=0.002, table=3) == "on table"
+    assert _classify(table=1, tilt=40.0) == "on table"
+    assert _classify(socket=3, tilt=7.0) == "tilted"
+    assert _classify(socket=3, lateral=0.004) == "on the rim"
+    assert _classify(lateral=0.004) == "off axis"
+    assert _classify(socket=4, lateral=0.001, tilt=1.0) == "jammed"
+    assert _classify(lateral=0.001) == "hovering"
+
+
+def test_pair_kinds_of_contacts():
+    kinds = np.array([0, 1, 2, 3, 4, 1])  # geoms: other, plug, socket, table, pad, plug
+    geom = np.array([[1, 2], [2, 5], [3, 1], [4, 5], [0, 1], [2, 3], [4, 4]])
+    expected = [0, 0, 1, 2, -1, -1, -1]  # socket-table, other-plug and pad-pad are none of them
+    np.testing.assert_array_equal(diagnose._pair_kind_index(kinds, geom), expected)
