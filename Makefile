@@ -21,7 +21,7 @@ EXPERIMENT_PRESET ?= smoke
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
 	features experiments bench-env bench-train bench-matrix bench-scaling scripted-table decomposition-report \
-	pair-count
+	pair-count diagnose
 
 install:  ## create .venv and install the package with its test tools (CPU jax)
 	$(PYTHON) -m venv $(VENV)
@@ -80,6 +80,9 @@ bench-scaling:  ## learner and transfer-matrix throughput on 1, 2, 4, 8 local GP
 
 scripted-table:  ## scripted insertion success per task of TASKS
 	$(BIN)/python -m envs.scripted --tasks $(TASKS) --episodes 16
+
+diagnose:  ## why scripted insertions of TASKS fail: each episode's outcome, plug spin, contacts
+	$(BIN)/python -m envs.diagnose --tasks $(TASKS) --episodes 8
 
 pair-count:  ## plug x socket pairs within their contact margin per env and step, for TASKS
 	$(BIN)/python -m envs.pair_count --tasks $(TASKS)

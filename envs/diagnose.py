@@ -227,7 +227,8 @@ def main(argv=None) -> int:
     for k, task_id in enumerate(ids, 1):
         t0 = time.perf_counter()
         env = make_env([get_task(task_id, args.automate_dir)], config)
-        rows = diagnose(env, *rollout_for_diagnosis(env, 0, args.episodes, args.seed))
+        final, (spin, active) = rollout_for_diagnosis(env, 0, args.episodes, args.seed)
+        rows = diagnose(env, final, spin, active)
         tables.append(format_task(task_id, rows))
         result[task_id] = [asdict(r) for r in rows]
         print(tables[-1] + "\n", flush=True)

@@ -406,17 +406,20 @@ class InsertionEnv(Env):
                 m.geom(f"socket_piece{k}").id for k in range(self.layout.num_socket_pieces)
             ),
         )
-        self.path_interference = np.array(
+        num_slots = self.layout.num_socket_pieces
+        self.socket_erosion = np.array(
             [
-                scene.path_interference(mm, t) if config.physics.allow_path_interference else 0.0
+                scene.clearance_erosion(mm, t, num_slots)
+                if config.physics.restore_clearance
+                else np.zeros(num_slots)
                 for mm, t in zip(self.mj_models, self.tasks, strict=True)
             ]
-        )
+        )  # (tasks, socket slots) m
         socket_geoms = self.index.socket_geoms
         self.bank = ModelBank(
             [
-                scene.allow_interference(mjx.put_model(mm, impl=config.impl), socket_geoms, depth)
-                for mm, depth in zip(self.mj_models, self.path_interference, strict=True)
+                scene.erode_socket(mjx.put_model(mm, impl=config.impl), socket_geoms, depths)
+                for mm, depths in zip(self.mj_models, self.socket_erosion, strict=True)
             ]
         )
         arrays = [_task_arrays(t, config) for t in self.tasks]

@@ -17,6 +17,7 @@ Physics options (see PHYSICS_NOTES for the measurements behind them) live in the
 (`config.sim_dt`, `config.physics`), defaulted here by `default_physics_config()`.
 """
 
+import copy
 import dataclasses
 import functools
 import math
@@ -86,10 +87,12 @@ def default_physics_config() -> ml_collections.ConfigDict:
     cfg.contact_solref = (0.01, 1.0)  # timeconst, dampratio of plug contacts
     cfg.contact_solimp = (0.99, 0.999, 0.001, 0.5, 2.0)
     cfg.margin = 0.0
-    # Plug-socket contacts push only beyond the pieces' overlap along the insertion path
-    # (`path_interference`; 0 on the procedural set, up to 0.2 mm on AutoMate's decomposed
-    # parts, which would otherwise be press fits), as if the pieces were that much smaller.
-    cfg.allow_path_interference = True
+    # Each socket piece nearer the plug's straight insertion path than the task's clearance (a
+    # convex decomposition's hulls bulge into the gap, on AutoMate parts up to 0.2 mm past the
+    # plug's surface) is eroded by the difference: its plug contacts push only beyond that
+    # depth, so the socket keeps at least the real part's clearance along the path
+    # (`piece_clearances`; nothing changes on the procedural set). Off: the pieces as decomposed.
+    cfg.restore_clearance = True
     # Contacts kept per step (the deepest), whatever the number of candidate piece pairs: bounds
     # the constraint solver's size for task sets with many pieces (-1: keep all).
     cfg.max_contact_points = 32
@@ -436,18 +439,60 @@ def path_interference(mj_model: mujoco.MjModel, task: Task, lifts: int = 64) -> 
     return deepest if deepest > INTERFERENCE_FLOOR else 0.0
 
 
-def allow_interference(model: mjx.Model, socket_geoms: Sequence[int], depth: float) -> mjx.Model:
-    """`model` whose plug-socket contacts start pushing at `depth` m of penetration, not 0.
+def piece_clearances(mj_model: mujoco.MjModel, task: Task, lifts: int = 64) -> np.ndarray:
+    """Per socket piece of the task (in slot order): its least distance (m; negative: overlap)
+    to the plug at its assembled orientation at `lifts` heights from `task.clearance` above
+    fully inserted to `task.insertion_depth` above, by MuJoCo's collision with a margin of
+    twice the clearance; pieces never that near read twice the clearance.
+
+    The path starts one clearance up so the seat, which the assembled plug touches by design,
+    keeps its distance there (the clearance).
+    """
+    m = copy.deepcopy(mj_model)
+    reach = 2.0 * float(task.clearance)
+    socket_geoms = [m.geom(f"socket_piece{k}").id for k in range(len(task.socket_pieces))]
+    m.geom_margin[socket_geoms] = reach
+    d = mujoco.MjData(m)
+    plug = m.body(PLUG_BODY)
+    socket = m.body(SOCKET_BODY)
+    qpos = int(m.jnt_qposadr[plug.jntadr[0]])
+    mocap = int(m.body_mocapid[socket.id])
+    slot = {g: k for k, g in enumerate(socket_geoms)}
+    nearest = np.full(len(socket_geoms), reach)
+    for lift in np.linspace(float(task.clearance), float(task.insertion_depth), lifts):
+        d.qpos[qpos : qpos + 7] = [*(d.mocap_pos[mocap] + [0.0, 0.0, lift]), *d.mocap_quat[mocap]]
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        for c in d.contact[: d.ncon]:
+            bodies = {int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])}
+            k = slot.get(int(c.geom1), slot.get(int(c.geom2)))
+            if bodies == {plug.id, socket.id} and k is not None:
+                nearest[k] = min(nearest[k], float(c.dist))
+    return nearest
+
+
+def clearance_erosion(mj_model: mujoco.MjModel, task: Task, num_slots: int) -> np.ndarray:
+    """(num_slots,) m each socket piece slot is eroded so it keeps the task's clearance from
+    the insertion path (`piece_clearances`); 0 for spare slots and below INTERFERENCE_FLOOR."""
+    erosion = np.zeros(num_slots)
+    short = float(task.clearance) - piece_clearances(mj_model, task)
+    erosion[: len(short)] = np.where(short > INTERFERENCE_FLOOR, short, 0.0)
+    return erosion
+
+
+def erode_socket(model: mjx.Model, socket_geoms: Sequence[int], depths: np.ndarray) -> mjx.Model:
+    """`model` whose contacts with socket piece k (geom `socket_geoms[k]`) start pushing at
+    `depths[k]` m of penetration, not 0.
 
     MJX subtracts a contact's margin (the sum of its geoms') from its distance wherever the
-    constraint uses it, so a margin of -depth on the socket pieces (the plug's other contacts,
-    with the table, keep theirs) acts as though the pieces were eroded by `depth`. MJX refuses
+    constraint uses it, so a margin of -depth on a socket piece (the plug's other contacts,
+    with the table, keep theirs) acts as though the piece were eroded by `depth`. MJX refuses
     nonzero mesh margins when it converts a model, so the margin is set on the converted one.
     """
-    if depth == 0.0:
+    if not np.any(depths):
         return model
     margin = np.array(model.geom_margin)
-    margin[list(socket_geoms)] -= depth
+    margin[list(socket_geoms)] -= depths
     return model.replace(geom_margin=margin)
 
 
