@@ -1,7 +1,8 @@
 """Why a policy's insertions fail: `python -m envs.diagnose --tasks IDS --episodes 8`.
 
 Rolls out episodes of one task at a time (the scripted insertion unless told otherwise) and
-names each episode's outcome from its final state: inserted; NaN (the physics blew up);
+names each episode's outcome from its final state: inserted (or inserted, then NaN or out of
+the hole: the success is latched, the physics went on); NaN (the physics blew up);
 slipped (the fingertip left its grasp pose on the plug); on the table; tilted; on the
 socket's rim (or off its axis, touching nothing); jammed short of the goal while touching the
 socket; or hovering above it. With it come the numbers behind the name (height above the
@@ -50,18 +51,23 @@ def classify(
     finite: bool,
     slip: float,
     contact_counts: dict,
+    height: float,
     lateral: float,
     tilt_deg: float,
+    depth_tol: float,
     lateral_tol: float,
 ) -> str:
     """The outcome's name from an episode's end: the first of the checks below that holds.
-    An aligned, upright plug that did not succeed is short of the goal: jammed if it touches
-    the socket, else hovering.
+    A latched success whose plug is no longer inserted at the end (NaN, or out of the hole)
+    says so. An aligned, upright plug that did not succeed is short of the goal: jammed if it
+    touches the socket, else hovering.
 
-    contact_counts: {pair kind: active contacts}; slip, lateral and lateral_tol in m.
+    contact_counts: {pair kind: active contacts}; slip, height, lateral and the tolerances in m.
     """
     if success:
-        return "inserted"
+        if not finite:
+            return "inserted, then nan"
+        return "inserted" if height < depth_tol and lateral < lateral_tol else "inserted, then out"
     if not finite:
         return "nan"
     if slip > SLIP_LIMIT:
@@ -144,6 +150,7 @@ def diagnose(env, state, spin, active) -> list:
     dist = np.asarray(contact.dist)
     is_active = dist < np.asarray(contact.includemargin)
     success = np.asarray(state.metrics["success"]) > 0
+    cfg = env.config.success
 
     out = []
     for e in range(len(task_index)):
@@ -153,15 +160,19 @@ def diagnose(env, state, spin, active) -> list:
             deepest = float(-dist[e][sel].min()) * 1000 if sel.any() else 0.0
             contacts[name] = [int(sel.sum()), round(deepest, 3)]
         lateral = float(np.linalg.norm(rel[e, :2]))
-        lateral_tol = env.config.success.lateral_tolerance + env.tasks[task_index[e]].clearance
+        task = env.tasks[task_index[e]]
+        lateral_tol = cfg.lateral_tolerance + task.clearance
+        depth_tol = min(cfg.depth_fraction * task.insertion_depth, cfg.max_depth_tolerance)
         peak_step = int(np.argmax(np.where(np.isfinite(spin[:, e]), spin[:, e], np.inf)))
         outcome = classify(
             bool(success[e]),
             bool(finite[e]),
             float(slip[e]),
             {k: v[0] for k, v in contacts.items()},
+            float(rel[e, 2]),
             lateral,
             float(tilt[e]),
+            depth_tol,
             lateral_tol,
         )
         out.append(

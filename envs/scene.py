@@ -72,6 +72,18 @@ Proxy runs in MuJoCo C (float64; same scene, same impedance controller and scrip
   residual overlap; 0 on every procedural task). With stiff contacts that is a press fit: on
   01029 (0.16 mm) the scripted insertion stopped on the hole's mouth in 4/4 episodes; with the
   socket pieces' MJX margin at -0.16 mm, 4/4 went in.
+- restore_clearance (2026-12-18, replaces the above): one erosion for all pieces left the piece
+  that set it with no clearance at all. On 01053 (one of 10 socket pieces 0.13 mm into the path,
+  the others 0.67 mm or more from it; clearance 0.59 mm) 4/8 scripted plugs stopped on that
+  piece's top face at the mouth, 0.04-0.2 mm off the axis; a further 0.1 mm for all pieces still
+  left 3/8 short. Eroding each piece to the task's clearance: 8/8 in (`python -m envs.diagnose`).
+- Newton iterations 8 (2026-12-18): at 4, seated plugs of many-piece AutoMate tasks blew up
+  under the scripted 5 N push (01053, 10 x 10 pieces: 2 of 8 thrown out of the hole at up to
+  286 rad/s; 00470, 14 x 31: 3/8 NaN, 2 tilted over at 500-600 rad/s, and the socket erosion
+  alone left 4 of 8 blown up); at 8 both 8/8 in and at rest (peak spin under 1.1 rad/s). The
+  solver stops at its tolerance, so easy steps cost the same: the 117 procedural rates were all
+  unchanged (8 episodes each, 240 s vs 222 s), random actions on the 2-core CPU 4,022 vs 3,356
+  physics steps/s (batch 128; this machine's noise is about that size).
 """
 
 
@@ -79,7 +91,7 @@ def default_physics_config() -> ml_collections.ConfigDict:
     """Solver options of the scene; `sim_dt` (the timestep) sits in the env config."""
     cfg = ml_collections.ConfigDict()
     cfg.solver = "newton"  # newton | cg
-    cfg.iterations = 4
+    cfg.iterations = 8  # 4 let many-piece AutoMate plugs blow up once seated (PHYSICS_NOTES)
     cfg.ls_iterations = 8
     cfg.cone = "pyramidal"  # pyramidal | elliptic
     cfg.impratio = 1.0

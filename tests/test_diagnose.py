@@ -7,13 +7,21 @@ from envs import diagnose
 TOL = 0.0025  # m: lateral tolerance of a 0.5 mm-clearance task
 
 
-def _classify(success=False, finite=True, slip=0.0, socket=0, table=0, lateral=0.0, tilt=0.0):
+DEPTH_TOL = 0.001  # m: depth tolerance of a 10 mm-deep task
+
+
+def _classify(
+    success=False, finite=True, slip=0.0, socket=0, table=0, height=0.0, lateral=0.0, tilt=0.0
+):
     counts = {"plug-socket": socket, "plug-table": table, "plug-pad": 0}
-    return diagnose.classify(success, finite, slip, counts, lateral, tilt, TOL)
+    return diagnose.classify(success, finite, slip, counts, height, lateral, tilt, DEPTH_TOL, TOL)
 
 
 def test_outcomes_by_hand():
-    assert _classify(success=True, finite=False) == "inserted"  # latched before a blow-up
+    assert _classify(success=True, height=0.0005, lateral=0.001) == "inserted"
+    assert _classify(success=True, finite=False) == "inserted, then nan"  # latched, then blew up
+    assert _classify(success=True, height=0.05) == "inserted, then out"
+    assert _classify(success=True, lateral=0.01) == "inserted, then out"
     assert _classify(finite=False) == "nan"
     assert _classify(slip=0.004, table=3) == "slipped"
     assert _classify(slip=0.002, table=3) == "on table"
@@ -21,8 +29,8 @@ def test_outcomes_by_hand():
     assert _classify(socket=3, tilt=7.0) == "tilted"
     assert _classify(socket=3, lateral=0.004) == "on the rim"
     assert _classify(lateral=0.004) == "off axis"
-    assert _classify(socket=4, lateral=0.001, tilt=1.0) == "jammed"
-    assert _classify(lateral=0.001) == "hovering"
+    assert _classify(socket=4, height=0.01, lateral=0.001, tilt=1.0) == "jammed"
+    assert _classify(height=0.01, lateral=0.001) == "hovering"
 
 
 def test_pair_kinds_of_contacts():

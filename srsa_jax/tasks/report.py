@@ -152,9 +152,10 @@ def render_markdown(rows: list[dict], sources: list[str], seconds: float, worker
         "Hulls that cross the path are rebuilt from the real surface samples they hold",
         "(srsa_jax.tasks.carve): split by the face of the other part's sweep, thickened away",
         f"from it, merged back while they stay clear. A task passes at or under {TOLERANCE_MM} mm",
-        "of both overlap and hole opening. The overlap left is a press fit in the physics; the",
-        "env measures it per task with MuJoCo's collision (envs.scene.path_interference) and",
-        "lets plug-socket contacts push only beyond it (physics.allow_path_interference).",
+        "of both overlap and hole opening. The overlap left would be a press fit in the physics;",
+        "the env measures each socket piece's distance to the insertion path with MuJoCo's",
+        "collision (envs.scene.piece_clearances) and erodes the pieces nearer than the task's",
+        "clearance by the difference (physics.restore_clearance).",
         "",
     ]
     for source in sources:
