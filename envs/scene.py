@@ -425,29 +425,36 @@ def build_scene(
         raise SrsaError(f"task {task.id}: scene does not compile ({err})") from err
 
 
-def path_interference(mj_model: mujoco.MjModel, task: Task, lifts: int = 64) -> float:
-    """Deepest plug-socket penetration (m, >= 0) with the plug at its assembled orientation at
-    `lifts` heights from fully inserted (the assembled pose is the identity in the socket frame)
-    to `task.insertion_depth` above, by MuJoCo's own collision of the scene's convex pieces.
-
-    Real parts slide along that path with clearance; convex pieces that overlap on it (coacd's
-    hulls and the carving's tolerance on AutoMate parts, up to ~0.2 mm) make a press fit of it,
-    which stiff contacts and friction turn into a wall at the hole's mouth.
-    """
+def _path_contacts(mj_model: mujoco.MjModel, lifts: np.ndarray):
+    """Yields, at each lift (m) of the plug above fully inserted at its assembled orientation
+    (the identity in the socket frame), MuJoCo's plug-socket contacts: (socket geom, dist)."""
     d = mujoco.MjData(mj_model)
     plug = mj_model.body(PLUG_BODY)
     socket = mj_model.body(SOCKET_BODY)
     qpos = int(mj_model.jnt_qposadr[plug.jntadr[0]])
     mocap = int(mj_model.body_mocapid[socket.id])
-    deepest = 0.0
-    for lift in np.linspace(0.0, float(task.insertion_depth), lifts):
+    for lift in lifts:
         d.qpos[qpos : qpos + 7] = [*(d.mocap_pos[mocap] + [0.0, 0.0, lift]), *d.mocap_quat[mocap]]
         mujoco.mj_kinematics(mj_model, d)
         mujoco.mj_collision(mj_model, d)
         for c in d.contact[: d.ncon]:
-            bodies = {int(mj_model.geom_bodyid[c.geom1]), int(mj_model.geom_bodyid[c.geom2])}
-            if bodies == {plug.id, socket.id}:
-                deepest = max(deepest, -float(c.dist))
+            g1, g2 = int(c.geom1), int(c.geom2)
+            bodies = (int(mj_model.geom_bodyid[g1]), int(mj_model.geom_bodyid[g2]))
+            if set(bodies) == {plug.id, socket.id}:
+                yield (g1 if bodies[0] == socket.id else g2), float(c.dist)
+
+
+def path_interference(mj_model: mujoco.MjModel, task: Task, lifts: int = 64) -> float:
+    """Deepest plug-socket penetration (m, >= 0) with the plug at its assembled orientation at
+    `lifts` heights from fully inserted to `task.insertion_depth` above, by MuJoCo's own
+    collision of the scene's convex pieces.
+
+    Real parts slide along that path with clearance; convex pieces that overlap on it (coacd's
+    hulls and the carving's tolerance on AutoMate parts, up to ~0.2 mm) make a press fit of it,
+    which stiff contacts and friction turn into a wall at the hole's mouth.
+    """
+    path = _path_contacts(mj_model, np.linspace(0.0, float(task.insertion_depth), lifts))
+    deepest = max((-dist for _, dist in path), default=0.0)
     return deepest if deepest > INTERFERENCE_FLOOR else 0.0
 
 
@@ -464,22 +471,12 @@ def piece_clearances(mj_model: mujoco.MjModel, task: Task, lifts: int = 64) -> n
     reach = 2.0 * float(task.clearance)
     socket_geoms = [m.geom(f"socket_piece{k}").id for k in range(len(task.socket_pieces))]
     m.geom_margin[socket_geoms] = reach
-    d = mujoco.MjData(m)
-    plug = m.body(PLUG_BODY)
-    socket = m.body(SOCKET_BODY)
-    qpos = int(m.jnt_qposadr[plug.jntadr[0]])
-    mocap = int(m.body_mocapid[socket.id])
     slot = {g: k for k, g in enumerate(socket_geoms)}
     nearest = np.full(len(socket_geoms), reach)
-    for lift in np.linspace(float(task.clearance), float(task.insertion_depth), lifts):
-        d.qpos[qpos : qpos + 7] = [*(d.mocap_pos[mocap] + [0.0, 0.0, lift]), *d.mocap_quat[mocap]]
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_collision(m, d)
-        for c in d.contact[: d.ncon]:
-            bodies = {int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])}
-            k = slot.get(int(c.geom1), slot.get(int(c.geom2)))
-            if bodies == {plug.id, socket.id} and k is not None:
-                nearest[k] = min(nearest[k], float(c.dist))
+    path = np.linspace(float(task.clearance), float(task.insertion_depth), lifts)
+    for geom, dist in _path_contacts(m, path):
+        if geom in slot:
+            nearest[slot[geom]] = min(nearest[slot[geom]], dist)
     return nearest
 
 
