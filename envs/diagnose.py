@@ -25,6 +25,7 @@ import numpy as np
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computation)
 from envs import controller as ctl
 from envs import panda, scene
+from envs.insertion import success_tolerances
 from envs.pair_count import active_contacts
 from envs.scripted import scripted_insertion_action
 
@@ -133,12 +134,13 @@ def diagnose(env, state, spin, active) -> list:
     traces `spin` and `active` (T, B), as `rollout_for_diagnosis` returns them."""
     d = state.pipeline_state
     plug_pos, plug_quat = jax.vmap(env.plug_pose)(d)
-    s_pos, s_quat = state.info["socket_pos"], state.info["socket_quat"]
-    rel = ctl.quat_rotate(ctl.quat_conj(s_quat), plug_pos - s_pos)  # (B, 3) socket frame
+    s_quat = state.info["socket_quat"]
     rel_quat = ctl.quat_mul(ctl.quat_conj(s_quat), plug_quat)
-    plug_z = ctl.quat_rotate(rel_quat, jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), rel.shape))
+    plug_z = ctl.quat_rotate(rel_quat, jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), plug_pos.shape))
     tilt = np.degrees(np.arccos(np.clip(np.asarray(plug_z[:, 2]), -1.0, 1.0)))
-    rel, spin, active = np.asarray(rel), np.asarray(spin), np.asarray(active)
+    height = np.asarray(state.metrics["plug_height"])  # the env's own, in the socket frame
+    lateral = np.asarray(state.metrics["plug_lateral_error"])
+    spin, active = np.asarray(spin), np.asarray(active)
     finite = np.isfinite(np.asarray(d.qpos)).all(-1)
     task_index = np.asarray(state.info["task_index"])
     ft_pos = d.site_xpos[:, env.index.robot.fingertip_site]
@@ -150,7 +152,13 @@ def diagnose(env, state, spin, active) -> list:
     dist = np.asarray(contact.dist)
     is_active = dist < np.asarray(contact.includemargin)
     success = np.asarray(state.metrics["success"]) > 0
-    cfg = env.config.success
+    td = env.task_data
+    depth_tol, lateral_tol = (
+        np.asarray(t)
+        for t in success_tolerances(
+            env.config.success, td.insertion_depth[task_index], td.clearance[task_index]
+        )
+    )
 
     out = []
     for e in range(len(task_index)):
@@ -159,27 +167,23 @@ def diagnose(env, state, spin, active) -> list:
             sel = is_active[e] & (kind[e] == i)
             deepest = float(-dist[e][sel].min()) * 1000 if sel.any() else 0.0
             contacts[name] = [int(sel.sum()), round(deepest, 3)]
-        lateral = float(np.linalg.norm(rel[e, :2]))
-        task = env.tasks[task_index[e]]
-        lateral_tol = cfg.lateral_tolerance + task.clearance
-        depth_tol = min(cfg.depth_fraction * task.insertion_depth, cfg.max_depth_tolerance)
         peak_step = int(np.argmax(np.where(np.isfinite(spin[:, e]), spin[:, e], np.inf)))
         outcome = classify(
             bool(success[e]),
             bool(finite[e]),
             float(slip[e]),
             {k: v[0] for k, v in contacts.items()},
-            float(rel[e, 2]),
-            lateral,
+            float(height[e]),
+            float(lateral[e]),
             float(tilt[e]),
-            depth_tol,
-            lateral_tol,
+            float(depth_tol[e]),
+            float(lateral_tol[e]),
         )
         out.append(
             EpisodeDiagnosis(
                 outcome=outcome,
-                height_mm=round(float(rel[e, 2]) * 1000, 3),
-                lateral_mm=round(lateral * 1000, 3),
+                height_mm=round(float(height[e]) * 1000, 3),
+                lateral_mm=round(float(lateral[e]) * 1000, 3),
                 tilt_deg=round(float(tilt[e]), 2),
                 slip_mm=round(float(slip[e]) * 1000, 3),
                 peak_angular_speed=round(float(spin[peak_step, e]), 2),

@@ -362,6 +362,15 @@ def _repeat_last(x, size, axis):
 # ----------------------------------------------------------------------------- the env
 
 
+def success_tolerances(success_cfg, insertion_depth, clearance):
+    """(depth, lateral) tolerances (m) of success for a task of that depth and clearance: the
+    plug within them of its assembled pose, along and across the socket axis."""
+    depth = jnp.minimum(
+        success_cfg.depth_fraction * insertion_depth, success_cfg.max_depth_tolerance
+    )
+    return depth, success_cfg.lateral_tolerance + clearance
+
+
 @dataclasses.dataclass(frozen=True)
 class SceneIndex:
     """Static ids into the scene's model."""
@@ -662,11 +671,8 @@ class InsertionEnv(Env):
         s_pos, s_quat = info["socket_pos"], info["socket_quat"]
         # Goal plug pose = socket pose (assembled plug pose is the identity in the socket frame).
         rel = ctl.quat_rotate(ctl.quat_conj(s_quat), plug_pos - s_pos)
-        depth_tol = jnp.minimum(
-            cfg.success.depth_fraction * td.insertion_depth, cfg.success.max_depth_tolerance
-        )
+        depth_tol, lateral_tol = success_tolerances(cfg.success, td.insertion_depth, td.clearance)
         lateral = jnp.linalg.norm(rel[:2])
-        lateral_tol = cfg.success.lateral_tolerance + td.clearance
         success = ((rel[2] < depth_tol) & (lateral < lateral_tol)).astype(jnp.float32)
 
         def world(points, pos, quat):
