@@ -18,6 +18,7 @@ LIBRARY ?= library
 POLICY ?= $(OUT)
 EPISODES ?= 100
 EXPERIMENT_PRESET ?= smoke
+PER_TASK ?=
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
 	features experiments bench-env bench-train bench-matrix bench-scaling scripted-table decomposition-report \
@@ -78,11 +79,11 @@ bench-matrix:
 bench-scaling:  ## learner and transfer-matrix throughput on 1, 2, 4, 8 local GPUs
 	$(BIN)/python -m srsa_jax.scaling_bench --markdown scaling.md
 
-scripted-table:  ## scripted insertion success per task of TASKS
-	$(BIN)/python -m envs.scripted --tasks $(TASKS) --episodes 16
+scripted-table:  ## scripted insertion success per task of TASKS [PER_TASK=1: one env a task, for AutoMate]
+	$(BIN)/python -m envs.scripted --tasks $(TASKS) --episodes 16 $(if $(PER_TASK),--per-task)
 
-diagnose:  ## why scripted insertions of TASKS fail: each episode's outcome, plug spin, contacts
-	$(BIN)/python -m envs.diagnose --tasks $(TASKS) --episodes 8
+diagnose:  ## why scripted insertions of TASKS fail: each episode's outcome, plug spin, contacts [PER_TASK=1]
+	$(BIN)/python -m envs.diagnose --tasks $(TASKS) --episodes 8 $(if $(PER_TASK),--per-task)
 
 pair-count:  ## plug x socket pairs within their contact margin per env and step, for TASKS
 	$(BIN)/python -m envs.pair_count --tasks $(TASKS)

@@ -1,15 +1,17 @@
 """Why a policy's insertions fail: `python -m envs.diagnose --tasks IDS --episodes 8`.
 
-Rolls out episodes of one task at a time (the scripted insertion unless told otherwise) and
-names each episode's outcome from its final state: inserted (or inserted, then NaN or out of
-the hole: the success is latched, the physics went on); NaN (the physics blew up);
-slipped (the fingertip left its grasp pose on the plug); on the table; tilted; on the
-socket's rim (or off its axis, touching nothing); jammed short of the goal while touching the
-socket; or hovering above it. With it come the numbers behind the name (height above the
-goal, lateral error, tilt, slip) and the plug's peak angular speed with the step it came at:
-tens of rad/s within a step is a blow-up, the contact solver pushing the plug out of a wedge.
-The contacts active at the end are counted by what they touch (plug-socket, plug-table,
-plug-pad: the pads touch the plug only under the friction grasp) with the deepest penetration.
+Replays the episodes of the scripted table (`envs.scripted`, same seeds and batches: all tasks
+in one env, or one env a task with `--per-task`; the scripted insertion unless told otherwise)
+and names each episode's outcome from its final state: inserted (or inserted, then NaN or out
+of the hole: the success is latched, the physics went on); NaN (the physics blew up); slipped
+(the fingertip left its grasp pose on the plug); on the table; tilted; on the socket's rim
+(off its axis or not yet in the hole); off its axis touching nothing; jammed inside the hole
+short of the goal; or hovering above it. With it come the numbers behind the name (height
+above the goal, lateral error, tilt, slip) and the plug's peak angular speed with the step it
+came at: tens of rad/s within a step is a blow-up, the contact solver pushing the plug out of
+a wedge. The contacts active at the end are counted by what they touch (plug-socket,
+plug-table, plug-pad: the pads touch the plug only under the friction grasp) with the deepest
+penetration.
 """
 
 import argparse
@@ -27,7 +29,7 @@ from envs import controller as ctl
 from envs import panda, scene
 from envs.insertion import success_tolerances
 from envs.pair_count import active_contacts
-from envs.scripted import scripted_insertion_action
+from envs.scripted import episode_batches, episode_runner
 
 TILT_LIMIT_DEG = 5.0  # a plug tilted beyond this in the socket frame was knocked over
 SLIP_LIMIT = 0.003  # m: a fingertip this far from its grasp pose on the plug lost its grasp
@@ -55,15 +57,18 @@ def classify(
     height: float,
     lateral: float,
     tilt_deg: float,
+    depth: float,
     depth_tol: float,
     lateral_tol: float,
 ) -> str:
     """The outcome's name from an episode's end: the first of the checks below that holds.
     A latched success whose plug is no longer inserted at the end (NaN, or out of the hole)
-    says so. An aligned, upright plug that did not succeed is short of the goal: jammed if it
-    touches the socket, else hovering.
+    says so. A plug touching the socket is on its rim while off the axis or not yet in the hole
+    (within `depth_tol` of the mouth, `depth` above the goal), else jammed inside it; one
+    touching nothing is off axis or hovering.
 
-    contact_counts: {pair kind: active contacts}; slip, height, lateral and the tolerances in m.
+    contact_counts: {pair kind: active contacts}; slip, height, lateral, depth and the
+    tolerances in m.
     """
     if success:
         if not finite:
@@ -77,10 +82,10 @@ def classify(
         return "on table"
     if tilt_deg > TILT_LIMIT_DEG:
         return "tilted"
-    touching = contact_counts.get("plug-socket", 0) > 0
-    if lateral >= lateral_tol:
-        return "on the rim" if touching else "off axis"
-    return "jammed" if touching else "hovering"
+    off_axis = lateral >= lateral_tol
+    if contact_counts.get("plug-socket", 0) > 0:
+        return "on the rim" if off_axis or height > depth - depth_tol else "jammed"
+    return "off axis" if off_axis else "hovering"
 
 
 def geom_kinds(env) -> np.ndarray:
@@ -110,28 +115,28 @@ def plug_spin(env, d) -> jax.Array:
     return jnp.linalg.norm(d.qvel[..., dof + 3 : dof + 6], axis=-1)
 
 
-def rollout_for_diagnosis(env, task_index: int, episodes: int, seed: int, policy=None):
-    """The final state of `episodes` episodes of one task and two per-step traces (T, B): the
-    plug's angular speed and the active contacts."""
-    policy = policy or scripted_insertion_action
+def _diagnosis_trace(env, state):
+    """What the diagnosis needs of every policy step: the plug's spin and the active contacts."""
+    d = state.pipeline_state
+    return plug_spin(env, d), jax.vmap(active_contacts)(d)
 
-    @jax.jit
-    def run(keys):
-        state = jax.vmap(env.reset_task, in_axes=(0, None))(keys, task_index)
 
-        def body(state, _):
-            state = jax.vmap(env.step)(state, policy(env, state))
-            d = state.pipeline_state
-            return state, (plug_spin(env, d), jax.vmap(active_contacts)(d))
-
-        return jax.lax.scan(body, state, None, length=env.config.episode_length)
-
-    return run(jax.random.split(jax.random.PRNGKey(seed), episodes))
+def diagnose_tasks(env, episodes: int, seed: int, batch_size: int, policy=None) -> dict:
+    """{task id: [EpisodeDiagnosis] x episodes} of every task of `env`, one compile for all:
+    the episodes and seeds of `envs.scripted.insertion_success_table` with the same batch."""
+    run = episode_runner(env, _diagnosis_trace, policy)
+    rows = {t: [] for t in env.task_ids}
+    for batch in episode_batches(env.num_tasks, episodes, batch_size):
+        final, (spin, active) = run(batch.keys(seed), jnp.asarray(batch.task_indices))
+        found = diagnose(env, final, spin, active)
+        for k, r in zip(batch.task_indices[: batch.episodes], found, strict=False):
+            rows[env.task_ids[k]].append(r)
+    return rows
 
 
 def diagnose(env, state, spin, active) -> list:
     """EpisodeDiagnosis of each episode of a batch from its final `state` (B envs) and its
-    traces `spin` and `active` (T, B), as `rollout_for_diagnosis` returns them."""
+    traces `spin` and `active` (T, B), as `_diagnosis_trace` records them."""
     d = state.pipeline_state
     plug_pos, plug_quat = jax.vmap(env.plug_pose)(d)
     s_quat = state.info["socket_quat"]
@@ -176,6 +181,7 @@ def diagnose(env, state, spin, active) -> list:
             float(height[e]),
             float(lateral[e]),
             float(tilt[e]),
+            float(td.insertion_depth[task_index[e]]),
             float(depth_tol[e]),
             float(lateral_tol[e]),
         )
@@ -229,6 +235,11 @@ def main(argv=None) -> int:
     parser.add_argument("--tasks", required=True, help="task set or comma-separated ids")
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--batch", type=int, default=0, help="envs a call (0: all episodes)")
+    parser.add_argument(
+        "--per-task", action="store_true",
+        help="one env and compile per task (AutoMate tasks on a CPU), as envs.scripted --per-task",
+    )  # fmt: skip
     parser.add_argument("--automate-dir", default=None)
     parser.add_argument("--out", default=None, help="write the tables and a JSON file here")
     parser.add_argument(
@@ -238,17 +249,23 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     config = apply_overrides(default_config(), args.set)
     ids = task_set(args.tasks, args.automate_dir)
+    groups = [[t] for t in ids] if args.per_task else [ids]
     tables, result = [], {"episodes": args.episodes, "seed": args.seed, "overrides": args.set}
-    for k, task_id in enumerate(ids, 1):
-        t0 = time.perf_counter()
-        env = make_env([get_task(task_id, args.automate_dir)], config)
-        final, (spin, active) = rollout_for_diagnosis(env, 0, args.episodes, args.seed)
-        rows = diagnose(env, final, spin, active)
-        tables.append(format_task(task_id, rows))
-        result[task_id] = [asdict(r) for r in rows]
-        print(tables[-1] + "\n", flush=True)
-        print(f"task {k}/{len(ids)}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-        if args.out:  # after each task, so a stopped run keeps the tasks it finished
+    t0 = time.perf_counter()
+    for group in groups:
+        env = make_env([get_task(t, args.automate_dir) for t in group], config)
+        batch = args.batch or len(group) * args.episodes
+        for task_id, rows in diagnose_tasks(env, args.episodes, args.seed, batch).items():
+            tables.append(format_task(task_id, rows))
+            result[task_id] = [asdict(r) for r in rows]
+            print(tables[-1] + "\n", flush=True)
+        elapsed = time.perf_counter() - t0
+        left = elapsed / len(tables) * (len(ids) - len(tables))
+        print(
+            f"{len(tables)}/{len(ids)} tasks: {elapsed:.0f} s, about {left:.0f} s left",
+            file=sys.stderr,
+        )
+        if args.out:  # after each env, so a stopped per-task run keeps the tasks it finished
             atomic_write_text(args.out, "\n\n".join(tables) + "\n")
             atomic_write_text(args.out + ".json", json.dumps(result, indent=1) + "\n")
     return 0

@@ -13,6 +13,7 @@ plug slides into the chamfer-free hole.
 
 import sys
 import time
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
@@ -43,36 +44,56 @@ def scripted_insertion_action(
     return jnp.clip(action, -1.0, 1.0)
 
 
-def rollout_scripted(env, task_indices, seed: int):
-    """Final states and per-step success (T, B) of scripted episodes, one per entry of
-    `task_indices` (B,), all at once."""
-    task_indices = jnp.asarray(task_indices, dtype=jnp.int32)
-    keys = jax.random.split(jax.random.PRNGKey(seed), task_indices.shape[0])
-    return _runner(env)(keys, task_indices)
-
-
 _RUNNERS = {}
 
 
-def _runner(env):
-    if id(env) in _RUNNERS:
-        return _RUNNERS[id(env)][1]
+def episode_runner(env, record, policy=None):
+    """A jitted `run(keys (B, 2), task_indices (B,))`: B episodes of `policy(env, state)` (the
+    scripted insertion by default), env e of task task_indices[e] reset from keys[e]; returns
+    the final states and `record(env, state)` after every policy step, stacked (T, B, ...)."""
+    policy = policy or scripted_insertion_action
     reset = jax.vmap(env.reset_task)
     step = jax.vmap(env.step)
 
     @jax.jit
     def run(keys, task_indices):
-        state = reset(keys, task_indices)
-
         def body(state, _):
-            state = step(state, scripted_insertion_action(env, state))
-            return state, state.metrics["success"]
+            state = step(state, policy(env, state))
+            return state, record(env, state)
 
-        state, success = jax.lax.scan(body, state, None, length=env.config.episode_length)
-        return state, success
+        return jax.lax.scan(body, reset(keys, task_indices), None, length=env.config.episode_length)
 
-    _RUNNERS[id(env)] = (env, run)  # keeps env alive so its id is not reused
     return run
+
+
+def _runner(env):
+    if id(env) not in _RUNNERS:  # keeps env alive so its id is not reused
+        _RUNNERS[id(env)] = (env, episode_runner(env, lambda env, state: state.metrics["success"]))
+    return _RUNNERS[id(env)][1]
+
+
+@dataclass(frozen=True)
+class EpisodeBatch:
+    seed_offset: int  # the call's keys are split from PRNGKey(seed + seed_offset)
+    task_indices: np.ndarray  # (envs a call,) the task of each env; padding repeats task 0
+    episodes: int  # the first this many envs are real episodes, the rest padding
+
+    def keys(self, seed: int) -> jax.Array:
+        return jax.random.split(jax.random.PRNGKey(seed + self.seed_offset), len(self.task_indices))
+
+
+def episode_batches(num_tasks: int, episodes: int, batch_size: int) -> list[EpisodeBatch]:
+    """`episodes` episodes of each task, task by task, in calls of `batch_size` envs (fewer if
+    that is all there are); the last call padded so every call has the same shape. Every tool
+    that replays the scripted table's episodes (envs.diagnose) takes them from here."""
+    order = np.repeat(np.arange(num_tasks, dtype=np.int32), episodes)
+    size = min(batch_size, len(order))
+    out = []
+    for start in range(0, len(order), size):
+        chunk = order[start : start + size]
+        padded = np.concatenate([chunk, np.zeros(size - len(chunk), dtype=chunk.dtype)])
+        out.append(EpisodeBatch(start, padded, len(chunk)))
+    return out
 
 
 def insertion_success_table(
@@ -115,27 +136,24 @@ def insertion_success_table(
                 )
         return rates
     env = make_env(list(task_ids), config)
-    order = np.repeat(np.arange(env.num_tasks), episodes)
+    batches = episode_batches(env.num_tasks, episodes, batch_size)
     successes = []
     t0 = time.perf_counter()
-    starts = range(0, len(order), batch_size)
-    for done, start in enumerate(starts, 1):
-        chunk = order[start : start + batch_size]
-        padded = np.concatenate([chunk, np.zeros(batch_size - len(chunk), dtype=chunk.dtype)])
-        size = min(batch_size, len(order))
-        state, _ = rollout_scripted(env, padded[:size], seed + start)
-        successes.append(np.asarray(state.metrics["success"])[: len(chunk)])
+    for done, batch in enumerate(batches, 1):
+        state, _ = _runner(env)(batch.keys(seed), jnp.asarray(batch.task_indices))
+        successes.append(np.asarray(state.metrics["success"])[: batch.episodes])
         if progress:
             elapsed = time.perf_counter() - t0
             rate = float(np.concatenate(successes).mean())
-            left = elapsed / done * (len(starts) - done)
+            left = elapsed / done * (len(batches) - done)
             print(
-                f"batch {done}/{len(starts)}: success so far {rate:.3f}, "
+                f"batch {done}/{len(batches)}: success so far {rate:.3f}, "
                 f"{elapsed:.0f} s elapsed, about {left:.0f} s left",
                 file=sys.stderr,
                 flush=True,
             )
     success = np.concatenate(successes)
+    order = np.repeat(np.arange(env.num_tasks), episodes)
     return {t: float(success[order == k].mean()) for k, t in enumerate(env.task_ids)}
 
 

@@ -7,14 +7,16 @@ from envs import diagnose
 TOL = 0.0025  # m: lateral tolerance of a 0.5 mm-clearance task
 
 
-DEPTH_TOL = 0.001  # m: depth tolerance of a 10 mm-deep task
+DEPTH, DEPTH_TOL = 0.01, 0.001  # m: a 10 mm-deep task and its depth tolerance
 
 
 def _classify(
     success=False, finite=True, slip=0.0, socket=0, table=0, height=0.0, lateral=0.0, tilt=0.0
 ):
     counts = {"plug-socket": socket, "plug-table": table, "plug-pad": 0}
-    return diagnose.classify(success, finite, slip, counts, height, lateral, tilt, DEPTH_TOL, TOL)
+    return diagnose.classify(
+        success, finite, slip, counts, height, lateral, tilt, DEPTH, DEPTH_TOL, TOL
+    )
 
 
 def test_outcomes_by_hand():
@@ -29,7 +31,8 @@ def test_outcomes_by_hand():
     assert _classify(socket=3, tilt=7.0) == "tilted"
     assert _classify(socket=3, lateral=0.004) == "on the rim"
     assert _classify(lateral=0.004) == "off axis"
-    assert _classify(socket=4, height=0.01, lateral=0.001, tilt=1.0) == "jammed"
+    assert _classify(socket=4, height=0.005, lateral=0.001, tilt=1.0) == "jammed"  # in the hole
+    assert _classify(socket=4, height=0.0095, lateral=0.0002) == "on the rim"  # at the mouth
     assert _classify(height=0.01, lateral=0.001) == "hovering"
 
 

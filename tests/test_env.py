@@ -237,8 +237,9 @@ def test_diagnosis_names_scripted_insertions_inserted_and_held_plugs_by_where_th
         assert r.contacts["plug-table"][0] == 0
         assert 0 <= r.peak_angular_step < len(rec["spin"])
         assert r.peak_active_contacts == peak
-    # The zero action holds the plug where it started, upright, and the start's lateral noise
-    # (up to 1 cm) put it off the socket's axis: on the rim where it touches the socket.
+    # The zero action holds the plug where it started, upright, at or above the hole's mouth
+    # (the start height), so on the rim where it touches the socket; the start's lateral noise
+    # (up to 1 cm) puts most off the socket's axis.
     final, rec = zero_run
     rows = diagnose.diagnose(env, final, rec["spin"], rec["active"])
     clearance = np.array([env.tasks[k].clearance for k in _task(env, final)])
@@ -247,7 +248,7 @@ def test_diagnosis_names_scripted_insertions_inserted_and_held_plugs_by_where_th
     active = np.asarray(c.dist) < np.asarray(c.includemargin)
     touching = (_plug_socket_mask(final) & active).any(1)
     expected = [
-        ("on the rim" if t else "off axis") if o else ("jammed" if t else "hovering")
+        "on the rim" if t else ("off axis" if o else "hovering")
         for o, t in zip(off, touching, strict=True)
     ]
     assert [r.outcome for r in rows] == expected

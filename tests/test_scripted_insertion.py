@@ -2,6 +2,7 @@
 
 import types
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -85,3 +86,14 @@ def test_details_table_columns_of_a_procedural_task():
     header, _, row = table.splitlines()
     assert header.count("|") == row.count("|") == 10
     assert f"| {d['pieces']} | 0.000 | {d['exact_pairs']} | 0.500 | 8 |" in row
+
+
+def test_episode_batches_cover_every_episode_task_by_task_with_the_last_call_padded():
+    batches = scripted.episode_batches(num_tasks=3, episodes=2, batch_size=4)
+    assert [b.seed_offset for b in batches] == [0, 4]
+    assert [b.task_indices.tolist() for b in batches] == [[0, 0, 1, 1], [2, 2, 0, 0]]
+    assert [b.episodes for b in batches] == [4, 2]
+    (one,) = scripted.episode_batches(num_tasks=2, episodes=3, batch_size=64)  # fewer than a call
+    assert one.task_indices.tolist() == [0, 0, 0, 1, 1, 1] and one.episodes == 6
+    np.testing.assert_array_equal(one.keys(5), jax.random.split(jax.random.PRNGKey(5), 6))
+    assert not np.array_equal(batches[1].keys(0), batches[0].keys(0))
