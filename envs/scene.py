@@ -84,6 +84,19 @@ Proxy runs in MuJoCo C (float64; same scene, same impedance controller and scrip
   solver stops at its tolerance, so easy steps cost the same: the 117 procedural rates were all
   unchanged (8 episodes each, 240 s vs 222 s), random actions on the 2-core CPU 4,022 vs 3,356
   physics steps/s (batch 128; this machine's noise is about that size).
+- stiffness_friction 0.5 (2026-12-18): MJX (as MuJoCo) regularises a pyramidal contact's rows by
+  2 mu^2 / impratio times the normal's, so contacts soften with friction. `python -m
+  envs.diagnose --tasks procedural --episodes 8 --batch 117` (the scripted insertion's episodes)
+  found the deepest plug-socket penetration at the end by task friction: 0.03-0.11 mm up to
+  mu 0.8, 0.46 at 1, 0.57 at 2, 4.5 at 5 and 16.7 mm at 10 (14 of 16 friction-10 tasks over 1
+  mm; one plug ended 99 mm down, through socket and table, and the one-sided success test
+  counted it in). Per-task impratio (mu / mu_ref)^2 for mu > mu_ref: at mu_ref 0.71 (the
+  normal's regulariser) the friction-10 maximum was 1.61 mm; at 0.5 (AutoMate's friction, so
+  its 100 tasks keep their physics bit for bit) 0.95 mm, every friction class <= 0.37 mm but
+  friction 10. Elliptic cones instead: 0.48 mm at most, but 1.5x slower on the CPU (2,058 vs
+  3,087 physics steps/s, batch 128; the table 378 s vs 227-345 s) and new physics for every
+  task. Kept pyramidal with mu_ref 0.5. The stiffer walls cost tight high-friction tasks: the
+  117-task scripted rate went from 98.9% to 94.6% (>= 0.3 mm clearance: 100% to 99.2%).
 """
 
 
@@ -95,6 +108,14 @@ def default_physics_config() -> ml_collections.ConfigDict:
     cfg.ls_iterations = 8
     cfg.cone = "pyramidal"  # pyramidal | elliptic
     cfg.impratio = 1.0
+    # A pyramidal cone's contact rows carry the friction: MuJoCo scales their regulariser by
+    # 2 mu^2 / impratio, so a contact of friction 10 is 400x softer than one of 0.5 (plugs of
+    # friction-5 and -10 tasks sank up to 17 mm through the socket floor under the scripted
+    # 5 N push, one 99 mm). A task of friction mu above this gets impratio (mu / it)^2, which
+    # gives its contacts the regulariser of friction `stiffness_friction` (0.5: AutoMate's
+    # friction, on which the options above were tuned; tasks at or below it are unchanged).
+    # 0: off.
+    cfg.stiffness_friction = 0.5
     cfg.integrator = "implicitfast"
     cfg.contact_solref = (0.01, 1.0)  # timeconst, dampratio of plug contacts
     cfg.contact_solimp = (0.99, 0.999, 0.001, 0.5, 2.0)
@@ -274,6 +295,8 @@ def build_spec(
     opt.iterations = int(phys.iterations)
     opt.ls_iterations = int(phys.ls_iterations)
     opt.impratio = float(phys.impratio)
+    if float(phys.stiffness_friction) > 0 and phys.cone == "pyramidal":
+        opt.impratio = max(opt.impratio, (float(task.friction) / phys.stiffness_friction) ** 2)
     opt.solver = _enum(
         phys.solver, {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
     )

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
-from envs import insertion, scripted
+from envs import diagnose, insertion, scene, scripted
 from srsa_jax.tasks import SMOKE_TASK_IDS, get_task
 
 
@@ -53,13 +53,46 @@ def test_batched():
     assert a.shape == (3, 5, 6)
 
 
-def test_tight_wide_plug_goes_in_instead_of_resting_on_the_rim():
+TIGHT_WIDE = "rect60-w24-d20-c0.20-f0.8"
+HIGH_FRICTION = "hex-w14-d15-c0.50-f10"
+
+
+@pytest.fixture(scope="module")
+def diagnosed():
+    """Four scripted episodes of each of two tasks in one env, diagnosed (envs.diagnose)."""
+    env = insertion.make_env([TIGHT_WIDE, HIGH_FRICTION])
+    return diagnose.diagnose_tasks(env, episodes=4, seed=0, batch_size=8)
+
+
+def test_tight_wide_plug_goes_in_instead_of_resting_on_the_rim(diagnosed):
     # 24 mm wide, 0.2 mm clearance, friction 0.8: with the lateral error left by the impedance
-    # loop alone (~0.3 mm) the plug rested on the rim in 8 of 8 episodes of the full table.
-    table = scripted.insertion_success_table(
-        ["rect60-w24-d20-c0.20-f0.8"], episodes=4, seed=0, batch_size=4
+    # loop alone (~0.3 mm) the plug rested on the rim in 8 of 8 episodes of the full table
+    # (lateral gain 1); at gain 1 these four episodes go in 2 times.
+    outcomes = [r.outcome for r in diagnosed[TIGHT_WIDE]]
+    assert outcomes.count("inserted") >= 3, outcomes
+
+
+def test_high_friction_plug_stops_on_the_socket_floor(diagnosed):
+    # Friction 10 under a pyramidal cone: without physics.stiffness_friction its contacts were
+    # 400x softer than at friction 0.5 and the plug sank 16.7 mm through the socket floor.
+    for r in diagnosed[HIGH_FRICTION]:
+        assert r.outcome == "inserted", r
+        assert r.height_mm > -1.0 and r.contacts["plug-socket"][1] < 1.0, r
+
+
+def test_contacts_of_high_friction_tasks_get_the_stiffness_of_the_reference_friction():
+    config = insertion.default_config()
+    impratio = {
+        task_id: scene.build_spec(get_task(task_id), config).compile().opt.impratio
+        for task_id in (HIGH_FRICTION, TIGHT_WIDE, "round8-w12-d15-c0.50-f0.5")
+    }
+    # MuJoCo's pyramid rows are regularised by 2 mu^2 / impratio: (10 / 0.5)^2 brings friction
+    # 10 to friction 0.5's 2 * 0.5^2; 0.8 -> 2.56; friction 0.5 keeps the configured impratio.
+    assert impratio == pytest.approx(
+        {HIGH_FRICTION: 400.0, TIGHT_WIDE: 2.56, "round8-w12-d15-c0.50-f0.5": 1.0}
     )
-    assert table["rect60-w24-d20-c0.20-f0.8"] >= 0.75, table
+    config.physics.stiffness_friction = 0.0
+    assert scene.build_spec(get_task(HIGH_FRICTION), config).compile().opt.impratio == 1.0
 
 
 @pytest.mark.slow
