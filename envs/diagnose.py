@@ -123,7 +123,8 @@ def _diagnosis_trace(env, state):
 
 def diagnose_tasks(env, episodes: int, seed: int, batch_size: int, policy=None) -> dict:
     """{task id: [EpisodeDiagnosis] x episodes} of every task of `env`, one compile for all:
-    the episodes and seeds of `envs.scripted.insertion_success_table` with the same batch."""
+    the episodes and seeds of `envs.scripted.insertion_success_table` with the same batch (in
+    another program, so a borderline episode may end otherwise under other float rounding)."""
     run = episode_runner(env, _diagnosis_trace, policy)
     rows = {t: [] for t in env.task_ids}
     for batch in episode_batches(env.num_tasks, episodes, batch_size):
