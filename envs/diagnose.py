@@ -159,11 +159,10 @@ def diagnose(env, state, spin, active) -> list:
     is_active = dist < np.asarray(contact.includemargin)
     success = np.asarray(state.metrics["success"]) > 0
     td = env.task_data
+    depth = np.asarray(td.insertion_depth)[task_index]
     depth_tol, lateral_tol = (
         np.asarray(t)
-        for t in success_tolerances(
-            env.config.success, td.insertion_depth[task_index], td.clearance[task_index]
-        )
+        for t in success_tolerances(env.config.success, depth, np.asarray(td.clearance)[task_index])
     )
 
     out = []
@@ -182,7 +181,7 @@ def diagnose(env, state, spin, active) -> list:
             float(height[e]),
             float(lateral[e]),
             float(tilt[e]),
-            float(td.insertion_depth[task_index[e]]),
+            float(depth[e]),
             float(depth_tol[e]),
             float(lateral_tol[e]),
         )

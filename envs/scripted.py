@@ -152,9 +152,9 @@ def insertion_success_table(
                 file=sys.stderr,
                 flush=True,
             )
-    success = np.concatenate(successes)
-    order = np.repeat(np.arange(env.num_tasks), episodes)
-    return {t: float(success[order == k].mean()) for k, t in enumerate(env.task_ids)}
+    # episode_batches runs each task's episodes one after another, in task order
+    rates = np.concatenate(successes).reshape(env.num_tasks, episodes).mean(axis=1)
+    return {t: float(rate) for t, rate in zip(env.task_ids, rates, strict=True)}
 
 
 def task_details(task, config=None) -> dict:
