@@ -82,6 +82,8 @@ def count_pairs(env, batch: int, seed: int = 0) -> dict:
         out[name] = {
             "max_within_margin": int(within[:, cols].max()),
             "max_spheres_overlapping": int(spheres[:, cols].max()),
+            "mean_within_margin": round(float(within[:, cols].mean()), 3),
+            "mean_spheres_overlapping": round(float(spheres[:, cols].mean()), 3),
             "histogram_within_margin": np.bincount(within[:, cols].ravel()).tolist(),
             "max_active_contacts": int(active[:, cols].max()),
             "histogram_active_contacts": np.bincount(active[:, cols].ravel()).tolist(),

@@ -595,18 +595,36 @@ def _plane_convex(plane_pos, plane_mat, convex: _ConvexInfo):
     return dist, pos, frame
 
 
-def _face_separation(c1: _ConvexInfo, c2: _ConvexInfo) -> jax.Array:
+# Full float32 products for the broad phase: a GPU may run a default-precision float32 matmul in
+# TF32 (10-bit mantissa, ~0.05 mm at these coordinates), far above the gap's slack.
+_matmul = functools.partial(jnp.matmul, precision=jax.lax.Precision.HIGHEST)
+
+
+def hull_supports(vert: jax.Array, face_normal: jax.Array) -> jax.Array:
+    """[..., F] each face plane's offset from the hull's origin (its vertices' largest extent
+    along the face's normal), in the hull's own frame; vert [..., V, 3], face_normal [..., F, 3]."""
+    return jnp.max(_matmul(vert, jnp.swapaxes(face_normal, -1, -2)), axis=-2)
+
+
+def _face_separation(c1: _ConvexInfo, c2: _ConvexInfo, support1=None, support2=None) -> jax.Array:
     """Largest gap (m) between two convex hulls along any face normal of either: a lower bound
     on their distance, so a pair whose gap exceeds its contact margin has no active contact.
 
     The separating-axis test's face axes only; its edge-edge axes (plug edges x socket edges,
-    most of its cost) are left to the exact test of the pairs that pass.
+    most of its cost) are left to the exact test of the pairs that pass. Each hull's faces are
+    tested in its own frame against the other's vertices, so the hulls' own extents along their
+    normals (`hull_supports`, computed here unless given) are constants of the hull.
     """
-    rel_mat = c1.mat.T @ c2.mat
-    vert2 = c1.mat.T @ (c2.pos - c1.pos) + c2.vert @ rel_mat.T  # c2's vertices in c1's frame
-    normal2 = c2.face_normal @ rel_mat.T
-    gap1 = (vert2 @ c1.face_normal.T).min(0) - (c1.vert @ c1.face_normal.T).max(0)
-    gap2 = (c1.vert @ normal2.T).min(0) - (vert2 @ normal2.T).max(0)
+    if support1 is None:
+        support1 = hull_supports(c1.vert, c1.face_normal)
+    if support2 is None:
+        support2 = hull_supports(c2.vert, c2.face_normal)
+    rel_mat = _matmul(c1.mat.T, c2.mat)  # c2's axes in c1's frame
+    offset = _matmul(c1.mat.T, c2.pos - c1.pos)  # c2's origin in c1's frame
+    vert2 = offset + _matmul(c2.vert, rel_mat.T)  # c2's vertices in c1's frame
+    vert1 = _matmul(c1.vert - offset, rel_mat)  # c1's vertices in c2's frame
+    gap1 = _matmul(vert2, c1.face_normal.T).min(0) - support1
+    gap2 = _matmul(vert1, c2.face_normal.T).min(0) - support2
     return jnp.maximum(gap1.max(), gap2.max())
 
 
@@ -893,7 +911,10 @@ def batched_collision(m, d):
             c2 = place(m, d, stack1, geom[:, 1], ids[:, 1])
             per_env = _numeric_value(m, "sat_pairs_per_env")
             if -1 < max_pairs < ids.shape[0] or per_env > 0:
-                gap = jax.vmap(_face_separation)(c1, c2) - contact.includemargin
+                support0 = hull_supports(stack0.vert, stack0.face_normal)[ids[:, 0]]
+                support1 = hull_supports(stack1.vert, stack1.face_normal)[ids[:, 1]]
+                gap = jax.vmap(_face_separation)(c1, c2, support0, support1)
+                gap = gap - contact.includemargin
             if -1 < max_pairs < ids.shape[0]:
                 # Broad phase: the pairs closest to touching along a face axis go to the SAT.
                 _, keep = jax.lax.top_k(-gap, k=max_pairs)

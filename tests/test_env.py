@@ -526,6 +526,48 @@ def test_face_separation_of_two_cubes_by_hand():
     assert float(scene._face_separation(cube(0.0, np.eye(3)), cube(0.9, turn))) < 0.0
 
 
+def test_face_separation_of_off_centre_hulls_equals_the_world_frame_gap():
+    """Hulls whose vertices sit off their origin, at random poses: the gap (each hull's faces
+    tested in its own frame, its extents given or computed) equals the largest of
+    min(other's vertices . n) - max(own vertices . n) over both hulls' world-frame normals."""
+    from mujoco.mjx._src import math as mjx_math
+
+    rng = np.random.default_rng(3)
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    normals = np.concatenate([np.eye(3), -np.eye(3)])
+
+    def hull(half, shift, pos, quat):
+        return scene._ConvexInfo(
+            pos=jnp.asarray(pos, jnp.float32), size=None, face=None, edge=None,
+            mat=mjx_math.quat_to_mat(jnp.asarray(quat / np.linalg.norm(quat), jnp.float32)),
+            vert=jnp.asarray(corners * half + shift, jnp.float32),
+            face_normal=jnp.asarray(normals, jnp.float32), edge_face_normal=None,
+        )  # fmt: skip
+
+    def world_gap(a, b):
+        va, vb = (np.asarray(h.vert) @ np.asarray(h.mat).T + np.asarray(h.pos) for h in (a, b))
+        best = -np.inf
+        for own, other, h in ((va, vb, a), (vb, va, b)):
+            for n in np.asarray(h.face_normal) @ np.asarray(h.mat).T:
+                best = max(best, (other @ n).min() - (own @ n).max())
+        return best
+
+    for _ in range(20):
+        a = hull(rng.uniform(0.01, 0.03, 3), rng.uniform(-0.02, 0.02, 3), rng.normal(size=3) * 0.03,
+                 rng.normal(size=4))  # fmt: skip
+        b = hull(rng.uniform(0.01, 0.03, 3), rng.uniform(-0.02, 0.02, 3), rng.normal(size=3) * 0.03,
+                 rng.normal(size=4))  # fmt: skip
+        want = world_gap(a, b)
+        given = scene._face_separation(
+            a,
+            b,
+            scene.hull_supports(a.vert, a.face_normal),
+            scene.hull_supports(b.vert, b.face_normal),
+        )
+        np.testing.assert_allclose(float(scene._face_separation(a, b)), want, atol=1e-6)
+        np.testing.assert_allclose(float(given), want, atol=1e-6)
+
+
 def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
     """envs.scene._convex_convex (the SAT with its edge x edge axes as fused broadcasts) returns
     what MJX's convex-convex collider does, contact for contact, on the env's own plug and
