@@ -74,7 +74,7 @@ def count_pairs(env, batch: int, seed: int = 0) -> dict:
         return jax.lax.scan(body, state, keys)[1]
 
     within, spheres, active = (np.asarray(x) for x in run())
-    # The batch-wide gather of touching pairs (scene._touching_pairs_sat) takes more than one
+    # The batch-wide gather of touching pairs (scene._gathered) takes more than one
     # round when the batch's mean exceeds sat_pairs_per_env (these counts are over all pairs,
     # so an upper bound on the kept ones).
     out = {"max_batch_mean_within_margin": round(float(within.mean(axis=1).max()), 3)}

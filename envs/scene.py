@@ -139,13 +139,17 @@ def default_physics_config() -> ml_collections.ConfigDict:
     cfg.max_mesh_pairs = -1
     # Under jax.vmap over envs, the SAT runs only on the kept pairs that touch along every face
     # axis (within the margin), gathered over the whole batch into this many slots per env
-    # (`_touching_pairs_sat`); a substep whose batch has more touching pairs runs the SAT in
+    # (`_gathered`); a substep whose batch has more touching pairs runs the SAT in
     # more rounds. <= 0: every kept pair, always. Slots cost SAT work whether filled or not, and
     # 1.22 pairs an env touch under the scripted insertion, 0.36 under random actions
     # (envs.pair_count), so 1 (2026-12-18, 2-core CPU: random actions at batch 128 4,409 physics
     # steps/s against 2,872 at 4; the scripted table of the 117 procedural tasks 222 s against
     # 287, every rate the same).
     cfg.sat_pairs_per_env = 1.0
+    # The face-axis gap, in turn, is worked out only for the pairs whose bounding spheres come
+    # within their margin (the others cannot touch), gathered over the batch the same way into
+    # this many slots per env (the sphere gap stands for the others). <= 0: every pair.
+    cfg.gap_pairs_per_env = 8.0
     cfg.table_friction = 0.3
     cfg.pad_friction = 2.0
     cfg.plug_damping = 0.0  # free-joint damping of the plug
@@ -318,8 +322,9 @@ def build_spec(
     exact_pairs = exact_mesh_pairs(phys, layout)
     if exact_pairs > -1:
         spec.add_numeric(name="max_mesh_pairs", data=[float(exact_pairs)])
-    if float(phys.sat_pairs_per_env) > 0:
-        spec.add_numeric(name="sat_pairs_per_env", data=[float(phys.sat_pairs_per_env)])
+    for name in ("sat_pairs_per_env", "gap_pairs_per_env"):
+        if float(phys[name]) > 0:
+            spec.add_numeric(name=name, data=[float(phys[name])])
 
     if phys.grasp not in ("weld", "friction"):
         raise SrsaError(f"physics.grasp={phys.grasp!r}; use 'weld' or 'friction'")
@@ -569,9 +574,10 @@ def export_scene(task: Task, out_dir, config: ml_collections.ConfigDict | None =
 # smallest face-axis gap (cheap: faces x vertices; the SAT's edge x edge axes are its cost) and
 # only those run the SAT; a pair whose gap exceeds its margin has no active contact. Under
 # jax.vmap over envs, only the kept pairs that touch run it, gathered over the batch
-# (`_touching_pairs_sat`). Other pairs (pads-plug boxes in the friction grasp) use MJX's own
-# functions. Same contacts, same order of parameters as mjx.collision, one compiled function
-# per kind.
+# (`_gathered`), and the face-axis gap itself is worked out only for the pairs whose bounding
+# spheres are near, gathered the same way. Other pairs (pads-plug boxes in the friction grasp)
+# use MJX's own functions. Same contacts, same order of parameters as mjx.collision, one
+# compiled function per kind.
 
 # As ints: MJX's group keys hold numpy ints, and `mjtGeom == np.int32` is False in mujoco 4.0,
 # so a `key.types in ((mjtGeom, mjtGeom),)` test never matched and every pair took MJX's path.
@@ -810,67 +816,104 @@ def _numeric_value(m, name: str) -> float:
     return float(m.numeric_data[i]) if i >= 0 else -1.0
 
 
-def _skipped_as_separate(touching, dist, pos, frame):
-    """The SAT results [K, 4, ...] with the pairs not `touching` [K] set to MJX's output for
-    separate hulls (distance 1 at every point; the position and frame, unused, fixed)."""
-    dist = jnp.where(touching[:, None], dist, 1.0)
-    pos = jnp.where(touching[:, None, None], pos, 0.0)
-    frame = jnp.where(touching[:, None, None, None], frame, jnp.eye(3, dtype=frame.dtype))
-    return dist, pos, frame
+def _pair_sat(c1, c2):
+    return jax.vmap(_convex_convex)(c1, c2)
+
+
+def _pair_gap(c1, c2, support1, support2):
+    return jax.vmap(_face_separation)(c1, c2, support1, support2)
 
 
 @functools.cache
-def _touching_pairs_sat(per_env: float):
-    """fn(c1 [K], c2 [K], touching [K]) -> (dist [K, 4], pos [K, 4, 3], frame [K, 4, 3, 3]):
-    the SAT of one env's kept pairs, those not touching (face-axis gap beyond the margin)
-    reported separate, as MJX reports them.
+def _gathered(fn, per_env: float):
+    """g(selected [K], fill, *args) -> fn(*args) where selected, else fill (pytrees of [K, ...]):
+    one env's K pairs, fn evaluated on the selected ones.
 
-    Under jax.vmap over B envs the kept pairs of a substep are mostly apart (on the procedural
-    set 1.2 of 16 touch on average), and the SAT is the collision's cost, so the touching pairs
-    of the whole batch are gathered into ceil(per_env * B) slots and only those run it, in as
-    many rounds as it takes (one, while no more than that many touch). So no contact is dropped
-    and an env's contacts do not depend on the rest of its batch. Nested vmaps gather over the
-    innermost only (an outer vmap runs the rounds of its slowest member).
+    Under jax.vmap over B envs, few of each env's pairs are selected (near enough to matter), so
+    the selected pairs of the whole batch are gathered into ceil(per_env * B) slots and only
+    those run fn, in as many rounds as it takes (one, while no more than that many are
+    selected). So nothing selected is left out and an env's results do not depend on the rest
+    of its batch. Nested vmaps gather over the innermost only (an outer vmap runs the rounds of
+    its slowest member).
     """
 
-    def every_pair(c1, c2, touching):
-        return _skipped_as_separate(touching, *jax.vmap(_convex_convex)(c1, c2))
+    def every_pair(selected, fill, *args):
+        def keep(found, other):
+            return jnp.where(selected.reshape((-1,) + (1,) * (found.ndim - 1)), found, other)
+
+        return jax.tree.map(keep, fn(*args), fill)
 
     one_env = jax.custom_batching.custom_vmap(every_pair)
 
     @one_env.def_vmap
-    def batch_of_envs(axis_size, in_batched, c1, c2, touching):
+    def batch_of_envs(axis_size, in_batched, selected, fill, *args):
         def batched(x, is_batched):
             return x if is_batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
 
-        args = [
-            jax.tree.map(batched, a, ab)
-            for a, ab in zip((c1, c2, touching), in_batched, strict=True)
-        ]
-        batch, pairs = args[2].shape
+        selected, fill, args = jax.tree.map(
+            batched, (selected, fill, args), (in_batched[0], in_batched[1], tuple(in_batched[2:]))
+        )
+        batch, pairs = selected.shape
         total = batch * pairs
-        c1, c2, touching = jax.tree.map(lambda x: x.reshape((total,) + x.shape[2:]), args)
+        selected, fill, args = jax.tree.map(
+            lambda x: x.reshape((total,) + x.shape[2:]), (selected, fill, args)
+        )
         slots = min(total, max(pairs, math.ceil(per_env * batch)))
-        rank = jnp.cumsum(touching) - 1  # of each touching pair among the batch's
-        rounds = (touching.sum() + slots - 1) // slots
+        rank = jnp.cumsum(selected) - 1  # of each selected pair among the batch's
+        rounds = (selected.sum() + slots - 1) // slots
 
         def one_round(r, out):
-            in_round = touching & (rank // slots == r)
+            in_round = selected & (rank // slots == r)
             (index,) = jnp.nonzero(in_round, size=slots, fill_value=total)  # total: empty
-            picked = jax.tree.map(lambda x: x[jnp.minimum(index, total - 1)], (c1, c2))
-            found = jax.vmap(_convex_convex)(*picked)
-            return tuple(o.at[index].set(f, mode="drop") for o, f in zip(out, found, strict=True))
+            picked = jax.tree.map(lambda x: x[jnp.minimum(index, total - 1)], args)
+            found = fn(*picked)
+            return jax.tree.map(lambda o, f: o.at[index].set(f, mode="drop"), out, found)
 
-        separate = (
-            jnp.ones((total, 4), c1.pos.dtype),
-            jnp.zeros((total, 4, 3), c1.pos.dtype),
-            jnp.broadcast_to(jnp.eye(3, dtype=c1.pos.dtype), (total, 4, 3, 3)),
-        )
-        out = jax.lax.fori_loop(0, rounds, one_round, separate)
+        out = jax.lax.fori_loop(0, rounds, one_round, fill)
         out = jax.tree.map(lambda x: x.reshape((batch, pairs) + x.shape[1:]), out)
-        return out, (True, True, True)
+        return out, jax.tree.map(lambda _: True, out)
 
     return one_env
+
+
+def _separate(num_pairs: int, dtype):
+    """MJX's output for separate hulls, for `num_pairs` pairs: distance 1 at every point; the
+    position and frame, unused, fixed."""
+    return (
+        jnp.ones((num_pairs, 4), dtype),
+        jnp.zeros((num_pairs, 4, 3), dtype),
+        jnp.broadcast_to(jnp.eye(3, dtype=dtype), (num_pairs, 4, 3, 3)),
+    )
+
+
+def _mesh_pair_contacts(m, contact, c1, c2, support1, support2, max_pairs: int):
+    """(contact, dist [K, 4], pos [K, 4, 3], frame [K, 4, 3, 3]) of the mesh-mesh pairs: the
+    broad phases (bounding spheres, face axes), then the SAT on the pairs that may touch."""
+    gap_per_env = _numeric_value(m, "gap_pairs_per_env")
+    sat_per_env = _numeric_value(m, "sat_pairs_per_env")
+    num_pairs = c1.pos.shape[0]
+    if not (-1 < max_pairs < num_pairs or sat_per_env > 0):
+        return (contact, *_pair_sat(c1, c2))
+    if gap_per_env > 0:
+        # Spheres about each piece's origin that hold it: their gap is also a lower bound on
+        # the distance, so a pair whose spheres are apart by more than its margin keeps that
+        # gap, and only the others get the tighter face-axis one.
+        centres = jnp.linalg.norm(c1.pos - c2.pos, axis=-1)
+        sphere_gap = centres - m.geom_rbound[contact.geom[:, 0]] - m.geom_rbound[contact.geom[:, 1]]
+        near = sphere_gap - contact.includemargin <= _GAP_SLACK
+        gap = _gathered(_pair_gap, gap_per_env)(near, sphere_gap, c1, c2, support1, support2)
+    else:
+        gap = _pair_gap(c1, c2, support1, support2)
+    gap = gap - contact.includemargin
+    if -1 < max_pairs < num_pairs:
+        # The pairs closest to touching along a face axis go to the SAT.
+        _, keep = jax.lax.top_k(-gap, k=max_pairs)
+        contact, c1, c2, gap = jax.tree.map(lambda x: x[keep], (contact, c1, c2, gap))
+    if sat_per_env > 0:
+        touching = gap <= _GAP_SLACK
+        fill = _separate(touching.shape[0], c1.pos.dtype)
+        return (contact, *_gathered(_pair_sat, sat_per_env)(touching, fill, c1, c2))
+    return (contact, *_pair_sat(c1, c2))
 
 
 def batched_collision(m, d):
@@ -909,20 +952,11 @@ def batched_collision(m, d):
         if types == (_MESH, _MESH):
             c1 = place(m, d, stack0, geom[:, 0], ids[:, 0])
             c2 = place(m, d, stack1, geom[:, 1], ids[:, 1])
-            per_env = _numeric_value(m, "sat_pairs_per_env")
-            if -1 < max_pairs < ids.shape[0] or per_env > 0:
-                support0 = hull_supports(stack0.vert, stack0.face_normal)[ids[:, 0]]
-                support1 = hull_supports(stack1.vert, stack1.face_normal)[ids[:, 1]]
-                gap = jax.vmap(_face_separation)(c1, c2, support0, support1)
-                gap = gap - contact.includemargin
-            if -1 < max_pairs < ids.shape[0]:
-                # Broad phase: the pairs closest to touching along a face axis go to the SAT.
-                _, keep = jax.lax.top_k(-gap, k=max_pairs)
-                contact, c1, c2, gap = jax.tree.map(lambda x, k=keep: x[k], (contact, c1, c2, gap))
-            if per_env > 0:
-                dist, pos, frame = _touching_pairs_sat(per_env)(c1, c2, gap <= _GAP_SLACK)
-            else:
-                dist, pos, frame = jax.vmap(_convex_convex)(c1, c2)
+            support0 = hull_supports(stack0.vert, stack0.face_normal)[ids[:, 0]]
+            support1 = hull_supports(stack1.vert, stack1.face_normal)[ids[:, 1]]
+            contact, dist, pos, frame = _mesh_pair_contacts(
+                m, contact, c1, c2, support0, support1, max_pairs
+            )
         else:
             c2 = place(m, d, stack1, geom[:, 1], ids[:, 1])
             dist, pos, frame = jax.vmap(_plane_convex)(

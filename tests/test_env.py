@@ -612,34 +612,66 @@ def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
     assert edge.sum() > 10 and face.sum() > 10
 
 
-def test_batch_gathered_sat_gives_the_contacts_of_every_pair(env, pushed_down, monkeypatch):
+def _double_and_shift(x, y):
+    return 2.0 * x, y + 1.0
+
+
+def test_gathered_evaluates_exactly_the_selected_pairs_in_one_or_more_rounds():
+    """scene._gathered under vmap: fn's value on the selected pairs, the fill elsewhere, alike
+    with slots for every selected pair of the batch (one round) and for a third of them."""
+    rng = np.random.default_rng(0)
+    selected = jnp.asarray(rng.random((6, 5)) < 0.4)
+    x, y = (jnp.asarray(rng.normal(size=(6, 5, 3)), jnp.float32) for _ in range(2))
+    fill = (jnp.full((6, 5, 3), -7.0), jnp.zeros((6, 5, 3)))
+    want = (
+        jnp.where(selected[..., None], 2.0 * x, -7.0),
+        jnp.where(selected[..., None], y + 1.0, 0.0),
+    )
+    count = int(selected.sum())
+    for per_env in (count / 6, count / 18):
+        gathered = scene._gathered(_double_and_shift, per_env)
+        got = jax.jit(jax.vmap(gathered))(selected, fill, x, y)
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+        alone = gathered(selected[0], jax.tree.map(lambda f: f[0], fill), x[0], y[0])
+        np.testing.assert_array_equal(np.asarray(alone[0]), np.asarray(want[0][0]))
+
+
+def test_batch_gathered_sat_and_face_gap_give_the_contacts_of_every_pair(
+    env, pushed_down, monkeypatch
+):
     """Under vmap the SAT runs only on the batch's touching pairs, gathered into
-    sat_pairs_per_env slots an env; with room for them in one round (4 an env) and in several
-    (0.5 an env) the contacts equal those of the SAT on every kept pair."""
+    sat_pairs_per_env slots an env, and the face-axis gap only on the pairs whose bounding
+    spheres are near, in gap_pairs_per_env slots; with room for them in one round (4 and 48 an
+    env) and in several (0.5 and 0.5 an env) the active contacts equal those of the SAT on every
+    kept pair after every pair's face gap."""
     from envs import pair_count
 
     final, _ = pushed_down
     d, task = final.pipeline_state, final.info["task_index"]
     kept = scene.exact_mesh_pairs(env.config.physics, env.layout)
-    touching = int(jax.jit(jax.vmap(lambda dd, t: pair_count._pair_counts(env, dd, t)[0]))(
-        d, task).sum())  # fmt: skip
+    touching, near = (
+        int(x.sum())
+        for x in jax.jit(jax.vmap(lambda dd, t: pair_count._pair_counts(env, dd, t)))(d, task)
+    )
     assert kept < touching <= BATCH * 4 < BATCH * kept  # 1 round at 4 an env, 2+ at 0.5
+    assert near > BATCH  # 2+ rounds of the face gap at 0.5 an env
     numeric = scene._numeric_value
     contacts = {}
-    for per_env in (-1.0, 4.0, 0.5):
+    for per_env in ((-1.0, -1.0), (4.0, 48.0), (0.5, 0.5)):
+        values = dict(zip(("sat_pairs_per_env", "gap_pairs_per_env"), per_env, strict=True))
         monkeypatch.setattr(
-            scene, "_numeric_value",
-            lambda m, name, v=per_env: v if name == "sat_pairs_per_env" else numeric(m, name),
-        )  # fmt: skip
+            scene, "_numeric_value", lambda m, name, v=values: v.get(name, numeric(m, name))
+        )
         collide = jax.jit(jax.vmap(lambda t, dd: scene.batched_collision(env.bank.model(t), dd)))
         contacts[per_env] = collide(task, d)._impl.contact
-    want = contacts[-1.0]
+    want = contacts[(-1.0, -1.0)]
     active = np.asarray(want.dist) < 0
     assert active.sum() >= 8
-    for per_env in (4.0, 0.5):
+    for per_env in ((4.0, 48.0), (0.5, 0.5)):
         got = contacts[per_env]
         np.testing.assert_array_equal(np.asarray(got.dist) < 0, active)
-        for field in ("dist", "pos", "frame"):
+        for field in ("dist", "pos", "frame", "geom"):
             np.testing.assert_allclose(
                 np.asarray(getattr(got, field))[active],
                 np.asarray(getattr(want, field))[active],
