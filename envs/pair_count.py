@@ -9,7 +9,8 @@ the env sends to the exact test; a maximum above that number means contacts are 
 also counts the env's contacts inside their margin (the constraint rows that can push) against
 `max_contact_points`, the contacts the env keeps. The largest batch mean, against
 `sat_pairs_per_env`, says whether the batch-wide SAT gather fits in one round (else that
-substep runs the SAT in more rounds: slower, same contacts).
+substep runs the SAT in more rounds: slower, same contacts), and the largest batch mean of
+overlapping spheres, against `gap_pairs_per_env`, the same of the face-axis gap's gather.
 """
 
 import argparse
@@ -77,7 +78,12 @@ def count_pairs(env, batch: int, seed: int = 0) -> dict:
     # The batch-wide gather of touching pairs (scene._gathered) takes more than one
     # round when the batch's mean exceeds sat_pairs_per_env (these counts are over all pairs,
     # so an upper bound on the kept ones).
-    out = {"max_batch_mean_within_margin": round(float(within.mean(axis=1).max()), 3)}
+    # Likewise the face-axis gap's gather over the pairs with near spheres, against
+    # gap_pairs_per_env (the env's sphere test adds the pair's margin, 0 on the procedural set).
+    out = {
+        "max_batch_mean_within_margin": round(float(within.mean(axis=1).max()), 3),
+        "max_batch_mean_spheres_overlapping": round(float(spheres.mean(axis=1).max()), 3),
+    }
     for name, cols in (("scripted", slice(0, None, 2)), ("random", slice(1, None, 2))):
         out[name] = {
             "max_within_margin": int(within[:, cols].max()),
@@ -112,6 +118,7 @@ def main(argv=None) -> int:
         pairs=layout.num_plug_pieces * layout.num_socket_pieces,
         exact_pairs=scene.exact_mesh_pairs(config.physics, layout),
         sat_pairs_per_env=float(config.physics.sat_pairs_per_env),
+        gap_pairs_per_env=float(config.physics.gap_pairs_per_env),
         max_contact_points=int(config.physics.max_contact_points),
         wall_s=round(time.perf_counter() - t0, 1),
     )
