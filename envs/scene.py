@@ -105,7 +105,7 @@ def default_physics_config() -> ml_collections.ConfigDict:
     cfg = ml_collections.ConfigDict()
     cfg.solver = "newton"  # newton | cg
     cfg.iterations = 8  # 4 let many-piece AutoMate plugs blow up once seated (PHYSICS_NOTES)
-    cfg.ls_iterations = 8
+    cfg.ls_iterations = 8  # 2 is 1.3x faster on the CPU but blows up seated 00470 plugs (docs)
     cfg.cone = "pyramidal"  # pyramidal | elliptic
     cfg.impratio = 1.0
     # A pyramidal cone's contact rows carry the friction: MuJoCo scales their regulariser by
