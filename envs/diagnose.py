@@ -3,8 +3,9 @@
 Replays the episodes of the scripted table (`envs.scripted`, same seeds and batches: all tasks
 in one env, or one env a task with `--per-task`; the scripted insertion unless told otherwise)
 and names each episode's outcome from its final state: inserted (or inserted, then NaN or out
-of the hole: the success is latched, the physics went on); NaN (the physics blew up); slipped
-(the fingertip left its grasp pose on the plug); on the table; tilted; on the socket's rim
+of the hole: the success is latched, the physics went on); NaN (the physics blew up); through
+the socket (below the goal by more than the success test's sink tolerance); slipped (the
+fingertip left its grasp pose on the plug); on the table; tilted; on the socket's rim
 (off its axis or not yet in the hole); off its axis touching nothing; jammed inside the hole
 short of the goal; or hovering above it. With it come the numbers behind the name (height
 above the goal, lateral error, tilt, slip) and the plug's peak angular speed with the step it
@@ -27,7 +28,7 @@ import numpy as np
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computation)
 from envs import controller as ctl
 from envs import panda, scene
-from envs.insertion import success_tolerances
+from envs.insertion import SuccessTolerances, success_tolerances
 from envs.pair_count import active_contacts
 from envs.scripted import episode_batches, episode_runner
 
@@ -58,33 +59,35 @@ def classify(
     lateral: float,
     tilt_deg: float,
     depth: float,
-    depth_tol: float,
-    lateral_tol: float,
+    tolerances: SuccessTolerances,
 ) -> str:
     """The outcome's name from an episode's end: the first of the checks below that holds.
     A latched success whose plug is no longer inserted at the end (NaN, or out of the hole)
-    says so. A plug touching the socket is on its rim while off the axis or not yet in the hole
-    (within `depth_tol` of the mouth, `depth` above the goal), else jammed inside it; one
-    touching nothing is off axis or hovering.
+    says so. A plug more than the sink tolerance below the goal went through the socket. A plug
+    touching the socket is on its rim while off the axis or not yet in the hole (within the
+    depth tolerance of the mouth, `depth` above the goal), else jammed inside it; one touching
+    nothing is off axis or hovering.
 
     contact_counts: {pair kind: active contacts}; slip, height, lateral, depth and the
-    tolerances in m.
+    tolerances (floats) in m.
     """
     if success:
         if not finite:
             return "inserted, then nan"
-        return "inserted" if height < depth_tol and lateral < lateral_tol else "inserted, then out"
+        return "inserted" if tolerances.holds(height, lateral) else "inserted, then out"
     if not finite:
         return "nan"
+    if height <= -tolerances.sink:
+        return "through the socket"
     if slip > SLIP_LIMIT:
         return "slipped"
     if contact_counts.get("plug-table", 0) > 0:
         return "on table"
     if tilt_deg > TILT_LIMIT_DEG:
         return "tilted"
-    off_axis = lateral >= lateral_tol
+    off_axis = lateral >= tolerances.lateral
     if contact_counts.get("plug-socket", 0) > 0:
-        return "on the rim" if off_axis or height > depth - depth_tol else "jammed"
+        return "on the rim" if off_axis or height > depth - tolerances.depth else "jammed"
     return "off axis" if off_axis else "hovering"
 
 
@@ -160,10 +163,8 @@ def diagnose(env, state, spin, active) -> list:
     success = np.asarray(state.metrics["success"]) > 0
     td = env.task_data
     depth = np.asarray(td.insertion_depth)[task_index]
-    depth_tol, lateral_tol = (
-        np.asarray(t)
-        for t in success_tolerances(env.config.success, depth, np.asarray(td.clearance)[task_index])
-    )
+    tol = success_tolerances(env.config.success, depth, np.asarray(td.clearance)[task_index])
+    depth_tol, lateral_tol, sink_tol = (np.asarray(t) for t in (tol.depth, tol.lateral, tol.sink))
 
     out = []
     for e in range(len(task_index)):
@@ -182,8 +183,7 @@ def diagnose(env, state, spin, active) -> list:
             float(lateral[e]),
             float(tilt[e]),
             float(depth[e]),
-            float(depth_tol[e]),
-            float(lateral_tol[e]),
+            SuccessTolerances(float(depth_tol[e]), float(lateral_tol[e]), float(sink_tol[e])),
         )
         out.append(
             EpisodeDiagnosis(

@@ -8,7 +8,9 @@ is kept within `target_box` m of the goal.
 
 Termination vs truncation: there is no termination; episodes have a fixed length, and at the last
 step done = 1 with info["truncation"] = 1 (brax convention), so GAE bootstraps from the value of
-the final observation. Success is latched in info["success"] and does not end the episode. Under
+the final observation. Success (`SuccessTolerances`, config.success: near the assembled pose
+along the socket axis, from above and from below, and laterally) is latched in info["success"]
+and does not end the episode. Under
 brax's EpisodeWrapper set config.done_at_time_limit = False: that wrapper sets done and truncation
 itself and reads an env's own done as a termination.
 
@@ -125,6 +127,9 @@ def default_config() -> ml_collections.ConfigDict:
             depth_fraction=0.1,  # within this fraction of the insertion depth of fully inserted
             max_depth_tolerance=0.002,  # m, and at most this
             lateral_tolerance=0.002,  # m, plus the task's clearance
+            # m below fully inserted, plus the clearance (restore_clearance erodes a socket
+            # piece by up to the clearance): a plug deeper than that went through the socket
+            sink_tolerance=0.002,
         )
     )
 
@@ -362,13 +367,32 @@ def _repeat_last(x, size, axis):
 # ----------------------------------------------------------------------------- the env
 
 
-def success_tolerances(success_cfg, insertion_depth, clearance):
-    """(depth, lateral) tolerances (m) of success for a task of that depth and clearance: the
-    plug within them of its assembled pose, along and across the socket axis."""
+@dataclasses.dataclass(frozen=True)
+class SuccessTolerances:
+    """Where a plug counts as inserted, in m (arrays, per env, or floats): less than `depth`
+    above its assembled pose along the socket axis, less than `sink` below it, and less than
+    `lateral` off the axis."""
+
+    depth: jax.Array
+    lateral: jax.Array
+    sink: jax.Array
+
+    def holds(self, height, lateral):
+        """height: plug position along the socket axis relative to fully inserted; lateral: its
+        distance from the axis (same shapes as the tolerances, or broadcastable)."""
+        return (height < self.depth) & (height > -self.sink) & (lateral < self.lateral)
+
+
+def success_tolerances(success_cfg, insertion_depth, clearance) -> SuccessTolerances:
+    """The success tolerances of a task of that insertion depth and clearance (m)."""
     depth = jnp.minimum(
         success_cfg.depth_fraction * insertion_depth, success_cfg.max_depth_tolerance
     )
-    return depth, success_cfg.lateral_tolerance + clearance
+    return SuccessTolerances(
+        depth=depth,
+        lateral=success_cfg.lateral_tolerance + clearance,
+        sink=success_cfg.sink_tolerance + clearance,
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -671,9 +695,9 @@ class InsertionEnv(Env):
         s_pos, s_quat = info["socket_pos"], info["socket_quat"]
         # Goal plug pose = socket pose (assembled plug pose is the identity in the socket frame).
         rel = ctl.quat_rotate(ctl.quat_conj(s_quat), plug_pos - s_pos)
-        depth_tol, lateral_tol = success_tolerances(cfg.success, td.insertion_depth, td.clearance)
+        tolerances = success_tolerances(cfg.success, td.insertion_depth, td.clearance)
         lateral = jnp.linalg.norm(rel[:2])
-        success = ((rel[2] < depth_tol) & (lateral < lateral_tol)).astype(jnp.float32)
+        success = tolerances.holds(rel[2], lateral).astype(jnp.float32)
 
         def world(points, pos, quat):
             return pos + ctl.quat_rotate(quat[None], points)

@@ -3,11 +3,10 @@
 import numpy as np
 
 from envs import diagnose
+from envs.insertion import SuccessTolerances
 
-TOL = 0.0025  # m: lateral tolerance of a 0.5 mm-clearance task
-
-
-DEPTH, DEPTH_TOL = 0.01, 0.001  # m: a 10 mm-deep task and its depth tolerance
+DEPTH = 0.01  # m: a 10 mm-deep task with 0.5 mm clearance and its tolerances
+TOLERANCES = SuccessTolerances(depth=0.001, lateral=0.0025, sink=0.0025)
 
 
 def _classify(
@@ -15,7 +14,7 @@ def _classify(
 ):
     counts = {"plug-socket": socket, "plug-table": table, "plug-pad": 0}
     return diagnose.classify(
-        success, finite, slip, counts, height, lateral, tilt, DEPTH, DEPTH_TOL, TOL
+        success, finite, slip, counts, height, lateral, tilt, DEPTH, TOLERANCES
     )
 
 
@@ -24,7 +23,9 @@ def test_outcomes_by_hand():
     assert _classify(success=True, finite=False) == "inserted, then nan"  # latched, then blew up
     assert _classify(success=True, height=0.05) == "inserted, then out"
     assert _classify(success=True, lateral=0.01) == "inserted, then out"
+    assert _classify(success=True, height=-0.003) == "inserted, then out"  # then sank through
     assert _classify(finite=False) == "nan"
+    assert _classify(socket=2, height=-0.003, lateral=0.001) == "through the socket"
     assert _classify(slip=0.004, table=3) == "slipped"
     assert _classify(slip=0.002, table=3) == "on table"
     assert _classify(table=1, tilt=40.0) == "on table"

@@ -15,7 +15,7 @@ from brax.envs.wrappers import training as brax_training
 from mujoco import mjx
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
-from envs import diagnose, insertion, pair_count, scene, scripted, wrappers
+from envs import controller, diagnose, insertion, pair_count, scene, scripted, wrappers
 from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS, get_task
 
 BATCH = 8
@@ -215,6 +215,35 @@ def test_scripted_insertion_succeeds_and_success_flips_only_at_insertion(env, sc
     assert not rec["success"][above].any()
     # Contacts during insertion do not penetrate more than 1 mm.
     assert rec["min_dist"].min() > -1e-3
+
+
+def test_success_holds_only_within_its_tolerances_above_and_below_the_goal(env, start):
+    """The plug's body moved to offsets from its assembled pose (socket frame), the env's own
+    success test on each: in within the depth, sink and lateral tolerances, out beyond them
+    (a plug far below the goal went through the socket, not in)."""
+    d, info = start.pipeline_state, start.info
+    td = jax.tree.map(lambda x: x[info["task_index"]], env.task_data)
+    tol = insertion.success_tolerances(env.config.success, td.insertion_depth, td.clearance)
+    zero, half_mm = jnp.zeros(BATCH), jnp.full(BATCH, 5e-4)
+    offsets = {
+        "at the goal": ((zero, zero, zero), True),
+        "just above": ((zero, zero, tol.depth - half_mm), True),
+        "too high": ((zero, zero, tol.depth + half_mm), False),
+        "just below": ((zero, zero, -tol.sink + half_mm), True),
+        "through the socket": ((zero, zero, -tol.sink - half_mm), False),
+        "just off the axis": ((tol.lateral - half_mm, zero, zero), True),
+        "too far off": ((zero, tol.lateral + half_mm, zero), False),
+    }
+    body = env.index.plug_body
+    for name, (offset, inside) in offsets.items():
+        rel = jnp.stack(offset, axis=-1)
+        world = info["socket_pos"] + jax.vmap(controller.quat_rotate)(info["socket_quat"], rel)
+        moved = d.replace(
+            xpos=d.xpos.at[:, body].set(world), xquat=d.xquat.at[:, body].set(info["socket_quat"])
+        )
+        success, _, extras = jax.vmap(env._evaluate)(moved, info, td)
+        np.testing.assert_allclose(extras["plug_height"], rel[:, 2], atol=1e-6)
+        assert (np.asarray(success) == float(inside)).all(), name
 
 
 def test_zero_action_does_not_succeed(env, zero_run, start):
