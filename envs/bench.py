@@ -29,7 +29,6 @@ import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computatio
 from envs import controller as ctl
 from envs import scene
 from envs.insertion import default_config, make_env
-from envs.pair_count import active_contacts
 from srsa_jax.config import apply_overrides
 from srsa_jax.errors import SrsaError
 
@@ -205,7 +204,7 @@ def breakdown(env, state) -> dict:
     measure("substep", substep, data)
     # Within their margin (on AutoMate tasks the socket margin is minus the path interference,
     # so dist < 0 would count contacts that do not push).
-    active = np.asarray(jax.vmap(active_contacts)(staged))
+    active = np.asarray(jax.vmap(scene.active_contacts)(staged))
     out["contacts_active"] = round(float(np.mean(active)), 2)
     whole = out["seconds"]["substep"]
     out["fraction_of_substep"] = {

@@ -29,8 +29,7 @@ import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computatio
 from envs import controller as ctl
 from envs import panda, scene
 from envs.insertion import SuccessTolerances, success_tolerances
-from envs.pair_count import active_contacts
-from envs.scripted import episode_batches, episode_runner
+from envs.scripted import EpisodeTrace, episode_batches, runner
 
 TILT_LIMIT_DEG = 5.0  # a plug tilted beyond this in the socket frame was knocked over
 SLIP_LIMIT = 0.003  # m: a fingertip this far from its grasp pose on the plug lost its grasp
@@ -112,35 +111,23 @@ def _pair_kind_index(kinds: np.ndarray, geom: np.ndarray) -> np.ndarray:
     return out
 
 
-def plug_spin(env, d) -> jax.Array:
-    """The plug's angular speed (rad/s) in pipeline state `d` (any leading batch axes)."""
-    dof = env.index.plug_qvel
-    return jnp.linalg.norm(d.qvel[..., dof + 3 : dof + 6], axis=-1)
-
-
-def _diagnosis_trace(env, state):
-    """What the diagnosis needs of every policy step: the plug's spin and the active contacts."""
-    d = state.pipeline_state
-    return plug_spin(env, d), jax.vmap(active_contacts)(d)
-
-
 def diagnose_tasks(env, episodes: int, seed: int, batch_size: int, policy=None) -> dict:
     """{task id: [EpisodeDiagnosis] x episodes} of every task of `env`, one compile for all:
-    the episodes and seeds of `envs.scripted.insertion_success_table` with the same batch (in
-    another program, so a borderline episode may end otherwise under other float rounding)."""
-    run = episode_runner(env, _diagnosis_trace, policy)
+    the episodes and seeds of `envs.scripted.insertion_success_table` with the same batch, and
+    its compiled rollout (`envs.scripted.runner`), so the outcomes agree with its rates."""
+    run = runner(env, policy)
     rows = {t: [] for t in env.task_ids}
     for batch in episode_batches(env.num_tasks, episodes, batch_size):
-        final, (spin, active) = run(batch.keys(seed), jnp.asarray(batch.task_indices))
-        found = diagnose(env, final, spin, active)
+        final, trace = run(batch.keys(seed), jnp.asarray(batch.task_indices))
+        found = diagnose(env, final, trace)
         for k, r in zip(batch.task_indices[: batch.episodes], found, strict=False):
             rows[env.task_ids[k]].append(r)
     return rows
 
 
-def diagnose(env, state, spin, active) -> list:
+def diagnose(env, state, trace: EpisodeTrace) -> list:
     """EpisodeDiagnosis of each episode of a batch from its final `state` (B envs) and its
-    traces `spin` and `active` (T, B), as `_diagnosis_trace` records them."""
+    `trace` ((T, B) each, as `envs.scripted.episode_trace` records it)."""
     d = state.pipeline_state
     plug_pos, plug_quat = jax.vmap(env.plug_pose)(d)
     s_quat = state.info["socket_quat"]
@@ -149,7 +136,7 @@ def diagnose(env, state, spin, active) -> list:
     tilt = np.degrees(np.arccos(np.clip(np.asarray(plug_z[:, 2]), -1.0, 1.0)))
     height = np.asarray(state.metrics["plug_height"])  # the env's own, in the socket frame
     lateral = np.asarray(state.metrics["plug_lateral_error"])
-    spin, active = np.asarray(spin), np.asarray(active)
+    spin, active = np.asarray(trace.plug_spin), np.asarray(trace.active_contacts)
     finite = np.isfinite(np.asarray(d.qpos)).all(-1)
     task_index = np.asarray(state.info["task_index"])
     ft_pos = d.site_xpos[:, env.index.robot.fingertip_site]

@@ -688,6 +688,11 @@ class InsertionEnv(Env):
         b = self.index.plug_body
         return d.xpos[b], d.xquat[b]
 
+    def plug_spin(self, d: mjx.Data) -> jax.Array:
+        """The plug's angular speed (rad/s) in pipeline state `d` (any leading batch axes)."""
+        dof = self.index.plug_qvel
+        return jnp.linalg.norm(d.qvel[..., dof + 3 : dof + 6], axis=-1)
+
     def _evaluate(self, d, info, td):
         """Success now (float), unscaled dense reward terms, and diagnostic metrics."""
         cfg = self._config

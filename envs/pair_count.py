@@ -46,13 +46,6 @@ def _pair_counts(env, d, task_index):
     return within.sum(), spheres.sum()
 
 
-def active_contacts(d):
-    """Contacts of one env inside their margin (dist < includemargin): the constraint rows that
-    can push. `physics.max_contact_points` keeps the deepest that many; a count above it means
-    a contact is dropped."""
-    return (d._impl.contact.dist < d._impl.contact.includemargin).sum()
-
-
 def count_pairs(env, batch: int, seed: int = 0) -> dict:
     """Per-step pair counts over one episode of `batch` envs (half scripted, half random)."""
     scripted = jnp.arange(batch) % 2 == 0
@@ -69,7 +62,7 @@ def count_pairs(env, batch: int, seed: int = 0) -> dict:
             counts = jax.vmap(lambda d, t: _pair_counts(env, d, t))(
                 state.pipeline_state, state.info["task_index"]
             )
-            return state, (*counts, jax.vmap(active_contacts)(state.pipeline_state))
+            return state, (*counts, jax.vmap(scene.active_contacts)(state.pipeline_state))
 
         keys = jax.random.split(action_key, env.config.episode_length)
         return jax.lax.scan(body, state, keys)[1]

@@ -981,6 +981,13 @@ def batched_collision(m, d):
     return d.tree_replace({"_impl.contact": contact})
 
 
+def active_contacts(d):
+    """Contacts of one env inside their margin (dist < includemargin): the constraint rows that
+    can push. `physics.max_contact_points` keeps the deepest that many; a count above it means
+    a contact is dropped."""
+    return (d._impl.contact.dist < d._impl.contact.includemargin).sum()
+
+
 def fwd_position(m, d):
     """mjx.fwd_position with `batched_collision` in place of mjx.collision."""
     d = mjx.kinematics(m, d)

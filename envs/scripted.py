@@ -18,8 +18,10 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from envs import controller as ctl
+from envs import scene
 
 ALIGN_TOLERANCE = 0.0003  # m; at 1 mm the plug landed on the rim of 0.5 mm-clearance holes
 LATERAL_GAIN = 3.0  # x the error: cuts the impedance loop's ~0.3 mm steady-state lateral error
@@ -44,6 +46,18 @@ def scripted_insertion_action(
     return jnp.clip(action, -1.0, 1.0)
 
 
+class EpisodeTrace(struct.PyTreeNode):
+    """What the episode runner records after every policy step, (T, B) each."""
+
+    plug_spin: jax.Array  # rad/s
+    active_contacts: jax.Array  # contacts inside their margin
+
+
+def episode_trace(env, state) -> EpisodeTrace:
+    d = state.pipeline_state
+    return EpisodeTrace(env.plug_spin(d), jax.vmap(scene.active_contacts)(d))
+
+
 _RUNNERS = {}
 
 
@@ -66,10 +80,14 @@ def episode_runner(env, record, policy=None):
     return run
 
 
-def _runner(env):
-    if id(env) not in _RUNNERS:  # keeps env alive so its id is not reused
-        _RUNNERS[id(env)] = (env, episode_runner(env, lambda env, state: state.metrics["success"]))
-    return _RUNNERS[id(env)][1]
+def runner(env, policy=None):
+    """The one compiled rollout (`episode_runner` recording `episode_trace`) of `env` and
+    `policy` (the scripted insertion by default) that the scripted table and its diagnosis
+    (envs.diagnose) share: same program, so the same episodes end the same way in both."""
+    key = (id(env), policy)
+    if key not in _RUNNERS:  # keeps env alive so its id is not reused
+        _RUNNERS[key] = (env, episode_runner(env, episode_trace, policy))
+    return _RUNNERS[key][1]
 
 
 @dataclass(frozen=True)
@@ -135,12 +153,17 @@ def insertion_success_table(
                     flush=True,
                 )
         return rates
-    env = make_env(list(task_ids), config)
+    return success_rates(make_env(list(task_ids), config), episodes, seed, batch_size, progress)
+
+
+def success_rates(env, episodes: int, seed: int, batch_size: int, progress: bool = False) -> dict:
+    """{task id: scripted success rate} of every task of `env`, `episodes` each (the table's
+    episodes, in calls of `batch_size` envs)."""
     batches = episode_batches(env.num_tasks, episodes, batch_size)
     successes = []
     t0 = time.perf_counter()
     for done, batch in enumerate(batches, 1):
-        state, _ = _runner(env)(batch.keys(seed), jnp.asarray(batch.task_indices))
+        state, _ = runner(env)(batch.keys(seed), jnp.asarray(batch.task_indices))
         successes.append(np.asarray(state.metrics["success"])[: batch.episodes])
         if progress:
             elapsed = time.perf_counter() - t0

@@ -15,7 +15,7 @@ from brax.envs.wrappers import training as brax_training
 from mujoco import mjx
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
-from envs import controller, diagnose, insertion, pair_count, scene, scripted, wrappers
+from envs import controller, diagnose, insertion, scene, scripted, wrappers
 from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS, get_task
 
 BATCH = 8
@@ -76,8 +76,8 @@ def _rollout(wrapped, state, policy, steps):
                 & np.isfinite(np.asarray(state.obs["privileged_state"])).all(axis=1),
                 done=np.asarray(state.done),
                 truncation=np.asarray(state.info["truncation"]),
-                spin=np.asarray(diagnose.plug_spin(_ENV[0], d)),
-                active=np.asarray(jax.vmap(pair_count.active_contacts)(d)),
+                spin=np.asarray(_ENV[0].plug_spin(d)),
+                active=np.asarray(jax.vmap(scene.active_contacts)(d)),
             )
         )
     stacked = {k: np.stack([r[k] for r in records]) for k in records[0]}
@@ -258,7 +258,7 @@ def test_diagnosis_names_scripted_insertions_inserted_and_held_plugs_by_where_th
     env, scripted_run, zero_run
 ):
     final, rec = scripted_run
-    rows = diagnose.diagnose(env, final, rec["spin"], rec["active"])
+    rows = diagnose.diagnose(env, final, scripted.EpisodeTrace(rec["spin"], rec["active"]))
     inserted = np.asarray(final.metrics["success"]) > 0
     assert [r.outcome == "inserted" for r in rows] == inserted.tolist()
     for r, peak in zip(rows, rec["active"].max(0), strict=True):
@@ -270,7 +270,7 @@ def test_diagnosis_names_scripted_insertions_inserted_and_held_plugs_by_where_th
     # (the start height), so on the rim where it touches the socket; the start's lateral noise
     # (up to 1 cm) puts most off the socket's axis.
     final, rec = zero_run
-    rows = diagnose.diagnose(env, final, rec["spin"], rec["active"])
+    rows = diagnose.diagnose(env, final, scripted.EpisodeTrace(rec["spin"], rec["active"]))
     clearance = np.array([env.tasks[k].clearance for k in _task(env, final)])
     off = np.asarray(final.metrics["plug_lateral_error"]) >= clearance + 0.002
     c = final.pipeline_state._impl.contact

@@ -58,10 +58,23 @@ HIGH_FRICTION = "hex-w14-d15-c0.50-f10"
 
 
 @pytest.fixture(scope="module")
-def diagnosed():
+def two_task_env():
+    return insertion.make_env([TIGHT_WIDE, HIGH_FRICTION])
+
+
+@pytest.fixture(scope="module")
+def diagnosed(two_task_env):
     """Four scripted episodes of each of two tasks in one env, diagnosed (envs.diagnose)."""
-    env = insertion.make_env([TIGHT_WIDE, HIGH_FRICTION])
-    return diagnose.diagnose_tasks(env, episodes=4, seed=0, batch_size=8)
+    return diagnose.diagnose_tasks(two_task_env, episodes=4, seed=0, batch_size=8)
+
+
+def test_diagnosis_agrees_with_the_scripted_table_episode_for_episode(two_task_env, diagnosed):
+    # One compiled rollout serves both (envs.scripted.runner): a latched success is an
+    # "inserted ..." outcome, so the table's rates are the diagnosis's inserted fractions.
+    rates = scripted.success_rates(two_task_env, episodes=4, seed=0, batch_size=8)
+    for task_id, rows in diagnosed.items():
+        inserted = [r.outcome.startswith("inserted") for r in rows]
+        assert rates[task_id] == pytest.approx(np.mean(inserted)), (task_id, rows)
 
 
 def test_tight_wide_plug_goes_in_instead_of_resting_on_the_rim(diagnosed):
