@@ -29,7 +29,7 @@ import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computatio
 from envs import controller as ctl
 from envs import panda, scene
 from envs.insertion import SuccessTolerances, success_tolerances
-from envs.scripted import EpisodeTrace, episode_batches, runner
+from envs.scripted import EpisodeTrace, episode_batches, release_runners, runner
 
 TILT_LIMIT_DEG = 5.0  # a plug tilted beyond this in the socket frame was knocked over
 SLIP_LIMIT = 0.003  # m: a fingertip this far from its grasp pose on the plug lost its grasp
@@ -246,6 +246,7 @@ def main(argv=None) -> int:
             tables.append(format_task(task_id, rows))
             result[task_id] = [asdict(r) for r in rows]
             print(tables[-1] + "\n", flush=True)
+        release_runners()
         elapsed = time.perf_counter() - t0
         left = elapsed / len(tables) * (len(ids) - len(tables))
         print(

@@ -90,6 +90,11 @@ def runner(env, policy=None):
     return _RUNNERS[key][1]
 
 
+def release_runners():
+    """Frees the envs and compiled rollouts `runner` keeps (between the envs of a per-task run)."""
+    _RUNNERS.clear()
+
+
 @dataclass(frozen=True)
 class EpisodeBatch:
     seed_offset: int  # the call's keys are split from PRNGKey(seed + seed_offset)
@@ -141,7 +146,7 @@ def insertion_success_table(
             rates.update(
                 insertion_success_table([task], episodes, seed, config, min(batch_size, episodes))
             )
-            _RUNNERS.clear()  # frees the task's env and compiled rollout before the next one
+            release_runners()  # the task's env and compiled rollout, before the next one
             if on_task is not None:
                 on_task(rates)
             if progress:
