@@ -83,7 +83,7 @@ scripted-table:  ## scripted insertion success per task of TASKS [PER_TASK=1: on
 	$(BIN)/python -m envs.scripted --tasks $(TASKS) --episodes 16 $(if $(PER_TASK),--per-task)
 
 diagnose:  ## why scripted insertions of TASKS fail: each episode's outcome, plug spin, contacts [PER_TASK=1]
-	$(BIN)/python -m envs.diagnose --tasks $(TASKS) --episodes 8 $(if $(PER_TASK),--per-task)
+	$(BIN)/python -m envs.diagnose --tasks $(TASKS) --episodes 16 $(if $(PER_TASK),--per-task)
 
 pair-count:  ## plug x socket pairs within their contact margin per env and step, for TASKS
 	$(BIN)/python -m envs.pair_count --tasks $(TASKS)

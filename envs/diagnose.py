@@ -220,7 +220,7 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m envs.diagnose", description=__doc__)
     parser.add_argument("--tasks", required=True, help="task set or comma-separated ids")
-    parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--episodes", type=int, default=16, help="as envs.scripted's")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--batch", type=int, default=0, help="envs a call (0: all episodes)")
     parser.add_argument(
