@@ -61,10 +61,10 @@ def episode_trace(env, state) -> EpisodeTrace:
 _RUNNERS = {}
 
 
-def episode_runner(env, record, policy=None):
+def episode_runner(env, policy=None):
     """A jitted `run(keys (B, 2), task_indices (B,))`: B episodes of `policy(env, state)` (the
     scripted insertion by default), env e of task task_indices[e] reset from keys[e]; returns
-    the final states and `record(env, state)` after every policy step, stacked (T, B, ...)."""
+    the final states and the `EpisodeTrace` of every policy step."""
     policy = policy or scripted_insertion_action
     reset = jax.vmap(env.reset_task)
     step = jax.vmap(env.step)
@@ -73,7 +73,7 @@ def episode_runner(env, record, policy=None):
     def run(keys, task_indices):
         def body(state, _):
             state = step(state, policy(env, state))
-            return state, record(env, state)
+            return state, episode_trace(env, state)
 
         return jax.lax.scan(body, reset(keys, task_indices), None, length=env.config.episode_length)
 
@@ -81,12 +81,12 @@ def episode_runner(env, record, policy=None):
 
 
 def runner(env, policy=None):
-    """The one compiled rollout (`episode_runner` recording `episode_trace`) of `env` and
-    `policy` (the scripted insertion by default) that the scripted table and its diagnosis
-    (envs.diagnose) share: same program, so the same episodes end the same way in both."""
+    """The one compiled rollout (`episode_runner`) of `env` and `policy` (the scripted insertion
+    by default) that the scripted table and its diagnosis (envs.diagnose) share: same program,
+    so the same episodes end the same way in both."""
     key = (id(env), policy)
     if key not in _RUNNERS:  # keeps env alive so its id is not reused
-        _RUNNERS[key] = (env, episode_runner(env, episode_trace, policy))
+        _RUNNERS[key] = (env, episode_runner(env, policy))
     return _RUNNERS[key][1]
 
 
