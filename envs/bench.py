@@ -6,8 +6,9 @@ side (each env resets to a random task of the set). Prints a markdown table and 
 policy steps/s, physics steps/s (policy steps times substeps), compile times, device memory
 (jax `memory_stats()` where the backend has it, e.g. GPU).
 
-  --profile DIR   a jax.profiler trace of one timed call at the largest batch (TensorBoard's
-                  profile plugin or Perfetto read it)
+  --profile DIR   a jax.profiler trace of one timed call at the last batch size (TensorBoard's
+                  profile plugin or Perfetto read it) and the device time by Python function
+                  (`python -m envs.profile DIR` prints it again)
   --breakdown     times, separately and at the last batch size, the pieces of one physics substep
                   (each jitted and vmapped like the env): kinematics, collision detection, the
                   rest of the position stage, the controller (Jacobian, mass matrix, torque),
@@ -20,6 +21,7 @@ import math
 import platform
 import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -27,7 +29,7 @@ from mujoco import mjx
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computation)
 from envs import controller as ctl
-from envs import scene
+from envs import profile, scene
 from envs.insertion import default_config, make_env
 from srsa_jax.config import apply_overrides
 from srsa_jax.errors import SrsaError
@@ -102,6 +104,9 @@ def bench_batch(
         try:
             with jax.profiler.trace(profile_dir):
                 _block(run_c(state, jax.random.PRNGKey(seed + 4)))
+            (Path(profile_dir) / profile.HLO_FILE).write_text(run_c.as_text())
+            print(f"Where the time goes at batch {batch} (envs.profile):")
+            print(profile.summarise(Path(profile_dir)), flush=True)
         except Exception as err:  # the profiler is optional: keep the numbers
             print(f"profile not written ({type(err).__name__}: {err})", file=sys.stderr)
     final = _block(run_c(state, jax.random.PRNGKey(seed + 5)))
