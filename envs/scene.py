@@ -629,20 +629,29 @@ def _face_separation(c1: _ConvexInfo, c2: _ConvexInfo, support1=None, support2=N
     offset = _matmul(c1.mat.T, c2.pos - c1.pos)  # c2's origin in c1's frame
     vert2 = offset + _matmul(c2.vert, rel_mat.T)  # c2's vertices in c1's frame
     vert1 = _matmul(c1.vert - offset, rel_mat)  # c1's vertices in c2's frame
-    gap1 = _matmul(vert2, c1.face_normal.T).min(0) - support1
-    gap2 = _matmul(vert1, c2.face_normal.T).min(0) - support2
+    gap1 = _pair_dots(vert2, c1.face_normal).min(0) - support1
+    gap2 = _pair_dots(vert1, c2.face_normal).min(0) - support2
     return jnp.maximum(gap1.max(), gap2.max())
 
 
+def _dot3(x: jax.Array, y: jax.Array) -> jax.Array:
+    """[...] dot products over the last (xyz) axis of x, y [..., 3], broadcasting.
+
+    Written out as three products rather than a reduction: XLA's CPU backend (jaxlib 0.10)
+    turns a sum over a size-3 axis into a YNNPACK reduce that took 5.6x as long as these
+    elementwise terms in the edge test (2-core CPU, 128 pairs of 40 x 18 edges), and on every
+    backend it stays full float32 (a matmul may run in TF32 on a GPU)."""
+    return x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1] + x[..., 2] * y[..., 2]
+
+
 def _pair_dots(x: jax.Array, y: jax.Array) -> jax.Array:
-    """[M, N] dot products of x [M, 3] with y [N, 3] (elementwise, full float32 on every
-    backend; a matmul may run in TF32 on a GPU)."""
-    return jnp.sum(x[:, None, :] * y[None, :, :], axis=-1)
+    """[M, N] dot products of x [M, 3] with y [N, 3]."""
+    return _dot3(x[:, None, :], y[None, :, :])
 
 
 def _unit(x: jax.Array) -> jax.Array:
     """x [..., 3] over its length; zero stays zero."""
-    n = jnp.sqrt(jnp.sum(x * x, axis=-1, keepdims=True))
+    n = jnp.sqrt(_dot3(x, x))[..., None]
     return x / jnp.where(n == 0.0, 1e-6, n)
 
 
@@ -673,10 +682,10 @@ def _best_edge_axis(centroid1, edges1, edges2, edge_normals1, edge_normals2):
 
     dir1, dir2 = _unit(a0 - edges1[:, 1]), _unit(b0 - edges2[:, 1])
     axis = jnp.cross(dir1[None, :, :], dir2[:, None, :])  # [E2, E1, 3]
-    degenerate = jnp.sum(axis * axis, axis=-1) < 1e-6
+    degenerate = _dot3(axis, axis) < 1e-6
     axis = _unit(axis)
-    outward = jnp.sum(axis * (a0 - centroid1)[None], axis=-1) > 0.0
-    sep = jnp.sum(axis * (b0[:, None, :] - a0[None, :, :]), axis=-1)
+    outward = _dot3(axis, (a0 - centroid1)[None]) > 0.0
+    sep = _dot3(axis, b0[:, None, :] - a0[None, :, :])
     sep = jnp.where(outward, sep, -sep)
     sep = jnp.where(degenerate | ~spans_face, -jnp.inf, sep).reshape(-1)
     best = jnp.argmax(sep)
