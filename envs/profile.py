@@ -106,10 +106,14 @@ def op_seconds(xplane_file: Path, instructions: set[str], control: set[str]) -> 
     by_normal = {_normal(n): n for n in instructions}
     planes = list(data.planes)
     devices = [p for p in planes if p.name.startswith("/device:") and "TPU" not in p.name]
-    device_events = [(p, ev) for p in devices for line in p.lines for ev in line.events]
+    # A GPU plane's kernels are on its "Stream #..." lines; other lines (where present) are
+    # views of the same time (modules, ops, steps) and would count it twice.
+    lines = [line for p in devices for line in p.lines]
+    streams = [line for line in lines if line.name.startswith("Stream")] or lines
+    device_events = [ev for line in streams for ev in line.events]
     seconds: dict[str, float] = collections.defaultdict(float)
     if device_events:
-        for _, ev in device_events:
+        for ev in device_events:
             stats = dict(ev.stats)
             op = str(stats.get("hlo_op", ev.name))
             name = op if op in instructions else by_normal.get(_normal(op), f"(other) {op}")
