@@ -629,8 +629,8 @@ def _face_separation(c1: _ConvexInfo, c2: _ConvexInfo, support1=None, support2=N
     offset = _matmul(c1.mat.T, c2.pos - c1.pos)  # c2's origin in c1's frame
     vert2 = offset + _matmul(c2.vert, rel_mat.T)  # c2's vertices in c1's frame
     vert1 = _matmul(c1.vert - offset, rel_mat)  # c1's vertices in c2's frame
-    gap1 = _pair_dots(vert2, c1.face_normal).min(0) - support1
-    gap2 = _pair_dots(vert1, c2.face_normal).min(0) - support2
+    gap1 = _matmul(vert2, c1.face_normal.T).min(0) - support1
+    gap2 = _matmul(vert1, c2.face_normal.T).min(0) - support2
     return jnp.maximum(gap1.max(), gap2.max())
 
 
