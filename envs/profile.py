@@ -21,7 +21,8 @@ from srsa_jax.errors import SrsaError
 
 HLO_FILE = "program.hlo.txt"
 _TABLES = ("FileNames", "FunctionNames", "FileLocations", "StackFrames")
-_INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = .*?stack_frame_id=(\d+)")
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = ")
+_STACK_FRAME = re.compile(r"stack_frame_id=(\d+)")
 _CONTROL_FLOW = re.compile(r" (?:while|conditional|call)\(")
 _FIELD = re.compile(r"(\w+)=(\d+)")
 
@@ -61,11 +62,13 @@ def instruction_stacks(hlo_text: str) -> tuple[dict[str, tuple[Frame, ...]], set
                 tables[section][int(entry.group(1))] = entry.group(2)
                 continue
             section = None
-        found = _INSTRUCTION.match(line)
-        if found:
-            frame_of[found.group(1)] = int(found.group(2))
-        name = re.match(r"^\s*(?:ROOT )?%([\w.\-]+) = ", line)
-        if name and _CONTROL_FLOW.search(line):
+        name = _INSTRUCTION.match(line)
+        if not name:
+            continue
+        frame = _STACK_FRAME.search(line)
+        if frame:
+            frame_of[name.group(1)] = int(frame.group(1))
+        if _CONTROL_FLOW.search(line):
             control.add(name.group(1))
 
     files = {k: v.strip('"') for k, v in tables["FileNames"].items()}
