@@ -340,8 +340,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except SrsaError as err:
-        print(f"envs.bench: error: {err}", file=sys.stderr)
-        sys.exit(2)
+    from srsa_jax.errors import run_cli
+
+    run_cli(main, "python -m envs.bench")

@@ -14,7 +14,6 @@ import argparse
 import collections
 import dataclasses
 import re
-import sys
 from pathlib import Path
 
 from srsa_jax.errors import SrsaError
@@ -170,6 +169,8 @@ def summarise(directory: Path, top: int = 25) -> str:
     """Markdown table of the `top` functions by inclusive time of the newest trace in
     `directory` against its `program.hlo.txt`."""
     directory = Path(directory)
+    if not directory.is_dir():
+        raise SrsaError(f"{directory}: no such directory; pass the one given to --profile")
     hlo = directory / HLO_FILE
     if not hlo.is_file():
         raise SrsaError(f"{hlo}: missing; save the compiled program's as_text() there")
@@ -205,8 +206,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except SrsaError as err:
-        print(f"envs.profile: error: {err}", file=sys.stderr)
-        sys.exit(2)
+    from srsa_jax.errors import run_cli
+
+    run_cli(main, "python -m envs.profile")

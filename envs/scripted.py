@@ -295,6 +295,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    import sys
+    from srsa_jax.errors import run_cli
 
-    sys.exit(main())
+    run_cli(main, "python -m envs.scripted")

@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import json
 import math
+import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -503,7 +504,7 @@ def run_main(fn, name: str, description: str, argv=None) -> int:
     try:
         path = fn(args.preset, args.out, cache=args.cache)
     except SrsaError as err:
-        print(f"experiments.{name}: error: {err}")
+        print(f"experiments.{name}: error: {err}", file=sys.stderr)
         return 2
     print(f"wrote {path}")
     return 0

@@ -10,10 +10,10 @@ H100, i.e. at least 2,778 pair-episodes per second.
 
 import argparse
 import json
-import sys
 import time
 
 import srsa_jax  # noqa: F401  (XLA flags before jax)
+from srsa_jax.errors import SrsaError
 
 TARGET_EPISODES = 100 * 100 * 1000
 TARGET_SECONDS = 3600.0
@@ -83,12 +83,10 @@ def main(argv=None) -> int:
 
     all_ids = task_set(args.task_set)
     if args.targets > len(all_ids):
-        print(
-            f"task set {args.task_set} has {len(all_ids)} tasks; --targets {args.targets} is "
-            "too many",
-            file=sys.stderr,
+        raise SrsaError(
+            f"--targets {args.targets}: task set {args.task_set} has {len(all_ids)} tasks; "
+            "ask for at most that many"
         )
-        return 2
     target_ids = all_ids[: args.targets]
     env_config = apply_overrides(env_default_config(), args.env_set)
     if args.episode_length is not None:
@@ -179,4 +177,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from srsa_jax.errors import run_cli
+
+    run_cli(main, "python -m srsa_jax.transfer_bench")

@@ -92,4 +92,6 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from srsa_jax.errors import run_cli
+
+    run_cli(main, "python -m srsa_jax.agents.bench")

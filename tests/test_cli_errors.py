@@ -1,0 +1,34 @@
+"""Every `python -m` entry point turns bad input into one line on stderr and exit status 2."""
+
+import runpy
+import sys
+
+import pytest
+
+import srsa_jax  # noqa: F401  (XLA flags before jax)
+
+# runpy warns that the module was imported before; running it again as __main__ is the point.
+pytestmark = pytest.mark.filterwarnings("ignore:.*found in sys.modules:RuntimeWarning")
+
+BAD_INPUT = [
+    ("envs.bench", ["--tasks", "no-such-task"], "unknown task"),
+    ("envs.scripted", ["--tasks", "no-such-task"], "unknown task"),
+    ("envs.diagnose", ["--tasks", "no-such-task"], "unknown task"),
+    ("envs.pair_count", ["--tasks", "no-such-task"], "unknown task"),
+    ("envs.profile", ["/no/such/trace/dir"], "no such directory"),
+    ("srsa_jax.transfer_bench", ["--task-set", "no-such-task"], "unknown task"),
+    ("srsa_jax.transfer_bench", ["--task-set", "smoke", "--targets", "999"], "--targets 999"),
+    ("srsa_jax.agents.bench", ["--task", "no-such-task"], "unknown task"),
+]
+
+
+@pytest.mark.parametrize(("module", "argv", "expected"), BAD_INPUT)
+def test_bad_input_is_one_line(module, argv, expected, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", [module, *argv])
+    with pytest.raises(SystemExit) as exit_info:
+        runpy.run_module(module, run_name="__main__", alter_sys=False)
+    err = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2
+    assert err.startswith(f"python -m {module}: error: ")
+    assert expected in err
+    assert len(err.splitlines()) == 1, err
