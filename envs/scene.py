@@ -30,6 +30,7 @@ import ml_collections
 import mujoco
 import numpy as np
 import trimesh
+from flax import struct
 from mujoco import mjx
 
 # Private MJX pieces used by batched_collision (pinned mujoco-mjx; see the section below).
@@ -825,57 +826,125 @@ def _numeric_value(m, name: str) -> float:
     return float(m.numeric_data[i]) if i >= 0 else -1.0
 
 
-def _pair_sat(c1, c2):
-    return jax.vmap(_convex_convex)(c1, c2)
+class HullTable(struct.PyTreeNode):
+    """Hull data of the meshes on one side of some pairs, stacked along axis 0 (R rows), with
+    each face plane's offset (`hull_supports`)."""
+
+    vert: jax.Array  # [R, V, 3]
+    face: jax.Array  # [R, F, W, 3]
+    face_normal: jax.Array  # [R, F, 3]
+    edge: jax.Array  # [R, E, 2] vertex indices
+    edge_face_normal: jax.Array  # [R, E, 2, 3]
+    support: jax.Array  # [R, F]
+
+    def rows(self, row: jax.Array) -> "HullTable":
+        return jax.tree.map(lambda x: x[row], self)
 
 
-def _pair_gap(c1, c2, support1, support2):
-    return jax.vmap(_face_separation)(c1, c2, support1, support2)
+def hull_table(stack) -> HullTable:
+    """The HullTable of stacked MJX convex meshes (`stack_hulls`)."""
+    return HullTable(
+        vert=stack.vert,
+        face=stack.face,
+        face_normal=stack.face_normal,
+        edge=stack.edge,
+        edge_face_normal=stack.edge_face_normal,
+        support=hull_supports(stack.vert, stack.face_normal),
+    )
+
+
+class Placed(struct.PyTreeNode):
+    """One side of K pairs: each pair's geom pose and size, and its hull's row in the side's
+    HullTable. Pairs are carried as these (a few numbers each) and their hull data looked up
+    only where a test runs, so no [pairs, hull] copy is written for pairs that skip it."""
+
+    pos: jax.Array  # [K, 3]
+    mat: jax.Array  # [K, 3, 3]
+    size: jax.Array  # [K, 3]
+    row: jax.Array  # [K] int
+
+
+def placed(m, d, geom, row) -> Placed:
+    return Placed(pos=d.geom_xpos[geom], mat=d.geom_xmat[geom], size=m.geom_size[geom], row=row)
+
+
+def _hull_info(hulls: HullTable, where: Placed) -> _ConvexInfo:
+    return _ConvexInfo(
+        pos=where.pos,
+        mat=where.mat,
+        size=where.size,
+        vert=hulls.vert,
+        face=hulls.face,
+        face_normal=hulls.face_normal,
+        edge=hulls.edge,
+        edge_face_normal=hulls.edge_face_normal,
+    )
+
+
+def _pair_sat(hulls1, hulls2, placed1, placed2):
+    return jax.vmap(_convex_convex)(_hull_info(hulls1, placed1), _hull_info(hulls2, placed2))
+
+
+def _pair_gap(hulls1, hulls2, placed1, placed2):
+    c1, c2 = _hull_info(hulls1, placed1), _hull_info(hulls2, placed2)
+    return jax.vmap(_face_separation)(c1, c2, hulls1.support, hulls2.support)
 
 
 @functools.cache
 def _gathered(fn, per_env: float):
-    """g(selected [K], fill, *args) -> fn(*args) where selected, else fill (pytrees of [K, ...]):
-    one env's K pairs, fn evaluated on the selected ones.
+    """g(selected [K], fill, tables, sides) -> fn(*hulls, *sides) where selected, else fill
+    (pytrees of [K, ...]): one env's K pairs, fn evaluated on the selected ones, `hulls` the
+    rows `p.row` of each HullTable of `tables` for the Placed `p` of `sides`.
 
     Under jax.vmap over B envs, few of each env's pairs are selected (near enough to matter), so
     the selected pairs of the whole batch are gathered into ceil(per_env * B) slots and only
     those run fn, in as many rounds as it takes (one, while no more than that many are
-    selected). So nothing selected is left out and an env's results do not depend on the rest
-    of its batch. Nested vmaps gather over the innermost only (an outer vmap runs the rounds of
-    its slowest member).
+    selected); their hull rows are looked up per slot, in the round. So nothing selected is
+    left out and an env's results do not depend on the rest of its batch. Nested vmaps gather
+    over the innermost only (an outer vmap runs the rounds of its slowest member).
     """
 
-    def every_pair(selected, fill, *args):
+    def every_pair(selected, fill, tables, sides):
+        hulls = [t.rows(p.row) for t, p in zip(tables, sides, strict=True)]
+
         def keep(found, other):
             return jnp.where(selected.reshape((-1,) + (1,) * (found.ndim - 1)), found, other)
 
-        return jax.tree.map(keep, fn(*args), fill)
+        return jax.tree.map(keep, fn(*hulls, *sides), fill)
 
     one_env = jax.custom_batching.custom_vmap(every_pair)
 
     @one_env.def_vmap
-    def batch_of_envs(axis_size, in_batched, selected, fill, *args):
+    def batch_of_envs(axis_size, in_batched, selected, fill, tables, sides):
         def batched(x, is_batched):
             return x if is_batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
 
-        selected, fill, args = jax.tree.map(
-            batched, (selected, fill, args), (in_batched[0], in_batched[1], tuple(in_batched[2:]))
+        selected, fill, sides = jax.tree.map(
+            batched, (selected, fill, sides), (in_batched[0], in_batched[1], in_batched[3])
         )
         batch, pairs = selected.shape
         total = batch * pairs
-        selected, fill, args = jax.tree.map(
-            lambda x: x.reshape((total,) + x.shape[2:]), (selected, fill, args)
+        selected, fill, sides = jax.tree.map(
+            lambda x: x.reshape((total,) + x.shape[2:]), (selected, fill, sides)
         )
         slots = min(total, max(pairs, math.ceil(per_env * batch)))
         rank = jnp.cumsum(selected) - 1  # of each selected pair among the batch's
         rounds = (selected.sum() + slots - 1) // slots
 
+        def look_up(table, table_batched, row, env):
+            # A table leaf that differs between envs is [B, R, ...]; one they share is [R, ...].
+            return jax.tree.map(lambda x, b: x[env, row] if b else x[row], table, table_batched)
+
         def one_round(r, out):
             in_round = selected & (rank // slots == r)
             (index,) = jnp.nonzero(in_round, size=slots, fill_value=total)  # total: empty
-            picked = jax.tree.map(lambda x: x[jnp.minimum(index, total - 1)], args)
-            found = fn(*picked)
+            index_ = jnp.minimum(index, total - 1)
+            picked = jax.tree.map(lambda x: x[index_], sides)
+            hulls = [
+                look_up(t, b, p.row, index_ // pairs)
+                for t, b, p in zip(tables, in_batched[2], picked, strict=True)
+            ]
+            found = fn(*hulls, *picked)
             return jax.tree.map(lambda o, f: o.at[index].set(f, mode="drop"), out, found)
 
         out = jax.lax.fori_loop(0, rounds, one_round, fill)
@@ -895,34 +964,43 @@ def _separate(num_pairs: int, dtype):
     )
 
 
-def _mesh_pair_contacts(m, contact, c1, c2, support1, support2, max_pairs: int):
+def _mesh_pair_contacts(m, contact, tables, placed1, placed2, max_pairs: int):
     """(contact, dist [K, 4], pos [K, 4, 3], frame [K, 4, 3, 3]) of the mesh-mesh pairs: the
-    broad phases (bounding spheres, face axes), then the SAT on the pairs that may touch."""
+    broad phases (bounding spheres, face axes), then the SAT on the pairs that may touch.
+    `tables` holds each side's HullTable, `placed1`, `placed2` the pairs' sides."""
     gap_per_env = _numeric_value(m, "gap_pairs_per_env")
     sat_per_env = _numeric_value(m, "sat_pairs_per_env")
-    num_pairs = c1.pos.shape[0]
+    num_pairs = placed1.pos.shape[0]
+
+    def every(fn):
+        return fn(tables[0].rows(placed1.row), tables[1].rows(placed2.row), placed1, placed2)
+
     if not (-1 < max_pairs < num_pairs or sat_per_env > 0):
-        return (contact, *_pair_sat(c1, c2))
+        return (contact, *every(_pair_sat))
     if gap_per_env > 0:
         # Spheres about each piece's origin that hold it: their gap is also a lower bound on
         # the distance, so a pair whose spheres are apart by more than its margin keeps that
         # gap, and only the others get the tighter face-axis one.
-        centres = jnp.linalg.norm(c1.pos - c2.pos, axis=-1)
+        centres = jnp.linalg.norm(placed1.pos - placed2.pos, axis=-1)
         sphere_gap = centres - m.geom_rbound[contact.geom[:, 0]] - m.geom_rbound[contact.geom[:, 1]]
         near = sphere_gap - contact.includemargin <= _GAP_SLACK
-        gap = _gathered(_pair_gap, gap_per_env)(near, sphere_gap, c1, c2, support1, support2)
+        gather = _gathered(_pair_gap, gap_per_env)
+        gap = gather(near, sphere_gap, tables, (placed1, placed2))
     else:
-        gap = _pair_gap(c1, c2, support1, support2)
+        gap = every(_pair_gap)
     gap = gap - contact.includemargin
     if -1 < max_pairs < num_pairs:
         # The pairs closest to touching along a face axis go to the SAT.
         _, keep = jax.lax.top_k(-gap, k=max_pairs)
-        contact, c1, c2, gap = jax.tree.map(lambda x: x[keep], (contact, c1, c2, gap))
+        contact, placed1, placed2, gap = jax.tree.map(
+            lambda x: x[keep], (contact, placed1, placed2, gap)
+        )
     if sat_per_env > 0:
         touching = gap <= _GAP_SLACK
-        fill = _separate(touching.shape[0], c1.pos.dtype)
-        return (contact, *_gathered(_pair_sat, sat_per_env)(touching, fill, c1, c2))
-    return (contact, *_pair_sat(c1, c2))
+        fill = _separate(touching.shape[0], placed1.pos.dtype)
+        found = _gathered(_pair_sat, sat_per_env)(touching, fill, tables, (placed1, placed2))
+        return (contact, *found)
+    return (contact, *every(_pair_sat))
 
 
 def batched_collision(m, d):
@@ -959,12 +1037,11 @@ def batched_collision(m, d):
             ids = jnp.asarray(np.stack([rows1, rows1], axis=1))  # column 0 (the plane) unused
         geom = contact.geom
         if types == (_MESH, _MESH):
-            c1 = place(m, d, stack0, geom[:, 0], ids[:, 0])
-            c2 = place(m, d, stack1, geom[:, 1], ids[:, 1])
-            support0 = hull_supports(stack0.vert, stack0.face_normal)[ids[:, 0]]
-            support1 = hull_supports(stack1.vert, stack1.face_normal)[ids[:, 1]]
+            tables = (hull_table(stack0), hull_table(stack1))
+            placed1 = placed(m, d, geom[:, 0], ids[:, 0])
+            placed2 = placed(m, d, geom[:, 1], ids[:, 1])
             contact, dist, pos, frame = _mesh_pair_contacts(
-                m, contact, c1, c2, support0, support1, max_pairs
+                m, contact, tables, placed1, placed2, max_pairs
             )
         else:
             c2 = place(m, d, stack1, geom[:, 1], ids[:, 1])

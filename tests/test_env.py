@@ -641,29 +641,60 @@ def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
     assert edge.sum() > 10 and face.sum() > 10
 
 
-def _double_and_shift(x, y):
-    return 2.0 * x, y + 1.0
+def _first_corners_and_shift(hulls, side):
+    return hulls.vert[:, 0, 0] + hulls.face[:, 0, 0, 0], side.pos + 1.0
 
 
 def test_gathered_evaluates_exactly_the_selected_pairs_in_one_or_more_rounds():
-    """scene._gathered under vmap: fn's value on the selected pairs, the fill elsewhere, alike
-    with slots for every selected pair of the batch (one round) and for a third of them."""
+    """scene._gathered under vmap: fn's value on the selected pairs (their hull rows looked up
+    in a table that differs between envs, or one they share), the fill elsewhere, alike with
+    slots for every selected pair of the batch (one round) and for a third of them."""
     rng = np.random.default_rng(0)
-    selected = jnp.asarray(rng.random((6, 5)) < 0.4)
-    x, y = (jnp.asarray(rng.normal(size=(6, 5, 3)), jnp.float32) for _ in range(2))
-    fill = (jnp.full((6, 5, 3), -7.0), jnp.zeros((6, 5, 3)))
+    envs, pairs, rows = 6, 5, 4
+
+    def normal(*shape):
+        return jnp.asarray(rng.normal(size=shape), jnp.float32)
+
+    table = scene.HullTable(
+        vert=normal(envs, rows, 7, 3),
+        face=normal(rows, 2, 3, 3),  # shared by every env
+        face_normal=normal(envs, rows, 2, 3),
+        edge=jnp.zeros((rows, 3, 2), jnp.int32),
+        edge_face_normal=normal(envs, rows, 3, 2, 3),
+        support=normal(envs, rows, 2),
+    )
+    table_axes = scene.HullTable(
+        vert=0, face=None, face_normal=0, edge=None, edge_face_normal=0, support=0
+    )
+    side = scene.Placed(
+        pos=normal(envs, pairs, 3),
+        mat=normal(envs, pairs, 3, 3),
+        size=normal(envs, pairs, 3),
+        row=jnp.asarray(rng.integers(0, rows, size=(envs, pairs)), jnp.int32),
+    )
+    selected = jnp.asarray(rng.random((envs, pairs)) < 0.4)
+    fill = (jnp.full((envs, pairs), -7.0), jnp.zeros((envs, pairs, 3)))
+    row = np.asarray(side.row)
+    corners = np.asarray(table.vert)[np.arange(envs)[:, None], row, 0, 0]
+    corners = corners + np.asarray(table.face)[row, 0, 0, 0]
     want = (
-        jnp.where(selected[..., None], 2.0 * x, -7.0),
-        jnp.where(selected[..., None], y + 1.0, 0.0),
+        np.where(selected, corners, -7.0),
+        np.where(selected[..., None], np.asarray(side.pos) + 1.0, 0.0),
     )
     count = int(selected.sum())
-    for per_env in (count / 6, count / 18):
-        gathered = scene._gathered(_double_and_shift, per_env)
-        got = jax.jit(jax.vmap(gathered))(selected, fill, x, y)
+    for per_env in (count / envs, count / (3 * envs)):
+        gathered = scene._gathered(_first_corners_and_shift, per_env)
+        run = jax.vmap(
+            lambda s, f, t, p, g=gathered: g(s, f, (t,), (p,)), in_axes=(0, 0, table_axes, 0)
+        )
+        got = jax.jit(run)(selected, fill, table, side)
         for g, w in zip(got, want, strict=True):
-            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
-        alone = gathered(selected[0], jax.tree.map(lambda f: f[0], fill), x[0], y[0])
-        np.testing.assert_array_equal(np.asarray(alone[0]), np.asarray(want[0][0]))
+            np.testing.assert_array_equal(np.asarray(g), w)
+        first = jax.tree.map(lambda x: x[0], (selected, fill, side))
+        per_env_fields = ("vert", "face_normal", "edge_face_normal", "support")
+        table_0 = table.replace(**{k: getattr(table, k)[0] for k in per_env_fields})
+        alone = gathered(first[0], first[1], (table_0,), (first[2],))
+        np.testing.assert_array_equal(np.asarray(alone[0]), want[0][0])
 
 
 def test_batch_gathered_sat_and_face_gap_give_the_contacts_of_every_pair(
