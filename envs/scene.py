@@ -802,17 +802,7 @@ def stack_hulls(m, mesh_ids: np.ndarray):
 def convex_info(m, d, stack, geom, row) -> _ConvexInfo:
     """Hull `row` of the stacked hull data `stack`, placed at geom `geom`'s pose (or arrays of
     rows and geoms, giving stacked infos)."""
-    c = jax.tree.map(lambda x: x[row], stack)
-    return _ConvexInfo(
-        pos=d.geom_xpos[geom],
-        mat=d.geom_xmat[geom],
-        size=m.geom_size[geom],
-        vert=c.vert,
-        face=c.face,
-        face_normal=c.face_normal,
-        edge=c.edge,
-        edge_face_normal=c.edge_face_normal,
-    )
+    return _hull_info(jax.tree.map(lambda x: x[row], stack), placed(m, d, geom, row))
 
 
 # A pair whose face-axis gap exceeds its margin by more than this (m) skips the SAT. The slack
@@ -868,7 +858,8 @@ def placed(m, d, geom, row) -> Placed:
     return Placed(pos=d.geom_xpos[geom], mat=d.geom_xmat[geom], size=m.geom_size[geom], row=row)
 
 
-def _hull_info(hulls: HullTable, where: Placed) -> _ConvexInfo:
+def _hull_info(hulls, where: Placed) -> _ConvexInfo:
+    """hulls: a HullTable's rows or MJX convex meshes (their vertices, faces and edges)."""
     return _ConvexInfo(
         pos=where.pos,
         mat=where.mat,
