@@ -831,16 +831,17 @@ class HullTable(struct.PyTreeNode):
         return jax.tree.map(lambda x: x[row], self)
 
 
+# The hull fields that MJX's convex meshes, HullTable and _ConvexInfo share.
+_HULL_FIELDS = ("vert", "face", "face_normal", "edge", "edge_face_normal")
+
+
+def _hull_fields(hulls) -> dict:
+    return {name: getattr(hulls, name) for name in _HULL_FIELDS}
+
+
 def hull_table(stack) -> HullTable:
     """The HullTable of stacked MJX convex meshes (`stack_hulls`)."""
-    return HullTable(
-        vert=stack.vert,
-        face=stack.face,
-        face_normal=stack.face_normal,
-        edge=stack.edge,
-        edge_face_normal=stack.edge_face_normal,
-        support=hull_supports(stack.vert, stack.face_normal),
-    )
+    return HullTable(**_hull_fields(stack), support=hull_supports(stack.vert, stack.face_normal))
 
 
 class Placed(struct.PyTreeNode):
@@ -860,16 +861,7 @@ def placed(m, d, geom, row) -> Placed:
 
 def _hull_info(hulls, where: Placed) -> _ConvexInfo:
     """hulls: a HullTable's rows or MJX convex meshes (their vertices, faces and edges)."""
-    return _ConvexInfo(
-        pos=where.pos,
-        mat=where.mat,
-        size=where.size,
-        vert=hulls.vert,
-        face=hulls.face,
-        face_normal=hulls.face_normal,
-        edge=hulls.edge,
-        edge_face_normal=hulls.edge_face_normal,
-    )
+    return _ConvexInfo(pos=where.pos, mat=where.mat, size=where.size, **_hull_fields(hulls))
 
 
 def _pair_sat(hulls1, hulls2, placed1, placed2):
