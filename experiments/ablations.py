@@ -5,7 +5,6 @@ the test tasks with dense reward: learning curves and success at fixed epochs.
     python -m experiments.ablations --preset smoke|full [--out results/]
 """
 
-import sys
 from pathlib import Path
 
 from experiments import adaptation, common
@@ -44,4 +43,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from srsa_jax.errors import run_cli
+
+    run_cli(main, "python -m experiments.ablations")

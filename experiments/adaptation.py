@@ -5,7 +5,6 @@ over seeds: success at fixed epochs and learning curves.
     python -m experiments.adaptation --preset smoke|full [--out results/]
 """
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -87,4 +86,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from srsa_jax.errors import run_cli
+
+    run_cli(main, "python -m experiments.adaptation")

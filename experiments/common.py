@@ -22,7 +22,6 @@ import argparse
 import dataclasses
 import json
 import math
-import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -501,11 +500,7 @@ def parse_args(name: str, description: str, argv=None) -> argparse.Namespace:
 
 def run_main(fn, name: str, description: str, argv=None) -> int:
     args = parse_args(name, description, argv)
-    try:
-        path = fn(args.preset, args.out, cache=args.cache)
-    except SrsaError as err:
-        print(f"experiments.{name}: error: {err}", file=sys.stderr)
-        return 2
+    path = fn(args.preset, args.out, cache=args.cache)
     print(f"wrote {path}")
     return 0
 

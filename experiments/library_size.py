@@ -6,7 +6,6 @@ trained on each subset's own transfer matrix). Full preset: targets 00004, 00015
     python -m experiments.library_size --preset smoke|full [--out results/]
 """
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -78,4 +77,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from srsa_jax.errors import run_cli
+
+    run_cli(main, "python -m experiments.library_size")

@@ -5,7 +5,6 @@ best possible choice (oracle).
     python -m experiments.retrieval --preset smoke|full [--out results/]
 """
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -84,4 +83,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from srsa_jax.errors import run_cli
+
+    run_cli(main, "python -m experiments.retrieval")

@@ -19,6 +19,11 @@ BAD_INPUT = [
     ("srsa_jax.transfer_bench", ["--task-set", "no-such-task"], "unknown task"),
     ("srsa_jax.transfer_bench", ["--task-set", "smoke", "--targets", "999"], "--targets 999"),
     ("srsa_jax.agents.bench", ["--task", "no-such-task"], "unknown task"),
+    (
+        "srsa_jax.tasks.report",
+        ["--source", "automate", "--automate-dir", "/no/such/dir"],
+        "/no/such/dir does not exist",
+    ),
 ]
 
 

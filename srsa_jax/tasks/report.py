@@ -12,7 +12,6 @@ import concurrent.futures
 import multiprocessing
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -253,15 +252,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     only = [i.strip() for i in args.ids.split(",") if i.strip()] if args.ids else None
     sources = ["procedural", "automate"] if args.source == "all" else [args.source]
-    try:
-        start = time.perf_counter()
-        rows = build_rows(
-            sources, args.workers, args.automate_dir, cached_only=args.cached_only, only=only
-        )
-        text = render_markdown(rows, sources, time.perf_counter() - start, args.workers)
-    except SrsaError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    start = time.perf_counter()
+    rows = build_rows(
+        sources, args.workers, args.automate_dir, cached_only=args.cached_only, only=only
+    )
+    text = render_markdown(rows, sources, time.perf_counter() - start, args.workers)
     if args.out:
         from srsa_jax.io import atomic_write_text
 
@@ -273,4 +268,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from srsa_jax.errors import run_cli
+
+    run_cli(main, "python -m srsa_jax.tasks.report")
