@@ -681,6 +681,9 @@ def test_gathered_evaluates_exactly_the_selected_pairs_in_one_or_more_rounds():
         np.where(selected, corners, -7.0),
         np.where(selected[..., None], np.asarray(side.pos) + 1.0, 0.0),
     )
+    first = jax.tree.map(lambda x: x[0], (selected, fill, side))
+    varying = [k for k, axis in vars(table_axes).items() if axis == 0]
+    table_0 = table.replace(**{k: getattr(table, k)[0] for k in varying})
     count = int(selected.sum())
     for per_env in (count / envs, count / (3 * envs)):
         gathered = scene._gathered(_first_corners_and_shift, per_env)
@@ -690,9 +693,6 @@ def test_gathered_evaluates_exactly_the_selected_pairs_in_one_or_more_rounds():
         got = jax.jit(run)(selected, fill, table, side)
         for g, w in zip(got, want, strict=True):
             np.testing.assert_array_equal(np.asarray(g), w)
-        first = jax.tree.map(lambda x: x[0], (selected, fill, side))
-        per_env_fields = ("vert", "face_normal", "edge_face_normal", "support")
-        table_0 = table.replace(**{k: getattr(table, k)[0] for k in per_env_fields})
         alone = gathered(first[0], first[1], (table_0,), (first[2],))
         np.testing.assert_array_equal(np.asarray(alone[0]), want[0][0])
 
