@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -498,8 +499,27 @@ def parse_args(name: str, description: str, argv=None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+def writable_dir(path: Path, flag: str) -> Path:
+    """Creates `path` (a directory) now, so that a bad `--out` fails before hours of work."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise SrsaError(f"{flag} {path} is a file: give a directory (it is created if missing)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise SrsaError(
+            f"{flag} {path} cannot be created ({err.strerror}): give another directory"
+        ) from None
+    if not os.access(path, os.W_OK):
+        raise SrsaError(f"{flag} {path} is not writable: give another directory")
+    return path
+
+
 def run_main(fn, name: str, description: str, argv=None) -> int:
     args = parse_args(name, description, argv)
+    writable_dir(args.out, "--out")
+    if args.cache is not None:
+        writable_dir(args.cache, "--cache")
     path = fn(args.preset, args.out, cache=args.cache)
     print(f"wrote {path}")
     return 0

@@ -37,3 +37,23 @@ def test_bad_input_is_one_line(module, argv, expected, monkeypatch, capsys):
     assert err.startswith(f"python -m {module}: error: ")
     assert expected in err
     assert len(err.splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("flag", ["--out", "--cache"])
+def test_experiment_output_that_is_a_file_fails_before_any_work(
+    flag, tmp_path, monkeypatch, capsys
+):
+    taken = tmp_path / "results.txt"
+    taken.write_text("not a directory")
+    module = "experiments.retrieval"
+    argv = [module, "--preset", "test", "--out", str(tmp_path / "out"), flag, str(taken)]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as exit_info:
+        runpy.run_module(module, run_name="__main__", alter_sys=False)
+    err = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2
+    assert (
+        err == f"python -m {module}: error: {flag} {taken} is a file: give a directory "
+        "(it is created if missing)"
+    )
+    assert taken.read_text() == "not a directory"
