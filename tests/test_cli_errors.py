@@ -19,6 +19,7 @@ BAD_INPUT = [
     ("srsa_jax.transfer_bench", ["--task-set", "no-such-task"], "unknown task"),
     ("srsa_jax.transfer_bench", ["--task-set", "smoke", "--targets", "999"], "--targets 999"),
     ("srsa_jax.agents.bench", ["--task", "no-such-task"], "unknown task"),
+    ("srsa_jax.features.bench", ["--pools", "/no/such/pools.npz"], "--pools /no/such/pools.npz"),
     (
         "srsa_jax.tasks.report",
         ["--source", "automate", "--automate-dir", "/no/such/dir"],

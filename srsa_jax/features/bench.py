@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import srsa_jax  # noqa: F401
+from srsa_jax.errors import SrsaError, run_cli
 from srsa_jax.features import actions, behavior, data, dynamics, pipeline, pointnet, predictor
 
 
@@ -34,6 +35,23 @@ def _timed(train, steps_per_log: int, chunks: int):
     return float(durations[0]), float(steady / steps_per_log * 1e3)
 
 
+def load_pools(path: str) -> np.ndarray:
+    """The (K, 3, P, 3) point-cloud pools saved under the key "pools" of an .npz."""
+    try:
+        with np.load(path) as saved:
+            pools = saved["pools"] if "pools" in saved.files else None
+            keys = saved.files
+    except (OSError, ValueError) as err:
+        raise SrsaError(
+            f"--pools {path} cannot be read ({err}): give an .npz with 'pools'"
+        ) from None
+    if pools is None:
+        raise SrsaError(f"--pools {path} has no array 'pools' (it has {', '.join(keys) or 'none'})")
+    if pools.ndim != 4 or pools.shape[1] != 3 or pools.shape[3] != 3:
+        raise SrsaError(f"--pools {path}: 'pools' has shape {pools.shape}, expected (K, 3, P, 3)")
+    return pools.astype(np.float32)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--pools", default=None)
@@ -43,7 +61,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     config = pipeline.default_config()
     if args.pools:
-        pools = np.load(args.pools)["pools"].astype(np.float32)[: args.tasks]
+        pools = load_pools(args.pools)[: args.tasks]
     else:
         pools = rng.normal(size=(args.tasks, 3, 4000, 3)).astype(np.float32)
     num_tasks = pools.shape[0]
@@ -114,4 +132,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main, "python -m srsa_jax.features.bench")
