@@ -19,6 +19,8 @@ POLICY ?= $(OUT)
 EPISODES ?= 100
 EXPERIMENT_PRESET ?= smoke
 PER_TASK ?=
+# pytest-xdist processes; a test file stays in one process, so its module fixtures compile once
+TEST_WORKERS ?= 2
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
 	features experiments bench-env bench-train bench-matrix bench-scaling scripted-table decomposition-report \
@@ -29,12 +31,12 @@ install:  ## create .venv and install the package with its test tools (CPU jax)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev]'
 
-test:  ## ruff, then the CPU test suite (slow tests excluded)
+test:  ## ruff, then the CPU test suite (slow tests excluded), TEST_WORKERS processes
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test-slow:  ## the tests marked slow (env compiles on CPU take minutes each)
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m slow
 
 lint:
 	$(BIN)/ruff check .
