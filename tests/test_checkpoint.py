@@ -181,3 +181,17 @@ def test_time_limit_stops_early_with_an_evaluated_checkpoint(tmp_path, env, trai
     assert summary.eval_success_rate is not None
     assert checkpoint.CheckpointStore(tmp_path).latest_step() == 1
     assert any("time limit" in line for line in lines)
+
+
+def test_progress_gives_a_rate_and_time_left_only_after_the_window_with_the_compile(
+    tmp_path, env, trainer
+):
+    lines = []
+    train.train(
+        env, config_for(3, "log_interval=1"), tmp_path, trainer=trainer, print_fn=lines.append
+    )
+    progress = [line for line in lines if line.startswith("it ")]
+    assert [line.split()[1] for line in progress] == ["1/3", "2/3", "3/3"]
+    assert "incl. any compile" in progress[0] and "left" not in progress[0]
+    for line in progress[1:]:
+        assert "steps/s" in line and "left" in line and "compile" not in line

@@ -613,7 +613,7 @@ def train(
     )
     eval_success = None
     t_start = time.time()
-    t_window, steps_window = t_start, 0
+    t_window, steps_window, first_window = t_start, 0, True
     episode_keys = ("episodes", "successes", "return_sum")
     recent = None  # episode counts summed on device since the last log line
     last_train_success = float("nan")
@@ -655,23 +655,25 @@ def train(
             record.update(eval_success_rate=result.success_rate, eval_return=result.mean_return)
         history.append(record)
         if log_now:
-            left = (num_iterations - done) * steps_per_iteration / max(rate, 1e-9)
-            parts = [
-                f"it {done}/{num_iterations}",
-                f"steps {record['env_steps']:,}",
-                f"{rate:,.0f} steps/s",
-            ]
+            parts = [f"it {done}/{num_iterations}", f"steps {record['env_steps']:,}"]
+            # The first window holds the jit compile: its rate would promise hours for minutes.
+            if first_window:
+                parts.append(f"{now - t_window:.0f} s incl. any compile")
+            else:
+                parts.append(f"{rate:,.0f} steps/s")
             if "train_success_rate" in record:
                 parts.append(f"success {record['train_success_rate']:.2f}")
                 parts.append(f"return {record['train_return']:.3f}")
             if eval_now:
                 parts.append(f"eval success {eval_success:.2f}")
-            parts.append(f"left {_fmt_time(left)}")
+            if not first_window:
+                left = (num_iterations - done) * steps_per_iteration / max(rate, 1e-9)
+                parts.append(f"left {_fmt_time(left)}")
             print_fn("  ".join(parts))
         for k, v in record.items():
             if k != "iteration" and isinstance(v, float) and math.isfinite(v):
                 writer.add_scalar(k, v, record["env_steps"])
-        t_window, steps_window = time.time(), 0
+        t_window, steps_window, first_window = time.time(), 0, False
         if ckpt_now:
             metrics_for_ckpt = {
                 "iteration": done,
