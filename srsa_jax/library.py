@@ -27,6 +27,7 @@ import os
 import re
 import shutil
 import subprocess
+import time
 import uuid
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -36,6 +37,7 @@ import srsa_jax
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_write_json
 from srsa_jax.paths import REPO_ROOT
+from srsa_jax.progress import format_duration
 
 SKILL_FILE = "skill.json"
 CHECKPOINT_DIR = "checkpoint"
@@ -684,6 +686,7 @@ def build_library(
                 f"skipping {task_id}: its entry is unusable ({broken[task_id]}); "
                 f"`srsa library remove {task_id}` to rebuild it"
             )
+    started = time.monotonic()
     for number, task_id in enumerate(todo, 1):
         work = library.work_dir(task_id)
         resuming = work.exists()
@@ -694,9 +697,12 @@ def build_library(
         trained = trainer(task_id, work, resuming)
         params = library.policy_io.load(Path(trained.checkpoint_dir))
         own = evaluator(params, task_id)
+        elapsed = time.monotonic() - started
+        left = elapsed / number * (len(todo) - number)
         print_fn(
             f"[{number}/{len(todo)}] {task_id}: own-task success {own.rate:.3f} "
-            f"[{own.interval[0]:.3f}, {own.interval[1]:.3f}] over {own.episodes} episodes"
+            f"[{own.interval[0]:.3f}, {own.interval[1]:.3f}] over {own.episodes} episodes; "
+            f"elapsed {format_duration(elapsed)}, left {format_duration(left)}"
         )
         library.add(
             task_id,

@@ -294,14 +294,19 @@ def test_build_resumes_after_a_kill_and_skips_present_tasks(tmp_path, checkpoint
             print_fn=lambda *_: None,
         )
     assert library.task_ids() == ["toy-a"]
+    lines = []
     report = lib.build_library(
         library,
         tasks,
         trainer=trainer,
         evaluator=evaluator,
         task_set="toy",
-        print_fn=lambda *_: None,
+        print_fn=lines.append,
     )
+    finished = [line for line in lines if "own-task success" in line]
+    assert [line.split()[0] for line in finished] == ["[1/2]", "[2/2]"]
+    assert all("elapsed 0:00:" in line for line in finished)
+    assert finished[-1].endswith("left 0:00:00")  # nothing after the last task
     assert report.added == ["toy-b", "toy-c"] and report.already_present == ["toy-a"]
     assert calls == [("toy-a", False), ("toy-b", False), ("toy-b", True), ("toy-c", False)]
     assert library.task_ids() == tasks

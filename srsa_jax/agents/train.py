@@ -35,6 +35,7 @@ from srsa_jax.agents.networks import ACTOR_OBS_KEY, CRITIC_OBS_KEY, AgentParams,
 from srsa_jax.agents.replay import ReplayBuffer, SILSample
 from srsa_jax.agents.sil import EpisodeRing
 from srsa_jax.errors import SrsaError
+from srsa_jax.progress import format_duration
 
 DEVICE_AXIS = "devices"
 
@@ -536,11 +537,6 @@ class TrainSummary:
         return dataclasses.asdict(self)
 
 
-def _fmt_time(seconds: float) -> str:
-    seconds = max(0, int(seconds))
-    return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
-
-
 def train(
     env: Env,
     config: ConfigDict | None = None,
@@ -668,7 +664,7 @@ def train(
                 parts.append(f"eval success {eval_success:.2f}")
             if not first_window:
                 left = (num_iterations - done) * steps_per_iteration / max(rate, 1e-9)
-                parts.append(f"left {_fmt_time(left)}")
+                parts.append(f"left {format_duration(left)}")
             print_fn("  ".join(parts))
         for k, v in record.items():
             if k != "iteration" and isinstance(v, float) and math.isfinite(v):

@@ -5,6 +5,7 @@ import time
 from pathlib import Path
 
 from srsa_jax.config import apply_overrides
+from srsa_jax.progress import format_duration
 
 
 def register(subparsers) -> None:
@@ -32,14 +33,6 @@ def register(subparsers) -> None:
     parser.set_defaults(func=run)
 
 
-def _duration(seconds: float) -> str:
-    if seconds < 90:
-        return f"{seconds:.0f} s"
-    if seconds < 5400:
-        return f"{seconds / 60:.1f} min"
-    return f"{seconds / 3600:.1f} h"
-
-
 def run(args: argparse.Namespace) -> int:
     from envs import disassembly
     from envs.insertion import make_env
@@ -60,17 +53,17 @@ def run(args: argparse.Namespace) -> int:
         started = time.perf_counter()
         print(f"building the env of {len(pending)} tasks ...", flush=True)
         env = make_env([get_task(t, args.automate_dir) for t in pending], cfg.env)
-        print(f"built in {_duration(time.perf_counter() - started)}; compiling on the first "
+        print(f"built in {format_duration(time.perf_counter() - started)}; compiling on the first "
               "task", flush=True)  # fmt: skip
 
     def report(p: disassembly.TaskProgress) -> None:
         if p.skipped:
             return
-        left = "" if p.eta_seconds is None else f"; ~{_duration(p.eta_seconds)} left"
+        left = "" if p.eta_seconds is None else f"; ~{format_duration(p.eta_seconds)} left"
         rate = p.kept / max(1, p.attempted)
         print(
             f"[{p.done}/{p.total}] {p.task_id}: kept {p.kept} of {p.attempted} "
-            f"({rate:.0%}) in {_duration(p.seconds)}{left}",
+            f"({rate:.0%}) in {format_duration(p.seconds)}{left}",
             flush=True,
         )
 

@@ -1,11 +1,11 @@
 """`srsa transfer-matrix`: every library skill zero-shot on every target task, resumable."""
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
 from srsa_jax.errors import SrsaError
+from srsa_jax.progress import format_duration
 
 
 def register(subparsers) -> None:
@@ -46,18 +46,11 @@ def register(subparsers) -> None:
     parser.set_defaults(func=run)
 
 
-def _duration(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    seconds = int(seconds)
-    return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
-
-
 def print_progress(info) -> None:
     print(
         f"pairs {info.pairs_done}/{info.pairs_total}  episodes {info.episodes_done:,}/"
         f"{info.episodes_total:,}  {info.episodes_per_s:,.0f} episodes/s  "
-        f"elapsed {_duration(info.elapsed_s)}  left {_duration(info.eta_s)}",
+        f"elapsed {format_duration(info.elapsed_s)}  left {format_duration(info.eta_s)}",
         flush=True,
     )
 
@@ -96,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{len(result.source_ids)} sources x {len(result.target_ids)} targets x "
         f"{args.episodes} episodes: {result.episodes_run:,} episodes run in "
-        f"{_duration(result.wall_s)} ({result.episodes_per_s:,.0f} episodes/s)"
+        f"{format_duration(result.wall_s)} ({result.episodes_per_s:,.0f} episodes/s)"
     )
     for kind, path in result.paths.items():
         print(f"{kind}: {path}")
