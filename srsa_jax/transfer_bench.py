@@ -9,6 +9,7 @@ H100, i.e. at least 2,778 pair-episodes per second.
 """
 
 import argparse
+import functools
 import json
 import time
 
@@ -44,6 +45,45 @@ def random_sources(
     return sources
 
 
+@functools.cache
+def scripted_policy_fns(action_scale_pos: float, action_scale_rot: float):
+    """The scripted insertion (envs.scripted) as a transfer policy; its parameter is the lateral
+    gain, so that each source is a different controller. Sources that insert, as trained
+    specialists do, take the seated-plug contacts that random networks never reach."""
+    import types
+
+    import jax.numpy as jnp
+
+    from envs import scripted
+    from srsa_jax.transfer import PolicyFns
+
+    env = types.SimpleNamespace(
+        config=types.SimpleNamespace(
+            action_scale_pos=action_scale_pos, action_scale_rot=action_scale_rot
+        )
+    )
+
+    def step(lateral_gain, carry, obs, episode_start):
+        state = types.SimpleNamespace(obs={"state": obs})
+        return carry, scripted.scripted_insertion_action(env, state, lateral_gain=lateral_gain)
+
+    return PolicyFns(step=step, init_carry=lambda params, batch: jnp.zeros((batch,)))
+
+
+def scripted_sources(count: int, target_ids):
+    """`count` scripted insertions with lateral gains spread over 0.5-1.5x the default."""
+    import numpy as np
+
+    from envs import scripted
+    from srsa_jax.transfer import Source
+
+    gains = scripted.LATERAL_GAIN * np.linspace(0.5, 1.5, count, dtype=np.float32)
+    return [
+        Source(f"scripted-{i}-on-{target_ids[i % len(target_ids)]}", np.float32(gain))
+        for i, gain in enumerate(gains)
+    ]
+
+
 def _commit() -> str:
     from srsa_jax.library import code_version
 
@@ -70,6 +110,14 @@ def main(argv=None) -> int:
     parser.add_argument("--lstm-size", type=int, default=256)
     parser.add_argument("--hidden", default="256,128,64", help="actor MLP sizes")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--policy",
+        choices=("random", "scripted"),
+        default="random",
+        help="random: randomly initialised networks of the learner's sizes (plugs seldom reach "
+        "the socket); scripted: the scripted insertion at spread gains (plugs go in, as "
+        "specialists' do)",
+    )
     parser.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args(argv)
 
@@ -95,15 +143,20 @@ def main(argv=None) -> int:
     env = make_env(target_ids, env_config)
     build_s = time.perf_counter() - built
     hidden = tuple(int(h) for h in args.hidden.split(",") if h)
-    sources = random_sources(
-        args.sources,
-        target_ids,
-        env.observation_size["state"][0],
-        env.action_size,
-        args.lstm_size,
-        hidden,
-        args.seed,
-    )
+    if args.policy == "scripted":
+        sources = scripted_sources(args.sources, target_ids)
+        policy = scripted_policy_fns(env_config.action_scale_pos, env_config.action_scale_rot)
+    else:
+        sources = random_sources(
+            args.sources,
+            target_ids,
+            env.observation_size["state"][0],
+            env.action_size,
+            args.lstm_size,
+            hidden,
+            args.seed,
+        )
+        policy = None  # the learner's network
 
     class _WarmedUp(Exception):
         pass
@@ -122,6 +175,7 @@ def main(argv=None) -> int:
             args.chunk,
             None,
             env=env,
+            policy=policy,
             on_chunk=stop_after_first_chunk,
             write_outputs=False,
         )
@@ -137,6 +191,7 @@ def main(argv=None) -> int:
         args.chunk,
         None,
         env=env,
+        policy=policy,
         progress=progress.append,
         write_outputs=False,
     )
@@ -150,6 +205,7 @@ def main(argv=None) -> int:
         "device": getattr(device, "device_kind", str(device)),
         "devices": jax.device_count(),
         "sources": args.sources,
+        "policy": args.policy,
         "targets": args.targets,
         "episodes": args.episodes,
         "episode_length": length,
@@ -166,8 +222,8 @@ def main(argv=None) -> int:
         "commit": _commit(),
     }
     print(
-        f"transfer matrix {args.sources} x {args.targets} pairs x {args.episodes} episodes of "
-        f"{length} steps on {record['devices']} {record['device']}: "
+        f"transfer matrix {args.sources} {args.policy} x {args.targets} pairs x "
+        f"{args.episodes} episodes of {length} steps on {record['devices']} {record['device']}: "
         f"{steady:,.1f} pair-episodes/s steady ({steady * length:,.0f} policy steps/s), "
         f"compile + first chunk {first_chunk_s:.1f} s, timed run {result.wall_s:.1f} s; "
         f"100 x 100 x 1000 would take {hours:.2f} h"

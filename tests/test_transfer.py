@@ -481,3 +481,32 @@ def test_cli_transfer_matrix_writes_outputs_and_resumes(tmp_path, monkeypatch, c
     extended = transfer.load_partial(tmp_path / "out" / transfer.MATRIX_FILE)
     assert extended["counts"].tolist() == [[10] * 3] * 3
     assert (extended["success_sum"] >= first["success_sum"]).all()
+
+
+def test_scripted_bench_sources_are_the_scripted_insertion_at_their_own_gains():
+    import types
+
+    from envs import scripted
+    from envs.insertion import default_config as env_config
+    from srsa_jax import transfer_bench
+
+    cfg = env_config()
+    policy = transfer_bench.scripted_policy_fns(cfg.action_scale_pos, cfg.action_scale_rot)
+    sources = transfer_bench.scripted_sources(3, ["t0", "t1"])
+    gains = np.stack([s.params for s in sources])
+    np.testing.assert_allclose(gains, scripted.LATERAL_GAIN * np.array([0.5, 1.0, 1.5]))
+    # Two slots a source: on the goal axis (aligned: descends) and 0.6 mm off it (moves sideways).
+    obs = np.zeros((3, 2, 28), np.float32)
+    obs[..., 10:14] = obs[..., 17:21] = (0.0, 1.0, 0.0, 0.0)
+    obs[..., 14:17] = (0.5, 0.0, 0.03)
+    obs[..., 7:10] = (0.5, 0.0, 0.06)
+    obs[:, 1, 7] += 0.0006
+    _, actions = jax.vmap(policy.step)(
+        jnp.asarray(gains), jnp.zeros((3, 2)), jnp.asarray(obs), jnp.zeros((3, 2), bool)
+    )
+    env = types.SimpleNamespace(config=cfg)
+    for i, gain in enumerate(gains):
+        state = types.SimpleNamespace(obs={"state": jnp.asarray(obs[i])})
+        expected = scripted.scripted_insertion_action(env, state, lateral_gain=gain)
+        np.testing.assert_allclose(actions[i], expected, atol=1e-6)
+    assert not np.allclose(actions[0, 1, :2], actions[2, 1, :2])  # the gains differ where it acts
