@@ -227,6 +227,25 @@ class SkillLibrary:
 
     # Reading.
 
+    def require_existing(self) -> SkillLibrary:
+        """Self, or a one-line SrsaError when the path is missing or a folder that is no library
+        (a typo or a run folder would otherwise list every subfolder as a bad entry)."""
+        hint = "point --library at one (srsa library build --tasks SET --library DIR makes one)"
+        if not self.path.exists():
+            raise SrsaError(f"no skill library at {self.path}: {hint}")
+        if not self.path.is_dir():
+            raise SrsaError(f"the skill library {self.path} is a file, not a directory: {hint}")
+        marks = (LIBRARY_FILE, INDEX_FILE, STAGING_DIR, TRASH_DIR, WORK_DIR)
+        if any((self.path / name).exists() for name in marks):
+            return self
+        children = list(self.path.iterdir())
+        if children and not any((child / SKILL_FILE).is_file() for child in children):
+            raise SrsaError(
+                f"{self.path} is not a skill library: it has no {INDEX_FILE} and none of its "
+                f"{len(children)} entries holds a {SKILL_FILE}; {hint}"
+            )
+        return self
+
     def scan(self) -> Listing:
         """Every entry directory, checked without loading checkpoints; bad ones become problems."""
         entries: list[Entry] = []

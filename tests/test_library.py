@@ -265,6 +265,31 @@ def test_cli_list_show_remove(tmp_path, checkpoints, capsys):
     assert "not in the skill library" in capsys.readouterr().err
 
 
+def test_readers_refuse_a_path_that_is_no_library(tmp_path, checkpoints, capsys):
+    run_folder = tmp_path / "runs"
+    for name in ("easy-task", "hard-task"):
+        (run_folder / name).mkdir(parents=True)
+    (tmp_path / "notes.txt").write_text("a file")
+    cases = {
+        run_folder: "is not a skill library: it has no index.json and none of its 2 entries",
+        tmp_path / "typo": "no skill library at",
+        tmp_path / "notes.txt": "is a file, not a directory",
+    }
+    for path, expected in cases.items():
+        for argv in (["library", "list"], ["transfer-matrix", "--targets", "smoke"]):
+            assert srsa_main([*argv, "--library", str(path)]) == 2
+            err = capsys.readouterr().err.strip()
+            assert expected in err and len(err.splitlines()) == 1, err
+    assert sorted(p.name for p in run_folder.iterdir()) == ["easy-task", "hard-task"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert srsa_main(["library", "list", "--library", str(empty)]) == 0
+    assert "is empty" in capsys.readouterr().out
+    assert srsa_main(["library", "index", "--library", str(empty)]) == 0  # then a library
+    SkillLibrary(empty).add("toy-a", checkpoints["a"], meta(0.5))
+    assert SkillLibrary(empty).require_existing().task_ids() == ["toy-a"]
+
+
 def test_build_resumes_after_a_kill_and_skips_present_tasks(tmp_path, checkpoints):
     calls = []
 

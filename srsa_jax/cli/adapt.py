@@ -75,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
                                           args.automate_dir)
     variant = adapt.variant_name(cfg)
     out = args.out or Path("runs") / "adapt" / f"{args.target}-{variant}-s{args.seed}"
-    result = adapt.adapt(args.target, SkillLibrary(args.library), cfg, out, retriever=retriever)
+    library = SkillLibrary(args.library).require_existing()
+    result = adapt.adapt(args.target, library, cfg, out, retriever=retriever)
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
         return 0

@@ -122,9 +122,7 @@ def run_transfer(args: argparse.Namespace) -> int:
     else:
         from srsa_jax.library import SkillLibrary
 
-        if not args.library.is_dir():
-            raise SrsaError(f"no skill library at {args.library}: pass --library or --sources")
-        sources = SkillLibrary(args.library).task_ids()
+        sources = SkillLibrary(args.library).require_existing().task_ids()
     if not sources:
         raise SrsaError(f"the library {args.library} has no skills to shard")
     # The order one `srsa transfer-matrix` run uses, so the merged shards resume as that run.

@@ -109,10 +109,12 @@ def register(subparsers) -> None:
     build.set_defaults(func=run_build)
 
 
-def _open(args):
+def _open(args, create: bool = False):
+    """The library at --library; readers need one there, writers (create) may start one."""
     from srsa_jax.library import SkillLibrary
 
-    return SkillLibrary(args.library)
+    library = SkillLibrary(args.library)
+    return library if create and not library.path.exists() else library.require_existing()
 
 
 def _fmt(value, spec: str) -> str:
@@ -184,7 +186,7 @@ def run_show(args: argparse.Namespace) -> int:
 def run_add(args: argparse.Namespace) -> int:
     from srsa_jax.library import transfer_evaluator
 
-    library = _open(args)
+    library = _open(args, create=True)
     if args.task in library and not args.force:
         raise SrsaError(
             f"task {args.task!r} is already in {library.path}: pass --force to replace it"
@@ -255,7 +257,7 @@ def run_build(args: argparse.Namespace) -> int:
 
     task_ids = task_set(args.tasks, args.automate_dir)
     episodes = args.episodes if args.episodes is not None else EVAL_EPISODES.get(args.preset, 256)
-    library = _open(args)
+    library = _open(args, create=True)
     report = build_library(
         library,
         task_ids,

@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     if args.method not in retrieval.METHODS:
         methods = ", ".join(retrieval.METHODS)
         raise SrsaError(f"unknown retrieval method {args.method!r}; choose one of {methods}")
-    library = SkillLibrary(args.library)
+    library = SkillLibrary(args.library).require_existing()
     source_ids = [t for t in library.task_ids() if t != args.target]
     for problem in library.problems:
         print(f"note: library entry {problem.task_id} skipped: {problem.reason}", file=sys.stderr)

@@ -4,7 +4,6 @@ import argparse
 import sys
 from pathlib import Path
 
-from srsa_jax.errors import SrsaError
 from srsa_jax.progress import format_duration
 
 
@@ -63,17 +62,13 @@ def run(args: argparse.Namespace) -> int:
     from srsa_jax.tasks import task_set
     from srsa_jax.transfer import transfer_matrix
 
-    if not args.library.is_dir():
-        raise SrsaError(
-            f"no skill library at {args.library}: build one with "
-            "`srsa library build --tasks SET` or pass --library DIR"
-        )
+    library = SkillLibrary(args.library).require_existing()
     target_ids = task_set(args.targets, args.automate_dir)
     out = args.out or Path("runs") / "transfer" / args.targets.replace(",", "_")[:80]
     env_config = apply_overrides(env_default_config(), args.env_set)
     sources = [s.strip() for s in args.sources.split(",") if s.strip()] if args.sources else None
     result = transfer_matrix(
-        SkillLibrary(args.library),
+        library,
         target_ids,
         args.episodes,
         args.seed,
