@@ -187,9 +187,13 @@ def test_progress_gives_a_rate_and_time_left_only_after_the_window_with_the_comp
     tmp_path, env, trainer
 ):
     lines = []
-    train.train(
+    summary = train.train(
         env, config_for(3, "log_interval=1"), tmp_path, trainer=trainer, print_fn=lines.append
     )
+    first, *rest = summary.history
+    assert "env_steps_per_s" not in first and first["first_window_s"] > 0
+    assert all(record["env_steps_per_s"] > 0 and "first_window_s" not in record for record in rest)
+    assert 0 < summary.env_steps_per_s < summary.steady_env_steps_per_s  # compile left out
     progress = [line for line in lines if line.startswith("it ")]
     assert [line.split()[1] for line in progress] == ["1/3", "2/3", "3/3"]
     assert "incl. any compile" in progress[0] and "left" not in progress[0]

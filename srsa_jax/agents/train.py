@@ -525,7 +525,9 @@ class TrainSummary:
     iterations: int
     env_steps: int
     wall_time_s: float
-    env_steps_per_s: float
+    env_steps_per_s: float  # over the whole wall time: compile, evaluations and saves included
+    # after the first log window (its compile excluded); None when there was only one window
+    steady_env_steps_per_s: float | None
     train_success_rate: float  # stochastic policy, episodes ended in the last iteration(s)
     eval_success_rate: float | None  # deterministic, last evaluation
     best_success_rate: float | None
@@ -610,6 +612,7 @@ def train(
     eval_success = None
     t_start = time.time()
     t_window, steps_window, first_window = t_start, 0, True
+    t_steady, steps_steady = None, 0  # from the end of the first log window
     episode_keys = ("episodes", "successes", "return_sum")
     recent = None  # episode counts summed on device since the last log line
     last_train_success = float("nan")
@@ -641,7 +644,10 @@ def train(
             last_train_success = host["successes"] / host["episodes"]
             record["train_success_rate"] = last_train_success
             record["train_return"] = host["return_sum"] / host["episodes"]
-        record["env_steps_per_s"] = rate
+        # The first window's rate holds the compile; it gets its wall time instead.
+        record["first_window_s" if first_window else "env_steps_per_s"] = (
+            now - t_window if first_window else rate
+        )
         if eval_now:
             policy = networks.policy_params_from(
                 unreplicate(state.params), unreplicate(state.normalizer)
@@ -669,6 +675,10 @@ def train(
         for k, v in record.items():
             if k != "iteration" and isinstance(v, float) and math.isfinite(v):
                 writer.add_scalar(k, v, record["env_steps"])
+        if t_steady is None:
+            t_steady = time.time()
+        else:
+            steps_steady += steps_window
         t_window, steps_window, first_window = time.time(), 0, False
         if ckpt_now:
             metrics_for_ckpt = {
@@ -690,6 +700,9 @@ def train(
         env_steps=done * steps_per_iteration,
         wall_time_s=wall,
         env_steps_per_s=steps_done / max(wall, 1e-9),
+        steady_env_steps_per_s=(
+            steps_steady / max(t_start + wall - t_steady, 1e-9) if steps_steady else None
+        ),
         train_success_rate=last_train_success,
         eval_success_rate=eval_success,
         best_success_rate=store.best_success(),

@@ -80,9 +80,11 @@ def run(args: argparse.Namespace) -> int:
         extra_meta={"task_id": args.task, "env_config": env_config.to_dict()},
     )
     rate = summary.eval_success_rate
+    steady = summary.steady_env_steps_per_s
+    after_compile = "" if steady is None else f", {steady:,.0f}/s after the first window"
     print(
         f"done: {summary.env_steps:,} env steps in {summary.wall_time_s:.0f} s "
-        f"({summary.env_steps_per_s:,.0f}/s); deterministic success "
+        f"({summary.env_steps_per_s:,.0f}/s overall{after_compile}); deterministic success "
         f"{'n/a' if rate is None else f'{rate:.3f}'}; best {summary.best_checkpoint}; "
         f"summary {out}/summary.json"
     )
