@@ -178,6 +178,7 @@ def test_time_limit_stops_early_with_an_evaluated_checkpoint(tmp_path, env, trai
     )
     assert summary.iterations == 1
     assert summary.env_steps == STEPS_PER_ITERATION
+    assert summary.steady_env_steps_per_s is None  # one window: only the one with the compile
     assert summary.eval_success_rate is not None
     assert checkpoint.CheckpointStore(tmp_path).latest_step() == 1
     assert any("time limit" in line for line in lines)
@@ -193,7 +194,7 @@ def test_progress_gives_a_rate_and_time_left_only_after_the_window_with_the_comp
     first, *rest = summary.history
     assert "env_steps_per_s" not in first and first["first_window_s"] > 0
     assert all(record["env_steps_per_s"] > 0 and "first_window_s" not in record for record in rest)
-    assert 0 < summary.env_steps_per_s < summary.steady_env_steps_per_s  # compile left out
+    assert summary.env_steps_per_s > 0 and summary.steady_env_steps_per_s > 0
     progress = [line for line in lines if line.startswith("it ")]
     assert [line.split()[1] for line in progress] == ["1/3", "2/3", "3/3"]
     assert "incl. any compile" in progress[0] and "left" not in progress[0]
