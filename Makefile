@@ -18,12 +18,13 @@ LIBRARY ?= library
 POLICY ?= $(OUT)
 EPISODES ?= 100
 EXPERIMENT_PRESET ?= smoke
+BUDGET ?= 540
 PER_TASK ?=
 # pytest-xdist processes; a test file stays in one process, so its module fixtures compile once
 TEST_WORKERS ?= 2
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
-	features experiments bench-env bench-train bench-matrix bench-scaling scripted-table decomposition-report \
+	features experiments bench-env bench-train bench-matrix bench-suite bench-scaling scripted-table decomposition-report \
 	pair-count diagnose
 
 install:  ## create .venv and install the package with its test tools (CPU jax)
@@ -77,6 +78,9 @@ bench-train:
 
 bench-matrix:
 	$(BIN)/python -m srsa_jax.transfer_bench
+
+bench-suite:  ## the benchmarks of docs/benchmarks.md in one run within BUDGET seconds (gpu plan on a GPU, else cpu)
+	$(BIN)/python -m srsa_jax.bench_suite --budget $(BUDGET) --out runs/bench-suite
 
 bench-scaling:  ## learner and transfer-matrix throughput on 1, 2, 4, 8 local GPUs
 	$(BIN)/python -m srsa_jax.scaling_bench --markdown scaling.md
