@@ -13,9 +13,10 @@ from srsa_jax.paths import default_automate_dir
 from srsa_jax.tasks import automate, decompose
 from srsa_jax.tasks.overlap import insertion_overlap
 
-# Small meshes whose cold decomposition is quick (a few CPU seconds each).
-FAST_IDS = ("00437", "00190", "00446", "00141", "00855")
-LOOSENED_IDS = ("00855",)  # its plug and socket need more carved pieces than the caps
+# Meshes whose cold decomposition is quick: 8-24 s each on the 2-core CPU (CI's cache is cold;
+# 00855, the loosened task before 00768, took 149 s).
+FAST_IDS = ("00437", "00190", "00446", "00141", "00768")
+LOOSENED_IDS = ("00768",)  # its plug and socket need more carved pieces than the caps
 
 
 def automate_root():
