@@ -30,11 +30,9 @@ def _config(**changes):
 
 
 @pytest.fixture(scope="module")
-def skill(tmp_path_factory):
+def skill(tmp_path_factory, test_artefacts):
     """The test world's specialists (point mass, trained from scratch), shared by the session."""
-    art = common.artefacts(
-        "test", tmp_path_factory.getbasetemp() / "test-artefacts", print_fn=common.quiet
-    )
+    _, art = test_artefacts
     root = tmp_path_factory.mktemp("adapt")
     return root, art.library, art.matrix
 

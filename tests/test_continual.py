@@ -52,10 +52,8 @@ class Interrupted(Exception):
     pass
 
 
-def test_resumes_between_batches(tmp_path, tmp_path_factory):
-    art = common.artefacts(
-        "test", tmp_path_factory.getbasetemp() / "test-artefacts", print_fn=common.quiet
-    )
+def test_resumes_between_batches(tmp_path, test_artefacts):
+    _, art = test_artefacts
     world = art.world
     cfg = continual.default_config()
     cfg.initial, cfg.batch, cfg.order_seed = 2, 1, -1

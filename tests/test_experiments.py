@@ -18,10 +18,9 @@ from experiments import ablations, adaptation, common, continual, library_size, 
 
 
 @pytest.fixture(scope="module")
-def shared(tmp_path_factory):
-    cache = tmp_path_factory.getbasetemp() / "test-artefacts"
+def shared(tmp_path_factory, test_artefacts):
+    cache, art = test_artefacts
     out = tmp_path_factory.mktemp("experiments") / "results"
-    art = common.artefacts("test", cache, print_fn=common.quiet)
     return cache, out, art
 
 
