@@ -349,6 +349,14 @@ def _recording(function, calls):
     return wrapper
 
 
+# The resume logic does not depend on the network's size; the learner's full size compiles slowly.
+TINY_NETWORK = [
+    "network.lstm_size=16",
+    "network.actor_hidden_sizes=(32,)",
+    "network.critic_hidden_sizes=(32,)",
+]
+
+
 def test_build_with_the_real_learner_resumes_a_killed_training(tmp_path, monkeypatch):
     from srsa_jax.agents.point_mass import PointMass
 
@@ -358,7 +366,7 @@ def test_build_with_the_real_learner_resumes_a_killed_training(tmp_path, monkeyp
 
     trainer = lib.learner_trainer(
         "cpu-smoke",
-        ["total_env_steps=1024", "checkpoint.interval=2"],
+        ["total_env_steps=1024", "checkpoint.interval=2", *TINY_NETWORK],
         env_factory=lambda task_id: PointMassTask(),
     )
     evaluator = lib.transfer_evaluator(8, seed=0, env_factory=lambda task_id: PointMassTask())
