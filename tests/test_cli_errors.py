@@ -58,3 +58,18 @@ def test_experiment_output_that_is_a_file_fails_before_any_work(
         "(it is created if missing)"
     )
     assert taken.read_text() == "not a directory"
+
+
+def test_json_on_stdout_is_only_json(tmp_path):
+    # mujoco.mjx prints a notice to stdout when its optional warp backend is absent; a command's
+    # own output must stay parseable (`srsa library list --json | jq`).
+    import json
+    import subprocess
+
+    library = tmp_path / "lib"
+    library.mkdir()
+    argv = ["srsa_jax", "library", "list", "--json", "--library", str(library)]
+    out = subprocess.run([sys.executable, "-m", *argv], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout) == {"library": str(library), "entries": [], "problems": []}
+    assert "Failed to import" not in out.stderr
