@@ -10,9 +10,6 @@ class SrsaError(Exception):
 
 def run_cli(main: Callable[[], int | None], prog: str) -> None:
     """Exit with `main()`'s status; an SrsaError becomes `prog: error: ...` on stderr, status 2."""
-    from srsa_jax._quiet_mjx import import_mjx_quietly
-
-    import_mjx_quietly()
     try:
         status = main()
     except SrsaError as err:

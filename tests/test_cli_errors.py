@@ -73,3 +73,7 @@ def test_json_on_stdout_is_only_json(tmp_path):
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout) == {"library": str(library), "entries": [], "problems": []}
     assert "Failed to import" not in out.stderr
+    # Any import of mjx after srsa_jax, also outside the CLI, prints nothing.
+    code = "import srsa_jax; from mujoco import mjx; print('done')"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout == "done\n", out

@@ -4,7 +4,6 @@ import argparse
 import importlib
 import sys
 
-from srsa_jax._quiet_mjx import import_mjx_quietly
 from srsa_jax.errors import SrsaError
 
 # Modules under srsa_jax/cli/ that add subcommands, in the order `srsa --help` lists them.
@@ -67,7 +66,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import_mjx_quietly()  # the subcommands import mujoco.mjx; its warp notice is not for stdout
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
