@@ -22,7 +22,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ import srsa_jax  # noqa: F401  (XLA flags before jax starts)
 from srsa_jax import adapt as adaptation
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_write_json, atomic_write_text
+from srsa_jax.paths import writable_dir
 
 PRESETS = ("test", "smoke", "full")
 SMOKE_BANNER = (
@@ -497,22 +497,6 @@ def parse_args(name: str, description: str, argv=None) -> argparse.Namespace:
     parser.add_argument("--cache", type=Path, default=None,
                         help="shared artefacts (default $SRSA_CACHE/experiments/<preset>)")
     return parser.parse_args(argv)
-
-
-def writable_dir(path: Path, flag: str) -> Path:
-    """Creates `path` (a directory) now, so that a bad `--out` fails before hours of work."""
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise SrsaError(f"{flag} {path} is a file: give a directory (it is created if missing)")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise SrsaError(
-            f"{flag} {path} cannot be created ({err.strerror}): give another directory"
-        ) from None
-    if not os.access(path, os.W_OK):
-        raise SrsaError(f"{flag} {path} is not writable: give another directory")
-    return path
 
 
 def run_main(fn, name: str, description: str, argv=None) -> int:

@@ -27,6 +27,7 @@ from pathlib import Path
 
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_write_json
+from srsa_jax.paths import writable_dir
 
 # Seconds kept back from a step's limit for the parent's bookkeeping.
 MARGIN_S = 5.0
@@ -88,9 +89,6 @@ class StepResult:
     detail: str = ""
     records: list = dataclasses.field(default_factory=list)
 
-    def headline(self) -> str:
-        return "; ".join(filter(None, (headline(r) for r in self.records)))
-
 
 def json_records(text: str) -> list[dict]:
     """The JSON objects a bench printed, one a line, in order."""
@@ -123,6 +121,15 @@ def headline(record: dict) -> str:
     if "env_steps_per_s" in record:
         return f"{record['env_steps_per_s']:,.0f} env steps/s at {record.get('num_envs', '?')} envs"
     return ""
+
+
+def figures(step: dict) -> str:
+    """The headlines of one suite.json step's records."""
+    return "; ".join(filter(None, (headline(r) for r in step["records"])))
+
+
+def status_text(step: dict) -> str:
+    return step["status"] + (f" ({step['detail']})" if step["detail"] else "")
 
 
 def card_name() -> str:
@@ -170,15 +177,17 @@ def run_suite(
     python: str = sys.executable,
     print_fn: Callable[[str], None] = print,
     commit: str | None = None,
+    card: str | None = None,
 ) -> dict:
-    """Runs `steps` in order within `budget_s` seconds; returns what suite.json holds."""
+    """Runs `steps` in order within `budget_s` seconds; returns what suite.json holds. `card`
+    defaults to card_name()."""
     out.mkdir(parents=True, exist_ok=True)
     deadline = time.monotonic() + budget_s
     if commit is None:
         from srsa_jax.library import code_version
 
         commit = os.environ.get("SRSA_COMMIT") or code_version()
-    suite = {"card": card_name(), "commit": commit, "budget_s": budget_s, "steps": []}
+    suite = {"card": card or card_name(), "commit": commit, "budget_s": budget_s, "steps": []}
     for step in steps:
         left = deadline - time.monotonic() - MARGIN_S
         if left < step.need_s:
@@ -188,12 +197,12 @@ def run_suite(
         else:
             print_fn(f"{step.name}: running (limit {left:.0f} s)")
             result = _run_step(step, out, left, python)
-        suite["steps"].append(dataclasses.asdict(result))
+        record = dataclasses.asdict(result)
+        suite["steps"].append(record)
         atomic_write_json(out / "suite.json", suite)
-        figure = result.headline()
+        figure = figures(record)
         print_fn(
-            f"{step.name}: {result.status} in {result.seconds:.0f} s"
-            + (f" ({result.detail})" if result.detail else "")
+            f"{step.name}: {status_text(record)} in {result.seconds:.0f} s"
             + (f": {figure}" if figure else "")
         )
     return suite
@@ -206,9 +215,9 @@ def summary_table(suite: dict) -> str:
         "|---|---|---|---|",
     ]
     for step in suite["steps"]:
-        figure = "; ".join(filter(None, (headline(r) for r in step["records"])))
-        status = step["status"] + (f" ({step['detail']})" if step["detail"] else "")
-        lines.append(f"| {step['name']} | {status} | {step['seconds']:.0f} | {figure} |")
+        lines.append(
+            f"| {step['name']} | {status_text(step)} | {step['seconds']:.0f} | {figures(step)} |"
+        )
     return "\n".join(lines)
 
 
@@ -228,7 +237,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("runs/bench-suite"))
     parser.add_argument("--only", default=None, help="comma-separated step names of the plan")
     args = parser.parse_args(argv)
-    plan_name = args.plan or ("cpu" if card_name() == "cpu" else "gpu")
+    card = card_name()
+    plan_name = args.plan or ("cpu" if card == "cpu" else "gpu")
     steps = PLANS[plan_name]
     if args.only:
         wanted = [name.strip() for name in args.only.split(",") if name.strip()]
@@ -240,9 +250,7 @@ def main(argv=None) -> int:
                 f"{', '.join(known)}"
             )
         steps = tuple(known[name] for name in wanted)
-    if args.out.exists() and not args.out.is_dir():
-        raise SrsaError(f"--out {args.out} is a file: give a directory (it is created if missing)")
-    suite = run_suite(steps, args.out, args.budget)
+    suite = run_suite(steps, writable_dir(args.out, "--out"), args.budget, card=card)
     print()
     print(summary_table(suite))
     print(f"\nlogs and suite.json in {args.out}")

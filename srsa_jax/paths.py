@@ -47,3 +47,19 @@ def automate_dir(path: str | os.PathLike | None = None) -> Path:
             "--automate-dir at the folder that holds mesh/ and plug_grasps.json"
         )
     return chosen
+
+
+def writable_dir(path: Path, flag: str) -> Path:
+    """Creates `path` (a directory) now, so that a bad `--out` fails before hours of work."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise SrsaError(f"{flag} {path} is a file: give a directory (it is created if missing)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise SrsaError(
+            f"{flag} {path} cannot be created ({err.strerror}): give another directory"
+        ) from None
+    if not os.access(path, os.W_OK):
+        raise SrsaError(f"{flag} {path} is not writable: give another directory")
+    return path
