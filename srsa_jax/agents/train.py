@@ -612,7 +612,7 @@ def train(
     eval_success = None
     t_start = time.time()
     t_window, steps_window, first_window = t_start, 0, True
-    t_steady, steps_steady = None, 0  # from the end of the first log window
+    first_window_end = None  # (time, iteration) when the first log window closed
     episode_keys = ("episodes", "successes", "return_sum")
     recent = None  # episode counts summed on device since the last log line
     last_train_success = float("nan")
@@ -675,10 +675,8 @@ def train(
         for k, v in record.items():
             if k != "iteration" and isinstance(v, float) and math.isfinite(v):
                 writer.add_scalar(k, v, record["env_steps"])
-        if t_steady is None:
-            t_steady = time.time()
-        else:
-            steps_steady += steps_window
+        if first_window:
+            first_window_end = (time.time(), done)
         t_window, steps_window, first_window = time.time(), 0, False
         if ckpt_now:
             metrics_for_ckpt = {
@@ -694,15 +692,19 @@ def train(
     wall = time.time() - t_start
     done = int(np.asarray(state.iteration)[0])
     steps_done = (done - start_iteration) * steps_per_iteration
+    steady_rate = None
+    if first_window_end is not None and done > first_window_end[1]:
+        t_end_first, first_done = first_window_end
+        steady_rate = (
+            (done - first_done) * steps_per_iteration / max(t_start + wall - t_end_first, 1e-9)
+        )
     summary = TrainSummary(
         out_dir=str(out),
         iterations=done,
         env_steps=done * steps_per_iteration,
         wall_time_s=wall,
         env_steps_per_s=steps_done / max(wall, 1e-9),
-        steady_env_steps_per_s=(
-            steps_steady / max(t_start + wall - t_steady, 1e-9) if steps_steady else None
-        ),
+        steady_env_steps_per_s=steady_rate,
         train_success_rate=last_train_success,
         eval_success_rate=eval_success,
         best_success_rate=store.best_success(),
