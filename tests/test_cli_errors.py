@@ -77,3 +77,20 @@ def test_json_on_stdout_is_only_json(tmp_path):
     code = "import srsa_jax; from mujoco import mjx; print('done')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout == "done\n", out
+
+
+def test_the_command_line_is_built_without_jax():
+    # Every `srsa` command builds the whole parser first; were a subcommand's register to import
+    # jax (or mjx through it), `srsa tasks list` and `srsa --help` would pay seconds for it.
+    import subprocess
+
+    code = "import sys, srsa_jax.cli; srsa_jax.cli.build_parser(); print('jax' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout == "False\n", out
+
+
+def test_retrieve_names_every_retrieval_method():
+    from srsa_jax import retrieval
+    from srsa_jax.cli import retrieve
+
+    assert tuple(retrieve.SCORE_MEANING) == retrieval.METHODS

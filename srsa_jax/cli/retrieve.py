@@ -25,10 +25,10 @@ SCORE_MEANING = {
 
 
 def register(subparsers) -> None:
-    from srsa_jax.retrieval import METHODS
-
+    # The methods' names from SCORE_MEANING (its keys are srsa_jax.retrieval.METHODS, a test says):
+    # importing retrieval here would load jax and mjx for every `srsa` command.
     parser = subparsers.add_parser("retrieve", help="rank library skills for a target task")
-    parser.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}")
+    parser.add_argument("--method", required=True, help=f"one of {', '.join(SCORE_MEANING)}")
     parser.add_argument("--target", required=True, help="target task id")
     parser.add_argument("--library", required=True, type=Path, help="skill library directory")
     parser.add_argument(
