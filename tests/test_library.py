@@ -275,11 +275,18 @@ def test_readers_refuse_a_path_that_is_no_library(tmp_path, checkpoints, capsys)
         tmp_path / "typo": "no skill library at",
         tmp_path / "notes.txt": "is a file, not a directory",
     }
+    readers = (
+        ["library", "list"],
+        ["transfer-matrix", "--targets", "smoke"],
+        ["cluster", "jobs", "transfer", "--targets", "smoke", "--shards", "2", "--shard-root", "s"],
+    )
     for path, expected in cases.items():
-        for argv in (["library", "list"], ["transfer-matrix", "--targets", "smoke"]):
+        for argv in readers:
             assert srsa_main([*argv, "--library", str(path)]) == 2
             err = capsys.readouterr().err.strip()
             assert expected in err and len(err.splitlines()) == 1, err
+            if argv[0] == "cluster":  # the shards' sources may also be named
+                assert err.endswith("or name the sources with --sources A,B,..."), err
     assert sorted(p.name for p in run_folder.iterdir()) == ["easy-task", "hard-task"]
     empty = tmp_path / "empty"
     empty.mkdir()

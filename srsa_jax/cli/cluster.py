@@ -122,9 +122,14 @@ def run_transfer(args: argparse.Namespace) -> int:
     else:
         from srsa_jax.library import SkillLibrary
 
-        sources = SkillLibrary(args.library).require_existing().task_ids()
+        try:
+            sources = SkillLibrary(args.library).require_existing().task_ids()
+        except SrsaError as err:
+            raise SrsaError(f"{err}; or name the sources with --sources A,B,...") from None
     if not sources:
-        raise SrsaError(f"the library {args.library} has no skills to shard")
+        raise SrsaError(
+            f"the library {args.library} has no skills to shard; name them with --sources A,B,..."
+        )
     # The order one `srsa transfer-matrix` run uses, so the merged shards resume as that run.
     from srsa_jax.tasks import task_set
     from srsa_jax.transfer import order_sources
