@@ -19,6 +19,8 @@ from pathlib import Path
 from srsa_jax.errors import SrsaError
 
 HLO_FILE = "program.hlo.txt"
+# XLA's name for the op of a command buffer (a CUDA graph of many kernels) in a GPU trace.
+COMMAND_BUFFER_PREFIX = "command_buffer"
 _TABLES = ("FileNames", "FunctionNames", "FileLocations", "StackFrames")
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = ")
 _STACK_FRAME = re.compile(r"stack_frame_id=(\d+)")
@@ -193,7 +195,21 @@ def summarise(directory: Path, top: int = 25) -> str:
     loose = sorted((s, n) for n, s in seconds.items() if not stacks.get(n))[::-1][:5]
     if loose:
         lines.append("no stack: " + ", ".join(f"{n} {s * 1e3:.2f} ms" for s, n in loose))
-    return "\n".join(lines)
+    hint = command_buffer_hint(seconds)
+    return "\n".join([*lines, hint] if hint else lines)
+
+
+def command_buffer_hint(seconds: dict[str, float]) -> str:
+    """A line saying how to trace again when most of the time sits in GPU command buffers."""
+    total = sum(seconds.values())
+    buffered = sum(s for n, s in seconds.items() if n.startswith(COMMAND_BUFFER_PREFIX))
+    if total <= 0.0 or buffered <= 0.5 * total:
+        return ""
+    return (
+        f"{buffered / total:.0%} of the time is inside GPU command buffers, whose kernels keep no "
+        "stack: trace again with XLA_FLAGS=--xla_gpu_enable_command_buffer= (as the profile "
+        "step of make bench-suite does)"
+    )
 
 
 def main(argv=None) -> int:

@@ -8,7 +8,8 @@ short GPU lease still gets its first figures. The parent never touches jax, so t
 the accelerator to themselves. Writes <out>/<step>.log (the step's output), <out>/suite.json
 (card, commit, and per step its command, status, seconds and the JSON records it printed;
 rewritten after every step) and prints a table of the headline figures. On a copy of the tree
-without .git, set SRSA_COMMIT to the commit it holds.
+whose .git, if any, is not its own (a GPU lease), set SRSA_COMMIT to the commit it holds: every
+record then names it (srsa_jax.library.code_version).
 """
 
 from __future__ import annotations
@@ -38,10 +39,17 @@ class BenchStep:
     name: str
     need_s: float  # the least time it takes (build, compile, timed run) on the plan's machine
     argv: tuple[str, ...]  # python's arguments ("-m", module, ...); {out}: the output folder
+    xla_flags: str = ""  # added to the step's XLA_FLAGS
 
 
-def _step(name: str, need_s: float, command: str) -> BenchStep:
-    return BenchStep(name, need_s, ("-m", *shlex.split(command)))
+def _step(name: str, need_s: float, command: str, xla_flags: str = "") -> BenchStep:
+    return BenchStep(name, need_s, ("-m", *shlex.split(command)), xla_flags)
+
+
+# XLA runs a GPU program's kernels inside command buffers (CUDA graphs), and a trace then has no
+# Python stack for them (92% of the traced time at batch 8192 on an H200): the profile step turns
+# them off, in its own process, so the timed figures stay those of the default program.
+NO_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer="
 
 
 ENV = "envs.bench --tasks procedural --steps 32"
@@ -50,12 +58,14 @@ MATRIX = "srsa_jax.transfer_bench --chunk 16384"
 # transfer matrix (random and scripted sources, then the 100 x 100 shape), the other batch size,
 # then the learner.
 PLANS: dict[str, tuple[BenchStep, ...]] = {
+    # The needs are the steps' times on an H200 (2026-12-19, 7428956), rounded up: the whole
+    # plan is about 14 minutes, two calls of a lease.
     "gpu": (
-        _step("env-8192", 110, f"{ENV} --batches 8192 --breakdown --profile {{out}}/profile-8192"),
-        _step("matrix-10x10-random", 80, f"{MATRIX} --sources 10 --targets 10 --episodes 100"),
+        _step("env-8192", 200, f"{ENV} --batches 8192 --breakdown"),
+        _step("matrix-10x10-random", 90, f"{MATRIX} --sources 10 --targets 10 --episodes 100"),
         _step(
             "matrix-10x10-scripted",
-            80,
+            90,
             f"{MATRIX} --sources 10 --targets 10 --episodes 100 --policy scripted",
         ),
         _step(
@@ -63,8 +73,14 @@ PLANS: dict[str, tuple[BenchStep, ...]] = {
             150,
             f"{MATRIX} --sources 100 --targets 100 --episodes 2 --policy scripted",
         ),
-        _step("env-16384", 60, f"{ENV} --batches 16384"),
-        _step("train-4096", 90, "srsa_jax.agents.bench --envs 4096"),
+        _step(
+            "profile-8192",
+            120,
+            "envs.bench --tasks procedural --steps 8 --batches 8192 --profile {out}/profile-8192",
+            xla_flags=NO_COMMAND_BUFFERS,
+        ),
+        _step("env-16384", 120, f"{ENV} --batches 16384"),
+        _step("train-4096", 200, "srsa_jax.agents.bench --envs 4096"),
     ),
     # Minutes on a 2-core CPU: the same programs at sizes that say whether they run.
     "cpu": (
@@ -156,8 +172,11 @@ def _run_step(step: BenchStep, out: Path, limit_s: float, python: str) -> StepRe
     log = out / f"{step.name}.log"
     start = time.monotonic()
     try:
+        env = dict(os.environ)
+        if step.xla_flags:
+            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {step.xla_flags}".strip()
         proc = subprocess.run(
-            command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=limit_s
+            command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=limit_s, env=env
         )
         output, status = proc.stdout, "ok" if proc.returncode == 0 else "failed"
         detail = "" if proc.returncode == 0 else f"exit status {proc.returncode}"
@@ -186,7 +205,7 @@ def run_suite(
     if commit is None:
         from srsa_jax.library import code_version
 
-        commit = os.environ.get("SRSA_COMMIT") or code_version()
+        commit = code_version()
     suite = {"card": card or card_name(), "commit": commit, "budget_s": budget_s, "steps": []}
     for step in steps:
         left = deadline - time.monotonic() - MARGIN_S

@@ -76,3 +76,29 @@ def test_unknown_only_step_is_one_line(monkeypatch, capsys):
         "python -m srsa_jax.bench_suite: error: --only nope: not a step of the cpu plan; its "
         "steps are env-64, matrix-2x2-scripted, train-point-mass"
     )
+
+
+def test_a_steps_xla_flags_are_added_to_its_own_environment_only(tmp_path, monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_base=1")
+    code = "import os; print(repr(os.environ.get('XLA_FLAGS')))"
+    steps = [
+        BenchStep("plain", 0, ("-c", code)),
+        BenchStep("flagged", 0, ("-c", code), xla_flags=bench_suite.NO_COMMAND_BUFFERS),
+    ]
+    bench_suite.run_suite(steps, tmp_path, budget_s=60, print_fn=lambda _: None, commit="abc")
+    assert (tmp_path / "plain.log").read_text() == "'--xla_base=1'\n"
+    flagged = (tmp_path / "flagged.log").read_text()
+    assert flagged == "'--xla_base=1 --xla_gpu_enable_command_buffer='\n"
+    profiled = [s for s in bench_suite.PLANS["gpu"] if "--profile" in s.argv]
+    assert profiled and all(s.xla_flags == bench_suite.NO_COMMAND_BUFFERS for s in profiled)
+
+
+def test_srsa_commit_names_the_code_in_every_record(monkeypatch):
+    from srsa_jax import library
+
+    library.code_version.cache_clear()
+    monkeypatch.setenv("SRSA_COMMIT", "7428956")
+    try:
+        assert library.code_version() == f"{library.srsa_jax.__version__}+7428956"
+    finally:
+        library.code_version.cache_clear()

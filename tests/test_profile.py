@@ -79,3 +79,13 @@ def test_missing_inputs_are_named(tmp_path):
     (tmp_path / profile.HLO_FILE).write_text("HloModule m\n")
     with pytest.raises(SrsaError, match="no \\*.xplane.pb trace"):
         profile.summarise(tmp_path)
+
+
+def test_a_trace_mostly_in_command_buffers_says_how_to_trace_again():
+    # A GPU trace at batch 8192 (H200): 92% of the time in command buffers, without stacks.
+    seconds = {"command_buffer_560": 0.90, "command_buffer_574": 0.16, "fusion.12": 0.10}
+    hint = profile.command_buffer_hint(seconds)
+    assert hint.startswith("91% of the time is inside GPU command buffers")
+    assert "XLA_FLAGS=--xla_gpu_enable_command_buffer=" in hint
+    assert profile.command_buffer_hint({"command_buffer_1": 0.4, "fusion.1": 0.6}) == ""
+    assert profile.command_buffer_hint({}) == ""
