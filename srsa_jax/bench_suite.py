@@ -59,7 +59,7 @@ MATRIX = "srsa_jax.transfer_bench --chunk 16384"
 # then the learner.
 PLANS: dict[str, tuple[BenchStep, ...]] = {
     # The needs are the steps' times on an H200 (2026-12-19, 7428956), rounded up: the whole
-    # plan is about 14 minutes, two calls of a lease.
+    # plan is about 18 minutes, two or three calls of a lease.
     "gpu": (
         _step("env-8192", 200, f"{ENV} --batches 8192 --breakdown"),
         _step("matrix-10x10-random", 90, f"{MATRIX} --sources 10 --targets 10 --episodes 100"),
@@ -79,6 +79,9 @@ PLANS: dict[str, tuple[BenchStep, ...]] = {
             "envs.bench --tasks procedural --steps 8 --batches 8192 --profile {out}/profile-8192",
             xla_flags=NO_COMMAND_BUFFERS,
         ),
+        # The solver is 78% of a GPU substep (H200, 7428956): do its knobs move the figure?
+        _step("env-8192-ls4", 120, f"{ENV} --batches 8192 --set physics.ls_iterations=4"),
+        _step("env-8192-cg", 120, f"{ENV} --batches 8192 --set physics.solver=cg"),
         _step("env-16384", 120, f"{ENV} --batches 16384"),
         _step("train-4096", 200, "srsa_jax.agents.bench --envs 4096"),
     ),
