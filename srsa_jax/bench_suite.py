@@ -54,9 +54,9 @@ NO_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer="
 
 ENV = "envs.bench --tasks procedural --steps 32"
 MATRIX = "srsa_jax.transfer_bench --chunk 16384"
-# In the order a short lease should get them: the env figure with its breakdown and profile, the
-# transfer matrix (random and scripted sources, then the 100 x 100 shape), the other batch size,
-# then the learner.
+# In the order a short lease should get them: the env figure with its breakdown, the transfer
+# matrix (random and scripted sources, then the 100 x 100 shape), the env's profile and solver
+# variants, the other batch size, then the learner.
 PLANS: dict[str, tuple[BenchStep, ...]] = {
     # The needs are the steps' times on an H200 (2026-12-19, 7428956), rounded up: the whole
     # plan is about 18 minutes, two or three calls of a lease.
