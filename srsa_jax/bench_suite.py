@@ -240,7 +240,15 @@ def summary_table(suite: dict) -> str:
         lines.append(
             f"| {step['name']} | {status_text(step)} | {step['seconds']:.0f} | {figures(step)} |"
         )
+    left = unfinished(suite)
+    if left:
+        lines.append(f"\nleft for another call: --only {','.join(left)}")
     return "\n".join(lines)
+
+
+def unfinished(suite: dict) -> list[str]:
+    """The steps that ran out of time (skipped or stopped at their limit), in plan order."""
+    return [s["name"] for s in suite["steps"] if s["status"] in ("skipped", "timed out")]
 
 
 def main(argv=None) -> int:

@@ -45,6 +45,8 @@ def test_steps_run_fail_time_out_or_skip_and_suite_json_keeps_each(tmp_path):
     assert "prints: ok" in lines[1] and "12.5 pair-episodes/s (success 0.75)" in lines[1]
     table = bench_suite.summary_table(suite)
     assert "| crashes | failed (exit status 3) |" in table
+    assert bench_suite.unfinished(suite) == ["hangs", "too-long"]
+    assert table.endswith("left for another call: --only hangs,too-long")
 
 
 def test_headlines_of_each_bench_record():
