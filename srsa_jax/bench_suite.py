@@ -71,7 +71,7 @@ PLANS: dict[str, tuple[BenchStep, ...]] = {
         _step(
             "matrix-100x100-scripted",
             150,
-            f"{MATRIX} --sources 100 --targets 100 --episodes 2 --policy scripted",
+            f"{MATRIX} --sources 100 --targets 100 --episodes 3 --policy scripted",
         ),
         _step(
             "profile-8192",

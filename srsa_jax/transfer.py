@@ -207,18 +207,32 @@ class ChunkLayout:
 def plan_layout(
     num_sources: int, num_targets: int, episodes: int, chunk_size: int, num_devices: int
 ) -> ChunkLayout:
-    """R = all sources if they fit, M = the rest of the chunk, at most what one source needs.
+    """R = all sources if they fit; M = what one source needs, split into equal chunks of at most
+    the rest of the chunk.
 
-    The layout depends only on the run's shape (not on what is left), so a resumed run compiles
-    the same program as the run it continues.
+    Equal chunks: with M simply the rest of the chunk, a source's last chunk could be mostly
+    padding (100 targets x 2 episodes in 163-slot rows: 163 + 37, so 39% of the env steps ran
+    empty slots); now it is 100 + 100. The layout depends only on the run's shape (not on what
+    is left), so a resumed run compiles the same program as the run it continues.
     """
     if chunk_size < 1:
         raise SrsaError(f"chunk size {chunk_size} must be at least 1 (env slots per chunk)")
     rows = max(1, min(num_sources, chunk_size))
-    slots = max(1, chunk_size // rows)
-    slots = min(slots, num_targets * episodes)
+    per_source = num_targets * episodes
+    widest = max(1, min(chunk_size // rows, per_source))
+    slots = -(-per_source // -(-per_source // widest))
     slots = max(num_devices, -(-slots // num_devices) * num_devices)
     return ChunkLayout(rows, slots)
+
+
+def slot_utilisation(
+    num_sources: int, num_targets: int, episodes: int, layout: ChunkLayout
+) -> float:
+    """The share of a whole run's env slots that run an episode (the rest is padding)."""
+    groups = -(-num_sources // layout.sources_per_chunk)
+    chunks_per_group = -(-(num_targets * episodes) // layout.slots_per_source)
+    slots_run = groups * chunks_per_group * layout.size
+    return num_sources * num_targets * episodes / slots_run
 
 
 @dataclasses.dataclass(frozen=True)

@@ -127,7 +127,7 @@ def main(argv=None) -> int:
     from envs.insertion import default_config as env_default_config
     from srsa_jax.config import apply_overrides
     from srsa_jax.tasks import task_set
-    from srsa_jax.transfer import evaluate_transfer
+    from srsa_jax.transfer import evaluate_transfer, local_mesh, plan_layout, slot_utilisation
 
     all_ids = task_set(args.task_set)
     if args.targets > len(all_ids):
@@ -196,6 +196,8 @@ def main(argv=None) -> int:
         write_outputs=False,
     )
     steady = result.episodes_per_s
+    layout = plan_layout(args.sources, args.targets, args.episodes, args.chunk, local_mesh().size)
+    utilisation = slot_utilisation(args.sources, args.targets, args.episodes, layout)
     length = int(env_config.episode_length)
     hours = TARGET_EPISODES / steady / 3600.0 if steady > 0 else float("inf")
     device = jax.devices()[0]
@@ -211,6 +213,9 @@ def main(argv=None) -> int:
         "episode_length": length,
         "chunk": args.chunk,
         "chunks": len(progress),
+        "chunk_slots": layout.size,
+        # Below 1, padded slots ran too: a run of another shape gets another rate.
+        "slot_utilisation": round(utilisation, 4),
         "env_build_s": round(build_s, 2),
         "compile_and_first_chunk_s": round(first_chunk_s, 2),
         "wall_s": round(result.wall_s, 2),
@@ -225,6 +230,7 @@ def main(argv=None) -> int:
         f"transfer matrix {args.sources} {args.policy} x {args.targets} pairs x "
         f"{args.episodes} episodes of {length} steps on {record['devices']} {record['device']}: "
         f"{steady:,.1f} pair-episodes/s steady ({steady * length:,.0f} policy steps/s), "
+        f"{len(progress)} chunks of {layout.size} slots ({utilisation:.0%} used), "
         f"compile + first chunk {first_chunk_s:.1f} s, timed run {result.wall_s:.1f} s; "
         f"100 x 100 x 1000 would take {hours:.2f} h"
     )

@@ -510,3 +510,16 @@ def test_scripted_bench_sources_are_the_scripted_insertion_at_their_own_gains():
         expected = scripted.scripted_insertion_action(env, state, lateral_gain=gain)
         np.testing.assert_allclose(actions[i], expected, atol=1e-6)
     assert not np.allclose(actions[0, 1, :2], actions[2, 1, :2])  # the gains differ where it acts
+
+
+def test_layout_splits_a_source_into_equal_chunks_and_reports_padding():
+    # 200 episodes a source in rows of at most 163 slots: two chunks of 100, not 163 + 37.
+    layout = transfer.plan_layout(100, 100, 2, chunk_size=16384, num_devices=1)
+    assert (layout.sources_per_chunk, layout.slots_per_source) == (100, 100)
+    for shape, chunk, devices in [((100, 100, 2), 16384, 1), ((3, 5, 3), 8, 1), ((2, 3, 1), 4, 2)]:
+        layout = transfer.plan_layout(*shape, chunk_size=chunk, num_devices=devices)
+        plans = list(transfer.plan_chunks(np.zeros(shape[:2], np.int64), shape[2], layout))
+        used = sum(int(p.valid.sum()) for p in plans) / (len(plans) * layout.size)
+        assert transfer.slot_utilisation(*shape, layout) == pytest.approx(used)
+    # 3 episodes a source in rows of 2 slots: 2 + 1 episodes a row, so 3 of its 4 slots run.
+    assert used == pytest.approx(3 / 4)
