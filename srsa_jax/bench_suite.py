@@ -55,33 +55,42 @@ NO_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer="
 ENV = "envs.bench --tasks procedural --steps 32"
 MATRIX = "srsa_jax.transfer_bench --chunk 16384"
 # In the order a short lease should get them: the env figure with its breakdown, the transfer
-# matrix (random and scripted sources, then the 100 x 100 shape), the env's profile and solver
-# variants, the other batch size, then the learner.
+# matrix at its full shape (episodes ending at success, then full-length ones as the baseline),
+# the env's solver variants and profile, the 10-target matrices, the other batch size, then the
+# learner.
 PLANS: dict[str, tuple[BenchStep, ...]] = {
     # The needs are the steps' times on an H200 (2026-12-19, 7428956), rounded up: the whole
-    # plan is about 18 minutes, two or three calls of a lease.
+    # plan is about 20 minutes, two or three calls of a lease.
     "gpu": (
         _step("env-8192", 200, f"{ENV} --batches 8192 --breakdown"),
-        _step("matrix-10x10-random", 90, f"{MATRIX} --sources 10 --targets 10 --episodes 100"),
-        _step(
-            "matrix-10x10-scripted",
-            90,
-            f"{MATRIX} --sources 10 --targets 10 --episodes 100 --policy scripted",
-        ),
+        # 600 episodes a source in one chunk on its 81 slots: about the 8 episodes a slot of a
+        # 100 x 100 x 1000 run (which has 77 chunks of 1,299 on 163 slots).
         _step(
             "matrix-100x100-scripted",
-            150,
-            f"{MATRIX} --sources 100 --targets 100 --episodes 3 --policy scripted",
+            180,
+            "srsa_jax.transfer_bench --chunk 8192 --sources 100 --targets 100 --episodes 6 "
+            "--policy scripted",
         ),
+        _step(
+            "matrix-100x100-scripted-full",
+            120,
+            f"{MATRIX} --sources 100 --targets 100 --episodes 3 --policy scripted --full-episodes",
+        ),
+        # The solver is 78% of a GPU substep (H200, 7428956): do its knobs move the figure?
+        _step("env-8192-ls4", 120, f"{ENV} --batches 8192 --set physics.ls_iterations=4"),
+        _step("env-8192-cg", 120, f"{ENV} --batches 8192 --set physics.solver=cg"),
         _step(
             "profile-8192",
             120,
             "envs.bench --tasks procedural --steps 8 --batches 8192 --profile {out}/profile-8192",
             xla_flags=NO_COMMAND_BUFFERS,
         ),
-        # The solver is 78% of a GPU substep (H200, 7428956): do its knobs move the figure?
-        _step("env-8192-ls4", 120, f"{ENV} --batches 8192 --set physics.ls_iterations=4"),
-        _step("env-8192-cg", 120, f"{ENV} --batches 8192 --set physics.solver=cg"),
+        _step("matrix-10x10-random", 90, f"{MATRIX} --sources 10 --targets 10 --episodes 100"),
+        _step(
+            "matrix-10x10-scripted",
+            90,
+            f"{MATRIX} --sources 10 --targets 10 --episodes 100 --policy scripted",
+        ),
         _step("env-16384", 120, f"{ENV} --batches 16384"),
         _step("train-4096", 200, "srsa_jax.agents.bench --envs 4096"),
     ),

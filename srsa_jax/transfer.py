@@ -1,9 +1,12 @@
 """Batch zero-shot transfer: every source policy on every target task in one vectorised program.
 
 Layout. A chunk is a grid of env slots [sources_per_chunk, slots_per_source]: row r runs source
-policy r (parameters stacked on a leading axis, vmapped), and each of its slots is one episode
-(target task index, episode index) of a multi-task env over all targets. The whole fixed-length
-episode is one jitted `lax.scan`; the slot axis is sharded over the local devices.
+policy r (parameters stacked on a leading axis, vmapped) on a queue of episodes (target task
+index, episode index) of a multi-task env over all targets. A slot runs one episode at a time
+and takes the row's next one when it ends: at the time limit, or at success (success latches, so
+the rest of the episode cannot change its outcome; half the steps of episodes that insert are
+spared). The whole chunk is one jitted loop; the slot and queue axes are sharded over the local
+devices.
 
 Seeding. Episode e of every (source, target) pair starts from the key
 `fold_in(PRNGKey(seed), e)`, which equals `split(PRNGKey(seed), n)[e]` for any n (jax's default
@@ -106,18 +109,36 @@ def wilson_interval(successes, trials, z: float = 1.96) -> tuple[np.ndarray, np.
 
 # The jitted chunk rollout.
 
+# Policy steps between refills of the slots whose episode ended (an episode that succeeds waits
+# for the next refill; a refill resets every slot's env once and keeps the reset where needed).
+REFILL_EVERY = 8
+# A chunk's queue, in episodes per slot, when episodes end at success: longer queues leave a
+# smaller share of the chunk to its tail, where slots whose queue is empty wait for the last
+# episodes.
+QUEUE_PER_SLOT = 8
+
 
 @struct.dataclass
-class RolloutCarry:
+class SlotCarry:
+    """The chunk's state between policy steps; slots [R, M] (env state flat, R * M), queue
+    [R, Q]."""
+
     env_state: Any
     policy_carry: Any
-    reward_sum: jax.Array  # [M]
+    item: jax.Array  # [R, M] queue index of the slot's episode (Q: none left, idle)
+    steps: jax.Array  # [R, M] policy steps into that episode
+    running: jax.Array  # [R, M] its outcome is not known yet
+    episode_start: jax.Array  # [R, M] the next policy step is the episode's first
+    reward_sum: jax.Array  # [R, M]
+    handed_out: jax.Array  # [R] queue items given to slots so far
+    success: jax.Array  # [R, Q] outcome of every queue item
+    returns: jax.Array  # [R, Q]
 
 
 @struct.dataclass
 class EpisodeOutcome:
-    success: jax.Array  # [..., M] latched success at the episode end, 0 or 1
-    reward_sum: jax.Array  # [..., M] undiscounted episode return
+    success: jax.Array  # [..., Q] latched success at the episode's end, 0 or 1
+    reward_sum: jax.Array  # [..., Q] undiscounted return up to the episode's end
 
 
 def episode_length_of(env) -> int:
@@ -135,54 +156,130 @@ def _observation(obs, key: str):
     return obs[key] if isinstance(obs, dict) else obs
 
 
+def _select(mask, new, old):
+    """Per leaf, `new` where mask [B] is set; leaves [B, ...]."""
+
+    def pick(a, b):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree.map(pick, new, old)
+
+
 # Cached so that repeated runs on one env object (resume, extension, tests) compile once.
 @functools.lru_cache(maxsize=4)
-def make_chunk_rollout(env, policy: PolicyFns, episode_length: int, mesh: Mesh) -> Callable:
-    """A jitted fn(stacked_params, target_index [R, M], episode_index [R, M], seed)
-    -> EpisodeOutcome [R, M]: one fixed-length deterministic episode per slot.
+def make_chunk_rollout(
+    env,
+    policy: PolicyFns,
+    episode_length: int,
+    mesh: Mesh,
+    slots_per_source: int,
+    stop_at_success: bool = False,
+) -> Callable:
+    """A jitted fn(stacked_params, target_index [R, Q], episode_index [R, Q], valid [R, Q], seed)
+    -> EpisodeOutcome [R, Q]: every valid queue item (a prefix of each row) is one deterministic
+    episode of at most `episode_length` steps.
 
-    Row r uses source r of `stacked_params` (leading axis R). The slot axis M is split over the
-    devices of `mesh` (M must be a multiple of their number); parameters are replicated.
+    Row r uses source r of `stacked_params` (leading axis R) on `slots_per_source` (M) env
+    slots; a slot whose episode ended takes the row's next queue item at the next refill.
+    An episode ends at its time limit or, with `stop_at_success`, at success: success latches,
+    so its outcome is that of the full-length episode, and its return is the return up to then.
+    The slot and queue axes are split over the devices of `mesh` (M and Q multiples of their
+    number), each device running its own part of the queue; parameters are replicated.
     """
     # The env runs on one flat batch of R * M slots (as in training); only the policy sees the
     # [R, M] grid, vmapped over its source axis R.
     reset = jax.vmap(env.reset_task)
     step = jax.vmap(env.step)
     act = jax.vmap(policy.step)
+    refill_every = min(REFILL_EVERY, episode_length) if stop_at_success else episode_length
+    slots = slots_per_source // mesh.size
 
     def reset_key(seed, episode):
         return _task_reset_key(_episode_key(seed, episode))
 
-    def chunk(stacked_params, target_index, episode_index, seed):
-        rows, slots = target_index.shape
-        keys = jax.vmap(reset_key, in_axes=(None, 0))(
-            seed, episode_index.reshape(-1).astype(jnp.uint32)
-        )
-        episode_start = jnp.zeros((rows, slots), dtype=bool)
+    def chunk(stacked_params, target_index, episode_index, valid, seed):
+        rows, queue = target_index.shape
+        row = jnp.arange(rows)[:, None]
+        queue_length = valid.sum(axis=1).astype(jnp.int32)
 
-        def body(carry: RolloutCarry, _):
+        def started(item, take, env_state):
+            """Env states of the slots in `take` reset to their queue `item`, others kept."""
+            at = jnp.minimum(item, queue - 1)
+            episodes = episode_index[row, at].reshape(-1).astype(jnp.uint32)
+            keys = jax.vmap(reset_key, in_axes=(None, 0))(seed, episodes)
+            fresh = reset(keys, target_index[row, at].reshape(-1))
+            return fresh if env_state is None else _select(take.reshape(-1), fresh, env_state)
+
+        def policy_step(carry: SlotCarry, _):
             obs = _observation(carry.env_state.obs, policy.obs_key)
             obs = obs.reshape(rows, slots, *obs.shape[1:])
-            policy_carry, action = act(stacked_params, carry.policy_carry, obs, episode_start)
+            policy_carry, action = act(stacked_params, carry.policy_carry, obs, carry.episode_start)
             env_state = step(carry.env_state, action.reshape(rows * slots, *action.shape[2:]))
-            return RolloutCarry(env_state, policy_carry, carry.reward_sum + env_state.reward), None
+            reward = env_state.reward.reshape(rows, slots)
+            success = env_state.metrics["success"].reshape(rows, slots).astype(jnp.float32)
+            steps = carry.steps + 1
+            reward_sum = carry.reward_sum + jnp.where(carry.running, reward, 0.0)
+            ends = steps >= episode_length
+            if stop_at_success:
+                ends = ends | (success > 0.5)
+            ends = carry.running & ends
+            written = jnp.where(ends, carry.item, queue)  # out of range: dropped
+            return carry.replace(
+                env_state=env_state,
+                policy_carry=policy_carry,
+                steps=steps,
+                running=carry.running & ~ends,
+                episode_start=jnp.zeros_like(carry.episode_start),
+                reward_sum=reward_sum,
+                success=carry.success.at[row, written].set(success, mode="drop"),
+                returns=carry.returns.at[row, written].set(reward_sum, mode="drop"),
+            ), None
 
-        first = RolloutCarry(
-            env_state=reset(keys, target_index.reshape(-1)),
+        def refill(carry: SlotCarry) -> SlotCarry:
+            free = ~carry.running
+            item = carry.handed_out[:, None] + jnp.cumsum(free, axis=1) - 1
+            take = free & (item < queue_length[:, None])
+            env_state = jax.lax.cond(
+                take.any(),
+                lambda: started(item, take, carry.env_state),
+                lambda: carry.env_state,
+            )
+            return carry.replace(
+                env_state=env_state,
+                item=jnp.where(take, item, jnp.where(free, queue, carry.item)),
+                steps=jnp.where(take, 0, carry.steps),
+                running=carry.running | take,
+                episode_start=take,
+                reward_sum=jnp.where(take, 0.0, carry.reward_sum),
+                handed_out=carry.handed_out + take.sum(axis=1),
+            )
+
+        def wave(carry: SlotCarry) -> SlotCarry:
+            carry, _ = jax.lax.scan(policy_step, carry, None, length=refill_every)
+            return refill(carry)
+
+        item = jnp.broadcast_to(jnp.arange(slots), (rows, slots))
+        take = item < queue_length[:, None]
+        first = SlotCarry(
+            env_state=started(item, take, None),
             policy_carry=jax.vmap(lambda params: policy.init_carry(params, slots))(stacked_params),
-            reward_sum=jnp.zeros((rows * slots,), jnp.float32),
+            item=jnp.where(take, item, queue),
+            steps=jnp.zeros((rows, slots), jnp.int32),
+            running=take,
+            episode_start=jnp.zeros((rows, slots), bool),
+            reward_sum=jnp.zeros((rows, slots), jnp.float32),
+            handed_out=take.sum(axis=1),
+            success=jnp.zeros((rows, queue), jnp.float32),
+            returns=jnp.zeros((rows, queue), jnp.float32),
         )
-        last, _ = jax.lax.scan(body, first, None, length=episode_length)
-        success = last.env_state.metrics["success"].astype(jnp.float32)
-        return EpisodeOutcome(
-            success=success.reshape(rows, slots), reward_sum=last.reward_sum.reshape(rows, slots)
-        )
+        last = jax.lax.while_loop(lambda c: c.running.any(), wave, first)
+        return EpisodeOutcome(success=last.success, reward_sum=last.returns)
 
     slot_spec = P(None, SLOT_AXIS)
     sharded = jax.shard_map(
         chunk,
         mesh=mesh,
-        in_specs=(P(), slot_spec, slot_spec, P()),
+        in_specs=(P(), slot_spec, slot_spec, slot_spec, P()),
         out_specs=slot_spec,
         # Env code builds constants (zeros, counters) that are not marked as varying over the
         # slot axis; every slot is independent, so the replication check has nothing to prove.
@@ -197,42 +294,58 @@ def make_chunk_rollout(env, policy: PolicyFns, episode_length: int, mesh: Mesh) 
 @dataclasses.dataclass(frozen=True)
 class ChunkLayout:
     sources_per_chunk: int  # R
-    slots_per_source: int  # M, a multiple of the device count
+    slots_per_source: int  # M env slots a row, a multiple of the device count
+    queue_per_source: int = 0  # Q episodes a row runs in one chunk (0: M, one a slot)
 
     @property
     def size(self) -> int:
+        """Env slots of a chunk."""
         return self.sources_per_chunk * self.slots_per_source
+
+    @property
+    def queue(self) -> int:
+        return self.queue_per_source or self.slots_per_source
+
+
+def _round_up(value: int, multiple: int) -> int:
+    return max(multiple, -(-value // multiple) * multiple)
 
 
 def plan_layout(
-    num_sources: int, num_targets: int, episodes: int, chunk_size: int, num_devices: int
+    num_sources: int,
+    num_targets: int,
+    episodes: int,
+    chunk_size: int,
+    num_devices: int,
+    queue_per_slot: int = 1,
 ) -> ChunkLayout:
-    """R = all sources if they fit; M = what one source needs, split into equal chunks of at most
-    the rest of the chunk.
+    """R = all sources if they fit; a source's T * E episodes split into equal chunks of at most
+    `queue_per_slot` episodes a slot of its M = chunk_size / R slots.
 
-    Equal chunks: with M simply the rest of the chunk, a source's last chunk could be mostly
-    padding (100 targets x 2 episodes in 163-slot rows: 163 + 37, so 39% of the env steps ran
-    empty slots); now it is 100 + 100. The layout depends only on the run's shape (not on what
-    is left), so a resumed run compiles the same program as the run it continues.
+    Equal chunks: with one episode a slot and M the rest of the chunk, a source's last chunk
+    could be mostly padding (100 targets x 2 episodes in 163-slot rows: 163 + 37, so 39% of the
+    env steps ran empty slots); now it is 100 + 100. The layout depends only on the run's shape
+    (not on what is left), so a resumed run compiles the same program as the run it continues.
     """
     if chunk_size < 1:
         raise SrsaError(f"chunk size {chunk_size} must be at least 1 (env slots per chunk)")
     rows = max(1, min(num_sources, chunk_size))
     per_source = num_targets * episodes
     widest = max(1, min(chunk_size // rows, per_source))
-    slots = -(-per_source // -(-per_source // widest))
-    slots = max(num_devices, -(-slots // num_devices) * num_devices)
-    return ChunkLayout(rows, slots)
+    chunks = -(-per_source // (widest * max(1, queue_per_slot)))
+    queue = _round_up(-(-per_source // chunks), num_devices)
+    slots = _round_up(min(widest, queue), num_devices)
+    return ChunkLayout(rows, slots, queue)
 
 
 def slot_utilisation(
     num_sources: int, num_targets: int, episodes: int, layout: ChunkLayout
 ) -> float:
-    """The share of a whole run's env slots that run an episode (the rest is padding)."""
+    """The share of a whole run's queue places that hold an episode (the rest is padding)."""
     groups = -(-num_sources // layout.sources_per_chunk)
-    chunks_per_group = -(-(num_targets * episodes) // layout.slots_per_source)
-    slots_run = groups * chunks_per_group * layout.size
-    return num_sources * num_targets * episodes / slots_run
+    chunks_per_group = -(-(num_targets * episodes) // layout.queue)
+    places = groups * chunks_per_group * layout.sources_per_chunk * layout.queue
+    return num_sources * num_targets * episodes / places
 
 
 @dataclasses.dataclass(frozen=True)
@@ -240,9 +353,9 @@ class ChunkPlan:
     """One chunk: rows index sources; -1 marks an unused slot."""
 
     source_rows: np.ndarray  # [R] source index of each row (repeats a real source as padding)
-    target_index: np.ndarray  # [R, M]
-    episode_index: np.ndarray  # [R, M]
-    valid: np.ndarray  # [R, M] bool
+    target_index: np.ndarray  # [R, Q]
+    episode_index: np.ndarray  # [R, Q]
+    valid: np.ndarray  # [R, Q] bool, a prefix of each row
 
 
 def _remaining_units(counts_row: np.ndarray, episodes: int) -> tuple[np.ndarray, np.ndarray]:
@@ -262,7 +375,7 @@ def _remaining_units(counts_row: np.ndarray, episodes: int) -> tuple[np.ndarray,
 def plan_chunks(counts: np.ndarray, episodes: int, layout: ChunkLayout):
     """Yields the ChunkPlans that finish the run from `counts` [S, T]."""
     num_sources = counts.shape[0]
-    rows, slots = layout.sources_per_chunk, layout.slots_per_source
+    rows, slots = layout.sources_per_chunk, layout.queue
     for group_start in range(0, num_sources, rows):
         group = list(range(group_start, min(group_start + rows, num_sources)))
         units = [_remaining_units(counts[s], episodes) for s in group]
@@ -403,7 +516,9 @@ def _save(
         seed=np.int64(identity["seed"]),
         episodes=np.int64(episodes),
         identity=np.array(json.dumps(identity, sort_keys=True)),
-        layout=np.array([layout.sources_per_chunk, layout.slots_per_source], np.int64),
+        layout=np.array(
+            [layout.sources_per_chunk, layout.slots_per_source, layout.queue], np.int64
+        ),
         complete=np.bool_(np.all(counts >= episodes)),
     )
 
@@ -430,8 +545,13 @@ def evaluate_transfer(
     progress: Callable[[ProgressInfo], None] | None = None,
     write_outputs: bool = True,
     target_indices: Sequence[int] | None = None,
+    stop_at_success: bool = True,
 ) -> TransferResult:
     """Runs every source on every target for `episodes` episodes (resuming `out_dir`'s run).
+
+    With `stop_at_success` an episode ends when it succeeds (its success is latched, so the
+    success counts are those of full-length episodes; the returns are those up to success) and
+    its slot starts the next one; off, every episode runs its full length.
 
     `env` is a multi-task env whose task `target_indices[t]` (default t) is target t:
     `reset_task(key, index)`. With `out_dir`, the matrix file is rewritten atomically after every
@@ -456,6 +576,8 @@ def evaluate_transfer(
     identity = _run_identity(sources, target_ids, seed, episode_length, _env_config_of(env))
     if target_indices is not None and env_task_index.tolist() != list(range(len(target_ids))):
         identity["target_indices"] = env_task_index.tolist()
+    if stop_at_success:  # returns end at success: not to be mixed with full-length ones
+        identity["stop_at_success"] = True
     matrix_path = Path(out_dir) / MATRIX_FILE if out_dir is not None else None
 
     success_sum = np.zeros((num_sources, num_targets), np.int64)
@@ -466,8 +588,8 @@ def evaluate_transfer(
         if saved is not None:
             if saved["identity"] != identity:
                 raise SrsaError(
-                    f"{matrix_path} holds a different run (other sources, targets, seed or env); "
-                    "pass --fresh to start over or choose another --out"
+                    f"{matrix_path} holds a different run (other sources, targets, seed, env "
+                    "or --full-episodes); pass --fresh to start over or choose another --out"
                 )
             if np.any(saved["counts"] > episodes):
                 raise SrsaError(
@@ -477,8 +599,17 @@ def evaluate_transfer(
             success_sum, counts = saved["success_sum"].copy(), saved["counts"].copy()
             return_sum = saved["return_sum"].copy()
 
-    layout = plan_layout(num_sources, num_targets, episodes, chunk_size, mesh.size)
-    rollout = make_chunk_rollout(env, policy, episode_length, mesh)
+    layout = plan_layout(
+        num_sources,
+        num_targets,
+        episodes,
+        chunk_size,
+        mesh.size,
+        QUEUE_PER_SLOT if stop_at_success else 1,
+    )
+    rollout = make_chunk_rollout(
+        env, policy, episode_length, mesh, layout.slots_per_source, stop_at_success
+    )
     replicated = NamedSharding(mesh, P())
     slot_sharding = NamedSharding(mesh, P(None, SLOT_AXIS))
     stacked_all = jax.tree.map(lambda *leaves: np.stack(leaves), *[s.params for s in sources])
@@ -510,6 +641,7 @@ def evaluate_transfer(
             params_cache[key],
             jax.device_put(env_task_index[plan.target_index], slot_sharding),
             jax.device_put(plan.episode_index, slot_sharding),
+            jax.device_put(plan.valid, slot_sharding),
             seed_array,
         )
         return plan, outcome

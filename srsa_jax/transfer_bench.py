@@ -118,6 +118,12 @@ def main(argv=None) -> int:
         "the socket); scripted: the scripted insertion at spread gains (plugs go in, as "
         "specialists' do)",
     )
+    parser.add_argument(
+        "--full-episodes",
+        action="store_true",
+        help="every episode to its time limit (default: episodes end at success, as in "
+        "srsa transfer-matrix)",
+    )
     parser.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args(argv)
 
@@ -127,7 +133,13 @@ def main(argv=None) -> int:
     from envs.insertion import default_config as env_default_config
     from srsa_jax.config import apply_overrides
     from srsa_jax.tasks import task_set
-    from srsa_jax.transfer import evaluate_transfer, local_mesh, plan_layout, slot_utilisation
+    from srsa_jax.transfer import (
+        QUEUE_PER_SLOT,
+        evaluate_transfer,
+        local_mesh,
+        plan_layout,
+        slot_utilisation,
+    )
 
     all_ids = task_set(args.task_set)
     if args.targets > len(all_ids):
@@ -178,6 +190,7 @@ def main(argv=None) -> int:
             policy=policy,
             on_chunk=stop_after_first_chunk,
             write_outputs=False,
+            stop_at_success=not args.full_episodes,
         )
     except _WarmedUp:
         pass
@@ -194,9 +207,17 @@ def main(argv=None) -> int:
         policy=policy,
         progress=progress.append,
         write_outputs=False,
+        stop_at_success=not args.full_episodes,
     )
     steady = result.episodes_per_s
-    layout = plan_layout(args.sources, args.targets, args.episodes, args.chunk, local_mesh().size)
+    layout = plan_layout(
+        args.sources,
+        args.targets,
+        args.episodes,
+        args.chunk,
+        local_mesh().size,
+        1 if args.full_episodes else QUEUE_PER_SLOT,
+    )
     utilisation = slot_utilisation(args.sources, args.targets, args.episodes, layout)
     length = int(env_config.episode_length)
     hours = TARGET_EPISODES / steady / 3600.0 if steady > 0 else float("inf")
@@ -214,12 +235,15 @@ def main(argv=None) -> int:
         "chunk": args.chunk,
         "chunks": len(progress),
         "chunk_slots": layout.size,
+        "queue_per_source": layout.queue,
+        "episodes_end_at_success": not args.full_episodes,
         # Below 1, padded slots ran too: a run of another shape gets another rate.
         "slot_utilisation": round(utilisation, 4),
         "env_build_s": round(build_s, 2),
         "compile_and_first_chunk_s": round(first_chunk_s, 2),
         "wall_s": round(result.wall_s, 2),
         "pair_episodes_per_s": round(steady, 2),
+        # Of full-length episodes: where episodes end at success, fewer steps ran.
         "policy_steps_per_s": round(steady * length, 1),
         "projected_hours_100x100x1000": round(hours, 3),
         "meets_one_hour_target": bool(hours <= 1.0),
@@ -228,9 +252,11 @@ def main(argv=None) -> int:
     }
     print(
         f"transfer matrix {args.sources} {args.policy} x {args.targets} pairs x "
-        f"{args.episodes} episodes of {length} steps on {record['devices']} {record['device']}: "
-        f"{steady:,.1f} pair-episodes/s steady ({steady * length:,.0f} policy steps/s), "
-        f"{len(progress)} chunks of {layout.size} slots ({utilisation:.0%} used), "
+        f"{args.episodes} episodes of up to {length} steps"
+        f"{' (ending at success)' if not args.full_episodes else ''} on {record['devices']} "
+        f"{record['device']}: {steady:,.1f} pair-episodes/s steady, success "
+        f"{record['mean_success']:.2f}, {len(progress)} chunks of {layout.size} slots x "
+        f"{layout.queue} episodes a row ({utilisation:.0%} of them used), "
         f"compile + first chunk {first_chunk_s:.1f} s, timed run {result.wall_s:.1f} s; "
         f"100 x 100 x 1000 would take {hours:.2f} h"
     )

@@ -51,11 +51,16 @@ def _matrices() -> dict:
     mesh = transfer.local_mesh()
     layout = transfer.plan_layout(SOURCES, len(t.TOY_IDS), EPISODES, CHUNK, mesh.size)
     rollout = transfer.make_chunk_rollout(
-        t.ToyMultiTaskEnv(t.TOY_IDS), transfer.default_policy_fns(), t.EPISODE_LENGTH, mesh
+        t.ToyMultiTaskEnv(t.TOY_IDS),
+        transfer.default_policy_fns(),
+        t.EPISODE_LENGTH,
+        mesh,
+        layout.slots_per_source,
     )
-    shape = (layout.sources_per_chunk, layout.slots_per_source)
+    shape = (layout.sources_per_chunk, layout.queue)
     stacked = jax.tree.map(lambda *x: np.stack(x), *[s.params for s in sources])
-    outcome = rollout(stacked, np.zeros(shape, np.int32), np.zeros(shape, np.int32), np.uint32(0))
+    zeros = np.zeros(shape, np.int32)
+    outcome = rollout(stacked, zeros, zeros, np.ones(shape, bool), np.uint32(0))
     out["output_devices"] = len(outcome.success.sharding.device_set)
     out["slots_per_source"] = layout.slots_per_source
     return out

@@ -112,12 +112,15 @@ def toy_sources(ids=TOY_IDS):
     return [Source(t, toy_params(t), uid=f"uid-{t}") for t in ids]
 
 
-def reference_episode(source_id, target_id, x0):
-    """The toy episode in numpy float32: (success, return)."""
+def reference_episode(source_id, target_id, x0, stop_at_success=False):
+    """The toy episode in numpy float32: (success, return), the return up to success if
+    `stop_at_success`."""
     goal_s = np.float32(TOY_TASKS[source_id][0])
     goal_t, gain, tolerance = (np.float32(v) for v in TOY_TASKS[target_id])
     x, integral, success, total = np.float32(x0), np.float32(0), False, 0.0
     for _ in range(EPISODE_LENGTH):
+        if success and stop_at_success:
+            break
         error = goal_s - x
         integral = integral + error
         action = np.clip(np.float32(1.0) * error + np.float32(0.1) * integral, -1, 1)
@@ -297,14 +300,19 @@ def test_diagonal_equals_learner_evaluate_policy_on_a_single_task_env():
 
     policies = tiny_learner_policies(3)
     sources = [Source(t, p) for t, p in zip(TOY_IDS, policies, strict=True)]
-    matrix = transfer.evaluate_transfer(
-        sources, TOY_IDS, 16, 2, 1024, None, env=ToyMultiTaskEnv(TOY_IDS)
+    matrix, full_length = (
+        transfer.evaluate_transfer(
+            sources, TOY_IDS, 16, 2, 1024, None, env=ToyMultiTaskEnv(TOY_IDS), stop_at_success=stop
+        )
+        for stop in (True, False)
     )
     assert 0 < matrix.success_sum.sum() < 9 * 16
+    np.testing.assert_array_equal(matrix.success_sum, full_length.success_sum)
     for i, task_id in enumerate(TOY_IDS):
         single = evaluate_policy(ToyMultiTaskEnv([task_id]), policies[i], 16, 2)
         assert single.successes == matrix.success_sum[i, i]
-        assert single.mean_return == pytest.approx(matrix.mean_return[i, i], rel=1e-5)
+        # The learner's evaluation sums all EPISODE_LENGTH rewards, as full-length episodes do.
+        assert single.mean_return == pytest.approx(full_length.mean_return[i, i], rel=1e-5)
 
 
 MULTI_DEVICE_SCRIPT = """
@@ -520,6 +528,43 @@ def test_layout_splits_a_source_into_equal_chunks_and_reports_padding():
         layout = transfer.plan_layout(*shape, chunk_size=chunk, num_devices=devices)
         plans = list(transfer.plan_chunks(np.zeros(shape[:2], np.int64), shape[2], layout))
         used = sum(int(p.valid.sum()) for p in plans) / (len(plans) * layout.size)
+        assert layout.queue == layout.slots_per_source
         assert transfer.slot_utilisation(*shape, layout) == pytest.approx(used)
     # 3 episodes a source in rows of 2 slots: 2 + 1 episodes a row, so 3 of its 4 slots run.
     assert used == pytest.approx(3 / 4)
+
+
+def test_layout_queues_episodes_per_slot_in_equal_chunks():
+    # The 100 x 100 x 1000 run: 163 slots a source, 8 episodes a slot, 77 equal chunks.
+    layout = transfer.plan_layout(100, 100, 1000, 16384, 1, queue_per_slot=8)
+    assert (layout.slots_per_source, layout.queue) == (163, 1299)
+    for shape, chunk, devices, per_slot in [((3, 3, 16), 12, 1, 8), ((2, 5, 7), 8, 2, 3)]:
+        layout = transfer.plan_layout(*shape, chunk, devices, per_slot)
+        assert layout.queue <= per_slot * layout.slots_per_source
+        assert layout.queue % devices == 0 and layout.slots_per_source % devices == 0
+        plans = list(transfer.plan_chunks(np.zeros(shape[:2], np.int64), shape[2], layout))
+        places = len(plans) * layout.sources_per_chunk * layout.queue
+        used = sum(int(p.valid.sum()) for p in plans) / places
+        assert transfer.slot_utilisation(*shape, layout) == pytest.approx(used)
+
+
+@pytest.mark.parametrize("stop", [True, False])
+def test_episodes_end_at_success_or_run_full_length_as_the_reference(stop):
+    # 8 episodes a pair over 4 slots a source: every slot runs 6 episodes one after another.
+    result = run(episodes=8, seed=5, chunk=12, stop_at_success=stop)
+    assert transfer.plan_layout(3, 3, 8, 12, 1, 8 if stop else 1).slots_per_source == 4
+    successes = np.zeros((3, 3), np.int64)
+    returns = np.zeros((2, 3, 3))  # up to success, full length
+    for t, target_id in enumerate(TOY_IDS):
+        for e in range(8):
+            key = transfer.episode_reset_key(5, e)
+            x0 = float(jax.random.uniform(key, (), minval=-1.0, maxval=1.0))
+            for s, source_id in enumerate(TOY_IDS):
+                for mode in (0, 1):
+                    success, total = reference_episode(source_id, target_id, x0, mode == 0)
+                    returns[mode, s, t] += total
+                successes[s, t] += success
+    np.testing.assert_array_equal(result.success_sum, successes)
+    np.testing.assert_allclose(result.return_sum, returns[0 if stop else 1], rtol=1e-5)
+    # The steps after success are spared: their rewards (all negative) are not in the returns.
+    assert (returns[0] > returns[1] + 1e-3).any()

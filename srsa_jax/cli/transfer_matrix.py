@@ -41,6 +41,12 @@ def register(subparsers) -> None:
         metavar="KEY=VALUE",
         help="env config override (repeatable)",
     )
+    parser.add_argument(
+        "--full-episodes",
+        action="store_true",
+        help="run every episode to its time limit (default: an episode ends at success, which "
+        "latches, so the success rates are the same; the mean returns then end there too)",
+    )
     parser.add_argument("--automate-dir", default=None)
     parser.set_defaults(func=run)
 
@@ -78,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         env_factory=lambda ids: make_env(list(ids), env_config),
         progress=print_progress,
         fresh=args.fresh,
+        stop_at_success=not args.full_episodes,
     )
     for problem in result.problems:
         print(f"skipped source {problem.task_id}: {problem.reason}", file=sys.stderr)
