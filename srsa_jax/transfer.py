@@ -156,15 +156,6 @@ def _observation(obs, key: str):
     return obs[key] if isinstance(obs, dict) else obs
 
 
-def _select(mask, new, old):
-    """Per leaf, `new` where mask [B] is set; leaves [B, ...]."""
-
-    def pick(a, b):
-        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
-
-    return jax.tree.map(pick, new, old)
-
-
 # Cached so that repeated runs on one env object (resume, extension, tests) compile once.
 @functools.lru_cache(maxsize=4)
 def make_chunk_rollout(
@@ -186,6 +177,8 @@ def make_chunk_rollout(
     The slot and queue axes are split over the devices of `mesh` (M and Q multiples of their
     number), each device running its own part of the queue; parameters are replicated.
     """
+    from srsa_jax.agents.wrappers import select
+
     # The env runs on one flat batch of R * M slots (as in training); only the policy sees the
     # [R, M] grid, vmapped over its source axis R.
     reset = jax.vmap(env.reset_task)
@@ -208,7 +201,7 @@ def make_chunk_rollout(
             episodes = episode_index[row, at].reshape(-1).astype(jnp.uint32)
             keys = jax.vmap(reset_key, in_axes=(None, 0))(seed, episodes)
             fresh = reset(keys, target_index[row, at].reshape(-1))
-            return fresh if env_state is None else _select(take.reshape(-1), fresh, env_state)
+            return fresh if env_state is None else select(take.reshape(-1), fresh, env_state)
 
         def policy_step(carry: SlotCarry, _):
             obs = _observation(carry.env_state.obs, policy.obs_key)

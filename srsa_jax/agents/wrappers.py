@@ -39,7 +39,9 @@ def _env_info(info: dict) -> dict:
     return {k: v for k, v in info.items() if k not in _EPISODE_KEYS + _OWN_KEYS}
 
 
-def _select(done: jax.Array, reset_tree, stepped_tree):
+def select(done: jax.Array, reset_tree, stepped_tree):
+    """Per leaf, `reset_tree` where done [B] is set, else `stepped_tree`; leaves [B, ...]."""
+
     def where(reset_leaf, stepped_leaf):
         mask = jnp.reshape(done, done.shape + (1,) * (stepped_leaf.ndim - done.ndim))
         return jnp.where(mask.astype(bool), reset_leaf, stepped_leaf)
@@ -152,10 +154,10 @@ class AutoResetFinalObs(Wrapper):
             info["first_pipeline_state"] = first_pipeline
             info["first_obs"] = first_obs
             info["first_info"] = first_info
-        pipeline_state = _select(done, first_pipeline, state.pipeline_state)
-        obs = _select(done, first_obs, state.obs)
+        pipeline_state = select(done, first_pipeline, state.pipeline_state)
+        obs = select(done, first_obs, state.obs)
         own_info = _env_info(info)
-        info.update(_select(done, first_info, {k: own_info[k] for k in first_info}))
+        info.update(select(done, first_info, {k: own_info[k] for k in first_info}))
         return state.replace(pipeline_state=pipeline_state, obs=obs, info=info)
 
 
