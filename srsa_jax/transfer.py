@@ -649,46 +649,53 @@ def evaluate_transfer(
     chunk_number = 0
     for plan in itertools.chain(plans, [None]):
         upcoming = dispatch(plan, params_cache) if plan is not None else None
-        if in_flight is not None:
-            done_plan, outcome = in_flight
-            success = np.asarray(outcome.success)
-            rewards = np.asarray(outcome.reward_sum, dtype=np.float64)
-            rows, cols = np.nonzero(done_plan.valid)
-            sources_done = done_plan.source_rows[rows]
-            targets_done = done_plan.target_index[rows, cols]
-            np.add.at(
-                success_sum,
-                (sources_done, targets_done),
-                (success[rows, cols] > 0.5).astype(np.int64),
-            )
-            np.add.at(counts, (sources_done, targets_done), 1)
-            np.add.at(return_sum, (sources_done, targets_done), rewards[rows, cols])
-            episodes_run += len(rows)
-            chunk_number += 1
-            now = time.perf_counter()
-            if steady_start is None:
-                steady_start = now
-            else:
-                steady_episodes += len(rows)
-            if matrix_path is not None:
-                _save(matrix_path, identity, episodes, success_sum, counts, return_sum, layout)
-            if progress is not None:
-                steady_rate = steady_episodes / max(now - steady_start, 1e-9)
-                rate = steady_rate if steady_episodes else episodes_run / max(now - start, 1e-9)
-                left = total_episodes - int(counts.sum())
-                progress(
-                    ProgressInfo(
-                        pairs_done=int(np.sum(counts >= episodes)),
-                        pairs_total=num_sources * num_targets,
-                        episodes_done=int(counts.sum()),
-                        episodes_total=total_episodes,
-                        episodes_per_s=rate,
-                        eta_s=left / rate if rate > 0 else math.inf,
-                        elapsed_s=now - start,
-                    )
+        try:
+            if in_flight is not None:
+                done_plan, outcome = in_flight
+                success = np.asarray(outcome.success)
+                rewards = np.asarray(outcome.reward_sum, dtype=np.float64)
+                rows, cols = np.nonzero(done_plan.valid)
+                sources_done = done_plan.source_rows[rows]
+                targets_done = done_plan.target_index[rows, cols]
+                np.add.at(
+                    success_sum,
+                    (sources_done, targets_done),
+                    (success[rows, cols] > 0.5).astype(np.int64),
                 )
-            if on_chunk is not None:
-                on_chunk(chunk_number, result(now - start, episodes_run))
+                np.add.at(counts, (sources_done, targets_done), 1)
+                np.add.at(return_sum, (sources_done, targets_done), rewards[rows, cols])
+                episodes_run += len(rows)
+                chunk_number += 1
+                now = time.perf_counter()
+                if steady_start is None:
+                    steady_start = now
+                else:
+                    steady_episodes += len(rows)
+                if matrix_path is not None:
+                    _save(matrix_path, identity, episodes, success_sum, counts, return_sum, layout)
+                if progress is not None:
+                    steady_rate = steady_episodes / max(now - steady_start, 1e-9)
+                    rate = steady_rate if steady_episodes else episodes_run / max(now - start, 1e-9)
+                    left = total_episodes - int(counts.sum())
+                    progress(
+                        ProgressInfo(
+                            pairs_done=int(np.sum(counts >= episodes)),
+                            pairs_total=num_sources * num_targets,
+                            episodes_done=int(counts.sum()),
+                            episodes_total=total_episodes,
+                            episodes_per_s=rate,
+                            eta_s=left / rate if rate > 0 else math.inf,
+                            elapsed_s=now - start,
+                        )
+                    )
+                if on_chunk is not None:
+                    on_chunk(chunk_number, result(now - start, episodes_run))
+        except BaseException:
+            # An interrupted run (on_chunk, Ctrl-C) leaves no chunk running on the device: it
+            # would share the device with what the process runs next (a bench's timed run).
+            if upcoming is not None:
+                jax.block_until_ready(upcoming[1])
+            raise
         in_flight = upcoming
 
     wall_s = time.perf_counter() - start
