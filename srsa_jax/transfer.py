@@ -343,7 +343,7 @@ def slot_utilisation(
 
 @dataclasses.dataclass(frozen=True)
 class ChunkPlan:
-    """One chunk: rows index sources; -1 marks an unused slot."""
+    """One chunk: rows index sources, columns the row's queue of episodes."""
 
     source_rows: np.ndarray  # [R] source index of each row (repeats a real source as padding)
     target_index: np.ndarray  # [R, Q]
@@ -368,17 +368,17 @@ def _remaining_units(counts_row: np.ndarray, episodes: int) -> tuple[np.ndarray,
 def plan_chunks(counts: np.ndarray, episodes: int, layout: ChunkLayout):
     """Yields the ChunkPlans that finish the run from `counts` [S, T]."""
     num_sources = counts.shape[0]
-    rows, slots = layout.sources_per_chunk, layout.queue
+    rows, queue = layout.sources_per_chunk, layout.queue
     for group_start in range(0, num_sources, rows):
         group = list(range(group_start, min(group_start + rows, num_sources)))
         units = [_remaining_units(counts[s], episodes) for s in group]
         longest = max(len(t) for t, _ in units)
-        for offset in range(0, longest, slots):
-            target_index = np.zeros((rows, slots), np.int32)
-            episode_index = np.zeros((rows, slots), np.int32)
-            valid = np.zeros((rows, slots), bool)
+        for offset in range(0, longest, queue):
+            target_index = np.zeros((rows, queue), np.int32)
+            episode_index = np.zeros((rows, queue), np.int32)
+            valid = np.zeros((rows, queue), bool)
             for row, (targets, episode_ids) in enumerate(units):
-                take = slice(offset, offset + slots)
+                take = slice(offset, offset + queue)
                 n = len(targets[take])
                 target_index[row, :n] = targets[take]
                 episode_index[row, :n] = episode_ids[take]
@@ -413,6 +413,7 @@ class TransferResult:
     paths: dict = dataclasses.field(default_factory=dict)
     wall_s: float = 0.0
     episodes_run: int = 0  # by this call (not by the run it resumed)
+    layout: ChunkLayout | None = None  # the chunks it ran in (None: not run by this call)
 
     @property
     def success(self) -> np.ndarray:
@@ -620,6 +621,7 @@ def evaluate_transfer(
             paths=dict(paths or {}),
             wall_s=wall_s,
             episodes_run=episodes_run,
+            layout=layout,
         )
 
     def dispatch(plan: ChunkPlan, params_cache: dict):

@@ -133,13 +133,7 @@ def main(argv=None) -> int:
     from envs.insertion import default_config as env_default_config
     from srsa_jax.config import apply_overrides
     from srsa_jax.tasks import task_set
-    from srsa_jax.transfer import (
-        QUEUE_PER_SLOT,
-        evaluate_transfer,
-        local_mesh,
-        plan_layout,
-        slot_utilisation,
-    )
+    from srsa_jax.transfer import evaluate_transfer, slot_utilisation
 
     all_ids = task_set(args.task_set)
     if args.targets > len(all_ids):
@@ -210,14 +204,7 @@ def main(argv=None) -> int:
         stop_at_success=not args.full_episodes,
     )
     steady = result.episodes_per_s
-    layout = plan_layout(
-        args.sources,
-        args.targets,
-        args.episodes,
-        args.chunk,
-        local_mesh().size,
-        1 if args.full_episodes else QUEUE_PER_SLOT,
-    )
+    layout = result.layout
     utilisation = slot_utilisation(args.sources, args.targets, args.episodes, layout)
     length = int(env_config.episode_length)
     hours = TARGET_EPISODES / steady / 3600.0 if steady > 0 else float("inf")

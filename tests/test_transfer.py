@@ -553,6 +553,7 @@ def test_episodes_end_at_success_or_run_full_length_as_the_reference(stop):
     # 8 episodes a pair over 4 slots a source: every slot runs 6 episodes one after another.
     result = run(episodes=8, seed=5, chunk=12, stop_at_success=stop)
     assert transfer.plan_layout(3, 3, 8, 12, 1, 8 if stop else 1).slots_per_source == 4
+    assert result.layout == transfer.plan_layout(3, 3, 8, 12, 1, 8 if stop else 1)
     successes = np.zeros((3, 3), np.int64)
     returns = np.zeros((2, 3, 3))  # up to success, full length
     for t, target_id in enumerate(TOY_IDS):
