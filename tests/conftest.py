@@ -6,6 +6,20 @@ import os
 import pytest
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _compilation_cache(tmp_path_factory):
+    """A persistent XLA compilation cache for the run, one per pytest-xdist worker (JAX's cache
+    files are written unlocked, so two processes never share one): the tests build the same
+    programs again and again (every learner run of the point-mass world compiles one ~17-s
+    training iteration) and compile each once."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.getbasetemp() / "xla"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    yield
+    jax.config.update("jax_compilation_cache_dir", None)
+
+
 @pytest.fixture(scope="session")
 def test_artefacts(tmp_path_factory):
     """(cache dir, experiments.common.Artefacts) of the "test" world: the point-mass specialists

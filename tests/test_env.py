@@ -13,9 +13,10 @@ import pytest
 from brax.envs.base import Env, State
 from brax.envs.wrappers import training as brax_training
 from mujoco import mjx
+from mujoco.mjx._src import solver as _mjx_solver
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
-from envs import controller, diagnose, insertion, scene, scripted, wrappers
+from envs import controller, diagnose, insertion, scene, scripted, solver, wrappers
 from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS, get_task
 
 BATCH = 8
@@ -410,6 +411,62 @@ def pushed_down(wrapped, start):
         return a.at[:, 2].set(-1.0)
 
     return _rollout(wrapped, start, down, 30)
+
+
+@pytest.fixture(scope="module")
+def pre_solve(env, pushed_down):
+    """(task index, data) of the pushed-down states, taken to just before the constraint solve."""
+    final, _ = pushed_down
+
+    def stages(i, d):
+        m = env.bank.model(i)
+        d = mjx.fwd_velocity(m, scene.fwd_position(m, d))
+        return mjx.fwd_acceleration(m, mjx.fwd_actuation(m, d))
+
+    index = final.info["task_index"]
+    return index, jax.jit(jax.vmap(stages))(index, final.pipeline_state)
+
+
+def test_exact_newton_solve_matches_mjx_solve_on_contact_states(env, pre_solve):
+    index, data = pre_solve
+    active = np.asarray(jax.vmap(scene.active_contacts)(data))
+    assert (active > 0).sum() >= 2, active  # the comparison covers contact rows
+
+    def both(i, d):
+        m = env.bank.model(i)
+        return mjx.solve(m, d).qacc, solver.exact_newton_solve(m, d).qacc
+
+    want, got = (np.asarray(x) for x in jax.jit(jax.vmap(both))(index, data))
+    assert np.all(np.isfinite(got))
+    scale = np.abs(want).max(axis=1, keepdims=True)
+    assert np.all(np.abs(got - want) <= 1e-3 * scale + 1e-4), np.abs(got - want).max()
+    # Not trivially equal to the unconstrained accelerations: the contacts push.
+    assert np.abs(want - np.asarray(data.qacc_smooth)).max() > 1e-2
+
+
+def test_exact_line_search_finds_the_minimum_of_the_cost_along_the_step(env, pre_solve):
+    """Against MJX's own cost (Context.create) on a grid of steps along the first Newton step."""
+    index, data = pre_solve
+    alphas = np.linspace(0.0, 2.0, 401)
+
+    def costs(i, d):
+        m = env.bank.model(i)
+        d = d.replace(qacc=d.qacc_smooth)
+        ctx = _mjx_solver.Context.create(m, d)
+        moved = solver.exact_line_search(m, d, ctx)
+        alpha = jnp.dot(moved.qacc - d.qacc, ctx.search) / jnp.dot(ctx.search, ctx.search)
+
+        def cost(a):
+            return _mjx_solver.Context.create(m, d.replace(qacc=d.qacc + a * ctx.search)).cost
+
+        return alpha, cost(alpha), jax.vmap(cost)(jnp.asarray(alphas, jnp.float32))
+
+    alpha, best, grid = (np.asarray(x) for x in jax.jit(jax.vmap(costs))(index, data))
+    assert np.all(alpha >= 0)
+    spread = grid.max(axis=1) - grid.min(axis=1)
+    assert np.all(best <= grid.min(axis=1) + 1e-4 * spread + 1e-6), (best, grid.min(axis=1))
+    # A real search: the step is not the trivial one and the grid's minimum is not at 0.
+    assert np.all(grid[:, 0] - grid.min(axis=1) > 1e-3 * spread)
 
 
 def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, pushed_down):

@@ -13,9 +13,10 @@ from srsa_jax.paths import default_automate_dir
 from srsa_jax.tasks import automate, decompose
 from srsa_jax.tasks.overlap import insertion_overlap
 
-# Meshes whose cold decomposition is quick: 8-24 s each on the 2-core CPU (CI's cache is cold;
-# 00855, the loosened task before 00768, took 149 s).
-FAST_IDS = ("00437", "00190", "00446", "00141", "00768")
+# Meshes whose cold decomposition is quick on the 2-core CPU (CI's cache is cold): 00437 10 s,
+# 00141 8 s (2 plug pieces), 00768 29 s (13 plug pieces, loosened). 00190 (27 s) and 00446
+# (17 s) added no case of their own. 00855, the loosened task before 00768, took 149 s.
+FAST_IDS = ("00437", "00141", "00768")
 LOOSENED_IDS = ("00768",)  # its plug and socket need more carved pieces than the caps
 
 
