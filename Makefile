@@ -32,9 +32,9 @@ install:  ## create .venv and install the package with its test tools (CPU jax)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev]'
 
-test:  ## ruff, then the CPU test suite (slow tests excluded), TEST_WORKERS processes
+test:  ## ruff, then the CPU test suite (slow tests excluded), TEST_WORKERS processes; the 25 slowest listed
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=25
 
 test-slow:  ## the tests marked slow (env compiles on CPU take minutes each)
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m slow
