@@ -70,8 +70,11 @@ def exact_line_search(m: mjx.Model, d: mjx.Data, ctx):
     )
 
 
-def exact_newton_solve(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """mjx.solve's Newton solver (pyramidal cones) with `exact_line_search`."""
+def newton_solve(m: mjx.Model, d: mjx.Data, line_search=exact_line_search) -> mjx.Data:
+    """mjx.solve's Newton solver (pyramidal cones) with `line_search(m, d, ctx) -> ctx`
+    (`exact_line_search`, or MJX's own zoom `_mjx_solver._linesearch`, which makes this
+    mjx.solve's loop). Unlike mjx.solve it records each env's iteration count in
+    `d._impl.solver_niter` (envs.newton_iterations)."""
     opt = m.opt
     if opt.solver != mjx.SolverType.NEWTON or opt.cone != mjx.ConeType.PYRAMIDAL:
         raise SrsaError(
@@ -96,7 +99,7 @@ def exact_newton_solve(m: mjx.Model, d: mjx.Data) -> mjx.Data:
         return ~done
 
     def iteration(ctx):
-        ctx = exact_line_search(m, d, ctx)
+        ctx = line_search(m, d, ctx)
         ctx = _mjx_solver._update_constraint(m, d, ctx)
         ctx = _mjx_solver._update_gradient(m, d, ctx)
         return ctx.replace(search=-ctx.Mgrad, solver_niter=ctx.solver_niter + 1)
@@ -107,8 +110,14 @@ def exact_newton_solve(m: mjx.Model, d: mjx.Data) -> mjx.Data:
             "qfrc_constraint": ctx.qfrc_constraint,
             "qacc": ctx.qacc,
             "_impl.efc_force": ctx.efc_force,
+            "_impl.solver_niter": jnp.asarray(ctx.solver_niter, d._impl.solver_niter.dtype),
         }
     )
+
+
+def exact_newton_solve(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """mjx.solve's Newton solver (pyramidal cones) with `exact_line_search`."""
+    return newton_solve(m, d, exact_line_search)
 
 
 def constraint_solver(line_search: str = "auto", solver: str = "newton", cone: str = "pyramidal"):

@@ -432,14 +432,19 @@ def test_exact_newton_solve_matches_mjx_solve_on_contact_states(env, pre_solve):
     active = np.asarray(jax.vmap(scene.active_contacts)(data))
     assert (active > 0).sum() >= 2, active  # the comparison covers contact rows
 
-    def both(i, d):
+    def solves(i, d):
         m = env.bank.model(i)
-        return mjx.solve(m, d).qacc, solver.exact_newton_solve(m, d).qacc
+        exact = solver.exact_newton_solve(m, d)
+        zoom_loop = solver.newton_solve(m, d, _mjx_solver._linesearch)
+        return mjx.solve(m, d).qacc, exact.qacc, zoom_loop.qacc, exact._impl.solver_niter
 
-    want, got = (np.asarray(x) for x in jax.jit(jax.vmap(both))(index, data))
+    want, got, zoom_loop, niter = (np.asarray(x) for x in jax.jit(jax.vmap(solves))(index, data))
     assert np.all(np.isfinite(got))
     scale = np.abs(want).max(axis=1, keepdims=True)
     assert np.all(np.abs(got - want) <= 1e-3 * scale + 1e-4), np.abs(got - want).max()
+    # With MJX's own line search the loop is mjx.solve's; the count is recorded per env.
+    np.testing.assert_allclose(zoom_loop, want, rtol=1e-5, atol=1e-5 * scale.max())
+    assert niter.shape == (len(index),) and np.all((niter >= 1) & (niter <= 8)), niter
     # Not trivially equal to the unconstrained accelerations: the contacts push.
     assert np.abs(want - np.asarray(data.qacc_smooth)).max() > 1e-2
 

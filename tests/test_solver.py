@@ -2,10 +2,11 @@
 test_env.py, which has them (its pushed-down plugs) compiled already."""
 
 import jax
+import numpy as np
 import pytest
 from mujoco import mjx
 
-from envs import solver
+from envs import newton_iterations, solver
 from srsa_jax.errors import SrsaError
 
 
@@ -20,3 +21,12 @@ def test_constraint_solver_names_the_choices():
     unknown = "physics.line_search='wolfe'; use one of auto, zoom, exact"
     with pytest.raises(SrsaError, match=unknown):
         solver.constraint_solver("wolfe")
+
+
+def test_newton_iteration_summary_by_hand():
+    # 3 policy steps of 4 envs: the batch pays each step's slowest env.
+    counts = np.array([[1, 2, 2, 5], [2, 2, 2, 2], [1, 1, 8, 2]])
+    got = newton_iterations.summary(counts)
+    assert got["per_env"] == {1: 3, 2: 7, 5: 1, 8: 1}
+    assert got["batch_max"] == {2: 1, 5: 1, 8: 1}
+    assert got["per_env_mean"] == 2.5 and got["batch_max_mean"] == 5.0
