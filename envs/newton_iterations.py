@@ -71,6 +71,7 @@ def main(argv=None) -> int:
     env = make_env(tasks, config)
     result = {"tasks": args.tasks, "envs": len(tasks) * args.episodes, "cap": args.cap}
     for name, search in SEARCHES.items():
+        # The env's step calls env.constraint_solve when it is traced (inside `run`).
         env.constraint_solve = lambda m, d, search=search: solver.newton_solve(m, d, search)
         t0 = time.perf_counter()
         result[name] = summary(iteration_counts(env, args.episodes, args.seed))

@@ -9,9 +9,10 @@ import pytest
 @pytest.fixture(scope="session", autouse=True)
 def _compilation_cache(tmp_path_factory):
     """A persistent XLA compilation cache for the run, one per pytest-xdist worker (JAX's cache
-    files are written unlocked, so two processes never share one): the tests build the same
-    programs again and again (every learner run of the point-mass world compiles one ~17-s
-    training iteration) and compile each once."""
+    files are written unlocked, so two processes never share one). Tests build some programs
+    again: a fine-tuning run and its from-scratch baseline on one point-mass task compile the
+    same ~17-s training iteration (another task's is another program: its rotation is a
+    constant of it). In test_adapt.py and test_continual.py together: 228 s -> 180 s."""
     import jax
 
     jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.getbasetemp() / "xla"))
