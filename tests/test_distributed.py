@@ -193,6 +193,7 @@ def _learner_params(processes: int) -> list:
     ]
 
 
+@pytest.mark.slow  # three learner processes: 47-73 s on 2 CPU cores (make test-slow)
 def test_learner_on_two_processes_equals_one_process_with_two_devices():
     import json
 

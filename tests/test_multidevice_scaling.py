@@ -3,6 +3,8 @@ size (the GPU numbers themselves need a multi-GPU machine)."""
 
 import json
 
+import pytest
+
 from srsa_jax import scaling_bench
 from srsa_jax.scaling_bench import Row
 
@@ -34,6 +36,7 @@ def test_children_see_the_requested_devices(monkeypatch):
     assert scaling_bench.visible_gpu_count() == 3
 
 
+@pytest.mark.slow  # two bench processes, each compiling learner and matrix: 74-86 s
 def test_tiny_run_on_one_and_two_virtual_devices_writes_the_report(tmp_path, capsys):
     md, js = tmp_path / "scaling.md", tmp_path / "scaling.json"
     argv = ["--virtual-cpu", "--tiny", "--point-mass", "--devices", "1", "2"]
