@@ -1,5 +1,6 @@
-"""envs.solver: the line search names. The exact search's physics is tested on contact states in
-test_env.py, which has them (its pushed-down plugs) compiled already."""
+"""envs.solver's line-search names and envs.newton_iterations' summary, by hand. The exact
+search's physics is tested on contact states in test_env.py, which has them (its pushed-down
+plugs) compiled already."""
 
 import jax
 import numpy as np
