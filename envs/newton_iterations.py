@@ -27,17 +27,8 @@ def iteration_counts(env, episodes: int, seed: int) -> np.ndarray:
     `episodes` scripted episodes of every task of `env`, all in one batch."""
     tasks = np.repeat(np.arange(len(env.tasks), dtype=np.int32), episodes)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(tasks))
-    reset, step = jax.vmap(env.reset_task), jax.vmap(env.step)
-
-    @jax.jit
-    def run(keys, tasks):
-        def body(state, _):
-            state = step(state, scripted.scripted_insertion_action(env, state))
-            return state, state.pipeline_state._impl.solver_niter
-
-        return jax.lax.scan(body, reset(keys, tasks), None, length=env.config.episode_length)[1]
-
-    return np.asarray(run(keys, tasks))
+    run = scripted.episode_runner(env, trace=lambda env, s: s.pipeline_state._impl.solver_niter)
+    return np.asarray(run(keys, tasks)[1])
 
 
 def summary(counts: np.ndarray) -> dict:

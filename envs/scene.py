@@ -100,7 +100,7 @@ Proxy runs in MuJoCo C (float64; same scene, same impedance controller and scrip
   117-task scripted rate went from 98.9% to 94.6% (>= 0.3 mm clearance: 100% to 99.2%).
 - line_search auto (2026-12-20): the exact line search (envs/solver.py) gave 1.86x the env's
   physics steps/s on an H200 (1,205,933 against 646,794 at batch 8192, one call), the same
-  accelerations as mjx.solve within 1e-3 (tests/test_solver.py), and with it the procedural
+  accelerations as mjx.solve within 1e-3 (tests/test_env.py), and with it the procedural
   scripted table kept 116 of 117 rates (the borderline lshape-w22-d25-c0.20-f0.8, which moves
   with float rounding, 7/8 -> 6/8; >= 0.3 mm class 659/664 as before); the seated many-piece
   AutoMate plugs held (00470, 01053, 00110, 00320 and 00410 8/8 inserted, peak spin 1.1 rad/s

@@ -61,10 +61,11 @@ def episode_trace(env, state) -> EpisodeTrace:
 _RUNNERS = {}
 
 
-def episode_runner(env, policy=None):
+def episode_runner(env, policy=None, trace=episode_trace):
     """A jitted `run(keys (B, 2), task_indices (B,))`: B episodes of `policy(env, state)` (the
     scripted insertion by default), env e of task task_indices[e] reset from keys[e]; returns
-    the final states and the `EpisodeTrace` of every policy step."""
+    the final states and `trace(env, state)` (an `EpisodeTrace` by default) of every policy
+    step."""
     policy = policy or scripted_insertion_action
     reset = jax.vmap(env.reset_task)
     step = jax.vmap(env.step)
@@ -73,7 +74,7 @@ def episode_runner(env, policy=None):
     def run(keys, task_indices):
         def body(state, _):
             state = step(state, policy(env, state))
-            return state, episode_trace(env, state)
+            return state, trace(env, state)
 
         return jax.lax.scan(body, reset(keys, task_indices), None, length=env.config.episode_length)
 
