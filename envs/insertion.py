@@ -460,8 +460,9 @@ class InsertionEnv(Env):
             **{k: jnp.asarray(np.stack([a[k] for a in arrays])) for k in arrays[0]}
         )
         self.gains = ctl.gains_from_config(config)
+        phys = config.physics
         self.constraint_solve = solver.constraint_solver(
-            config.physics.line_search, config.physics.solver, config.physics.cone
+            phys.line_search, phys.solver, phys.cone, phys.compact_after, phys.compact_fraction
         )
         self.n_substeps = max(1, int(round(config.ctrl_dt / config.sim_dt)))
         self.settle_substeps = int(round(config.reset.settle_time / config.sim_dt))

@@ -120,6 +120,12 @@ def default_physics_config() -> ml_collections.ConfigDict:
     # "exact" moves to the exact minimiser along each step (1.86x on an H200, no faster on the
     # CPU), "auto" takes exact on a GPU and zoom elsewhere (PHYSICS_NOTES).
     cfg.line_search = "auto"  # auto | zoom | exact
+    # Under jax.vmap the Newton loop runs until the batch's slowest env stops (a mean of 2
+    # iterations needed, the batch's max 5-8: docs/benchmarks.md). compact_after > 0: every env
+    # makes up to that many, then the unfinished ones finish in sub-batches of
+    # ceil(compact_fraction * batch) envs; no env's result changes (envs/solver.py). 0: off.
+    cfg.compact_after = 0
+    cfg.compact_fraction = 0.125
     cfg.impratio = 1.0
     # A pyramidal cone's contact rows carry the friction: MuJoCo scales their regulariser by
     # 2 mu^2 / impratio, so a contact of friction 10 is 400x softer than one of 0.5 (plugs of

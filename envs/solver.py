@@ -11,6 +11,9 @@ default: "exact" on a GPU, "zoom" on the CPU; see `constraint_solver`):
   loss only, which is what the scene uses.
 """
 
+import functools
+import math
+
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
@@ -70,33 +73,42 @@ def exact_line_search(m: mjx.Model, d: mjx.Data, ctx):
     )
 
 
-def newton_solve(m: mjx.Model, d: mjx.Data, line_search=exact_line_search) -> mjx.Data:
-    """mjx.solve's Newton solver (pyramidal cones) with `line_search(m, d, ctx) -> ctx`
-    (`exact_line_search`, or MJX's own zoom `_mjx_solver._linesearch`, which makes this
-    mjx.solve's loop). Unlike mjx.solve it records each env's iteration count in
-    `d._impl.solver_niter` (envs.newton_iterations)."""
+def _check_options(m: mjx.Model):
     opt = m.opt
     if opt.solver != mjx.SolverType.NEWTON or opt.cone != mjx.ConeType.PYRAMIDAL:
         raise SrsaError(
-            "physics.line_search='exact' needs physics.solver='newton' and "
-            "physics.cone='pyramidal'; use physics.line_search='zoom' for the others"
+            "envs.solver.newton_solve (physics.line_search='exact', physics.compact_after) "
+            "needs physics.solver='newton' and physics.cone='pyramidal'"
         )
     if m._impl.dof_hasfrictionloss.any() or m._impl.tendon_hasfrictionloss.any():
-        raise SrsaError("physics.line_search='exact' does not model friction loss; use 'zoom'")
+        raise SrsaError(
+            "envs.solver.newton_solve (physics.line_search='exact', physics.compact_after) "
+            "does not model friction loss; use physics.line_search='zoom', compact_after=0"
+        )
+
+
+def _start(m: mjx.Model, d: mjx.Data):
+    """(d with the warm-started qacc, the solver's first Context, its Newton step the search)."""
     qacc = d.qacc_smooth
-    if not opt.disableflags & mjx.DisableBit.WARMSTART:
+    if not m.opt.disableflags & mjx.DisableBit.WARMSTART:
         warm = _mjx_solver.Context.create(m, d.replace(qacc=d.qacc_warmstart), grad=False)
         smooth = _mjx_solver.Context.create(m, d.replace(qacc=d.qacc_smooth), grad=False)
         qacc = jnp.where(warm.cost < smooth.cost, d.qacc_warmstart, d.qacc_smooth)
     d = d.replace(qacc=qacc)
-    ctx = _mjx_solver.Context.create(m, d)  # with its Newton step as the first search
+    return d, _mjx_solver.Context.create(m, d)
 
-    def keep_going(ctx) -> jax.Array:
-        improvement = _mjx_solver._rescale(m, d, ctx.prev_cost - ctx.cost)
-        gradient = _mjx_solver._rescale(m, d, jnp.linalg.norm(ctx.grad))
-        done = ctx.solver_niter >= opt.iterations
-        done |= (improvement < opt.tolerance) | (gradient < opt.tolerance)
-        return ~done
+
+def _unfinished(m: mjx.Model, d: mjx.Data, ctx) -> jax.Array:
+    """Whether the solve goes on: under the iteration cap and above the tolerance."""
+    improvement = _mjx_solver._rescale(m, d, ctx.prev_cost - ctx.cost)
+    gradient = _mjx_solver._rescale(m, d, jnp.linalg.norm(ctx.grad))
+    done = ctx.solver_niter >= m.opt.iterations
+    done |= (improvement < m.opt.tolerance) | (gradient < m.opt.tolerance)
+    return ~done
+
+
+def _iterate(m: mjx.Model, d: mjx.Data, ctx, line_search, cap: int):
+    """ctx after Newton iterations until it is finished or has made `cap` in all."""
 
     def iteration(ctx):
         ctx = line_search(m, d, ctx)
@@ -104,7 +116,16 @@ def newton_solve(m: mjx.Model, d: mjx.Data, line_search=exact_line_search) -> mj
         ctx = _mjx_solver._update_gradient(m, d, ctx)
         return ctx.replace(search=-ctx.Mgrad, solver_niter=ctx.solver_niter + 1)
 
-    ctx = iteration(ctx) if opt.iterations == 1 else jax.lax.while_loop(keep_going, iteration, ctx)
+    if cap == 1 and m.opt.iterations == 1:
+        return iteration(ctx)
+
+    def keep_going(ctx):
+        return _unfinished(m, d, ctx) & (ctx.solver_niter < cap)
+
+    return jax.lax.while_loop(keep_going, iteration, ctx)
+
+
+def _finish(d: mjx.Data, ctx) -> mjx.Data:
     return d.tree_replace(
         {
             "qfrc_constraint": ctx.qfrc_constraint,
@@ -115,13 +136,103 @@ def newton_solve(m: mjx.Model, d: mjx.Data, line_search=exact_line_search) -> mj
     )
 
 
+def newton_solve(
+    m: mjx.Model,
+    d: mjx.Data,
+    line_search=exact_line_search,
+    compact_after: int = 0,
+    compact_fraction: float = 0.125,
+) -> mjx.Data:
+    """mjx.solve's Newton solver (pyramidal cones) with `line_search(m, d, ctx) -> ctx`
+    (`exact_line_search`, or MJX's own zoom `_mjx_solver._linesearch`, which makes this
+    mjx.solve's loop). Unlike mjx.solve it records each env's iteration count in
+    `d._impl.solver_niter` (envs.newton_iterations).
+
+    compact_after > 0 changes only what a vmapped batch computes, not any env's result (see
+    `_compacted`): every env makes up to `compact_after` iterations, then the unfinished ones
+    finish in sub-batches of ceil(compact_fraction * batch) envs.
+    """
+    _check_options(m)
+    if 0 < compact_after < m.opt.iterations:
+        return _compacted(line_search, int(compact_after), float(compact_fraction))(m, d)
+    d, ctx = _start(m, d)
+    return _finish(d, _iterate(m, d, ctx, line_search, m.opt.iterations))
+
+
+@functools.cache
+def _compacted(line_search, compact_after: int, fraction: float):
+    """solve(m, d) -> d, newton_solve's result, which under jax.vmap over B envs runs:
+
+    1. every env up to `compact_after` iterations (a while loop over the batch stops when its
+       slowest env does, so this caps what the batch pays for its few slow envs);
+    2. then, while any env is unfinished, up to S = ceil(fraction * B) of them gathered into a
+       sub-batch that iterates to the end, and written back.
+
+    Each env makes the same iterations in the same order as in newton_solve, so its result
+    does not depend on the rest of its batch. Nested vmaps compact over the innermost only.
+    """
+
+    def one_env(m, d):
+        d, ctx = _start(m, d)
+        return _finish(d, _iterate(m, d, ctx, line_search, m.opt.iterations))
+
+    solve = jax.custom_batching.custom_vmap(one_env)
+
+    @solve.def_vmap
+    def batch_of_envs(axis_size, in_batched, m, d):
+        axes = jax.tree.map(lambda b: 0 if b else None, tuple(in_batched))
+        rows = min(axis_size, max(1, math.ceil(fraction * axis_size)))
+
+        def per_env(fn, *extra_axes):
+            return jax.vmap(fn, in_axes=(*axes, *extra_axes))
+
+        d, ctx = per_env(_start)(m, d)
+        axes = (axes[0], jax.tree.map(lambda _: 0, d))  # d now batched everywhere
+        first = functools.partial(_iterate, line_search=line_search, cap=compact_after)
+        ctx = per_env(first, 0)(m, d, ctx)
+        cap = m.opt.iterations  # static: the same for every task of the env
+        finish = functools.partial(_iterate, line_search=line_search, cap=cap)
+
+        def take(tree_axes, tree, index):
+            return jax.tree.map(
+                lambda a, x: x if a is None else x[index],
+                tree_axes,
+                tree,
+                is_leaf=lambda a: a is None,
+            )
+
+        def any_unfinished(ctx):
+            return jnp.any(per_env(_unfinished, 0)(m, d, ctx))
+
+        def sub_batch(ctx):
+            unfinished = per_env(_unfinished, 0)(m, d, ctx)
+            (index,) = jnp.nonzero(unfinished, size=rows, fill_value=axis_size)  # B: empty
+            index_ = jnp.minimum(index, axis_size - 1)
+            m_sub, d_sub = take(axes, (m, d), index_)
+            ctx_sub = per_env(finish, 0)(m_sub, d_sub, jax.tree.map(lambda x: x[index_], ctx))
+            return jax.tree.map(lambda x, s: x.at[index].set(s, mode="drop"), ctx, ctx_sub)
+
+        ctx = jax.lax.while_loop(any_unfinished, sub_batch, ctx)
+        out = jax.vmap(_finish)(d, ctx)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return solve
+
+
 def exact_newton_solve(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     """mjx.solve's Newton solver (pyramidal cones) with `exact_line_search`."""
     return newton_solve(m, d, exact_line_search)
 
 
-def constraint_solver(line_search: str = "auto", solver: str = "newton", cone: str = "pyramidal"):
-    """fn(m, d) -> d: the constraint solve of physics.line_search (and .solver, .cone).
+def constraint_solver(
+    line_search: str = "auto",
+    solver: str = "newton",
+    cone: str = "pyramidal",
+    compact_after: int = 0,
+    compact_fraction: float = 0.125,
+):
+    """fn(m, d) -> d: the constraint solve of physics.line_search (and .solver, .cone,
+    .compact_after, .compact_fraction; see newton_solve).
 
     "auto" is "exact" where it is faster, on a GPU with the Newton solver and pyramidal cones
     (1.86x the env's physics steps/s on an H200), and "zoom" elsewhere: on the CPU it was no
@@ -130,8 +241,21 @@ def constraint_solver(line_search: str = "auto", solver: str = "newton", cone: s
     if line_search == "auto":
         gpu = jax.default_backend() == "gpu"
         line_search = "exact" if gpu and (solver, cone) == ("newton", "pyramidal") else "zoom"
-    if line_search == "zoom":
-        return mjx.solve
-    if line_search == "exact":
-        return exact_newton_solve
-    raise SrsaError(f"physics.line_search={line_search!r}; use one of {', '.join(LINE_SEARCH)}")
+    searches = {"zoom": _mjx_solver._linesearch, "exact": exact_line_search}
+    if line_search not in searches:
+        raise SrsaError(f"physics.line_search={line_search!r}; use one of {', '.join(LINE_SEARCH)}")
+    if compact_after > 0:
+        if (solver, cone) != ("newton", "pyramidal"):
+            raise SrsaError(
+                "physics.compact_after needs physics.solver='newton' and physics.cone="
+                "'pyramidal'; set physics.compact_after=0 for the others"
+            )
+        if not 0 < compact_fraction <= 1:
+            raise SrsaError(f"physics.compact_fraction={compact_fraction}; use one in (0, 1]")
+        return functools.partial(
+            newton_solve,
+            line_search=searches[line_search],
+            compact_after=int(compact_after),
+            compact_fraction=float(compact_fraction),
+        )
+    return mjx.solve if line_search == "zoom" else exact_newton_solve

@@ -449,6 +449,29 @@ def test_exact_newton_solve_matches_mjx_solve_on_contact_states(env, pre_solve):
     assert np.abs(want - np.asarray(data.qacc_smooth)).max() > 1e-2
 
 
+def test_compacted_newton_solve_gives_each_env_the_plain_solve(env, pre_solve):
+    """physics.compact_after: all envs up to 2 iterations, the rest in sub-batches of one env
+    (fraction 1/8 of 8), so several rounds of gather, solve and write-back run."""
+    index, data = pre_solve
+
+    def solves(i, d):
+        m = env.bank.model(i)
+        plain = solver.newton_solve(m, d)
+        compact = solver.newton_solve(m, d, compact_after=2, compact_fraction=1 / BATCH)
+        zoom = solver.newton_solve(m, d, _mjx_solver._linesearch, 2, 1 / BATCH)
+        return plain, compact, mjx.solve(m, d).qacc, zoom.qacc
+
+    plain, compact, want_zoom, zoom = jax.jit(jax.vmap(solves))(index, data)
+    niter = np.asarray(plain._impl.solver_niter)
+    assert (niter > 2).sum() >= 2, niter  # more unfinished envs than one sub-batch holds
+    np.testing.assert_array_equal(np.asarray(compact._impl.solver_niter), niter)
+    scale = np.abs(np.asarray(plain.qacc)).max()
+    for name in ("qacc", "qfrc_constraint"):
+        got, want = getattr(compact, name), getattr(plain, name)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * scale, err_msg=name)
+    np.testing.assert_allclose(zoom, want_zoom, rtol=1e-5, atol=1e-5 * scale)
+
+
 def test_exact_line_search_finds_the_minimum_of_the_cost_along_the_step(env, pre_solve):
     """Against MJX's own cost (Context.create) on a grid of steps along the first Newton step."""
     index, data = pre_solve

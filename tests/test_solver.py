@@ -24,6 +24,20 @@ def test_constraint_solver_names_the_choices():
         solver.constraint_solver("wolfe")
 
 
+def test_constraint_solver_compacts_the_newton_loop_only():
+    compact = solver.constraint_solver("zoom", compact_after=3, compact_fraction=0.25)
+    assert compact.func is solver.newton_solve
+    assert compact.keywords == {
+        "line_search": solver._mjx_solver._linesearch,
+        "compact_after": 3,
+        "compact_fraction": 0.25,
+    }
+    with pytest.raises(SrsaError, match="compact_after needs physics.solver='newton'"):
+        solver.constraint_solver("zoom", "cg", compact_after=3)
+    with pytest.raises(SrsaError, match=r"compact_fraction=1.5; use one in \(0, 1\]"):
+        solver.constraint_solver("exact", compact_after=3, compact_fraction=1.5)
+
+
 def test_newton_iteration_summary_by_hand():
     # 3 policy steps of 4 envs: the batch pays each step's slowest env.
     counts = np.array([[1, 2, 2, 5], [2, 2, 2, 2], [1, 1, 8, 2]])
