@@ -123,8 +123,9 @@ def default_physics_config() -> ml_collections.ConfigDict:
     # Under jax.vmap the Newton loop runs until the batch's slowest env stops (a mean of 2
     # iterations needed, the batch's max 5-8: docs/benchmarks.md). compact_after > 0: every env
     # makes up to that many, then the unfinished ones finish in sub-batches of
-    # ceil(compact_fraction * batch) envs; no env's result changes (envs/solver.py). 0: off.
-    cfg.compact_after = 0
+    # ceil(compact_fraction * batch) envs; each env's iterations are the same (envs/solver.py).
+    # 3: the env 1.24x faster on the 2-core CPU at batch 128 (PHYSICS_NOTES). 0: off.
+    cfg.compact_after = 3
     cfg.compact_fraction = 0.125
     cfg.impratio = 1.0
     # A pyramidal cone's contact rows carry the friction: MuJoCo scales their regulariser by

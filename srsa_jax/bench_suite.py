@@ -65,9 +65,10 @@ PLANS: dict[str, tuple[BenchStep, ...]] = {
         # The batch sweep of issue #2's table, with the breakdown at its last size.
         _step("env-sweep", 280, f"{ENV} --batches 1024,4096,8192,16384 --breakdown"),
         _step("env-8192", 200, f"{ENV} --batches 8192 --breakdown"),
-        # The Newton loop compacted (envs/solver.py): every env up to 3 (2) iterations, then the
-        # unfinished ones in sub-batches of an eighth of the batch. Same physics per env.
-        _step("env-8192-compact3", 120, f"{ENV} --batches 8192 --set physics.compact_after=3"),
+        # The Newton loop is compacted by default (envs/solver.py: every env up to 3 iterations,
+        # then the unfinished ones in sub-batches of an eighth of the batch): the same-card
+        # baseline without it, and after 2 iterations.
+        _step("env-8192-plain", 120, f"{ENV} --batches 8192 --set physics.compact_after=0"),
         _step("env-8192-compact2", 120, f"{ENV} --batches 8192 --set physics.compact_after=2"),
         # 600 episodes a source in one chunk on its 81 slots: about the 8 episodes a slot of a
         # 100 x 100 x 1000 run (which has 77 chunks of 1,299 on 163 slots).
