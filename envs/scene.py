@@ -106,6 +106,11 @@ Proxy runs in MuJoCo C (float64; same scene, same impedance controller and scrip
   AutoMate plugs held (00470, 01053, 00110, 00320 and 00410 8/8 inserted, peak spin 1.1 rad/s
   at most). On the 2-core CPU it is no faster (the solver alone 33.7 against 32.9 ms on 256
   states), so "auto" keeps MJX's zoom there and the CPU tables stand as they are.
+- compact_after 3 (2026-12-21): under jax.vmap the Newton loop ran until the batch's slowest
+  env stopped (a mean of 2 iterations needed, the batch's max 5-8); now every env makes up to 3
+  and the unfinished ones finish in sub-batches (envs/solver.py). Same iterations per env, so
+  the same physics up to float rounding; the env 1.24x faster on the 2-core CPU (batch 128,
+  5,950 against 4,787 physics steps/s in one process). Not yet measured on a GPU.
 """
 
 
