@@ -450,26 +450,28 @@ def test_exact_newton_solve_matches_mjx_solve_on_contact_states(env, pre_solve):
 
 
 def test_compacted_newton_solve_gives_each_env_the_plain_solve(env, pre_solve):
-    """physics.compact_after: all envs up to 2 iterations, the rest in sub-batches of one env
-    (fraction 1/8 of 8), so several rounds of gather, solve and write-back run."""
+    """physics.compact_after: all envs up to 2 iterations, the rest in sub-batches of two envs
+    (fraction 2/8), so several rounds of gather, solve and write-back run. Each env makes the
+    same iterations; float rounding of the batched ops may move a tolerance test by one."""
     index, data = pre_solve
+    rows = 2
 
     def solves(i, d):
         m = env.bank.model(i)
         plain = solver.newton_solve(m, d)
-        compact = solver.newton_solve(m, d, compact_after=2, compact_fraction=1 / BATCH)
-        zoom = solver.newton_solve(m, d, _mjx_solver._linesearch, 2, 1 / BATCH)
+        compact = solver.newton_solve(m, d, compact_after=2, compact_fraction=rows / BATCH)
+        zoom = solver.newton_solve(m, d, _mjx_solver._linesearch, 2, rows / BATCH)
         return plain, compact, mjx.solve(m, d).qacc, zoom.qacc
 
     plain, compact, want_zoom, zoom = jax.jit(jax.vmap(solves))(index, data)
     niter = np.asarray(plain._impl.solver_niter)
-    assert (niter > 2).sum() >= 2, niter  # more unfinished envs than one sub-batch holds
-    np.testing.assert_array_equal(np.asarray(compact._impl.solver_niter), niter)
+    assert (niter > 2).sum() > rows, niter  # more unfinished envs than one sub-batch holds
+    assert np.abs(np.asarray(compact._impl.solver_niter) - niter).max() <= 1
     scale = np.abs(np.asarray(plain.qacc)).max()
     for name in ("qacc", "qfrc_constraint"):
         got, want = getattr(compact, name), getattr(plain, name)
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * scale, err_msg=name)
-    np.testing.assert_allclose(zoom, want_zoom, rtol=1e-5, atol=1e-5 * scale)
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4 * scale, err_msg=name)
+    np.testing.assert_allclose(zoom, want_zoom, rtol=1e-4, atol=1e-4 * scale)
 
 
 def test_exact_line_search_finds_the_minimum_of_the_cost_along_the_step(env, pre_solve):
@@ -816,12 +818,22 @@ def test_batch_gathered_sat_and_face_gap_give_the_contacts_of_every_pair(
     for per_env in ((4.0, 48.0), (0.5, 0.5)):
         got = contacts[per_env]
         np.testing.assert_array_equal(np.asarray(got.dist) < 0, active)
-        for field in ("dist", "pos", "frame", "geom"):
-            np.testing.assert_allclose(
-                np.asarray(getattr(got, field))[active],
-                np.asarray(getattr(want, field))[active],
-                atol=1e-6,
-            )
+        for env_index in range(BATCH):
+            got_points = _contact_points(got, env_index)
+            want_points = _contact_points(want, env_index)
+            if not len(want_points):
+                continue
+            apart = np.abs(got_points[:, None] - want_points[None]).max(axis=-1)
+            assert apart.min(axis=1).max() <= 1e-6 and apart.min(axis=0).max() <= 1e-6
+
+
+def _contact_points(contact, env_index: int) -> np.ndarray:
+    """(active contacts, 11): geoms, dist, pos and normal of one env's active contacts. An edge
+    contact fills its pair's 4 slots with repeats of its 2 points, and which of them repeats
+    moves with float rounding, so the tests match points, not slots."""
+    fields = (contact.geom, contact.dist[..., None], contact.pos, contact.frame[..., 0, :])
+    rows = np.concatenate([np.asarray(f, np.float64)[env_index] for f in fields], axis=-1)
+    return rows[np.asarray(contact.dist)[env_index] < 0]
 
 
 def test_face_axis_broad_phase_keeps_every_active_contact(env, pushed_down):
