@@ -148,7 +148,7 @@ def newton_solve(
     mjx.solve's loop). Unlike mjx.solve it records each env's iteration count in
     `d._impl.solver_niter` (envs.newton_iterations).
 
-    compact_after > 0 changes only what a vmapped batch computes, not any env's result (see
+    compact_after > 0 changes what a vmapped batch computes, not what an env iterates (see
     `_compacted`): every env makes up to `compact_after` iterations, then the unfinished ones
     finish in sub-batches of ceil(compact_fraction * batch) envs.
     """
@@ -168,8 +168,9 @@ def _compacted(line_search, compact_after: int, fraction: float):
     2. then, while any env is unfinished, up to S = ceil(fraction * B) of them gathered into a
        sub-batch that iterates to the end, and written back.
 
-    Each env makes the same iterations in the same order as in newton_solve, so its result
-    does not depend on the rest of its batch. Nested vmaps compact over the innermost only.
+    Each env makes the same iterations in the same order as in newton_solve, so its result is
+    newton_solve's up to the float rounding of the batched ops (which can move a tolerance
+    test by one iteration). Nested vmaps compact over the innermost only.
     """
 
     def one_env(m, d):
@@ -236,7 +237,9 @@ def constraint_solver(
 
     "auto" is "exact" where it is faster, on a GPU with the Newton solver and pyramidal cones
     (1.86x the env's physics steps/s on an H200), and "zoom" elsewhere: on the CPU it was no
-    faster, so the CPU keeps mjx.solve's physics bit for bit (docs/benchmarks.md).
+    faster, so the CPU keeps mjx.solve's line search (docs/benchmarks.md). compact_after
+    applies to the Newton solver with pyramidal cones, the loop newton_solve writes; the other
+    solvers and cones are mjx.solve's as they are.
     """
     if line_search == "auto":
         gpu = jax.default_backend() == "gpu"
@@ -244,14 +247,9 @@ def constraint_solver(
     searches = {"zoom": _mjx_solver._linesearch, "exact": exact_line_search}
     if line_search not in searches:
         raise SrsaError(f"physics.line_search={line_search!r}; use one of {', '.join(LINE_SEARCH)}")
-    if compact_after > 0:
-        if (solver, cone) != ("newton", "pyramidal"):
-            raise SrsaError(
-                "physics.compact_after needs physics.solver='newton' and physics.cone="
-                "'pyramidal'; set physics.compact_after=0 for the others"
-            )
-        if not 0 < compact_fraction <= 1:
-            raise SrsaError(f"physics.compact_fraction={compact_fraction}; use one in (0, 1]")
+    if not 0 < compact_fraction <= 1:
+        raise SrsaError(f"physics.compact_fraction={compact_fraction}; use one in (0, 1]")
+    if compact_after > 0 and (solver, cone) == ("newton", "pyramidal"):
         return functools.partial(
             newton_solve,
             line_search=searches[line_search],

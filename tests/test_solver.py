@@ -24,7 +24,7 @@ def test_constraint_solver_names_the_choices():
         solver.constraint_solver("wolfe")
 
 
-def test_constraint_solver_compacts_the_newton_loop_only():
+def test_constraint_solver_compacts_the_newton_loop_with_pyramidal_cones_only():
     compact = solver.constraint_solver("zoom", compact_after=3, compact_fraction=0.25)
     assert compact.func is solver.newton_solve
     assert compact.keywords == {
@@ -32,8 +32,8 @@ def test_constraint_solver_compacts_the_newton_loop_only():
         "compact_after": 3,
         "compact_fraction": 0.25,
     }
-    with pytest.raises(SrsaError, match="compact_after needs physics.solver='newton'"):
-        solver.constraint_solver("zoom", "cg", compact_after=3)
+    assert solver.constraint_solver("zoom", "cg", compact_after=3) is mjx.solve
+    assert solver.constraint_solver("auto", "newton", "elliptic", compact_after=3) is mjx.solve
     with pytest.raises(SrsaError, match=r"compact_fraction=1.5; use one in \(0, 1\]"):
         solver.constraint_solver("exact", compact_after=3, compact_fraction=1.5)
 
