@@ -73,17 +73,19 @@ def exact_line_search(m: mjx.Model, d: mjx.Data, ctx):
     )
 
 
+_NEWTON_SOLVE = "envs.solver.newton_solve (physics.line_search='exact', physics.compact_after)"
+
+
 def _check_options(m: mjx.Model):
     opt = m.opt
     if opt.solver != mjx.SolverType.NEWTON or opt.cone != mjx.ConeType.PYRAMIDAL:
         raise SrsaError(
-            "envs.solver.newton_solve (physics.line_search='exact', physics.compact_after) "
-            "needs physics.solver='newton' and physics.cone='pyramidal'"
+            f"{_NEWTON_SOLVE} needs physics.solver='newton' and physics.cone='pyramidal'"
         )
     if m._impl.dof_hasfrictionloss.any() or m._impl.tendon_hasfrictionloss.any():
         raise SrsaError(
-            "envs.solver.newton_solve (physics.line_search='exact', physics.compact_after) "
-            "does not model friction loss; use physics.line_search='zoom', compact_after=0"
+            f"{_NEWTON_SOLVE} does not model friction loss; "
+            "use physics.line_search='zoom', compact_after=0"
         )
 
 
@@ -116,13 +118,18 @@ def _iterate(m: mjx.Model, d: mjx.Data, ctx, line_search, cap: int):
         ctx = _mjx_solver._update_gradient(m, d, ctx)
         return ctx.replace(search=-ctx.Mgrad, solver_niter=ctx.solver_niter + 1)
 
-    if cap == 1 and m.opt.iterations == 1:
+    if m.opt.iterations == 1:
         return iteration(ctx)
 
     def keep_going(ctx):
         return _unfinished(m, d, ctx) & (ctx.solver_niter < cap)
 
     return jax.lax.while_loop(keep_going, iteration, ctx)
+
+
+def _plain_solve(m: mjx.Model, d: mjx.Data, line_search) -> mjx.Data:
+    d, ctx = _start(m, d)
+    return _finish(d, _iterate(m, d, ctx, line_search, m.opt.iterations))
 
 
 def _finish(d: mjx.Data, ctx) -> mjx.Data:
@@ -155,8 +162,7 @@ def newton_solve(
     _check_options(m)
     if 0 < compact_after < m.opt.iterations:
         return _compacted(line_search, int(compact_after), float(compact_fraction))(m, d)
-    d, ctx = _start(m, d)
-    return _finish(d, _iterate(m, d, ctx, line_search, m.opt.iterations))
+    return _plain_solve(m, d, line_search)
 
 
 @functools.cache
@@ -172,12 +178,9 @@ def _compacted(line_search, compact_after: int, fraction: float):
     newton_solve's up to the float rounding of the batched ops (which can move a tolerance
     test by one iteration). Nested vmaps compact over the innermost only.
     """
-
-    def one_env(m, d):
-        d, ctx = _start(m, d)
-        return _finish(d, _iterate(m, d, ctx, line_search, m.opt.iterations))
-
-    solve = jax.custom_batching.custom_vmap(one_env)
+    solve = jax.custom_batching.custom_vmap(
+        functools.partial(_plain_solve, line_search=line_search)
+    )
 
     @solve.def_vmap
     def batch_of_envs(axis_size, in_batched, m, d):
@@ -202,18 +205,21 @@ def _compacted(line_search, compact_after: int, fraction: float):
                 is_leaf=lambda a: a is None,
             )
 
-        def any_unfinished(ctx):
-            return jnp.any(per_env(_unfinished, 0)(m, d, ctx))
+        def unfinished(ctx):
+            return per_env(_unfinished, 0)(m, d, ctx)
 
-        def sub_batch(ctx):
-            unfinished = per_env(_unfinished, 0)(m, d, ctx)
-            (index,) = jnp.nonzero(unfinished, size=rows, fill_value=axis_size)  # B: empty
+        def sub_batch(carry):
+            ctx, pending = carry
+            (index,) = jnp.nonzero(pending, size=rows, fill_value=axis_size)  # B: empty
             index_ = jnp.minimum(index, axis_size - 1)
             m_sub, d_sub = take(axes, (m, d), index_)
             ctx_sub = per_env(finish, 0)(m_sub, d_sub, jax.tree.map(lambda x: x[index_], ctx))
-            return jax.tree.map(lambda x, s: x.at[index].set(s, mode="drop"), ctx, ctx_sub)
+            ctx = jax.tree.map(lambda x, s: x.at[index].set(s, mode="drop"), ctx, ctx_sub)
+            return ctx, unfinished(ctx)
 
-        ctx = jax.lax.while_loop(any_unfinished, sub_batch, ctx)
+        ctx, _ = jax.lax.while_loop(
+            lambda carry: jnp.any(carry[1]), sub_batch, (ctx, unfinished(ctx))
+        )
         out = jax.vmap(_finish)(d, ctx)
         return out, jax.tree.map(lambda _: True, out)
 
