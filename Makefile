@@ -32,8 +32,9 @@ install:  ## create .venv and install the package with its test tools (CPU jax)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev]'
 
-test:  ## ruff, then the CPU test suite (slow tests excluded), TEST_WORKERS processes; the 25 slowest listed
+test:  ## ruff (lint and format), then the CPU test suite (slow tests excluded), TEST_WORKERS processes; the 25 slowest listed
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=25
 
 test-slow:  ## the tests marked slow (env compiles on CPU take minutes each)
@@ -41,6 +42,7 @@ test-slow:  ## the tests marked slow (env compiles on CPU take minutes each)
 
 lint:
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 train:  ## make train TASK=<id> [ENVS= STEPS= MINUTES= SEED= REWARD=dense|sparse INIT= PRESET=gpu|cpu-smoke]
 	$(SRSA) train --task $(TASK) --preset $(PRESET) --seed $(SEED) --reward $(REWARD) \

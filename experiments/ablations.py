@@ -18,12 +18,15 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
     by_variant = runs["dense"]
     metric = common.curve_metric([r for rs in by_variant.values() for r in rs])
     test_tasks = list(art.split(0).test)
-    table = adaptation.success_table(by_variant, test_tasks, art.world.preset.report_epochs,
-                                     metric)
+    table = adaptation.success_table(by_variant, test_tasks, art.world.preset.report_epochs, metric)
     out.mkdir(parents=True, exist_ok=True)
-    common.plot(common.curves_figure,
-        {f"dense reward ({metric})": {v: common.curve_band(rs, metric)
-                                      for v, rs in by_variant.items()}},
+    common.plot(
+        common.curves_figure,
+        {
+            f"dense reward ({metric})": {
+                v: common.curve_band(rs, metric) for v, rs in by_variant.items()
+            }
+        },
         out / "ablations.png",
     )
     notes = (
@@ -33,7 +36,11 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
         "![curves](ablations.png)"
     )
     return common.write_report(
-        out, "ablations", "Ablations: retrieval and self-imitation", preset, [notes, table],
+        out,
+        "ablations",
+        "Ablations: retrieval and self-imitation",
+        preset,
+        [notes, table],
         {"runs": {v: [r.to_json() for r in rs] for v, rs in by_variant.items()}},
     )
 

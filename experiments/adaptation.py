@@ -36,11 +36,13 @@ def success_table(runs_by_variant: dict, test_tasks, epochs, metric) -> str:
             cells = []
             per_seed_average = {}
             for task in test_tasks:
-                values = [adaptation.success_at(r.curve, epoch, metric) for r in results
-                          if r.target_id == task]
+                values = [
+                    adaptation.success_at(r.curve, epoch, metric)
+                    for r in results
+                    if r.target_id == task
+                ]
                 cells.append(common.mean_std(values))
-                for r, v in zip([r for r in results if r.target_id == task], values,
-                                strict=True):
+                for r, v in zip([r for r in results if r.target_id == task], values, strict=True):
                     per_seed_average.setdefault(r.seed, []).append(v)
             averages = [float(np.mean(v)) for v in per_seed_average.values()]
             rows.append([variant, epoch, *cells, common.mean_std(averages)])
@@ -72,13 +74,15 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
     for reward in ("dense", "sparse"):
         metric = common.curve_metric([r for rs in runs[reward].values() for r in rs])
         sections.append(f"## {reward} reward (success = {metric})")
-        sections.append(success_table(runs[reward], test_tasks, art.world.preset.report_epochs,
-                                      metric))
+        sections.append(
+            success_table(runs[reward], test_tasks, art.world.preset.report_epochs, metric)
+        )
         data[reward] = {v: [r.to_json() for r in rs] for v, rs in runs[reward].items()}
     out.mkdir(parents=True, exist_ok=True)
     common.plot(common.curves_figure, panels(runs), out / "adaptation.png")
-    return common.write_report(out, "adaptation", "Skill adaptation: SRSA vs AutoMate", preset,
-                               sections, {"runs": data})
+    return common.write_report(
+        out, "adaptation", "Skill adaptation: SRSA vs AutoMate", preset, sections, {"runs": data}
+    )
 
 
 def main(argv=None) -> int:

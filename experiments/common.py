@@ -74,15 +74,26 @@ def preset_config(preset: str) -> ConfigDict:
     cfg.continual_batch = {"test": 1, "smoke": 1, "full": 10}[preset]
     cfg.geometry_until = {"test": 3, "smoke": 3, "full": 40}[preset]
     cfg.library_sizes = {"test": (1, 2), "smoke": (1, 2, 3), "full": (10, 50, 90)}[preset]
-    cfg.ood_tasks = {"test": (), "smoke": (), "full": ("00004", "00015", "00016", "00028",
-                                                       "00030")}[preset]
+    cfg.ood_tasks = {
+        "test": (),
+        "smoke": (),
+        "full": ("00004", "00015", "00016", "00028", "00030"),
+    }[preset]
     # Learner overrides on top of the preset (the point-mass world's small networks).
     cfg.learner_overrides = {
         "test": (
-            "num_envs=64", "ppo.horizon=16", "ppo.minibatch_size=256", "ppo.num_epochs=4",
-            "ppo.learning_rate=1e-3", "sil.learning_rate=1e-3", "sil.batch_size=256",
-            "sil.capacity=4096", "network.lstm_size=32", "network.actor_hidden_sizes=(64, 64)",
-            "network.critic_hidden_sizes=(64, 64)", "checkpoint.interval=0",
+            "num_envs=64",
+            "ppo.horizon=16",
+            "ppo.minibatch_size=256",
+            "ppo.num_epochs=4",
+            "ppo.learning_rate=1e-3",
+            "sil.learning_rate=1e-3",
+            "sil.batch_size=256",
+            "sil.capacity=4096",
+            "network.lstm_size=32",
+            "network.actor_hidden_sizes=(64, 64)",
+            "network.critic_hidden_sizes=(64, 64)",
+            "checkpoint.interval=0",
         ),
         "smoke": ("checkpoint.interval=0",),
         "full": (),
@@ -176,7 +187,10 @@ class PointMassFeatures:
             v = np.array([math.cos(a), math.sin(a)], np.float32) @ projection
             self.vectors[t] = v
             self._records[t] = TaskFeatures(
-                task_id=t, geometry=v[:96], dynamics=v[96:128], action=v[128:],
+                task_id=t,
+                geometry=v[:96],
+                dynamics=v[96:128],
+                action=v[128:],
                 behavior=np.stack([v[:16] + 0.01 * k for k in range(4)]),
                 signatures=np.stack([v[:8] + 0.01 * k for k in range(3)]),
             )
@@ -201,19 +215,17 @@ class PointMassFeatures:
         def feature_fn(encoder_params, key):
             return base * encoder_params["scale"] + 0.05 * jax.random.normal(key, base.shape)
 
-        result = predictor_module.train_predictor(
-            pairs, feature_fn, {"scale": jnp.ones(())}, cfg
-        )
+        result = predictor_module.train_predictor(pairs, feature_fn, {"scale": jnp.ones(())}, cfg)
         params = predictor_module.seed_params(result.params, 0)
         keys = jax.random.split(jax.random.PRNGKey(seed + 1), 4)
         samples = np.stack([np.asarray(feature_fn(params["encoders"], k)) for k in keys], 1)
 
         def with_samples(task_ids):
-            return {t: self._records[t].with_srsa_samples(samples[ids.index(t)])
-                    for t in task_ids}
+            return {t: self._records[t].with_srsa_samples(samples[ids.index(t)]) for t in task_ids}
 
-        return adaptation.PredictorFit(TrainedPredictor(params["predictor"], cfg.hidden),
-                                       with_samples)
+        return adaptation.PredictorFit(
+            TrainedPredictor(params["predictor"], cfg.hidden), with_samples
+        )
 
 
 # ----------------------------------------------------------------------------- the world
@@ -277,9 +289,13 @@ class World:
 
     def run_adapt(self, task_id, library, config, out_dir, **kwargs):
         return adaptation.adapt(
-            task_id, library, config, out_dir,
+            task_id,
+            library,
+            config,
+            out_dir,
             env=self.env([task_id], config.reward_mode),
-            trainer=self.trainer(task_id, config), **kwargs,
+            trainer=self.trainer(task_id, config),
+            **kwargs,
         )
 
 
@@ -321,8 +337,12 @@ def make_world(preset: str, cache: Path | None = None, automate_dir=None) -> Wor
     def features_factory():
         dataset = disassembly_dataset(ids, cache, cfg)
         return adaptation.PipelineFeatures(
-            ids, dataset, features_config(preset), predictor_config(preset),
-            cache_dir=cache / "features", automate_dir=automate_dir,
+            ids,
+            dataset,
+            features_config(preset),
+            predictor_config(preset),
+            cache_dir=cache / "features",
+            automate_dir=automate_dir,
         )
 
     return World(cfg, ids, env_factory, features_factory, cache)
@@ -340,15 +360,28 @@ def features_config(preset: str) -> ConfigDict:
     cfg = pipeline.default_config()
     if preset == "full":
         return cfg
-    cfg.geometry.update(num_points=128, pool_points=512, epochs=20, steps_per_log=10,
-                        point_features=(32, 64), head_features=(64,),
-                        decoder_features=(64, 128))
-    cfg.dynamics.update(epochs=5, encoder_features=(32, 32), forward_features=(32, 32),
-                        steps_per_log=10)
-    cfg.action.update(epochs=5, encoder_features=(32, 32), decoder_features=(32, 32),
-                      steps_per_log=10)
-    cfg.behavior.update(epochs=5, pairs_per_task=50, encoder_features=(32,),
-                        decoder_features=(32,), steps_per_log=10)
+    cfg.geometry.update(
+        num_points=128,
+        pool_points=512,
+        epochs=20,
+        steps_per_log=10,
+        point_features=(32, 64),
+        head_features=(64,),
+        decoder_features=(64, 128),
+    )
+    cfg.dynamics.update(
+        epochs=5, encoder_features=(32, 32), forward_features=(32, 32), steps_per_log=10
+    )
+    cfg.action.update(
+        epochs=5, encoder_features=(32, 32), decoder_features=(32, 32), steps_per_log=10
+    )
+    cfg.behavior.update(
+        epochs=5,
+        pairs_per_task=50,
+        encoder_features=(32,),
+        decoder_features=(32,),
+        steps_per_log=10,
+    )
     cfg.encode.update(cloud_samplings=2, segment_stride=4, srsa_samples=3)
     return cfg
 
@@ -358,8 +391,9 @@ def predictor_config(preset: str) -> ConfigDict:
 
     cfg = predictor.default_config()
     if preset != "full":
-        cfg.update(epochs=20, num_points=128, segments_per_sample=2, batch_size=16,
-                   steps_per_log=10)
+        cfg.update(
+            epochs=20, num_points=128, segments_per_sample=2, batch_size=16, steps_per_log=10
+        )
     return cfg
 
 
@@ -385,15 +419,21 @@ def specialist_library(world: World, print_fn=print):
     for task_id in world.task_ids:
         if task_id in present:
             continue
-        cfg = world.adapt_config(retrieval="none", from_scratch=True, sil=False,
-                                 epochs=world.preset.specialist_epochs)
-        result = world.run_adapt(task_id, library, cfg, world.cache / "specialists" / task_id,
-                                 print_fn=print_fn)
+        cfg = world.adapt_config(
+            retrieval="none", from_scratch=True, sil=False, epochs=world.preset.specialist_epochs
+        )
+        result = world.run_adapt(
+            task_id, library, cfg, world.cache / "specialists" / task_id, print_fn=print_fn
+        )
         library.add(
-            task_id, result.best_checkpoint or Path(result.out_dir) / adaptation.RUN_DIR,
-            {"task_set": world.preset.tasks,
-             "success": {"rate": result.final_eval_success},
-             "training_steps": result.env_steps, "config": {"adapt": result.config}},
+            task_id,
+            result.best_checkpoint or Path(result.out_dir) / adaptation.RUN_DIR,
+            {
+                "task_set": world.preset.tasks,
+                "success": {"rate": result.final_eval_success},
+                "training_steps": result.env_steps,
+                "config": {"adapt": result.config},
+            },
         )
     return library
 
@@ -405,8 +445,13 @@ def transfer_matrix(world: World, library, print_fn=print):
 
     out = world.cache / "transfer"
     transfer.transfer_matrix(
-        library, world.task_ids, int(world.preset.transfer_episodes), 0,
-        int(world.preset.transfer_chunk), out, source_ids=world.task_ids,
+        library,
+        world.task_ids,
+        int(world.preset.transfer_episodes),
+        0,
+        int(world.preset.transfer_chunk),
+        out,
+        source_ids=world.task_ids,
         env_factory=lambda ids: world.env(ids, "dense"),
     )
     return load_transfer_matrix(out / transfer.MATRIX_FILE)
@@ -449,14 +494,17 @@ def mean_std(values: Sequence[float], scale: float = 100.0, digits: int = 1) -> 
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    lines = ["| " + " | ".join(str(h) for h in header) + " |",
-             "|" + "|".join("---" for _ in header) + "|"]
+    lines = [
+        "| " + " | ".join(str(h) for h in header) + " |",
+        "|" + "|".join("---" for _ in header) + "|",
+    ]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
     return "\n".join(lines)
 
 
-def write_report(out: Path, name: str, title: str, preset: str, sections: Sequence[str],
-                 data: dict) -> Path:
+def write_report(
+    out: Path, name: str, title: str, preset: str, sections: Sequence[str], data: dict
+) -> Path:
     """results/<name>.md (banner for non-full presets) and results/<name>.json (raw numbers)."""
     out.mkdir(parents=True, exist_ok=True)
     parts = [f"# {title}", ""]
@@ -473,8 +521,7 @@ def write_report(out: Path, name: str, title: str, preset: str, sections: Sequen
 
 def curve_band(results: Sequence[adaptation.AdaptResult], metric: str = "train_success"):
     """(epochs, mean, low, high) over runs, on the epochs every run measured."""
-    series = [dict(zip(*adaptation.success_series(r.curve, metric), strict=True))
-              for r in results]
+    series = [dict(zip(*adaptation.success_series(r.curve, metric), strict=True)) for r in results]
     series = [s for s in series if s]
     if not series:
         return [], [], [], []
@@ -494,8 +541,12 @@ def parse_args(name: str, description: str, argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog=f"python -m experiments.{name}", description=description)
     parser.add_argument("--preset", choices=PRESETS, default="smoke")
     parser.add_argument("--out", type=Path, default=Path("results"))
-    parser.add_argument("--cache", type=Path, default=None,
-                        help="shared artefacts (default $SRSA_CACHE/experiments/<preset>)")
+    parser.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help="shared artefacts (default $SRSA_CACHE/experiments/<preset>)",
+    )
     return parser.parse_args(argv)
 
 
@@ -522,14 +573,16 @@ def plot(fn, *args, **kwargs):
         return None
 
 
-def curves_figure(panels: dict, path: Path, xlabel: str = "epoch",
-                  ylabel: str = "success rate") -> Path:
+def curves_figure(
+    panels: dict, path: Path, xlabel: str = "epoch", ylabel: str = "success rate"
+) -> Path:
     """One axes per panel; `panels[title][name] = (epochs, mean, low, high)` (mean +- std)."""
     from srsa_jax.plots import _pyplot, _save
 
     plt = _pyplot()
-    fig, axes = plt.subplots(1, max(1, len(panels)), figsize=(5.5 * max(1, len(panels)), 4),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        1, max(1, len(panels)), figsize=(5.5 * max(1, len(panels)), 4), squeeze=False
+    )
     for ax, (title, curves) in zip(axes[0], panels.items(), strict=False):
         for name, (xs, mean, low, high) in curves.items():
             if not xs:
@@ -560,8 +613,9 @@ VARIANTS = {
 }
 
 
-def run_variant(art: Artefacts, variant: str, reward: str, seed: int, split_index: int = 0,
-                print_fn=print) -> list[adaptation.AdaptResult]:
+def run_variant(
+    art: Artefacts, variant: str, reward: str, seed: int, split_index: int = 0, print_fn=print
+) -> list[adaptation.AdaptResult]:
     """One seed of one variant on every test task of split `split_index` (library = the split's
     prior tasks; F trained on their transfer matrix with this seed)."""
     method, sil = VARIANTS[variant]
@@ -571,20 +625,30 @@ def run_variant(art: Artefacts, variant: str, reward: str, seed: int, split_inde
         retriever = retriever_for(art, method, split.train, seed)
     results = []
     for task_id in split.test:
-        cfg = art.world.adapt_config(retrieval=method, from_scratch=method == "none", sil=sil,
-                                     seed=seed, reward_mode=reward)
+        cfg = art.world.adapt_config(
+            retrieval=method, from_scratch=method == "none", sil=sil, seed=seed, reward_mode=reward
+        )
         out = adapt_dir(art.world, reward, variant, seed, task_id)
         done = adaptation.load_result(out)
         if done is None or done.config != adaptation.run_identity(cfg, task_id):
             zero_shot = None
             if method != "none":
-                chosen = adaptation.retrieve_source(art.library, task_id, method, retriever,
-                                                    list(split.train))
+                chosen = adaptation.retrieve_source(
+                    art.library, task_id, method, retriever, list(split.train)
+                )
                 zero_shot = art.matrix.entry(chosen.source_id, task_id)
         else:
             zero_shot = done.zero_shot_success
-        results.append(art.world.run_adapt(
-            task_id, art.library, cfg, out, retriever=retriever, source_ids=list(split.train),
-            zero_shot_success=zero_shot, print_fn=print_fn,
-        ))
+        results.append(
+            art.world.run_adapt(
+                task_id,
+                art.library,
+                cfg,
+                out,
+                retriever=retriever,
+                source_ids=list(split.train),
+                zero_shot_success=zero_shot,
+                print_fn=print_fn,
+            )
+        )
     return results

@@ -25,8 +25,9 @@ def continual_config(art, strategy: str, seed: int) -> ConfigDict:
     cfg.strategy = strategy
     cfg.task_set = preset.tasks
     cfg.adapt = art.world.adapt_config(seed=seed)
-    cfg.transfer.update(episodes=int(preset.transfer_episodes),
-                        chunk_size=int(preset.transfer_chunk))
+    cfg.transfer.update(
+        episodes=int(preset.transfer_episodes), chunk_size=int(preset.transfer_chunk)
+    )
     cfg.predictor_seed = seed
     return cfg
 
@@ -53,11 +54,18 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
             work = world.cache / "continual" / f"{strategy}-s{seed}"
             plan = continual.plan_batches(world.task_ids, cfg)
             library = seeded_library(art, work, plan.initial)
-            results.setdefault(name, []).append(continual.run_continual(
-                world.task_ids, work, cfg, library=library, features=world.features(),
-                env_factory=lambda ids: world.env(ids, "dense"),
-                trainer_for=world.trainer, print_fn=print_fn,
-            ))
+            results.setdefault(name, []).append(
+                continual.run_continual(
+                    world.task_ids,
+                    work,
+                    cfg,
+                    library=library,
+                    features=world.features(),
+                    env_factory=lambda ids: world.env(ids, "dense"),
+                    trainer_for=world.trainer,
+                    print_fn=print_fn,
+                )
+            )
     batches = len(next(iter(results.values()))[0].plan.batches)
     header = ["batch", *[f"{n} to {lv:g}" for lv in levels for n in STRATEGIES]]
     rows = []
@@ -77,20 +85,29 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
         return f"{np.mean(values):.1f} ({np.std(values):.1f})" if values else "-"
 
     for batch in [*range(1, batches + 1), None]:
-        rows.append(["all" if batch is None else batch,
-                     *[cell(epochs(n, batch, lv)) for lv in levels for n in STRATEGIES]])
+        rows.append(
+            [
+                "all" if batch is None else batch,
+                *[cell(epochs(n, batch, lv)) for lv in levels for n in STRATEGIES],
+            ]
+        )
     table = common.markdown_table(header, rows)
     from srsa_jax.plots import bar_chart
 
     out.mkdir(parents=True, exist_ok=True)
     common.plot(
         bar_chart,
-        {f"batch {b}": {n: float(np.mean(epochs(n, b, 0.8))) for n in STRATEGIES}
-         for b in range(1, batches + 1)},
+        {
+            f"batch {b}": {n: float(np.mean(epochs(n, b, 0.8))) for n in STRATEGIES}
+            for b in range(1, batches + 1)
+        },
         out / "continual.png",
-        errors={f"batch {b}": {n: float(np.std(epochs(n, b, 0.8))) for n in STRATEGIES}
-                for b in range(1, batches + 1)},
-        title=f"epochs to reach success 0.8 per batch ({preset})", ylabel="epochs",
+        errors={
+            f"batch {b}": {n: float(np.std(epochs(n, b, 0.8))) for n in STRATEGIES}
+            for b in range(1, batches + 1)
+        },
+        title=f"epochs to reach success 0.8 per batch ({preset})",
+        ylabel="epochs",
     )
     notes = (
         f"Epochs to reach each success level: mean (standard deviation over tasks and "
@@ -102,10 +119,18 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
         "matrix. Paper (Fig. 13, 90 tasks, 5 runs): SRSA needs markedly fewer epochs than "
         "AutoMate at every level. ![plot](continual.png)"
     )
-    data = {n: [{"tasks": r.tasks, "batches_done": r.batches_done} for r in rs]
-            for n, rs in results.items()}
-    return common.write_report(out, "continual", "Continual learning: epochs to success levels",
-                               preset, [notes, table], {"results": data})
+    data = {
+        n: [{"tasks": r.tasks, "batches_done": r.batches_done} for r in rs]
+        for n, rs in results.items()
+    }
+    return common.write_report(
+        out,
+        "continual",
+        "Continual learning: epochs to success levels",
+        preset,
+        [notes, table],
+        {"results": data},
+    )
 
 
 def main(argv=None) -> int:

@@ -37,13 +37,19 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
             for target in targets:
                 source = retriever(target, subset)[0][0]
                 values.setdefault(size, {}).setdefault(target, []).append(
-                    art.matrix.entry(source, target))
+                    art.matrix.entry(source, target)
+                )
     header = ["library size", *targets, "paper (00004/15/16/28/30)"]
     rows = []
     for size, by_target in values.items():
         paper = PAPER.get(size)
-        rows.append([size, *[common.mean_std(by_target[t]) for t in targets],
-                     " / ".join(f"{v:.1f}" for v in paper.values()) if paper else "-"])
+        rows.append(
+            [
+                size,
+                *[common.mean_std(by_target[t]) for t in targets],
+                " / ".join(f"{v:.1f}" for v in paper.values()) if paper else "-",
+            ]
+        )
     out.mkdir(parents=True, exist_ok=True)
     from srsa_jax.plots import line_plot
 
@@ -52,11 +58,17 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
         line_plot,
         {t: (sizes, [float(np.mean(values[s][t])) for s in sizes]) for t in targets},
         out / "library_size.png",
-        bands={t: ([float(np.mean(values[s][t]) - np.std(values[s][t])) for s in sizes],
-                   [float(np.mean(values[s][t]) + np.std(values[s][t])) for s in sizes])
-               for t in targets},
+        bands={
+            t: (
+                [float(np.mean(values[s][t]) - np.std(values[s][t])) for s in sizes],
+                [float(np.mean(values[s][t]) + np.std(values[s][t])) for s in sizes],
+            )
+            for t in targets
+        },
         title=f"transfer success of the retrieved skill vs library size ({preset})",
-        xlabel="library size", ylabel="success rate", ylim=(-0.02, 1.02),
+        xlabel="library size",
+        ylabel="success rate",
+        ylim=(-0.02, 1.02),
     )
     notes = (
         f"Measured zero-shot success (%) of the SRSA-retrieved skill on each target, mean "
@@ -66,7 +78,10 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
         + ". ![plot](library_size.png)"
     )
     return common.write_report(
-        out, "library_size", "Library size vs out-of-distribution transfer", preset,
+        out,
+        "library_size",
+        "Library size vs out-of-distribution transfer",
+        preset,
         [notes, common.markdown_table(header, rows)],
         {"values": {str(s): v for s, v in values.items()}},
     )

@@ -38,17 +38,23 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
                 picks[f"split{split_index}/seed{seed}/{method}"] = evaluation.per_target
             scores["oracle"].setdefault(split_index, []).append(evaluation.mean_oracle)
     splits = list(range(cfg.splits))
-    header = ["method", *[f"test set {k + 1}" for k in splits], "mean (std) over sets",
-              "paper (sets 1/2/3)"]
+    header = [
+        "method",
+        *[f"test set {k + 1}" for k in splits],
+        "mean (std) over sets",
+        "paper (sets 1/2/3)",
+    ]
     rows = []
     for method, by_split in scores.items():
         paper = PAPER.get(method)
-        rows.append([
-            method,
-            *[common.mean_std(by_split[k]) for k in splits],
-            common.mean_std([np.mean(v) for v in by_split.values()]),
-            " / ".join(f"{p:.1f}" for p in paper) if paper else "-",
-        ])
+        rows.append(
+            [
+                method,
+                *[common.mean_std(by_split[k]) for k in splits],
+                common.mean_std([np.mean(v) for v in by_split.values()]),
+                " / ".join(f"{p:.1f}" for p in paper) if paper else "-",
+            ]
+        )
     table = common.markdown_table(header, rows)
     png = out / "retrieval.png"
     out.mkdir(parents=True, exist_ok=True)
@@ -58,10 +64,12 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
         bar_chart,
         {f"set {k + 1}": {m: float(np.mean(v[k])) for m, v in scores.items()} for k in splits},
         png,
-        errors={f"set {k + 1}": {m: float(np.std(v[k])) for m, v in scores.items()}
-                for k in splits},
+        errors={
+            f"set {k + 1}": {m: float(np.std(v[k])) for m, v in scores.items()} for k in splits
+        },
         title=f"zero-shot transfer success of the retrieved skill ({preset})",
-        ylabel="success rate", ylim=(0, 1),
+        ylabel="success rate",
+        ylim=(0, 1),
     )
     notes = (
         f"Mean (standard deviation over {cfg.split_seeds} predictor seeds) of the measured "
@@ -72,9 +80,15 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
         f"Transfer matrix: {cfg.transfer_episodes} episodes a pair. ![plot](retrieval.png)"
     )
     return common.write_report(
-        out, "retrieval", "Skill retrieval: transfer success of retrieved skills", preset,
-        [notes, table], {"scores": {m: {str(k): v for k, v in s.items()} for m, s in
-                                    scores.items()}, "picks": picks},
+        out,
+        "retrieval",
+        "Skill retrieval: transfer success of retrieved skills",
+        preset,
+        [notes, table],
+        {
+            "scores": {m: {str(k): v for k, v in s.items()} for m, s in scores.items()},
+            "picks": picks,
+        },
     )
 
 

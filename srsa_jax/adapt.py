@@ -172,9 +172,7 @@ def feature_retriever(
     return rank
 
 
-def space_retriever(
-    method: str, space: FeatureSpace, fit: PredictorFit | None = None
-) -> Retriever:
+def space_retriever(method: str, space: FeatureSpace, fit: PredictorFit | None = None) -> Retriever:
     """Retriever for `method` on a FeatureSpace (srsa needs `fit`)."""
     if method == "srsa":
         if fit is None:
@@ -229,7 +227,10 @@ class Retrieval:
 
 
 def retrieve_source(
-    library, target_id: str, method: str, retriever: Retriever | None,
+    library,
+    target_id: str,
+    method: str,
+    retriever: Retriever | None,
     source_ids: Sequence[str] | None = None,
 ) -> Retrieval:
     """Ranks the library's skills (other than the target's own) for the target."""
@@ -389,8 +390,10 @@ def adapt(
     init_path = None
     if chosen.source_id is not None:
         init_path = library.get(chosen.source_id).checkpoint_path
-        print_fn(f"{target_id}: retrieved {chosen.source_id} with {method} "
-                 f"(score {chosen.score:.3f}); fine-tuning it")
+        print_fn(
+            f"{target_id}: retrieved {chosen.source_id} with {method} "
+            f"(score {chosen.score:.3f}); fine-tuning it"
+        )
     else:
         print_fn(f"{target_id}: random initialisation ({variant_name(config)})")
     if env is None:
@@ -398,7 +401,9 @@ def adapt(
     lcfg = learner_config(config)
     if zero_shot_success is None and init_path is not None and config.zero_shot_episodes > 0:
         result = evaluate.evaluate_policy(
-            env, ckpt.load_policy_params(init_path), int(config.zero_shot_episodes),
+            env,
+            ckpt.load_policy_params(init_path),
+            int(config.zero_shot_episodes),
             seed=int(config.seed) + 104_729,
         )
         zero_shot_success = result.success_rate
@@ -478,12 +483,18 @@ class PipelineFeatures:
                 saved = False
         if saved:
             task_data, _, _ = pipeline.load_task_data(
-                self.task_ids, self.dataset_dir, encoders.config, encoders.state_norm,
-                encoders.action_norm, self.automate_dir,
+                self.task_ids,
+                self.dataset_dir,
+                encoders.config,
+                encoders.state_norm,
+                encoders.action_norm,
+                self.automate_dir,
             )
         else:
             task_data, state_norm, action_norm = pipeline.load_task_data(
-                self.task_ids, self.dataset_dir, self.features_config,
+                self.task_ids,
+                self.dataset_dir,
+                self.features_config,
                 automate_dir=self.automate_dir,
             )
             encoders, losses = pipeline.train_feature_encoders(
@@ -491,7 +502,9 @@ class PipelineFeatures:
             )
             if self.cache_dir is not None:
                 store.save_encoders(
-                    self.cache_dir, encoders, losses,
+                    self.cache_dir,
+                    encoders,
+                    losses,
                     pipeline.describe_task_data(task_data, self.dataset_dir),
                 )
         self._encoders, self._task_data = encoders, task_data

@@ -152,12 +152,14 @@ def library_matrix(
     for path in sorted(folder.glob("*/" + transfer.MATRIX_FILE)):
         saved = transfer.load_partial(path)
         if saved is not None and bool(saved["complete"]):
-            pieces.append({
-                "source_ids": [str(s) for s in saved["source_ids"]],
-                "target_ids": [str(t) for t in saved["target_ids"]],
-                "success_sum": saved["success_sum"],
-                "counts": saved["counts"],
-            })
+            pieces.append(
+                {
+                    "source_ids": [str(s) for s in saved["source_ids"]],
+                    "target_ids": [str(t) for t in saved["target_ids"]],
+                    "success_sum": saved["success_sum"],
+                    "counts": saved["counts"],
+                }
+            )
     _, counts = _measured(pieces, ids)
     known = [t for i, t in enumerate(ids) if counts[i, i] > 0]
     new = [t for t in ids if t not in known]
@@ -170,20 +172,31 @@ def library_matrix(
     for name, sources, targets in runs:
         print_fn(f"transfer matrix: {len(sources)} skills x {len(targets)} tasks ({name})")
         result = transfer.transfer_matrix(
-            library, targets, int(tcfg.episodes), int(tcfg.seed), int(tcfg.chunk_size),
-            folder / name, source_ids=sources, env_factory=env_factory,
+            library,
+            targets,
+            int(tcfg.episodes),
+            int(tcfg.seed),
+            int(tcfg.chunk_size),
+            folder / name,
+            source_ids=sources,
+            env_factory=env_factory,
         )
         if result.problems:
             raise SrsaError(f"library skills could not be evaluated: {result.problems[:3]}")
-        pieces.append({
-            "source_ids": result.source_ids, "target_ids": result.target_ids,
-            "success_sum": result.success_sum, "counts": result.counts,
-        })
+        pieces.append(
+            {
+                "source_ids": result.source_ids,
+                "target_ids": result.target_ids,
+                "success_sum": result.success_sum,
+                "counts": result.counts,
+            }
+        )
     success_sum, counts = _measured(pieces, ids)
     with np.errstate(invalid="ignore", divide="ignore"):
         success = np.where(counts > 0, success_sum / np.maximum(counts, 1), 0.0)
-    return TransferMatrix(success.astype(np.float32), counts.astype(np.float32), tuple(ids),
-                          tuple(ids))
+    return TransferMatrix(
+        success.astype(np.float32), counts.astype(np.float32), tuple(ids), tuple(ids)
+    )
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -202,12 +215,14 @@ class ContinualResult:
 
 
 def _identity(task_ids: Sequence[str], config: ConfigDict) -> dict:
-    return json.loads(json.dumps({"tasks": list(task_ids), "config": config.to_dict()},
-                                 default=list))
+    return json.loads(
+        json.dumps({"tasks": list(task_ids), "config": config.to_dict()}, default=list)
+    )
 
 
-def _task_record(result: adaptation.AdaptResult, batch: int, config: ConfigDict,
-                 library_size: int) -> dict:
+def _task_record(
+    result: adaptation.AdaptResult, batch: int, config: ConfigDict, library_size: int
+) -> dict:
     return {
         "task_id": result.target_id,
         "batch": batch,
@@ -289,8 +304,12 @@ def run_continual(
                 "--out or delete it to start over"
             )
     else:
-        state = {"identity": identity, "plan": dataclasses.asdict(plan), "tasks": {},
-                 "batches_done": 0}
+        state = {
+            "identity": identity,
+            "plan": dataclasses.asdict(plan),
+            "tasks": {},
+            "batches_done": 0,
+        }
         atomic_write_json(state_path, state)
     trained_now: list[str] = []
 
@@ -300,8 +319,15 @@ def run_continual(
     def run_one(task_id: str, cfg: ConfigDict, batch: int, retriever, sources):
         trainer = trainer_for(task_id, cfg) if trainer_for is not None else None
         result = adaptation.adapt(
-            task_id, library, cfg, work / "runs" / task_id, retriever=retriever,
-            source_ids=sources, env_factory=env_factory, trainer=trainer, print_fn=print_fn,
+            task_id,
+            library,
+            cfg,
+            work / "runs" / task_id,
+            retriever=retriever,
+            source_ids=sources,
+            env_factory=env_factory,
+            trainer=trainer,
+            print_fn=print_fn,
         )
         _add_skill(library, result, config)
         state["tasks"][task_id] = _task_record(result, batch, config, len(sources or ()))
@@ -313,8 +339,12 @@ def run_continual(
         if task_id in state["tasks"]:
             continue
         if task_id in present:
-            state["tasks"][task_id] = {"task_id": task_id, "batch": 0, "method": "given",
-                                       "epochs_to": {}}
+            state["tasks"][task_id] = {
+                "task_id": task_id,
+                "batch": 0,
+                "method": "given",
+                "epochs_to": {},
+            }
             save()
             continue
         print_fn(f"initial library: training {task_id} from scratch")
@@ -327,16 +357,19 @@ def run_continual(
             break
         sources = [t for t in library.task_ids() if t not in batch]
         method = method_for(config, len(sources))
-        print_fn(f"batch {number}/{len(plan.batches)}: {len(batch)} tasks, library of "
-                 f"{len(sources)} skills, retrieval {method}")
+        print_fn(
+            f"batch {number}/{len(plan.batches)}: {len(batch)} tasks, library of "
+            f"{len(sources)} skills, retrieval {method}"
+        )
         retriever = None
         if method != adaptation.NO_RETRIEVAL:
             if features is None:
                 raise SrsaError(f"retrieval {method} needs task features (a FeatureSpace)")
             fit = None
             if method == "srsa":
-                matrix = library_matrix(library, sources, work, config, transfer_env_factory,
-                                        print_fn)
+                matrix = library_matrix(
+                    library, sources, work, config, transfer_env_factory, print_fn
+                )
                 fit = features.fit_predictor(matrix, sources, int(config.predictor_seed))
             retriever = adaptation.space_retriever(method, features, fit)
         for task_id in batch:
@@ -345,8 +378,9 @@ def run_continual(
             run_one(task_id, adapt_config_for(config, method), number, retriever, sources)
         state["batches_done"] = number
         save()
-    return ContinualResult(str(work), plan, dict(state["tasks"]), int(state["batches_done"]),
-                           trained_now)
+    return ContinualResult(
+        str(work), plan, dict(state["tasks"]), int(state["batches_done"]), trained_now
+    )
 
 
 def summarize(result: ContinualResult, thresholds: Sequence[float]) -> dict:
@@ -361,8 +395,9 @@ def summarize(result: ContinualResult, thresholds: Sequence[float]) -> dict:
         for level in thresholds:
             key = f"{level:g}"
             values = [r["epochs_to"].get(key) for r in records]
-            filled = [v if v is not None else r["epochs"]
-                      for v, r in zip(values, records, strict=True)]
+            filled = [
+                v if v is not None else r["epochs"] for v, r in zip(values, records, strict=True)
+            ]
             row[key] = {
                 "mean": float(np.mean(filled)),
                 "std": float(np.std(filled)),

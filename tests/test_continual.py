@@ -114,8 +114,7 @@ def test_cli_needs_disassembly_paths_for_srsa(tmp_path):
     from srsa_jax.cli import build_parser
 
     args = build_parser().parse_args(
-        ["continual", "--tasks", "smoke", "--initial", "2", "--batch", "1", "--out",
-         str(tmp_path)]
+        ["continual", "--tasks", "smoke", "--initial", "2", "--batch", "1", "--out", str(tmp_path)]
     )
     with pytest.raises(SrsaError, match="--dataset"):
         args.func(args)

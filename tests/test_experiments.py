@@ -97,8 +97,7 @@ def test_library_size_from_its_command_line(shared, capsys):
     # The retrieved skill's success never beats the best skill of the whole prior set.
     (target,) = art.split(0).test
     best = max(art.matrix.entry(s, target) for s in art.split(0).train)
-    assert all(v <= best + 1e-9 for by_target in data["values"].values()
-               for v in by_target[target])
+    assert all(v <= best + 1e-9 for by_target in data["values"].values() for v in by_target[target])
 
 
 @pytest.mark.slow

@@ -12,32 +12,69 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--target", required=True, help="the target task id")
     parser.add_argument("--library", type=Path, default=Path("library"))
-    parser.add_argument("--retrieval", default="srsa",
-                        help="srsa | geometry | forward | behavior | signature | l1 | l2 | "
-                             "cosine | none (random init)")
+    parser.add_argument(
+        "--retrieval",
+        default="srsa",
+        help="srsa | geometry | forward | behavior | signature | l1 | l2 | "
+        "cosine | none (random init)",
+    )
     parser.add_argument("--no-sil", action="store_true", help="PPO only (SRSA-noSIL)")
-    parser.add_argument("--from-scratch", action="store_true",
-                        help="random initialisation (with --no-sil: the AutoMate baseline)")
+    parser.add_argument(
+        "--from-scratch",
+        action="store_true",
+        help="random initialisation (with --no-sil: the AutoMate baseline)",
+    )
     parser.add_argument("--preset", default="gpu", help="learner preset (gpu, cpu-smoke)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--reward", choices=("dense", "sparse"), default="dense")
-    parser.add_argument("--epochs", type=int, default=0,
-                        help="fine-tuning epochs (learner iterations); 0: the preset's length")
-    parser.add_argument("--zero-shot-episodes", type=int, default=0,
-                        help="evaluate the retrieved policy on the target first (epoch 0)")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="output directory (default runs/adapt/<target>-<variant>-s<seed>)")
-    parser.add_argument("--features", type=Path, default=None,
-                        help="trained feature encoders (srsa features train)")
-    parser.add_argument("--predictor", type=Path, default=None,
-                        help="trained transfer predictor F (srsa predictor train), for srsa")
-    parser.add_argument("--dataset", type=Path, default=None,
-                        help="disassembly paths of tasks not yet encoded (<DIR>/<id>.npz)")
+    parser.add_argument(
+        "--epochs",
+        type=int,
+        default=0,
+        help="fine-tuning epochs (learner iterations); 0: the preset's length",
+    )
+    parser.add_argument(
+        "--zero-shot-episodes",
+        type=int,
+        default=0,
+        help="evaluate the retrieved policy on the target first (epoch 0)",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output directory (default runs/adapt/<target>-<variant>-s<seed>)",
+    )
+    parser.add_argument(
+        "--features", type=Path, default=None, help="trained feature encoders (srsa features train)"
+    )
+    parser.add_argument(
+        "--predictor",
+        type=Path,
+        default=None,
+        help="trained transfer predictor F (srsa predictor train), for srsa",
+    )
+    parser.add_argument(
+        "--dataset",
+        type=Path,
+        default=None,
+        help="disassembly paths of tasks not yet encoded (<DIR>/<id>.npz)",
+    )
     parser.add_argument("--automate-dir", default=None)
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="learner config override (repeatable)")
-    parser.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
-                        help="env config override (repeatable)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="learner config override (repeatable)",
+    )
+    parser.add_argument(
+        "--env-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="env config override (repeatable)",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.set_defaults(func=run)
 
@@ -69,10 +106,13 @@ def run(args: argparse.Namespace) -> int:
     retriever = None
     if method != adapt.NO_RETRIEVAL:
         if args.features is None:
-            raise SrsaError(f"--retrieval {method} needs --features DIR (srsa features train); "
-                            "or use --retrieval none")
-        retriever = adapt.store_retriever(method, args.features, args.predictor, args.dataset,
-                                          args.automate_dir)
+            raise SrsaError(
+                f"--retrieval {method} needs --features DIR (srsa features train); "
+                "or use --retrieval none"
+            )
+        retriever = adapt.store_retriever(
+            method, args.features, args.predictor, args.dataset, args.automate_dir
+        )
     variant = adapt.variant_name(cfg)
     out = args.out or Path("runs") / "adapt" / f"{args.target}-{variant}-s{args.seed}"
     library = SkillLibrary(args.library).require_existing()
@@ -81,8 +121,10 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(result.to_json(), indent=2))
         return 0
     source = result.source_id or "(random init)"
-    print(f"{variant} on {args.target}: source {source}, zero-shot "
-          f"{'-' if result.zero_shot_success is None else f'{result.zero_shot_success:.3f}'}, "
-          f"final eval success {result.final_eval_success}, best {result.best_success}, "
-          f"{result.epochs} epochs; summary in {Path(out) / adapt.SUMMARY_FILE}")
+    print(
+        f"{variant} on {args.target}: source {source}, zero-shot "
+        f"{'-' if result.zero_shot_success is None else f'{result.zero_shot_success:.3f}'}, "
+        f"final eval success {result.final_eval_success}, best {result.best_success}, "
+        f"{result.epochs} epochs; summary in {Path(out) / adapt.SUMMARY_FILE}"
+    )
     return 0
