@@ -32,7 +32,7 @@ import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computatio
 from envs import controller as ctl
 from envs import profile, scene, solver
 from envs.insertion import default_config, make_env
-from srsa_jax.config import apply_overrides
+from srsa_jax.config import add_override_option, apply_overrides
 from srsa_jax.errors import SrsaError
 
 GPU_BATCHES = (1024, 4096, 16384)
@@ -300,7 +300,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         "compile)",
     )  # fmt: skip
     parser.add_argument("--automate-dir", default=None)
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    add_override_option(parser, "--set", "env config")
     return parser.parse_args(argv)
 
 

@@ -30,6 +30,7 @@ from envs import controller as ctl
 from envs import panda, scene
 from envs.insertion import SuccessTolerances, success_tolerances
 from envs.scripted import EpisodeTrace, episode_batches, release_runners, runner
+from srsa_jax.config import add_override_option
 
 TILT_LIMIT_DEG = 5.0  # a plug tilted beyond this in the socket frame was knocked over
 SLIP_LIMIT = 0.003  # m: a fingertip this far from its grasp pose on the plug lost its grasp
@@ -229,10 +230,7 @@ def main(argv=None) -> int:
     )  # fmt: skip
     parser.add_argument("--automate-dir", default=None)
     parser.add_argument("--out", default=None, help="write the tables and a JSON file here")
-    parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE",
-        help="env config override, e.g. physics.max_contact_points=64 (repeatable)",
-    )  # fmt: skip
+    add_override_option(parser, "--set", "env config", "physics.max_contact_points=64")
     args = parser.parse_args(argv)
     config = apply_overrides(default_config(), args.set)
     ids = task_set(args.tasks, args.automate_dir)

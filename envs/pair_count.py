@@ -25,7 +25,7 @@ import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computatio
 from envs import scene
 from envs.insertion import default_config, make_env
 from envs.scripted import scripted_insertion_action
-from srsa_jax.config import apply_overrides
+from srsa_jax.config import add_override_option, apply_overrides
 
 
 def _pair_counts(env, d, task_index):
@@ -98,7 +98,7 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--automate-dir", default=None)
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    add_override_option(parser, "--set", "env config")
     args = parser.parse_args(argv)
     ids = task_set(args.tasks, args.automate_dir)
     config = apply_overrides(default_config(), args.set)

@@ -22,6 +22,7 @@ from flax import struct
 
 from envs import controller as ctl
 from envs import scene
+from srsa_jax.config import add_override_option
 
 ALIGN_TOLERANCE = 0.0003  # m; at 1 mm the plug landed on the rim of 0.5 mm-clearance holes
 LATERAL_GAIN = 3.0  # x the error: cuts the impedance loop's ~0.3 mm steady-state lateral error
@@ -251,10 +252,7 @@ def main(argv=None) -> int:
     )  # fmt: skip
     parser.add_argument("--automate-dir", default=None)
     parser.add_argument("--out", default=None, help="write the markdown table here too")
-    parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE",
-        help="env config override, e.g. physics.ls_iterations=4 (repeatable)",
-    )  # fmt: skip
+    add_override_option(parser, "--set", "env config", "physics.ls_iterations=4")
     args = parser.parse_args(argv)
     config = apply_overrides(default_config(), args.set)
     ids = task_set(args.tasks, args.automate_dir)

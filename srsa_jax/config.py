@@ -19,6 +19,16 @@ def parse_value(text: str):
         return text
 
 
+def add_override_option(parser, flag: str, config: str, example: str = "") -> None:
+    """Adds the repeatable `flag KEY=VALUE` option (a list, for `apply_overrides`) to an argparse
+    parser; `config` names the config it overrides in the help, `example` shows one override."""
+    example = f", e.g. {flag} {example}" if example else ""
+    parser.add_argument(
+        flag, action="append", default=[], metavar="KEY=VALUE",
+        help=f"{config} override{example} (repeatable)",
+    )  # fmt: skip
+
+
 def apply_overrides(config: ConfigDict, overrides: Iterable[str]) -> ConfigDict:
     """Returns a copy of `config` with each `key.sub=value` applied; unknown keys are errors."""
     config = ConfigDict(config.to_dict())

@@ -14,6 +14,7 @@ import json
 import time
 
 import srsa_jax  # noqa: F401  (XLA flags before jax)
+from srsa_jax.config import add_override_option
 from srsa_jax.errors import SrsaError
 
 TARGET_EPISODES = 100 * 100 * 1000
@@ -124,7 +125,7 @@ def main(argv=None) -> int:
         help="every episode to its time limit (default: episodes end at success, as in "
         "srsa transfer-matrix)",
     )
-    parser.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE")
+    add_override_option(parser, "--env-set", "env config")
     args = parser.parse_args(argv)
 
     import jax

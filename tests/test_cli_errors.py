@@ -94,3 +94,23 @@ def test_retrieve_names_every_retrieval_method():
     from srsa_jax.cli import retrieve
 
     assert tuple(retrieve.SCORE_MEANING) == retrieval.METHODS
+
+
+def test_override_options_keep_every_value_in_order():
+    import argparse
+
+    from ml_collections import ConfigDict
+
+    from srsa_jax.config import add_override_option, apply_overrides
+
+    parser = argparse.ArgumentParser()
+    add_override_option(parser, "--set", "learner config", "ppo.lr=3e-4")
+    add_override_option(parser, "--env-set", "env config")
+    args = parser.parse_args(["--set", "a.b=1", "--env-set", "c=2", "--set", "d=x"])
+    assert args.set == ["a.b=1", "d=x"] and args.env_set == ["c=2"]
+    assert parser.parse_args([]).set == []
+    assert "learner config override, e.g. --set ppo.lr=3e-4 (repeatable)" in " ".join(
+        parser.format_help().split()
+    )
+    config = apply_overrides(ConfigDict({"a": {"b": 0}, "d": "y"}), args.set)
+    assert (config.a.b, config.d) == (1, "x")

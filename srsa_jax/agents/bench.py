@@ -16,7 +16,7 @@ import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
 from srsa_jax.agents import point_mass
 from srsa_jax.agents.config import default_config, presets
 from srsa_jax.agents.train import Trainer
-from srsa_jax.config import apply_overrides
+from srsa_jax.config import add_override_option, apply_overrides
 
 
 def make_env(task: str | None, use_point_mass: bool):
@@ -73,7 +73,7 @@ def main(argv=None) -> None:
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--no-sil", action="store_true")
     parser.add_argument("--point-mass", action="store_true", help="bench the tiny test env")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    add_override_option(parser, "--set", "learner config")
     parser.add_argument("--json", help="write the results to this file")
     args = parser.parse_args(argv)
     env, name = make_env(args.task, args.point_mass)

@@ -4,6 +4,8 @@ import argparse
 import json
 from pathlib import Path
 
+from srsa_jax.config import add_override_option
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -61,20 +63,8 @@ def register(subparsers) -> None:
         help="disassembly paths of tasks not yet encoded (<DIR>/<id>.npz)",
     )
     parser.add_argument("--automate-dir", default=None)
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="learner config override (repeatable)",
-    )
-    parser.add_argument(
-        "--env-set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="env config override (repeatable)",
-    )
+    add_override_option(parser, "--set", "learner config")
+    add_override_option(parser, "--env-set", "env config")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.set_defaults(func=run)
 

@@ -3,6 +3,8 @@
 import argparse
 from pathlib import Path
 
+from srsa_jax.config import add_override_option
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -53,23 +55,11 @@ def register(subparsers) -> None:
         help="feature encoders trained on the same task set (srsa features "
         "train); default: trained here into <out>/features",
     )
-    parser.add_argument(
-        "--features-set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="feature config override when training them here (repeatable)",
-    )
+    add_override_option(parser, "--features-set", "feature config")
     parser.add_argument("--transfer-episodes", type=int, default=100)
     parser.add_argument("--automate-dir", default=None)
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="learner config override (repeatable)",
-    )
-    parser.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE")
+    add_override_option(parser, "--set", "learner config")
+    add_override_option(parser, "--env-set", "env config")
     parser.set_defaults(func=run)
 
 

@@ -4,7 +4,7 @@ import argparse
 import time
 from pathlib import Path
 
-from srsa_jax.config import apply_overrides
+from srsa_jax.config import add_override_option, apply_overrides
 from srsa_jax.progress import format_duration
 
 
@@ -25,11 +25,7 @@ def register(subparsers) -> None:
         help="tasks rolled out side by side in one call (default: 1 on CPU, 64 on a GPU)",
     )  # fmt: skip
     parser.add_argument("--automate-dir", default=None, help="the AutoMate directory")
-    parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE",
-        help="config override of envs.disassembly.default_config(), e.g. --set lift_factor=2.0 "
-        "or --set env.physics.iterations=6 (repeatable)",
-    )  # fmt: skip
+    add_override_option(parser, "--set", "disassembly config", "env.physics.iterations=6")
     parser.set_defaults(func=run)
 
 

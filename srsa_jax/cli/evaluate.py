@@ -2,6 +2,8 @@
 
 import argparse
 
+from srsa_jax.config import add_override_option
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -16,9 +18,7 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--reward", choices=("dense", "sparse"), default="dense")
     p.add_argument("--json", help="also write the result to this JSON file")
-    p.add_argument(
-        "--env-set", action="append", default=[], metavar="KEY=VALUE", help="env config override"
-    )
+    add_override_option(p, "--env-set", "env config")
     p.set_defaults(func=run)
 
 

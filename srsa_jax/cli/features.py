@@ -4,7 +4,7 @@ import argparse
 import re
 from pathlib import Path
 
-from srsa_jax.config import apply_overrides
+from srsa_jax.config import add_override_option, apply_overrides
 from srsa_jax.paths import cache_dir
 
 
@@ -29,10 +29,7 @@ def register(subparsers) -> None:
         "--out", type=Path, default=None, help="default: $SRSA_CACHE/features/<tasks>"
     )
     train.add_argument("--automate-dir", default=None, help="the AutoMate directory")
-    train.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE",
-        help="config override, e.g. geometry.epochs=500 (repeatable)",
-    )  # fmt: skip
+    add_override_option(train, "--set", "feature config", "geometry.epochs=500")
     train.set_defaults(func=run_train)
 
     encode = commands.add_parser(

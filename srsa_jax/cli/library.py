@@ -4,6 +4,7 @@ import argparse
 import json
 from pathlib import Path
 
+from srsa_jax.config import add_override_option
 from srsa_jax.errors import SrsaError
 
 DEFAULT_LIBRARY = "library"
@@ -53,13 +54,7 @@ def register(subparsers) -> None:
     add.add_argument("--seed", type=int, default=0, help="evaluation seed")
     add.add_argument("--features", type=Path, default=None, help="a cached features .npz")
     add.add_argument("--force", action="store_true", help="replace an existing entry")
-    add.add_argument(
-        "--env-set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="env config override for the evaluation (repeatable)",
-    )
+    add_override_option(add, "--env-set", "evaluation env config")
     add.set_defaults(func=run_add)
 
     remove = with_library(commands.add_parser("remove", help="delete an entry"))
@@ -86,20 +81,8 @@ def register(subparsers) -> None:
     )
     build.add_argument("--seed", type=int, default=None, help="training seed (learner default)")
     build.add_argument("--eval-seed", type=int, default=0)
-    build.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="learner config override (repeatable)",
-    )
-    build.add_argument(
-        "--env-set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="env config override (repeatable)",
-    )
+    add_override_option(build, "--set", "learner config")
+    add_override_option(build, "--env-set", "env config")
     build.add_argument("--automate-dir", default=None)
     build.add_argument(
         "--keep-work",

@@ -4,7 +4,7 @@ fine-tuning the feature encoders, and report retrieval on the held-out targets."
 import argparse
 from pathlib import Path
 
-from srsa_jax.config import apply_overrides
+from srsa_jax.config import add_override_option, apply_overrides
 
 
 def register(subparsers) -> None:
@@ -20,10 +20,7 @@ def register(subparsers) -> None:
     train.add_argument("--out", type=Path, default=None, help="default: <features>/predictor")
     train.add_argument("--dataset", type=Path, default=None, help="default: the encoders' one")
     train.add_argument("--automate-dir", default=None)
-    train.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE",
-        help="config override, e.g. epochs=20 or num_seeds=3 (repeatable)",
-    )  # fmt: skip
+    add_override_option(train, "--set", "predictor config", "epochs=20")
     train.set_defaults(func=run_train)
 
 

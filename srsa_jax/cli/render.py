@@ -3,7 +3,7 @@
 import argparse
 from pathlib import Path
 
-from srsa_jax.config import apply_overrides
+from srsa_jax.config import add_override_option, apply_overrides
 
 
 def register(subparsers) -> None:
@@ -22,10 +22,7 @@ def register(subparsers) -> None:
     parser.add_argument("--width", type=int, default=None)
     parser.add_argument("--height", type=int, default=None)
     parser.add_argument("--automate-dir", default=None, help="the AutoMate directory")
-    parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE",
-        help="env config override, e.g. --set reset.start_height=(0.0,0.005) (repeatable)",
-    )  # fmt: skip
+    add_override_option(parser, "--set", "env config", "reset.start_height=(0.0,0.005)")
     parser.set_defaults(func=run)
 
 

@@ -2,6 +2,7 @@
 
 import argparse
 
+from srsa_jax.config import add_override_option
 from srsa_jax.errors import SrsaError
 
 
@@ -24,12 +25,8 @@ def register(subparsers) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--no-sil", action="store_true", help="plain PPO (the AutoMate baseline)")
     p.add_argument("--out", help="run folder (default runs/<task>)")
-    p.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="learner config override"
-    )
-    p.add_argument(
-        "--env-set", action="append", default=[], metavar="KEY=VALUE", help="env config override"
-    )
+    add_override_option(p, "--set", "learner config")
+    add_override_option(p, "--env-set", "env config")
     p.set_defaults(func=run)
 
 

@@ -4,6 +4,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from srsa_jax.config import add_override_option
 from srsa_jax.progress import format_duration
 
 
@@ -34,13 +35,7 @@ def register(subparsers) -> None:
         action="store_true",
         help="discard a saved partial run in --out instead of resuming it",
     )
-    parser.add_argument(
-        "--env-set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="env config override (repeatable)",
-    )
+    add_override_option(parser, "--env-set", "env config")
     parser.add_argument(
         "--full-episodes",
         action="store_true",
