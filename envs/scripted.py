@@ -130,6 +130,7 @@ def insertion_success_table(
     progress: bool = False,
     per_task: bool = False,
     on_task=None,
+    load_task=None,
 ) -> dict:
     """Scripted success rate per task id: {task_id: fraction of `episodes` episodes succeeded}.
 
@@ -137,7 +138,8 @@ def insertion_success_table(
     at a time (the last batch padded, so every batch has the same shape). With `per_task`, each
     task gets its own env and compile instead: slower for many small tasks, but it keeps an
     AutoMate task's padding and memory to its own pieces (ten of them in one env exhausted 24 GB
-    compiling on the CPU); `on_task(rates so far)` is called after each task.
+    compiling on the CPU); `load_task(id)`, if given, builds each task only when its turn comes,
+    and `on_task(rates so far)` is called after each task.
     """
     from envs.insertion import make_env
 
@@ -145,6 +147,8 @@ def insertion_success_table(
         rates = {}
         for k, task in enumerate(task_ids, 1):
             t0 = time.perf_counter()
+            if load_task is not None:
+                task = load_task(task)
             rates.update(
                 insertion_success_table([task], episodes, seed, config, min(batch_size, episodes))
             )
@@ -256,21 +260,31 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     config = apply_overrides(default_config(), args.set)
     ids = task_set(args.tasks, args.automate_dir)
-    tasks = [get_task(t, args.automate_dir) for t in ids]
-    details = {t.id: task_details(t, config) for t in tasks} if args.details else None
+    loaded, details = {}, ({} if args.details else None)
+
+    def load_task(task_id):
+        task = loaded[task_id] = get_task(task_id, args.automate_dir)
+        if details is not None:
+            details[task_id] = task_details(task, config)
+        return task
+
+    # per task, each task is loaded (an AutoMate task decomposed) when its turn comes, so the
+    # table starts at once; together, one env needs them all first
+    tasks = ids if args.per_task else [load_task(t) for t in ids]
     t0 = time.perf_counter()
     batch = args.batch or len(ids) * args.episodes
 
     def write_partial(rates):  # a killed per-task run keeps the tasks it finished
         if args.out:
-            done = [t for t in tasks if t.id in rates]
+            done = [loaded[t] for t in ids if t in rates]
             table = success_table_markdown(rates, done, args.episodes, details)
             atomic_write_text(args.out, table + "\n")
 
     rates = insertion_success_table(
         tasks, args.episodes, args.seed, config, batch, progress=True, per_task=args.per_task,
-        on_task=write_partial,
+        on_task=write_partial, load_task=load_task,
     )  # fmt: skip
+    tasks = [loaded[t] for t in ids]
     wall = time.perf_counter() - t0
     table = success_table_markdown(rates, tasks, args.episodes, details)
     wide = [t for t in tasks if t.clearance >= 0.0003 - 1e-9 and t.source == "procedural"]

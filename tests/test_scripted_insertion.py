@@ -143,3 +143,36 @@ def test_episode_batches_cover_every_episode_task_by_task_with_the_last_call_pad
     assert one.task_indices.tolist() == [0, 0, 0, 1, 1, 1] and one.episodes == 6
     np.testing.assert_array_equal(one.keys(5), jax.random.split(jax.random.PRNGKey(5), 6))
     assert not np.array_equal(batches[1].keys(0), batches[0].keys(0))
+
+
+def test_per_task_table_loads_each_task_when_its_turn_comes(monkeypatch, tmp_path):
+    """`--per-task`: task k is loaded only after task k-1 ran and its row was written (an
+    AutoMate run starts at once and keeps what finished); rollouts are faked out here."""
+    import json
+
+    import srsa_jax.tasks
+
+    events, ids = [], list(SMOKE_TASK_IDS[:2])
+    out = tmp_path / "table.md"
+
+    def load(task_id, automate_dir=None):
+        events.append(("load", task_id))
+        return get_task(task_id, automate_dir)
+
+    def rollouts(env, episodes, seed, batch_size, progress=False):
+        task = env.tasks[0]
+        rows = out.read_text().count("| procedural |") if out.exists() else 0
+        events.append(("run", task.id, rows))
+        return {task.id: 0.5}
+
+    monkeypatch.setattr(srsa_jax.tasks, "get_task", load)
+    monkeypatch.setattr(
+        insertion, "make_env", lambda tasks, config=None: types.SimpleNamespace(tasks=tasks)
+    )
+    monkeypatch.setattr(scripted, "success_rates", rollouts)
+    argv = ["--tasks", ",".join(ids), "--episodes", "2", "--per-task", "--out", str(out)]
+    assert scripted.main(argv) == 0
+    assert events == [("load", ids[0]), ("run", ids[0], 0), ("load", ids[1]), ("run", ids[1], 1)]
+    table, summary = out.read_text().split("\n\n")
+    assert [line.split(" | ")[0] for line in table.splitlines()[2:]] == [f"| {i}" for i in ids]
+    assert json.loads(summary)["mean_success"] == 0.5
