@@ -200,15 +200,21 @@ def control(m, d, idx, gains, target_pos, target_quat, grasp_half_width) -> jax.
     return jnp.concatenate([tau, jnp.full((2,), grip)])
 
 
+def pre_solve(m: mjx.Model, d: mjx.Data, ctrl_fn=None) -> mjx.Data:
+    """The stages of a physics step before the constraint solve, with ctrl = ctrl_fn(m, d)
+    computed from this substep's kinematics (None: d's ctrl as it is)."""
+    d = scene.fwd_position(m, d)
+    d = mjx.fwd_velocity(m, d)
+    if ctrl_fn is not None:
+        d = d.replace(ctrl=ctrl_fn(m, d))
+    d = mjx.fwd_actuation(m, d)
+    return mjx.fwd_acceleration(m, d)
+
+
 def physics_substep(m: mjx.Model, d: mjx.Data, ctrl_fn, solve=mjx.solve) -> mjx.Data:
     """One physics step with ctrl = ctrl_fn(m, d) computed from this substep's kinematics;
     `solve(m, d)` is the constraint solve (envs.solver.constraint_solver)."""
-    d = scene.fwd_position(m, d)
-    d = mjx.fwd_velocity(m, d)
-    d = d.replace(ctrl=ctrl_fn(m, d))
-    d = mjx.fwd_actuation(m, d)
-    d = mjx.fwd_acceleration(m, d)
-    d = solve(m, d)
+    d = solve(m, pre_solve(m, d, ctrl_fn))
     if m.opt.integrator == mjx.IntegratorType.EULER:
         return mjx.euler(m, d)
     return mjx.implicit(m, d)

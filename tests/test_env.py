@@ -419,9 +419,7 @@ def pre_solve(env, pushed_down):
     final, _ = pushed_down
 
     def stages(i, d):
-        m = env.bank.model(i)
-        d = mjx.fwd_velocity(m, scene.fwd_position(m, d))
-        return mjx.fwd_acceleration(m, mjx.fwd_actuation(m, d))
+        return controller.pre_solve(env.bank.model(i), d)
 
     index = final.info["task_index"]
     return index, jax.jit(jax.vmap(stages))(index, final.pipeline_state)
