@@ -171,39 +171,19 @@ def main(argv=None) -> int:
     def stop_after_first_chunk(chunk_number, partial):
         raise _WarmedUp
 
+    matrix = functools.partial(
+        evaluate_transfer, sources, target_ids, args.episodes, args.seed, args.chunk, None,
+        env=env, policy=policy, write_outputs=False, stop_at_success=not args.full_episodes,
+    )  # fmt: skip
     # Warm-up: the first chunk compiles the rollout (cached per env), then the timed run.
     warm_start = time.perf_counter()
     try:
-        evaluate_transfer(
-            sources,
-            target_ids,
-            args.episodes,
-            args.seed,
-            args.chunk,
-            None,
-            env=env,
-            policy=policy,
-            on_chunk=stop_after_first_chunk,
-            write_outputs=False,
-            stop_at_success=not args.full_episodes,
-        )
+        matrix(on_chunk=stop_after_first_chunk)
     except _WarmedUp:
         pass
     first_chunk_s = time.perf_counter() - warm_start
     progress = []
-    result = evaluate_transfer(
-        sources,
-        target_ids,
-        args.episodes,
-        args.seed,
-        args.chunk,
-        None,
-        env=env,
-        policy=policy,
-        progress=progress.append,
-        write_outputs=False,
-        stop_at_success=not args.full_episodes,
-    )
+    result = matrix(progress=progress.append)
     steady = result.episodes_per_s
     layout = result.layout
     utilisation = slot_utilisation(args.sources, args.targets, args.episodes, layout)
