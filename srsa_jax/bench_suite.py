@@ -59,28 +59,29 @@ MATRIX = "srsa_jax.transfer_bench --chunk 16384"
 # the env's solver variants and profile, the 10-target matrices, the other batch size, then the
 # learner.
 PLANS: dict[str, tuple[BenchStep, ...]] = {
-    # The needs are the steps' times on an H200 (2026-12-19, 7428956), rounded up: the whole
-    # plan is about 20 minutes, two or three calls of a lease.
+    # The needs are the steps' times on an H200 (2026-12-19, 7428956) or, where longer, on an
+    # H100 (2026-12-21, e26f6df), rounded up: the whole plan is about 40 minutes, more than one
+    # session's device time, so a lease runs it from the top with --only.
     "gpu": (
         # The batch sweep of issue #2's table, with the breakdown at its last size.
-        _step("env-sweep", 280, f"{ENV} --batches 1024,4096,8192,16384 --breakdown"),
+        _step("env-sweep", 520, f"{ENV} --batches 1024,4096,8192,16384 --breakdown"),
         _step("env-8192", 200, f"{ENV} --batches 8192 --breakdown"),
         # The Newton loop is compacted by default (envs/solver.py: every env up to 3 iterations,
         # then the unfinished ones in sub-batches of an eighth of the batch): the same-card
         # baseline without it, and after 2 iterations.
         _step("env-8192-plain", 120, f"{ENV} --batches 8192 --set physics.compact_after=0"),
-        _step("env-8192-compact2", 120, f"{ENV} --batches 8192 --set physics.compact_after=2"),
+        _step("env-8192-compact2", 140, f"{ENV} --batches 8192 --set physics.compact_after=2"),
         # 600 episodes a source in one chunk on its 81 slots: about the 8 episodes a slot of a
         # 100 x 100 x 1000 run (which has 77 chunks of 1,299 on 163 slots).
         _step(
             "matrix-100x100-scripted",
-            180,
+            210,
             "srsa_jax.transfer_bench --chunk 8192 --sources 100 --targets 100 --episodes 6 "
             "--policy scripted",
         ),
         _step(
             "matrix-100x100-scripted-full",
-            120,
+            280,
             f"{MATRIX} --sources 100 --targets 100 --episodes 3 --policy scripted --full-episodes",
         ),
         # The solver was 78% of a GPU substep (H200, 7428956). The GPU's default line search is
