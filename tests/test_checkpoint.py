@@ -75,7 +75,7 @@ def test_killed_run_resumes_to_the_same_next_iteration(tmp_path, env, trainer, u
     assert len(leaves_r) == len(leaves_s) > 20
     for path, value in leaves_r:
         np.testing.assert_array_equal(value, leaves_s[path], err_msg=jax.tree_util.keystr(path))
-    assert int(np.asarray(resumed["iteration"])[0]) == 3
+    assert int(np.asarray(resumed["iteration"])[0, 0]) == 3
     assert np.asarray(resumed["replay"]["valid"]).any()  # the replay came back too
     # the history of the resumed run continues the interrupted one
     assert [r["iteration"] for r in summary.history] == [1, 2, 3]
@@ -119,13 +119,13 @@ def test_init_from_checkpoint_loads_actor_critic_and_normaliser(env, trainer, un
     bundle = checkpoint.load_agent_bundle(uninterrupted / "checkpoints" / "3")
     state = trainer.init_state(0, bundle.params, bundle.normalizer)
     for got, want in zip(
-        jax.tree.leaves(train.unreplicate(state.params)),
+        jax.tree.leaves(train.member(state.params)),
         jax.tree.leaves(bundle.params),
         strict=True,
     ):
         np.testing.assert_array_equal(got, want)
     np.testing.assert_allclose(
-        train.unreplicate(state.normalizer).mean["state"], bundle.normalizer.mean["state"]
+        train.member(state.normalizer).mean["state"], bundle.normalizer.mean["state"]
     )
     assert float(np.abs(bundle.normalizer.mean["state"]).sum()) > 0  # a trained normaliser
 
@@ -142,7 +142,7 @@ def test_resume_with_a_reseeded_env_and_no_saved_replay(tmp_path, env, trainer):
     assert not (tmp_path / "checkpoints" / "2" / "state" / "env_state").exists()
     store = checkpoint.CheckpointStore(tmp_path, save_env_state=False, save_replay=False)
     state, history, _ = store.restore_training(trainer, seed=0)
-    assert int(np.asarray(state.iteration)[0]) == 2 and len(history) == 2
+    assert int(np.asarray(state.iteration)[0, 0]) == 2 and len(history) == 2
     assert not np.asarray(state.replay.valid).any()  # replay not saved: restarts empty
     assert not np.asarray(state.ring.valid).any()
     assert np.asarray(state.episode_start).all()  # fresh episodes from a re-seeded reset
@@ -152,7 +152,7 @@ def test_resume_with_a_reseeded_env_and_no_saved_replay(tmp_path, env, trainer):
     ):
         np.testing.assert_array_equal(got, want)
     state, _ = trainer.iteration(state)
-    assert int(np.asarray(state.iteration)[0]) == 3
+    assert int(np.asarray(state.iteration)[0, 0]) == 3
 
 
 def test_policy_step_vmaps_over_stacked_policies(uninterrupted):

@@ -53,8 +53,8 @@ def _train_point_mass(seed: int) -> dict:
         state, metrics = trainer.iteration(state)
     leaves = [np.asarray(x) for x in __import__("jax").tree.leaves(state.params)]
     return {
-        "iteration": int(state.iteration[0]),
-        "reward_mean": float(metrics["reward_mean"][0]),
+        "iteration": int(state.iteration[0, 0]),
+        "reward_mean": float(metrics["reward_mean"][0, 0]),
         "param_sum": float(sum(np.sum(x) for x in leaves)),
     }
 

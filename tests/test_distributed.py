@@ -189,7 +189,7 @@ def _learner_params(processes: int) -> list:
     for _ in range(3):
         state, _ = trainer.iteration(state)
     return [
-        np.asarray(x).ravel().tolist() for x in jax.tree.leaves(train.unreplicate(state.params))
+        np.asarray(x).ravel().tolist() for x in jax.tree.leaves(train.member(state.params))
     ]
 
 

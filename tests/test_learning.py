@@ -49,7 +49,7 @@ def test_point_mass_crosses_success_threshold(tmp_path, evaluator, sil_enabled):
     initial = trainer.init_state(config.seed)
     before = evaluator(
         networks.policy_params_from(
-            train.unreplicate(initial.params), train.unreplicate(initial.normalizer)
+            train.member(initial.params), train.member(initial.normalizer)
         ),
         seed=123,
     )
@@ -100,7 +100,7 @@ def test_one_iteration_on_the_insertion_env():
     state = trainer.init_state(0)
     state, metrics = trainer.iteration(state)
     metrics = jax.device_get(metrics)
-    assert int(state.iteration[0]) == 1
+    assert int(state.iteration[0, 0]) == 1
     for name in ("policy_loss", "value_loss", "grad_norm", "reward_mean"):
         assert np.isfinite(metrics[name]).all(), name
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(jax.device_get(state.params)))

@@ -182,7 +182,7 @@ class CheckpointStore:
                 f"device count ({err}); resume with the config it was saved with"
             ) from err
         restored = _restore_empty(restored, target)
-        iteration = int(np.asarray(restored.iteration)[0])
+        iteration = int(np.asarray(restored.iteration)[0, 0])
         if not self.save_env_state:
             restored = restored.replace(
                 env_state=fresh.env_state,
@@ -190,7 +190,7 @@ class CheckpointStore:
                 episode_start=fresh.episode_start,
                 ring=fresh.ring,
             )
-            restored = trainer.reseed_envs(restored, seed, iteration)
+            restored = trainer.reseed_envs(restored, [seed], iteration)
         if not self.save_replay:
             restored = restored.replace(replay=fresh.replay)
         # the same device placement as a fresh state, so the compiled iteration is reused
@@ -200,8 +200,9 @@ class CheckpointStore:
 
 
 def _policy_tree(state) -> dict:
-    params = jax.tree.map(lambda x: np.asarray(x[0]), jax.device_get(state.params))
-    normalizer = jax.tree.map(lambda x: np.asarray(x[0]), jax.device_get(state.normalizer))
+    # device 0, member 0: a run's checkpoint holds a population of one
+    params = jax.tree.map(lambda x: np.asarray(x[0, 0]), jax.device_get(state.params))
+    normalizer = jax.tree.map(lambda x: np.asarray(x[0, 0]), jax.device_get(state.normalizer))
     return {
         "actor": params.actor,
         "critic": params.critic,

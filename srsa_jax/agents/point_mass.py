@@ -24,6 +24,9 @@ def default_config() -> ConfigDict:
     cfg.progress_scale = 1.0
     cfg.success_bonus = 1.0
     cfg.terminate_on_success = False
+    # reset_task(rng, t): task t moves at max_speed / (1 + t * task_slowdown), so tasks differ
+    cfg.num_tasks = 1
+    cfg.task_slowdown = 0.5
     return cfg
 
 
@@ -33,6 +36,7 @@ class PointMassState:
     velocity: jax.Array  # [2]
     goal: jax.Array  # [2]
     success: jax.Array  # scalar float, latched
+    task: jax.Array  # int32 scalar, the task index
     # [0]: empty, like mjx.Data.act of a model without actuator states, so that the learner's
     # checkpoints are tested against zero-size arrays (orbax cannot save them as they are).
     actuator_state: jax.Array
@@ -43,7 +47,15 @@ class PointMass(Env):
         self.config = config or default_config()
         self.episode_length = int(self.config.episode_length)
 
+    @property
+    def num_tasks(self) -> int:
+        return int(self.config.num_tasks)
+
     def reset(self, rng: jax.Array) -> State:
+        """A fresh episode of task 0 (the only one unless config.num_tasks > 1)."""
+        return self.reset_task(rng, jnp.zeros((), jnp.int32))
+
+    def reset_task(self, rng: jax.Array, task_index: jax.Array) -> State:
         key_start, key_goal = jax.random.split(rng)
         arena = self.config.arena
         sim = PointMassState(
@@ -51,6 +63,7 @@ class PointMass(Env):
             velocity=jnp.zeros(2),
             goal=jax.random.uniform(key_goal, (2,), minval=-arena, maxval=arena),
             success=jnp.zeros(()),
+            task=jnp.asarray(task_index, jnp.int32),
             actuator_state=jnp.zeros((0,)),
         )
         zero = jnp.zeros(())
@@ -60,7 +73,8 @@ class PointMass(Env):
     def step(self, state: State, action: jax.Array) -> State:
         cfg = self.config
         sim: PointMassState = state.pipeline_state
-        command = jnp.clip(action, -1.0, 1.0) * cfg.max_speed
+        speed = cfg.max_speed / (1.0 + sim.task * cfg.task_slowdown)
+        command = jnp.clip(action, -1.0, 1.0) * speed
         s = cfg.velocity_smoothing
         velocity = s * sim.velocity + (1.0 - s) * command
         position = sim.position + cfg.dt * velocity

@@ -1,8 +1,10 @@
 """Training and evaluation wrappers around an unbatched brax Env.
 
-Training: brax VmapWrapper -> `TimeLimit` -> `AutoResetFinalObs`, an auto-reset that also keeps
+Training: `TaskBatch` -> `TimeLimit` -> `AutoResetFinalObs`, an auto-reset that also keeps
 the observation reached before the reset in `info["final_obs"]`, so the learner can bootstrap
-truncated episodes from V(final obs). Evaluation: VmapWrapper -> TimeLimit, without auto-reset.
+truncated episodes from V(final obs). Evaluation: TaskBatch -> TimeLimit, without auto-reset.
+`TaskBatch` is brax's VmapWrapper that can also pin each env slot to a task (`reset_task` of
+multi-task envs such as the insertion env); auto-resets keep every slot on its task.
 
 `TimeLimit` replaces brax's EpisodeWrapper because that one marks a step as terminal whenever the
 env itself said done, which is wrong for envs that enforce their own time limit and report it as
@@ -12,11 +14,17 @@ env itself said done, which is wrong for envs that enforce their own time limit 
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
-from brax.envs.wrappers.training import VmapWrapper
 
 # info keys owned by TimeLimit / AutoResetFinalObs: they must survive an auto-reset.
 _EPISODE_KEYS = ("steps", "truncation", "episode_return")
-_OWN_KEYS = ("first_pipeline_state", "first_obs", "first_info", "final_obs", "reset_rng")
+_OWN_KEYS = (
+    "first_pipeline_state",
+    "first_obs",
+    "first_info",
+    "final_obs",
+    "reset_rng",
+    "slot_task",
+)
 
 
 def episode_length_of(env: Env, default: int | None = None) -> int:
@@ -49,6 +57,20 @@ def select(done: jax.Array, reset_tree, stepped_tree):
     return jax.tree.map(where, reset_tree, stepped_tree)
 
 
+class TaskBatch(Wrapper):
+    """Batched env: reset(keys [B, 2], task_index [B] | None), step over [B]. With a task index
+    an env with `reset_task(key, index)` starts each slot's episode on its task; an env without
+    one has a single task and ignores it."""
+
+    def reset(self, rng: jax.Array, task_index: jax.Array | None = None) -> State:
+        if task_index is None or not hasattr(self.env, "reset_task"):
+            return jax.vmap(self.env.reset)(rng)
+        return jax.vmap(self.env.reset_task)(rng, task_index)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return jax.vmap(self.env.step)(state, action)
+
+
 class TimeLimit(Wrapper):
     """Batched time limit: done at `episode_length` steps; info["truncation"] is 1 where an
     episode ended without a terminal state (time limit, ours or the env's own); info["steps"]
@@ -58,8 +80,8 @@ class TimeLimit(Wrapper):
         super().__init__(env)
         self.episode_length = episode_length
 
-    def reset(self, rng: jax.Array) -> State:
-        state = self.env.reset(rng)
+    def reset(self, rng: jax.Array, task_index: jax.Array | None = None) -> State:
+        state = self.env.reset(rng, task_index)
         zeros = jnp.zeros(rng.shape[:-1])
         state.info["steps"] = zeros
         state.info["truncation"] = zeros
@@ -105,8 +127,10 @@ class AutoResetFinalObs(Wrapper):
             raise ValueError(f"reset_mode={reset_mode!r}; use one of {RESET_MODES}")
         self.reset_mode = reset_mode
 
-    def reset(self, rng: jax.Array) -> State:
-        state = self.env.reset(rng)
+    def reset(self, rng: jax.Array, task_index: jax.Array | None = None) -> State:
+        state = self.env.reset(rng, task_index)
+        if task_index is not None:
+            state.info["slot_task"] = jnp.asarray(task_index, jnp.int32)
         state.info["final_obs"] = state.obs
         state.info["reset_rng"] = jax.vmap(lambda k: jax.random.fold_in(k, 1))(rng)
         if self.reset_mode != "every_step":
@@ -115,9 +139,9 @@ class AutoResetFinalObs(Wrapper):
             state.info["first_info"] = _env_info(state.info)
         return state
 
-    def _fresh(self, reset_rng: jax.Array):
+    def _fresh(self, reset_rng: jax.Array, slot_task: jax.Array | None):
         keys = jax.vmap(lambda k: jax.random.split(k, 2))(reset_rng)
-        fresh = self.env.reset(keys[:, 0])
+        fresh = self.env.reset(keys[:, 0], slot_task)
         return fresh.pipeline_state, fresh.obs, _env_info(fresh.info), keys[:, 1]
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -134,7 +158,7 @@ class AutoResetFinalObs(Wrapper):
         info["final_obs"] = state.obs
         if self.reset_mode == "every_step":
             first_pipeline, first_obs, first_info, info["reset_rng"] = self._fresh(
-                info["reset_rng"]
+                info["reset_rng"], info.get("slot_task")
             )
         else:
             cached = (
@@ -146,7 +170,7 @@ class AutoResetFinalObs(Wrapper):
             if self.reset_mode == "batch":
                 cached = jax.lax.cond(
                     jnp.all(done.astype(bool)),
-                    lambda c: self._fresh(c[3]),
+                    lambda c: self._fresh(c[3], info.get("slot_task")),
                     lambda c: c,
                     cached,
                 )
@@ -163,9 +187,9 @@ class AutoResetFinalObs(Wrapper):
 
 def wrap_for_training(env: Env, episode_length: int, reset_mode: str = "batch") -> Env:
     """Batched (reset takes keys [B, 2]), time-limited, auto-resetting env with final_obs."""
-    return AutoResetFinalObs(TimeLimit(VmapWrapper(env), episode_length), reset_mode)
+    return AutoResetFinalObs(TimeLimit(TaskBatch(env), episode_length), reset_mode)
 
 
 def wrap_for_eval(env: Env, episode_length: int) -> Env:
     """Batched, time-limited env without auto-reset."""
-    return TimeLimit(VmapWrapper(env), episode_length)
+    return TimeLimit(TaskBatch(env), episode_length)
