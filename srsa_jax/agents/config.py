@@ -6,6 +6,9 @@ Batch sizes are totals over all local devices; each device takes an equal share.
 
 from ml_collections import ConfigDict
 
+# The paper's epoch: AutoMate's rl_games epoch of 256 envs x horizon 32 samples.
+PAPER_EPOCH_SAMPLES = 256 * 32
+
 
 def default_config() -> ConfigDict:
     cfg = ConfigDict()

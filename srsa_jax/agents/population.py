@@ -1,0 +1,378 @@
+"""Many PPO + SIL learners trained side by side in one compiled program (a population).
+
+`train_population` is the host loop over `Trainer(members=P)`: it logs every member, checkpoints
+the whole population atomically every `checkpoint.interval` iterations (orbax step folders: a
+kill -9 loses at most the iterations since the last one, and a resume counts none twice), and at
+the end evaluates each member deterministically on its own task and exports its policy as a
+folder that `checkpoint.load_agent_bundle` reads (what the library, transfer and --init load).
+"""
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+from brax.envs.base import Env
+from ml_collections import ConfigDict
+
+from srsa_jax.agents import checkpoint as ckpt
+from srsa_jax.agents import networks, wrappers
+from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES
+from srsa_jax.agents.evaluate import wilson_interval
+from srsa_jax.agents.networks import ACTOR_OBS_KEY, PolicyParams
+from srsa_jax.agents.trainer import MemberInit, Trainer, member
+from srsa_jax.errors import SrsaError
+from srsa_jax.io import atomic_write_json
+from srsa_jax.progress import format_duration
+
+
+def population_outcomes(
+    env: Env,
+    policies: PolicyParams,
+    task_index: jax.Array,
+    keys: jax.Array,
+    episode_length: int,
+    success_key: str = "success",
+):
+    """Pure: deterministic episodes of P stacked policies, each on its task.
+
+    policies: leaves [P, ...]; task_index [P]; keys [P, N, 2] -> success [P, N] (bool at the
+    episode's end), return [P, N].
+    """
+    p, n = keys.shape[:2]
+    batched = wrappers.wrap_for_eval(env, episode_length)
+    state = batched.reset(keys.reshape(p * n, -1), jnp.repeat(task_index, n))
+    lstm_size = networks.lstm_size_of(jax.tree.map(lambda x: x[0], policies.actor))
+    act = jax.vmap(networks.policy_step)
+
+    def step(c, _):
+        env_state, carry, start, ret = c
+        obs = env_state.obs[ACTOR_OBS_KEY].reshape(p, n, -1)
+        carry, action = act(policies, carry, obs, start)
+        nxt = batched.step(env_state, action.reshape(p * n, -1))
+        ret = ret + nxt.reward.reshape(p, n)
+        return (nxt, carry, jnp.zeros_like(start), ret), None
+
+    carry = jax.tree.map(
+        lambda x: x.reshape(p, n, -1), networks.init_policy_carry(p * n, lstm_size)
+    )
+    init = (state, carry, jnp.ones((p, n), bool), jnp.zeros((p, n)))
+    (final, _, _, ret), _ = jax.lax.scan(step, init, None, length=episode_length)
+    return final.metrics[success_key].reshape(p, n) > 0.5, ret
+
+
+def make_population_evaluator(env: Env, episodes: int, episode_length: int, success_key: str):
+    """Compiles once; evaluate(policies [P], task_index [P], seed) -> list of dicts per member."""
+
+    @jax.jit
+    def run(policies, task_index, key):
+        keys = jax.random.split(key, task_index.shape[0] * episodes)
+        keys = keys.reshape(task_index.shape[0], episodes, -1)
+        return population_outcomes(env, policies, task_index, keys, episode_length, success_key)
+
+    def evaluate(policies, task_index, seed: int) -> list[dict]:
+        success, ret = jax.device_get(run(policies, task_index, jax.random.PRNGKey(seed)))
+        results = []
+        for s, r in zip(success, ret, strict=True):
+            k = int(np.sum(s))
+            low, high = wilson_interval(k, episodes)
+            results.append(
+                {
+                    "episodes": episodes,
+                    "successes": k,
+                    "success_rate": k / episodes,
+                    "ci_low": low,
+                    "ci_high": high,
+                    "mean_return": float(np.mean(r)),
+                }
+            )
+        return results
+
+    return evaluate
+
+
+@dataclasses.dataclass(frozen=True)
+class MemberSpec:
+    """A member as the host loop knows it: a name (its output folder) and how it starts."""
+
+    name: str
+    init: MemberInit
+    meta: dict = dataclasses.field(default_factory=dict)  # JSON facts kept with its policy
+
+
+class PopulationStore:
+    """The population's full training states under <out>/population/<iteration>/ (orbax:
+    a step folder exists only once complete), the last `keep` of them."""
+
+    def __init__(self, out_dir: Path, keep: int = 2):
+        self.directory = Path(out_dir).absolute() / "population"
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, enable_async_checkpointing=False
+        )
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def save(self, state, step: int, history: list) -> None:
+        self._manager.save(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(ckpt._placeholder_empty(ckpt._to_host(state))),
+                meta=ocp.args.JsonSave({"iteration": step, "history": history}),
+            ),
+            force=True,
+        )
+        self._manager.wait_until_finished()
+
+    def restore(self, fresh):
+        step = self.latest_step()
+        reference = ckpt._to_host(fresh)
+        target = ckpt._placeholder_empty(reference)
+        try:
+            restored = self._manager.restore(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()
+                ),
+            )
+        except Exception as err:  # orbax raises many types for a partial or foreign folder
+            raise SrsaError(
+                f"population checkpoint {self.directory / str(step)} is corrupt, incomplete or "
+                f"from another population ({type(err).__name__}); delete that step folder to "
+                "resume from the one before it"
+            ) from None
+        state = ckpt._restore_empty(restored.state, reference)
+        state = jax.tree.map(lambda x, ref: jax.device_put(x, ref.sharding), state, fresh)
+        return state, list(restored.meta.get("history", []))
+
+
+def export_member_policy(state, index: int, folder: Path, meta: dict) -> None:
+    """Writes member `index`'s actor, critic and normaliser to folder/policy (+ meta)."""
+    params = member(state.params, index)
+    normalizer = member(state.normalizer, index)
+    tree = {
+        "actor": params.actor,
+        "critic": params.critic,
+        "normalizer": ckpt.normalizer_to_dict(normalizer),
+    }
+    folder = Path(folder).absolute()
+    tmp = folder.with_name(folder.name + ".tmp")
+    if tmp.exists():
+        import shutil
+
+        shutil.rmtree(tmp)
+    saver = ocp.StandardCheckpointer()
+    saver.save(tmp / "policy", tree)
+    saver.wait_until_finished()
+    saver.close()
+    lstm_size = networks.lstm_size_of(tree["actor"])
+    full = {**meta, "format": ckpt.POLICY_FORMAT, "lstm_size": lstm_size}
+    (tmp / "meta").mkdir(parents=True, exist_ok=True)
+    (tmp / "meta" / "metadata").write_text(json.dumps(ckpt._jsonable(full)))
+    if folder.exists():
+        import shutil
+
+        shutil.rmtree(folder)
+    tmp.rename(folder)
+
+
+@dataclasses.dataclass
+class PopulationSummary:
+    out_dir: str
+    members: list[dict]
+    iterations: int
+    epochs: float  # paper epochs (PAPER_EPOCH_SAMPLES samples) per member
+    env_steps: int  # over all members
+    wall_time_s: float
+    first_iteration_s: float | None
+    env_steps_per_s: float | None  # all members, after the first iteration
+    history: list = dataclasses.field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def train_population(
+    env: Env,
+    config: ConfigDict,
+    members: Sequence[MemberSpec],
+    out_dir: str | Path,
+    resume: bool = True,
+    print_fn=print,
+    trainer: Trainer | None = None,
+) -> PopulationSummary:
+    """Trains every member for config.total_env_steps samples each (or config.time_limit_s),
+    then evaluates and exports each; resumes from <out>/population when resume is set."""
+    out = Path(out_dir).absolute()
+    out.mkdir(parents=True, exist_ok=True)
+    names = [m.name for m in members]
+    if len(set(names)) != len(names):
+        raise SrsaError(f"member names must be unique: {names}")
+    trainer = trainer or Trainer(env, config, members=len(members))
+    layout = trainer.layout
+    samples = layout.env_steps_per_iteration  # per member and iteration
+    num_iterations = max(1, math.ceil(config.total_env_steps / samples))
+    store = PopulationStore(out, keep=max(1, int(config.checkpoint.keep)))
+    interval = int(config.checkpoint.interval) or num_iterations
+    fresh = trainer.init_population([m.init for m in members])
+    history: list[dict] = []
+    if resume and store.latest_step() is not None:
+        state, history = store.restore(fresh)
+        print_fn(f"resumed the population at iteration {int(np.asarray(state.iteration)[0, 0])}")
+    else:
+        state = fresh
+    atomic_write_json(
+        out / "population.json",
+        {
+            "members": [
+                {
+                    "name": m.name,
+                    "seed": m.init.seed,
+                    "task_index": m.init.task_index,
+                    "sparse_reward": m.init.sparse_reward,
+                    "sil": m.init.sil,
+                    **m.meta,
+                }
+                for m in members
+            ],
+            "config": config.to_dict(),
+        },
+    )
+    start = int(np.asarray(state.iteration)[0, 0])
+    p = len(members)
+    print_fn(
+        f"population of {p} x {config.num_envs} envs: {num_iterations} iterations of "
+        f"{samples:,} samples a member ({samples / PAPER_EPOCH_SAMPLES:g} paper epochs each); "
+        "the first iteration compiles (minutes on a CPU, 1-2 on a GPU)"
+    )
+    writer = _tensorboard(out / "tb")
+    t_start = time.time()
+    t_first, t_window, done_window = None, None, 0
+    for iteration in range(start, num_iterations):
+        state, metrics = trainer.iteration(state)
+        done = iteration + 1
+        is_last = done == num_iterations
+        out_of_time = bool(config.time_limit_s) and time.time() - t_start >= config.time_limit_s
+        log_now = done % max(1, config.log_interval) == 0 or is_last or out_of_time
+        if t_first is None:
+            jax.block_until_ready(metrics)
+            t_first = time.time() - t_start
+            t_window, done_window = time.time(), 0
+            log_now = True
+        else:
+            done_window += 1
+        if log_now:
+            host = jax.device_get(metrics)
+            episodes = np.asarray(host["episodes"])[0]
+            success = np.where(
+                episodes > 0, np.asarray(host["successes"])[0] / np.maximum(episodes, 1), np.nan
+            )
+            now = time.time()
+            rate = done_window * samples * p / max(now - t_window, 1e-9) if done_window else None
+            record = {
+                "iteration": done,
+                "epochs": done * samples / PAPER_EPOCH_SAMPLES,
+                "train_success": [None if np.isnan(s) else float(s) for s in success],
+                "reward_mean": [float(x) for x in np.asarray(host["reward_mean"])[0]],
+            }
+            if rate:
+                record["env_steps_per_s"] = rate
+            history.append(record)
+            parts = [f"it {done}/{num_iterations}", f"epochs {record['epochs']:.0f}"]
+            if rate:
+                left = (num_iterations - done) * samples * p / rate
+                parts += [f"{rate:,.0f} steps/s", f"left {format_duration(left)}"]
+            else:
+                parts.append(f"first iteration {t_first:.0f} s (compile)")
+            if np.isfinite(success).any():
+                parts.append(
+                    f"train success mean {np.nanmean(success):.2f} "
+                    f"min {np.nanmin(success):.2f} max {np.nanmax(success):.2f}"
+                )
+            print_fn("  ".join(parts))
+            step = done * samples
+            writer.add_scalar("population/train_success_mean", float(np.nanmean(success)), step)
+            for name, s in zip(names, success, strict=True):
+                if np.isfinite(s):
+                    writer.add_scalar(f"train_success/{name}", float(s), step)
+        if is_last or out_of_time or done % interval == 0:
+            store.save(state, done, history)
+        if out_of_time:
+            print_fn(f"time limit of {config.time_limit_s:.0f} s reached after {done} iterations")
+            break
+    writer.close()
+    done = int(np.asarray(state.iteration)[0, 0])
+    results = _evaluate_and_export(trainer, state, members, out, config, done, print_fn)
+    wall = time.time() - t_start
+    steady = [r["env_steps_per_s"] for r in history if "env_steps_per_s" in r]
+    summary = PopulationSummary(
+        out_dir=str(out),
+        members=results,
+        iterations=done,
+        epochs=done * samples / PAPER_EPOCH_SAMPLES,
+        env_steps=done * samples * p,
+        wall_time_s=wall,
+        first_iteration_s=t_first,
+        env_steps_per_s=steady[-1] if steady else None,
+        history=history,
+    )
+    atomic_write_json(out / "summary.json", summary.to_json())
+    return summary
+
+
+def _evaluate_and_export(trainer, state, members, out, config, done, print_fn) -> list[dict]:
+    episodes = int(config.eval.episodes)
+    results = []
+    evals = [None] * len(members)
+    if episodes > 0:
+        print_fn(f"evaluating {len(members)} members, {episodes} deterministic episodes each")
+        evaluate = make_population_evaluator(
+            trainer.raw_env, episodes, trainer.episode_length, config.success_key
+        )
+        policies = jax.vmap(networks.policy_params_from)(
+            jax.tree.map(lambda x: x[0], state.params),
+            jax.tree.map(lambda x: x[0], state.normalizer),
+        )
+        evals = evaluate(policies, state.settings.task_index[0], config.seed + 7919 * done)
+    samples = trainer.layout.env_steps_per_iteration
+    for i, m in enumerate(members):
+        metrics = {"iteration": done, "env_steps": done * samples}
+        if evals[i] is not None:
+            metrics["success_rate"] = evals[i]["success_rate"]
+        export_member_policy(
+            state, i, out / "members" / m.name, {**m.meta, "name": m.name, "metrics": metrics}
+        )
+        results.append(
+            {
+                "name": m.name,
+                "seed": m.init.seed,
+                "task_index": m.init.task_index,
+                "eval": evals[i],
+                "policy": str(out / "members" / m.name),
+                **m.meta,
+            }
+        )
+    return results
+
+
+class _NullWriter:
+    def add_scalar(self, *args, **kwargs):
+        pass
+
+    def close(self):
+        pass
+
+
+def _tensorboard(path: Path):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        return _NullWriter()
+    return SummaryWriter(str(path))

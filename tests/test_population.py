@@ -1,0 +1,201 @@
+"""Populations: members are independent (a member equals the same seed trained alone, whatever the
+others do), per-member SIL and sparse reward, and a killed population resumes exactly."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
+from srsa_jax.agents import checkpoint, point_mass, population
+from srsa_jax.agents import trainer as trainer_lib
+from srsa_jax.agents.config import default_config
+from srsa_jax.agents.trainer import MemberInit, Trainer
+from srsa_jax.config import apply_overrides
+
+SMALL = [
+    "num_envs=16",
+    "ppo.horizon=8",
+    "ppo.sequence_length=4",
+    "ppo.minibatch_size=32",
+    "ppo.num_epochs=2",
+    "ppo.learning_rate=1e-3",
+    "sil.batch_size=32",
+    "sil.capacity=256",
+    "network.lstm_size=16",
+    "network.actor_hidden_sizes=(32,)",
+    "network.critic_hidden_sizes=(32,)",
+]
+ITERATIONS = 3
+
+
+def small_config(*extra):
+    return apply_overrides(default_config(), SMALL + list(extra))
+
+
+@pytest.fixture(scope="module")
+def env():
+    cfg = point_mass.default_config()
+    cfg.num_tasks = 3
+    cfg.episode_length = 8
+    return point_mass.PointMass(cfg)
+
+
+def run(trainer, state, iterations=ITERATIONS):
+    for _ in range(iterations):
+        state, metrics = trainer.iteration(state)
+    return state, metrics
+
+
+def leaves(tree, index):
+    return jax.tree.leaves(trainer_lib.member(tree, index))
+
+
+def assert_close(a, b):
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def solo(env):
+    trainer = Trainer(env, small_config())
+    state, _ = run(trainer, trainer.init_population([MemberInit(seed=0, task_index=0)]))
+    return state
+
+
+@pytest.fixture(scope="module")
+def trio(env):
+    return Trainer(env, small_config(), members=3)
+
+
+def test_member_equals_the_same_seed_alone(trio, solo):
+    members = [MemberInit(0, 0), MemberInit(1, 1), MemberInit(2, 2)]
+    state, metrics = run(trio, trio.init_population(members))
+    assert_close(leaves(state.params, 0), leaves(solo.params, 0))
+    assert_close(leaves(state.normalizer, 0), leaves(solo.normalizer, 0))
+    # the others learned something else
+    assert not np.allclose(leaves(state.params, 1)[0], leaves(state.params, 0)[0])
+    assert np.asarray(metrics["episodes"]).shape == (1, 3)
+
+
+def test_other_members_task_seed_and_init_leave_member_zero_alone(trio, solo):
+    other = trio.init_params(jax.random.PRNGKey(99))
+    members = [MemberInit(0, 0), MemberInit(7, 2, params=other), MemberInit(5, 0, sil=False)]
+    state, _ = run(trio, trio.init_population(members))
+    assert_close(leaves(state.params, 0), leaves(solo.params, 0))
+
+
+def test_member_without_sil_equals_a_run_without_sil(env, trio):
+    alone = Trainer(env, small_config("sil.enabled=False"))
+    ref, _ = run(alone, alone.init_population([MemberInit(seed=3, task_index=1)]))
+    members = [MemberInit(0, 0), MemberInit(3, 1, sil=False), MemberInit(2, 2)]
+    state, _ = run(trio, trio.init_population(members))
+    assert_close(leaves(state.params, 1), leaves(ref.params, 0))
+
+
+def test_sparse_member_is_paid_once_per_success():
+    cfg = point_mass.default_config()
+    cfg.episode_length, cfg.goal_radius = 8, 0.8  # a random policy succeeds often
+    trio = Trainer(point_mass.PointMass(cfg), small_config(), members=3)
+    members = [MemberInit(0, 0, sparse_reward=True), MemberInit(1, 0), MemberInit(2, 0)]
+    state = trio.init_population(members)
+    step = jax.pmap(trio._rollout, axis_name=trainer_lib.DEVICE_AXIS)
+    keys = jax.vmap(lambda k: jax.random.split(k, 3)[0])(state.rng[0])[None]
+    _, rollout = step(state, keys)
+    rewards = np.asarray(rollout.rewards[0])  # [P, T, E]
+    success = np.asarray(rollout.success[0])
+    assert set(np.unique(rewards[0])) <= {0.0, 1.0}
+    # one episode per env in the horizon: the return is the episode's success
+    np.testing.assert_array_equal(rewards[0].sum(axis=0), success[0, -1])
+    assert success[0, -1].sum() > 0, "no random-policy success to test against"
+    assert not set(np.unique(rewards[1])) <= {0.0, 1.0}  # dense members keep the env's reward
+
+
+def test_train_population_exports_loadable_members(env, tmp_path):
+    config = small_config(
+        f"total_env_steps={2 * 16 * 8}", "eval.episodes=16", "checkpoint.interval=1"
+    )
+    members = [
+        population.MemberSpec("a", MemberInit(0, 0), {"task_id": "t0"}),
+        population.MemberSpec("b", MemberInit(1, 2), {"task_id": "t2"}),
+    ]
+    summary = population.train_population(env, config, members, tmp_path, print_fn=lambda *_: 0)
+    assert summary.iterations == 2 and len(summary.members) == 2
+    for m in summary.members:
+        assert 0 <= m["eval"]["success_rate"] <= 1 and m["eval"]["episodes"] == 16
+        bundle = checkpoint.load_agent_bundle(m["policy"])
+        assert bundle.meta["task_id"] == m["task_id"]
+    assert json.loads((tmp_path / "summary.json").read_text())["epochs"] == 2 * 16 * 8 / 8192
+
+
+KILL_SCRIPT = """
+import sys, time
+import srsa_jax
+from srsa_jax.agents import point_mass, population
+from srsa_jax.agents.config import default_config
+from srsa_jax.agents.trainer import MemberInit
+from srsa_jax.config import apply_overrides
+
+cfg = point_mass.default_config(); cfg.num_tasks = 3; cfg.episode_length = 8
+env = point_mass.PointMass(cfg)
+config = apply_overrides(default_config(), {small} + ["total_env_steps={steps}",
+    "eval.episodes=0", "checkpoint.interval=1", "checkpoint.keep=2", "log_interval=1"])
+members = [population.MemberSpec("a", MemberInit(0, 0)),
+           population.MemberSpec("b", MemberInit(1, 1))]
+
+def slow_print(*args):
+    print(*args, flush=True)
+    time.sleep(float(sys.argv[2]))
+
+population.train_population(env, config, members, sys.argv[1], print_fn=slow_print)
+"""
+
+
+def test_killed_population_resumes_with_nothing_lost(tmp_path):
+    steps = 5 * 16 * 8
+    script = tmp_path / "run.py"
+    script.write_text(KILL_SCRIPT.format(small=SMALL, steps=steps))
+    env_vars = {**os.environ, "PYTHONPATH": os.getcwd()}
+    killed, whole = tmp_path / "killed", tmp_path / "whole"
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(killed), "1.5"],
+        env=env_vars,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    for line in proc.stdout:
+        if line.startswith("it 3/"):
+            break
+    time.sleep(0.5)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (killed / "population").is_dir()
+    assert not (killed / "summary.json").exists()
+    resumed = subprocess.run(
+        [sys.executable, str(script), str(killed), "0"],
+        env=env_vars,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert "resumed the population at iteration" in resumed.stdout
+    subprocess.run(
+        [sys.executable, str(script), str(whole), "0"],
+        env=env_vars,
+        check=True,
+        capture_output=True,
+    )
+    for name in ("a", "b"):
+        got = checkpoint.load_agent_bundle(killed / "members" / name)
+        want = checkpoint.load_agent_bundle(whole / "members" / name)
+        assert_close(jax.tree.leaves(got.params), jax.tree.leaves(want.params))
+    summary = json.loads((killed / "summary.json").read_text())
+    assert summary["iterations"] == 5
+    iterations = [r["iteration"] for r in summary["history"]]
+    assert iterations == sorted(set(iterations)), "an iteration was counted twice"
