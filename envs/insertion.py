@@ -44,7 +44,7 @@ from flax import struct
 from mujoco import mjx
 
 from envs import controller as ctl
-from envs import panda, scene, solver
+from envs import panda, rewards, scene, solver
 from srsa_jax.errors import SrsaError
 from srsa_jax.tasks.base import Task
 
@@ -108,7 +108,8 @@ def default_config() -> ml_collections.ConfigDict:
     cfg.null_kd = 6.32
     cfg.grip_squeeze = 0.002  # m inside the grasp width: about 15 N a finger at kp 7500
 
-    cfg.reward_mode = "dense"  # dense | sparse
+    # keypoint ("dense" is its old name) | automate | sparse (envs/rewards.py)
+    cfg.reward_mode = "keypoint"
     cfg.reward_scales = ml_collections.ConfigDict(
         dict(
             keypoint_baseline=1.0,  # squash (a, b) = (5, 4)
@@ -119,6 +120,8 @@ def default_config() -> ml_collections.ConfigDict:
         )
     )
     cfg.surface_length = 0.02  # m
+    cfg.reward_automate = rewards.default_automate_config()
+    cfg.curriculum = rewards.default_curriculum_config()
     cfg.num_keypoints = 4
     cfg.num_surface_points = 32
 
@@ -171,6 +174,14 @@ class TaskData(struct.PyTreeNode):
     # reaches below the socket frame's base (AutoMate 00471's plug, 3.1 mm), which would then
     # rest on the table short of full insertion.
     socket_lift: jax.Array
+    # AutoMate reward ("automate" mode; one-element placeholders otherwise): the plug's SDF
+    # grid in the plug frame, its surface samples, and reversed demo fingertip paths relative
+    # to the goal in the socket frame.
+    sdf_grid: jax.Array  # (T, R, R, R)
+    sdf_origin: jax.Array  # (T, 3)
+    sdf_spacing: jax.Array  # (T, 3)
+    sdf_points: jax.Array  # (T, N, 3) plug frame
+    demo_paths: jax.Array  # (T, D, L, 3)
 
 
 def _quat_np(q):
@@ -194,6 +205,42 @@ def _grasp_half_width(task: Task) -> float:
     return float(np.abs(sel[:, 1]).max())
 
 
+def _automate_arrays(task: Task, config) -> dict:
+    """The SDF grid, SDF samples and demo paths of the "automate" reward (placeholders in the
+    other modes)."""
+    ac = config.reward_automate
+    if rewards.canonical_mode(config.reward_mode) != "automate":
+        return dict(
+            sdf_grid=np.zeros((2, 2, 2), np.float32),
+            sdf_origin=np.zeros(3, np.float32),
+            sdf_spacing=np.ones(3, np.float32),
+            sdf_points=np.zeros((1, 3), np.float32),
+            demo_paths=np.zeros((1, 2, 3), np.float32),
+        )
+    grid, origin, spacing = rewards.sdf_grid(
+        task.plug_mesh, task.plug_pieces, ac.sdf_resolution, ac.sdf_margin
+    )
+    points, _ = _sample_surface(task.plug_mesh, ac.sdf_points, np.random.default_rng(1))
+    if ac.demo_dir:
+        from envs import disassembly
+
+        data = disassembly.load_disassembly(f"{ac.demo_dir}/{task.id}.npz")
+        demos = rewards.recorded_demo_paths(data, ac.num_demos)
+    else:
+        from envs import disassembly
+
+        demos = rewards.planned_demo_paths(
+            task.insertion_depth, ac.num_demos, ac.demo_seed, disassembly.default_config()
+        )
+    return dict(
+        sdf_grid=grid,
+        sdf_origin=origin,
+        sdf_spacing=spacing,
+        sdf_points=points.astype(np.float32),
+        demo_paths=demos.astype(np.float32),
+    )
+
+
 def _task_arrays(task: Task, config) -> dict:
     verts = np.concatenate(task.plug_pieces, axis=0)
     lo, hi = verts.min(axis=0), verts.max(axis=0)
@@ -212,6 +259,7 @@ def _task_arrays(task: Task, config) -> dict:
         keypoints=keypoints.astype(np.float32),
         surface_points=points.astype(np.float32),
         socket_lift=np.float32(max(0.0, -lowest)),
+        **_automate_arrays(task, config),
     )
 
 
@@ -417,8 +465,10 @@ class InsertionEnv(Env):
         self._config = config = config if config is not None else default_config()
         if config.impl != "jax":
             raise SrsaError(f"impl={config.impl!r} is not supported here; use impl='jax'")
-        if config.reward_mode not in ("dense", "sparse"):
-            raise SrsaError(f"reward_mode={config.reward_mode!r}; use 'dense' or 'sparse'")
+        try:
+            self.reward_mode = rewards.canonical_mode(config.reward_mode)
+        except ValueError as err:
+            raise SrsaError(str(err)) from err
         self.tasks = tuple(tasks)
         self.task_ids = tuple(t.id for t in tasks)
         self.layout = scene.layout_for(self.tasks)
@@ -454,6 +504,13 @@ class InsertionEnv(Env):
                 scene.erode_socket(mjx.put_model(mm, impl=config.impl), socket_geoms, depths)
                 for mm, depths in zip(self.mj_models, self.socket_erosion, strict=True)
             ]
+        )
+        num_geoms = m.ngeom
+        self.is_plug_geom = (
+            jnp.zeros(num_geoms, bool).at[jnp.array(self.index.plug_geoms)].set(True)
+        )
+        self.is_socket_geom = (
+            jnp.zeros(num_geoms, bool).at[jnp.array(self.index.socket_geoms)].set(True)
         )
         arrays = [_task_arrays(t, config) for t in self.tasks]
         self.task_data = TaskData(
@@ -499,9 +556,17 @@ class InsertionEnv(Env):
         task_index = jax.random.randint(task_rng, (), 0, self.num_tasks)
         return self.reset_task(rng, task_index)
 
-    def reset_task(self, rng: jax.Array, task_index: jax.Array) -> State:
-        """A fresh episode of task `task_index` (an int index into `task_ids`)."""
+    def reset_task(
+        self, rng: jax.Array, task_index: jax.Array, curriculum_band: jax.Array | None = None
+    ) -> State:
+        """A fresh episode of task `task_index` (an int index into `task_ids`); with
+        config.curriculum.enabled the plug starts in `curriculum_band` (2,) (None: the config's
+        initial band), which info["curriculum_band"] carries on."""
         cfg = self._config.reset
+        curriculum = self._config.curriculum
+        band = jnp.asarray(
+            curriculum.band if curriculum_band is None else curriculum_band, jnp.float32
+        )
         task_index = jnp.asarray(task_index, dtype=jnp.int32)
         m = self.bank.model(task_index)
         td = jax.tree.map(lambda x: x[task_index], self.task_data)
@@ -530,6 +595,13 @@ class InsertionEnv(Env):
         lateral = jax.random.uniform(
             lateral_rng, (2,), minval=-cfg.lateral_noise, maxval=cfg.lateral_noise
         ) * (1.0 if inserted == 0.0 else 0.0)
+        if curriculum.enabled:
+            rise = rewards.curriculum_start_height(
+                jax.random.fold_in(height_rng, 1), band, td.insertion_depth, curriculum.freespace
+            )
+            lateral = jax.random.uniform(
+                lateral_rng, (2,), minval=-cfg.lateral_noise, maxval=cfg.lateral_noise
+            ) * (rise >= td.insertion_depth)
         plug_in_socket = jnp.array([lateral[0], lateral[1], rise])
         plug_pos = socket_pos + ctl.quat_rotate(socket_quat, plug_in_socket)
         plug_quat = socket_quat
@@ -573,9 +645,16 @@ class InsertionEnv(Env):
             "goal_quat": goal_quat,
             "truncation": jnp.float32(0.0),
             "rng": rng,
+            "curriculum_band": band,
         }
+        if self.reward_mode == "automate":
+            tip = self._tip_in_goal_frame(d, info)
+            window = jnp.tile(tip[None], (self._config.reward_automate.window, 1))
+            info["fingertip_window"] = window
         success, terms, extras = self._evaluate(d, info, td)
         metrics = {k: jnp.float32(0.0) for k in terms}
+        if self.reward_mode == "automate":
+            metrics.update({k: jnp.float32(0.0) for k in ("sdf", "imitation", "interpenetration")})
         metrics.update({k: v for k, v in extras.items()})
         metrics["success"] = jnp.float32(0.0)
         obs = self._observe(d, info)
@@ -617,17 +696,21 @@ class InsertionEnv(Env):
         step = info["step"] + 1
         at_limit = (step >= cfg.episode_length).astype(jnp.float32)
         done = at_limit if cfg.done_at_time_limit else jnp.zeros_like(at_limit)
-        if cfg.reward_mode == "dense":
+        if self.reward_mode == "keypoint":
             terms = dict(terms, success=success)
             scaled = {k: v * cfg.reward_scales[k] for k, v in terms.items()}
-            reward = sum(scaled.values())
+        elif self.reward_mode == "automate":
+            info, terms, scaled = self._automate_reward(d, info, td, success, at_limit)
         else:
-            scaled = {"success": success * cfg.reward_scales.success}
-            reward = scaled["success"]
+            once = rewards.first_success(success, info["success"])
+            scaled = {"success": once * cfg.reward_scales.success}
+        reward = sum(scaled.values())
         info = dict(info, step=step, success=success, truncation=done)
         metrics = dict(state.metrics)
         for k in terms:
             metrics[k] = scaled.get(k, jnp.float32(0.0))
+        if self.reward_mode == "automate":
+            metrics["interpenetration"] = terms["interpenetration"]
         metrics.update(extras)
         metrics["success"] = success
         return state.replace(
@@ -649,7 +732,7 @@ class InsertionEnv(Env):
         socket_quat = d.mocap_quat[self.index.socket_mocap]
         goal_pos, goal_quat = ctl.pose_mul(socket_pos, socket_quat, td.grasp_pos, td.grasp_quat)
         finished = info["step"] >= self._config.episode_length
-        return dict(
+        info = dict(
             info,
             step=jnp.where(finished, 0, info["step"]),
             success=jnp.where(finished, 0.0, info["success"]),
@@ -658,6 +741,12 @@ class InsertionEnv(Env):
             goal_pos=goal_pos,
             goal_quat=goal_quat,
         )
+        if "fingertip_window" in info:
+            fresh = jnp.broadcast_to(
+                self._tip_in_goal_frame(d, info), info["fingertip_window"].shape
+            )
+            info["fingertip_window"] = jnp.where(finished, fresh, info["fingertip_window"])
+        return info
 
     def _ctrl_fn(self, target_pos, target_quat, grasp_half_width):
         idx, gains = self.index.robot, self.gains
@@ -687,6 +776,48 @@ class InsertionEnv(Env):
         q0 = jnp.asarray(panda.NOMINAL_QPOS, dtype=jnp.float32)
         q, _ = jax.lax.scan(body, q0, None, length=cfg.ik_iterations)
         return q
+
+    def _tip_in_goal_frame(self, d, info) -> jax.Array:
+        """Fingertip position relative to the goal fingertip, socket axes; (3,)."""
+        ft_pos, _ = ctl.fingertip_pose(d, self.index.robot)
+        return ctl.quat_rotate(ctl.quat_conj(info["socket_quat"]), ft_pos - info["goal_pos"])
+
+    def _automate_reward(self, d, info, td, success, at_limit):
+        """AutoMate's reward terms (envs/rewards.py): info with the fingertip window moved on,
+        unscaled terms and scaled terms."""
+        ac = self._config.reward_automate
+        plug_pos, plug_quat = self.plug_pose(d)
+        # The plug's samples at its pose, in the frame of the plug placed at the goal (the
+        # socket frame: the assembled plug pose is the identity there).
+        world = plug_pos + ctl.quat_rotate(plug_quat[None], td.sdf_points)
+        s_quat = info["socket_quat"]
+        local = ctl.quat_rotate(ctl.quat_conj(s_quat)[None], world - info["socket_pos"])
+        sdf = rewards.sdf_reward(
+            rewards.interpolate_sdf(td.sdf_grid, td.sdf_origin, td.sdf_spacing, local),
+            ac.sdf_epsilon,
+        )
+        tip = self._tip_in_goal_frame(d, info)
+        window = rewards.push_window(info["fingertip_window"], tip)
+        imitation = rewards.imitation_reward(window, td.demo_paths, ac.gamma)
+        contact = d._impl.contact
+        penetration = rewards.contact_penetration(
+            contact.dist,
+            contact.includemargin,
+            contact.geom,
+            self.is_plug_geom,
+            self.is_socket_geom,
+        )
+        scale = rewards.interpenetration_scale(penetration, ac.interpen_threshold)
+        if ac.envelope_tolerance > 0:
+            scale = scale * rewards.envelope_mask(td.demo_paths, tip, ac.envelope_tolerance)
+        scale = scale * rewards.curriculum_reward_scale(info["curriculum_band"])
+        terms = {"sdf": sdf, "imitation": imitation, "interpenetration": penetration}
+        scaled = {
+            "sdf": ac.sdf_scale * sdf * scale,
+            "imitation": ac.imitation_scale * imitation * scale,
+            "success": rewards.success_bonus(success, at_limit, ac.success_bonus),
+        }
+        return dict(info, fingertip_window=window), terms, scaled
 
     def plug_pose(self, d: mjx.Data) -> tuple[jax.Array, jax.Array]:
         b = self.index.plug_body
