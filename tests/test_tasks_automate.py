@@ -61,6 +61,58 @@ def test_insertion_depth_and_clearance_of_peg_in_walls():
     assert automate.estimate_clearance(peg, socket, depth) == pytest.approx(0.0005, abs=5e-5)
 
 
+def pin_between_plates():
+    """A 6 mm square pin through a 3 mm base (0.25 mm clearance) between two 25 mm tall plates
+    7 mm from its sides (AutoMate 00133's layout)."""
+    h, c = 0.003, 0.00025
+    pin = box([-h, -h, 0.0], [h, h, 0.040])
+    hole = h + c
+    socket = trimesh.util.concatenate(
+        [
+            box([-0.015, -0.015, 0.0], [-hole, 0.015, 0.003]),
+            box([hole, -0.015, 0.0], [0.015, 0.015, 0.003]),
+            box([-hole, -0.015, 0.0], [hole, -hole, 0.003]),
+            box([-hole, hole, 0.0], [hole, 0.015, 0.003]),
+            box([-0.012, -0.008, 0.003], [-0.010, 0.008, 0.025]),
+            box([0.010, -0.008, 0.003], [0.012, 0.008, 0.025]),
+        ]
+    )
+    return pin, socket
+
+
+def cap_over_post():
+    """A cap (roof at 20.5 mm, skirt down to 5 mm, 3 mm from the post) over a 20 mm post."""
+    post = box([-0.003, -0.003, 0.0], [0.003, 0.003, 0.020])
+    cap = trimesh.util.concatenate(
+        [
+            box([-0.008, -0.008, 0.0205], [0.008, 0.008, 0.023]),
+            box([-0.008, -0.008, 0.005], [-0.006, 0.008, 0.0205]),
+            box([0.006, -0.008, 0.005], [0.008, 0.008, 0.0205]),
+            box([-0.006, -0.008, 0.005], [0.006, -0.006, 0.0205]),
+            box([-0.006, 0.006, 0.005], [0.006, 0.008, 0.0205]),
+        ]
+    )
+    return cap, post
+
+
+@pytest.mark.parametrize(
+    ("parts", "within_radius", "expected"),
+    [(pin_between_plates, 0.003, 0.025), (cap_over_post, 0.0, 0.015)],
+)
+def test_insertion_depth_clears_socket_parts_beyond_the_lateral_radius(
+    parts, within_radius, expected
+):
+    # The rule "above all socket material within 2 mm" alone frees the pin once it leaves the
+    # base (the plates are 7 mm away) and the cap at once (the post is 3 mm inside the skirt);
+    # the plug has left the socket only when no cross-section overlaps the socket's hull.
+    plug, socket = parts()
+    assert automate._lateral_lift(plug, socket, 2e-3, 2.5e-4) == pytest.approx(
+        within_radius, abs=3e-4
+    )
+    depth = automate.insertion_depth_from_meshes(plug, socket)
+    assert depth == pytest.approx(expected, abs=5e-4)
+
+
 def test_fingertip_is_offset_along_hand_z():
     # Hand turned 180 deg about x (z down), 0.13 m above the plug origin: fingertip 0.1034 below.
     hand = np.array([0.001, -0.002, 0.13, 0.0, 1.0, 0.0, 0.0])

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 from scipy import ndimage
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_save_npz, atomic_write_json
@@ -27,7 +27,8 @@ from srsa_jax.tasks.meshio import content_hash, mesh_from_obj_bytes, read_mesh_b
 from srsa_jax.tasks.overlap import insertion_overlap_details
 
 # Bump when anything below changes what a task contains: it is part of the cache key.
-AUTOMATE_VERSION = "5"  # 5: carved pieces (srsa_jax.tasks.carve)
+# 5: carved pieces (srsa_jax.tasks.carve); 6: depth also clears the socket's cross-section hulls
+AUTOMATE_VERSION = "6"
 FINGERTIP_OFFSET = 0.1034  # m along the hand's local z, hand frame to fingertip-centre frame
 MAX_PLUG_PIECES = 8
 MAX_SOCKET_PIECES = 16  # from coacd; carving may split up to MAX_OPENED_SOCKET_PIECES
@@ -154,13 +155,25 @@ def insertion_depth_from_meshes(
     socket: trimesh.Trimesh,
     lateral_radius: float = 2e-3,
     cell: float = 2.5e-4,
+    slab: float = 5e-4,
 ) -> float:
     """How far (m) the plug must rise along +z from its assembled pose until it is free.
 
-    Free: every plug point is above all socket material within `lateral_radius` of it in xy, so
-    the plug can also move that far sideways. On an xy grid of `cell`: the socket's top height
-    dilated by the radius, minus the plug's lowest height; the largest difference over cells.
+    Free: every plug point is above all socket material within `lateral_radius` of it in xy
+    (so the plug can also move that far sideways), and at every height the plug's cross-section
+    lies outside the convex hull of the socket's cross-section (`cross_section_lift`). The first
+    alone misses socket parts farther than the radius that the plug sits between or around.
     """
+    return max(
+        _lateral_lift(plug, socket, lateral_radius, cell),
+        cross_section_lift(plug, socket, slab),
+    )
+
+
+def _lateral_lift(plug, socket, lateral_radius: float, cell: float) -> float:
+    """Lift after which every plug point is above all socket material within `lateral_radius`
+    of it in xy: on an xy grid of `cell`, the socket's top height dilated by the radius minus
+    the plug's lowest height, the largest difference over cells."""
     plug_pts, _ = surface_points(plug, cell, seed=0)
     socket_pts, _ = surface_points(socket, cell, seed=1)
     lo = np.minimum(plug_pts.min(0), socket_pts.min(0))[:2] - 2 * lateral_radius
@@ -185,6 +198,66 @@ def insertion_depth_from_meshes(
     if not both.any():
         return 0.0
     return max(0.0, float((dilated[both] - plug_bottom[both]).max()))
+
+
+def _slab_hulls(points: np.ndarray, z0: float, slab: float, count: int) -> tuple[list, list]:
+    """Per horizontal slab of thickness `slab` from z0: the xy convex hull (H, 2) of the points
+    in it (None where fewer than three points or a degenerate hull), and their z range."""
+    index = np.floor((points[:, 2] - z0) / slab).astype(np.int64)
+    hulls, ranges = [], []
+    for k in range(count):
+        inside = points[index == k]
+        ranges.append((inside[:, 2].min(), inside[:, 2].max()) if len(inside) else None)
+        try:
+            hulls.append(
+                inside[ConvexHull(inside[:, :2]).vertices, :2] if len(inside) >= 3 else None
+            )
+        except QhullError:
+            hulls.append(None)
+    return hulls, ranges
+
+
+def _hulls_overlap(a: np.ndarray, b: np.ndarray, tolerance: float) -> bool:
+    """Whether two convex polygons (H, 2) overlap by more than `tolerance` along every edge
+    normal of either (separating axis test)."""
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.stack([-edges[:, 1], edges[:, 0]], axis=1)
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-15
+        pa, pb = a @ normals.T, b @ normals.T
+        if np.any((pa.max(0) < pb.min(0) + tolerance) | (pb.max(0) < pa.min(0) + tolerance)):
+            return False
+    return True
+
+
+def cross_section_lift(
+    plug: trimesh.Trimesh, socket: trimesh.Trimesh, slab: float = 5e-4, tolerance: float = 1e-4
+) -> float:
+    """Lift (m, to within `slab`) above which, at every height, the convex hull of the
+    plug's cross-section no longer overlaps that of the socket's: the plug has left the
+    socket's footprint, holes and gaps between its parts included (a pin between two tall
+    plates, a cap over a post). Cross-sections are slabs of surface samples."""
+    plug_pts, _ = surface_points(plug, 3e-4, seed=2, max_points=400_000)
+    socket_pts, _ = surface_points(socket, 3e-4, seed=3, max_points=400_000)
+    z0 = min(plug_pts[:, 2].min(), socket_pts[:, 2].min())
+    top = max(plug_pts[:, 2].max(), socket_pts[:, 2].max())
+    count = int(np.ceil((top - z0) / slab)) + 1
+    plug_hulls, plug_z = _slab_hulls(plug_pts, z0, slab, count)
+    socket_hulls, socket_z = _slab_hulls(socket_pts, z0, slab, count)
+    # From the largest lift down: the first at which some plug slab meets the socket slab it
+    # is lifted into decides (every larger lift was clear); the lift that clears such a pair
+    # is the socket slab's top minus the plug slab's bottom.
+    for shift in range(count - 1, -1, -1):
+        lifts = [
+            socket_z[k + shift][1] - plug_z[k][0]
+            for k in range(count - shift)
+            if plug_hulls[k] is not None
+            and socket_hulls[k + shift] is not None
+            and _hulls_overlap(plug_hulls[k], socket_hulls[k + shift], tolerance)
+        ]
+        if lifts:
+            return max(0.0, float(max(lifts)))
+    return 0.0
 
 
 def estimate_clearance(
