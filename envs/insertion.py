@@ -550,11 +550,11 @@ class InsertionEnv(Env):
     def dt(self) -> float:
         return self.n_substeps * float(self._config.sim_dt)
 
-    def reset(self, rng: jax.Array) -> State:
-        """A fresh episode of a task drawn uniformly among the env's tasks."""
+    def reset(self, rng: jax.Array, curriculum_band: jax.Array | None = None) -> State:
+        """A fresh episode of a task drawn uniformly among the env's tasks (`reset_task`)."""
         rng, task_rng = jax.random.split(rng)
         task_index = jax.random.randint(task_rng, (), 0, self.num_tasks)
-        return self.reset_task(rng, task_index)
+        return self.reset_task(rng, task_index, curriculum_band)
 
     def reset_task(
         self, rng: jax.Array, task_index: jax.Array, curriculum_band: jax.Array | None = None

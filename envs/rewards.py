@@ -54,8 +54,9 @@ def default_automate_config() -> ml_collections.ConfigDict:
             # disassembly plan's waypoint paths (envs/disassembly.py) stand in.
             demo_dir="",
             demo_seed=0,
-            # m around the demos' xy spread at the nearest demo step; <= 0: no mask.
-            envelope_tolerance=0.01,
+            # m around the demos' xy spread at the nearest demo step (the reset's lateral
+            # noise is 1 cm a side, so a fresh start stays inside); <= 0: no mask.
+            envelope_tolerance=0.02,
             interpen_threshold=0.001,  # m: deeper than this, the dense terms pay nothing
         )
     )

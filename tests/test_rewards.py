@@ -275,6 +275,7 @@ def test_automate_reward_and_curriculum_in_the_env():
     config.reward_automate.sdf_points = 200
     config.reward_automate.num_demos = 4
     config.curriculum.enabled = True
+    config.reset.lateral_noise = 0.0  # the lifted start straight above, inside the demos' band
     env = insertion.make_env([EASY_TASK_ID], config)
     reset = jax.jit(jax.vmap(env.reset_task))
     step = jax.jit(jax.vmap(env.step))
@@ -292,8 +293,9 @@ def test_automate_reward_and_curriculum_in_the_env():
     sdf = np.asarray(state.metrics["sdf"])
     assert np.all(np.isfinite(np.asarray(state.reward)))
     # Assembled: the plug's samples lie on the goal plug's surface, so its SDF term is the
-    # largest; the lifted plug's is lower. Both scaled by the curriculum's 1 + lo.
-    assert sdf[0] > sdf[1] > 0.0
+    # largest; the lifted plug's is lower. The curriculum scales them by 1 + lo (1 and 2).
+    assert sdf[0] > sdf[1] / 2.0 > 0.0
+    assert sdf[0] > 10.0 * -np.log(0.5e-3 + config.reward_automate.sdf_epsilon)
     assert (
         np.asarray(state.metrics["interpenetration"]).max()
         < config.reward_automate.interpen_threshold
