@@ -221,14 +221,12 @@ def _automate_arrays(task: Task, config) -> dict:
         task.plug_mesh, task.plug_pieces, ac.sdf_resolution, ac.sdf_margin
     )
     points, _ = _sample_surface(task.plug_mesh, ac.sdf_points, np.random.default_rng(1))
-    if ac.demo_dir:
-        from envs import disassembly
+    from envs import disassembly  # it imports this module
 
+    if ac.demo_dir:
         data = disassembly.load_disassembly(f"{ac.demo_dir}/{task.id}.npz")
         demos = rewards.recorded_demo_paths(data, ac.num_demos)
     else:
-        from envs import disassembly
-
         demos = rewards.planned_demo_paths(
             task.insertion_depth, ac.num_demos, ac.demo_seed, disassembly.default_config()
         )

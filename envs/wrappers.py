@@ -47,8 +47,9 @@ class RandomizedAutoReset(Wrapper):
         def fresh(stepped):
             keys = jax.vmap(lambda k: jax.random.split(k)[1])(stepped.info["rng"])
             # Each env keeps its curriculum band (set by the trainer between iterations).
-            band = stepped.info["curriculum_band"]
-            new = self._reset_batch(keys, stepped.info["task_index"], band)
+            band = stepped.info.get("curriculum_band")
+            extra = () if band is None else (band,)
+            new = self._reset_batch(keys, stepped.info["task_index"], *extra)
             info = dict(new.info, truncation=stepped.info["truncation"], final_obs=stepped.obs)
             return stepped.replace(pipeline_state=new.pipeline_state, obs=new.obs, info=info)
 

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
+from brax.envs.base import Env, State
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
 from envs import rewards, soft_dtw
@@ -260,6 +261,58 @@ def test_curriculum_start_height_is_uniform_in_the_scaled_band():
     h = jax.vmap(lambda k: rewards.curriculum_start_height(k, band, 0.02, 0.01))(keys)
     assert float(h.min()) >= 0.015 and float(h.max()) <= 0.03
     assert float(h.mean()) == pytest.approx(0.0225, abs=5e-4)
+
+
+class _BandEnv(Env):
+    """A tiny brax Env (no physics) whose reset records the curriculum band it was given."""
+
+    episode_length = 2
+    num_tasks = 1
+
+    def reset_task(self, rng, task_index, curriculum_band=None):
+        band = jnp.zeros(2) if curriculum_band is None else jnp.asarray(curriculum_band)
+        info = {
+            "task_index": task_index,
+            "step": jnp.int32(0),
+            "rng": rng,
+            "truncation": 0.0,
+            "curriculum_band": band,
+        }
+        return State(None, jnp.zeros(2), jnp.float32(0), jnp.float32(0), {}, info)
+
+    def reset(self, rng):
+        return self.reset_task(rng, 0)
+
+    def step(self, state, action):
+        step = state.info["step"] + 1
+        done = (step >= self.episode_length).astype(jnp.float32)
+        return state.replace(done=done, info=dict(state.info, step=step, truncation=done))
+
+    @property
+    def observation_size(self):
+        return 2
+
+    @property
+    def action_size(self):
+        return 2
+
+    @property
+    def backend(self):
+        return "none"
+
+
+def test_randomized_auto_reset_keeps_each_envs_curriculum_band():
+    from envs import wrappers
+
+    env = wrappers.RandomizedAutoReset(_BandEnv(), num_envs=3)
+    state = env.reset(jax.random.PRNGKey(0))
+    bands = jnp.array([[0.1, 1.0], [0.5, 1.0], [0.9, 1.0]])
+    state.info["curriculum_band"] = bands  # what the trainer does between iterations
+    step = jax.jit(env.step)
+    for _ in range(2):
+        state = step(state, jnp.zeros((3, 2)))
+    assert np.asarray(state.done).all() and np.all(np.asarray(state.info["step"]) == 0)
+    np.testing.assert_array_equal(state.info["curriculum_band"], bands)
 
 
 # ----------------------------------------------------------------------------- env
