@@ -5,6 +5,9 @@ The recursion R[i, j] = C[i, j] + softmin_gamma(R[i-1, j-1], R[i-1, j], R[i, j-1
 diagonal), and every prefix of the second sequence is read off the last row, so a reference
 segment of variable length costs one fixed-shape program. softmin_gamma(a) = -gamma log sum
 exp(-a / gamma); gamma -> 0 gives classic DTW.
+
+Not ott-jax's: it brings jaxopt, lineax and equinox (wheels to carry to the GPU machines) and
+scores whole sequences, where the imitation reward needs a segment whose length varies per env.
 """
 
 import jax
