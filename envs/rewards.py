@@ -117,7 +117,8 @@ def interpolate_sdf(
     grid: jax.Array, origin: jax.Array, spacing: jax.Array, points: jax.Array
 ) -> jax.Array:
     """Trilinear SDF at points (N, 3) in the grid's frame -> (N,); grid (R, R, R), origin (3,),
-    spacing (3,). Outside the grid: the value at the nearest grid point plus the distance."""
+    spacing (3,). Outside the grid: the value at the nearest point of its box plus the distance
+    to it."""
     size = jnp.asarray(grid.shape, points.dtype)
     upper = origin + spacing * (size - 1.0)
     inner = jnp.clip(points, origin, upper)
