@@ -188,9 +188,7 @@ def _learner_params(processes: int) -> list:
     state = trainer.init_state(0)
     for _ in range(3):
         state, _ = trainer.iteration(state)
-    return [
-        np.asarray(x).ravel().tolist() for x in jax.tree.leaves(train.member(state.params))
-    ]
+    return [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(train.member(state.params))]
 
 
 @pytest.mark.slow  # three learner processes: 47-73 s on 2 CPU cores (make test-slow)

@@ -48,9 +48,7 @@ def test_point_mass_crosses_success_threshold(tmp_path, evaluator, sil_enabled):
     trainer = train.Trainer(env, config)
     initial = trainer.init_state(config.seed)
     before = evaluator(
-        networks.policy_params_from(
-            train.member(initial.params), train.member(initial.normalizer)
-        ),
+        networks.policy_params_from(train.member(initial.params), train.member(initial.normalizer)),
         seed=123,
     )
     summary = train.train(env, config, tmp_path, trainer=trainer, print_fn=lambda *_: None)
