@@ -77,6 +77,18 @@ def presets() -> dict[str, dict]:
     """Named override sets for `srsa train --preset`."""
     return {
         "gpu": {"num_envs": 4096, "ppo.minibatch_size": 8192, "sil.batch_size": 8192},
+        # AutoMate's rl_games setting behind the paper's epochs: 256 envs x horizon 32 a member,
+        # 16 minibatches of 512 transitions in LSTM sequences of 4, 8 mini-epochs; SIL takes the
+        # same samples an iteration in 16 updates of 512
+        "paper": {
+            "num_envs": 256,
+            "ppo.minibatch_size": 512,
+            "ppo.sequence_length": 4,
+            "sil.batch_size": 512,
+            "sil.num_updates": 16,
+            "sil.capacity": 32768,
+            "eval.episodes": 128,
+        },
         "cpu-smoke": {
             "num_envs": 8,
             "total_env_steps": 8 * 32 * 4,

@@ -503,16 +503,19 @@ class Trainer:
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         critic_norm = networks.sub_normalizer(state.normalizer, CRITIC_OBS_KEY)
 
-        def update(carry, key_sample):
+        # priorities from the critic entering the SIL phase, once for all of its updates
+        values = networks.critic_value(params.critic, critic_norm, buffer.data.obs_priv)
+        priorities = replay.sil_priorities(buffer.data.ret, values, buffer.valid, cfg.alpha)
+        keys = jax.random.split(key_updates, cfg.num_updates)
+        indices, any_positive = jax.vmap(
+            lambda k: replay.sample_proportional(k, priorities, self.layout.sil_batch)
+        )(keys)
+        any_positive = jax.lax.pmin(any_positive[0].astype(jnp.int32), DEVICE_AXIS) > 0
+        active = any_positive & state.settings.sil
+
+        def update(carry, batch_indices):
             params, opt_state = carry
-            values = networks.critic_value(params.critic, critic_norm, buffer.data.obs_priv)
-            priorities = replay.sil_priorities(buffer.data.ret, values, buffer.valid, cfg.alpha)
-            indices, any_positive = replay.sample_proportional(
-                key_sample, priorities, self.layout.sil_batch
-            )
-            any_positive = jax.lax.pmin(any_positive.astype(jnp.int32), DEVICE_AXIS) > 0
-            active = any_positive & state.settings.sil
-            batch = replay.gather(buffer, indices)
+            batch = replay.gather(buffer, batch_indices)
             weights = jnp.ones_like(batch.ret)
             (_, metrics), grads = grad_fn(params, state.normalizer, batch, weights)
             grads = jax.tree.map(lambda g: g * cfg.loss_weight, grads)
@@ -524,8 +527,7 @@ class Trainer:
             metrics["sil_active"] = active.astype(jnp.float32)
             return (params, opt_state), metrics
 
-        keys = jax.random.split(key_updates, cfg.num_updates)
-        (params, opt_state), metrics = jax.lax.scan(update, (params, state.sil_opt_state), keys)
+        (params, opt_state), metrics = jax.lax.scan(update, (params, state.sil_opt_state), indices)
         metrics = jax.tree.map(jnp.mean, metrics)
         metrics["sil_added"] = jax.lax.psum(added, DEVICE_AXIS).astype(jnp.float32)
         metrics["sil_replay_size"] = jax.lax.psum(jnp.sum(buffer.valid), DEVICE_AXIS).astype(
