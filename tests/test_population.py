@@ -199,3 +199,25 @@ def test_killed_population_resumes_with_nothing_lost(tmp_path):
     assert summary["iterations"] == 5
     iterations = [r["iteration"] for r in summary["history"]]
     assert iterations == sorted(set(iterations)), "an iteration was counted twice"
+
+
+def test_library_build_as_population_adds_every_task_once(env, tmp_path):
+    from srsa_jax.library import SkillLibrary
+    from srsa_jax.specialists import build_library_population
+
+    config = small_config(f"total_env_steps={2 * 16 * 8}", "eval.episodes=16")
+    library = SkillLibrary(tmp_path / "lib")
+    ids = ["pm-0", "pm-1", "pm-2"]
+    report = build_library_population(
+        library, ids, env, config, members=2, print_fn=lambda *_: None
+    )
+    assert sorted(report.added) == ids and len(report.populations) == 2
+    assert sorted(library.task_ids()) == ids
+    for task_id in ids:
+        entry = library.get(task_id)
+        assert entry.success == report.success[task_id]
+        assert 0.0 <= report.success[task_id] <= 1.0
+        library.load_policy_params(task_id)
+    assert not list((tmp_path / "lib" / ".work").glob("population-*"))
+    again = build_library_population(library, ids, env, config, print_fn=lambda *_: None)
+    assert again.added == [] and sorted(again.already_present) == ids

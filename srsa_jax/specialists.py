@@ -1,0 +1,135 @@
+"""Specialists for a task set trained as populations and added to the skill library.
+
+The tasks not yet in the library are split into populations of at most `members` tasks; every
+population runs in one compiled program over one env that holds all of them, so later
+populations reuse the first one's compile. Each population trains in
+<library>/.work/population-<key>/ with `train_population`'s atomic checkpoints; a killed build
+resumes there, and a member enters the library (atomic add) only once its population finished,
+with its deterministic own-task success.
+"""
+
+import dataclasses
+import hashlib
+import shutil
+import time
+from collections.abc import Sequence
+
+from ml_collections import ConfigDict
+
+from srsa_jax.agents.population import MemberSpec, train_population
+from srsa_jax.agents.trainer import MemberInit, Trainer
+from srsa_jax.library import SkillLibrary
+from srsa_jax.progress import format_duration
+
+
+@dataclasses.dataclass
+class PopulationBuildReport:
+    added: list[str]
+    already_present: list[str]
+    success: dict[str, float]  # task id -> deterministic own-task success of the new skill
+    epochs: float  # paper epochs per specialist
+    wall_time_s: float
+    populations: list[dict]
+
+
+def population_key(task_ids: Sequence[str], seed: int) -> str:
+    return hashlib.sha1((",".join(task_ids) + f"|{seed}").encode()).hexdigest()[:12]
+
+
+def build_library_population(
+    library: SkillLibrary,
+    task_ids: Sequence[str],
+    env,
+    config: ConfigDict,
+    *,
+    members: int | None = None,
+    seed: int = 0,
+    task_set: str | None = None,
+    env_config: dict | None = None,
+    print_fn=print,
+) -> PopulationBuildReport:
+    """Trains and adds a specialist for every task of `task_ids` not yet in `library`.
+
+    env: one env over exactly `task_ids` in that order (member of task i runs env task i).
+    """
+    library.path.mkdir(parents=True, exist_ok=True)
+    library.cleanup()
+    present = set(library.task_ids())
+    already = [t for t in task_ids if t in present]
+    todo = [(i, t) for i, t in enumerate(task_ids) if t not in present]
+    size = max(1, members or len(todo) or 1)
+    chunks = [todo[k : k + size] for k in range(0, len(todo), size)]
+    added, success, records = [], {}, []
+    started = time.monotonic()
+    trainer = None
+    for number, chunk in enumerate(chunks, 1):
+        ids = [t for _, t in chunk]
+        work = library.path / ".work" / f"population-{population_key(ids, seed)}"
+        print_fn(f"[population {number}/{len(chunks)}] {len(ids)} tasks in {work}")
+        if trainer is None or trainer.members != len(ids):
+            trainer = Trainer(env, config, members=len(ids))
+        specs = [
+            MemberSpec(t, MemberInit(seed=seed + i, task_index=i), {"task_id": t}) for i, t in chunk
+        ]
+        summary = train_population(
+            env,
+            config,
+            specs,
+            work,
+            resume=True,
+            print_fn=lambda line: print_fn(f"  {line}"),
+            trainer=trainer,
+        )
+        for result in summary.members:
+            task_id = result["task_id"]
+            evaluation = result["eval"] or {}
+            own = {
+                "rate": evaluation.get("success_rate"),
+                "successes": evaluation.get("successes"),
+                "episodes": evaluation.get("episodes"),
+                "interval": [evaluation.get("ci_low"), evaluation.get("ci_high")],
+                "interval_kind": "wilson95",
+                "deterministic": True,
+            }
+            library.add(
+                task_id,
+                result["policy"],
+                {
+                    "task_set": task_set,
+                    "success": own,
+                    "training_steps": summary.env_steps // len(ids),
+                    "epochs": summary.epochs,
+                    "config": {"learner": config.to_dict(), "env": env_config},
+                },
+                overwrite=True,
+            )
+            added.append(task_id)
+            success[task_id] = own["rate"]
+        records.append(
+            {
+                "tasks": ids,
+                "iterations": summary.iterations,
+                "epochs": summary.epochs,
+                "wall_time_s": summary.wall_time_s,
+                "first_iteration_s": summary.first_iteration_s,
+                "env_steps_per_s": summary.env_steps_per_s,
+            }
+        )
+        shutil.rmtree(work, ignore_errors=True)
+        elapsed = time.monotonic() - started
+        rates = [success[t] for t in ids if success[t] is not None]
+        mean = sum(rates) / len(rates) if rates else float("nan")
+        left = elapsed / number * (len(chunks) - number)
+        print_fn(
+            f"[population {number}/{len(chunks)}] added {len(ids)} skills, mean own-task "
+            f"success {mean:.3f}; elapsed {format_duration(elapsed)}, left {format_duration(left)}"
+        )
+    epochs = records[-1]["epochs"] if records else 0.0
+    return PopulationBuildReport(
+        added=added,
+        already_present=already,
+        success=success,
+        epochs=epochs,
+        wall_time_s=time.monotonic() - started,
+        populations=records,
+    )
