@@ -41,7 +41,8 @@ def default_config() -> ConfigDict:
     cfg.ppo.clip_eps = 0.2
     cfg.ppo.clip_value = True  # rl_games clips the value update to +-clip_eps around the old one
     cfg.ppo.bounds_loss_coef = 1e-4  # rl_games soft bound on the mean beyond +-1.1
-    cfg.ppo.max_grad_norm = 1.0
+    cfg.ppo.max_grad_norm = 1.0  # global-norm clip over actor and critic; None = no clip
+    cfg.ppo.critic_learning_rate = None  # None = ppo.learning_rate
     cfg.ppo.minibatch_size = 8192  # transitions (= sequences x sequence_length)
     # truncated BPTT length: a rollout of `horizon` steps is cut into sequences of this many
     # steps, each starting from the carry the rollout recorded; None = the horizon

@@ -282,6 +282,9 @@ def train_population(
                 "train_success": [None if np.isnan(s) else float(s) for s in success],
                 "reward_mean": [float(x) for x in np.asarray(host["reward_mean"])[0]],
             }
+            for key in ("approx_kl", "clip_fraction", "value_loss", "value_mean", "grad_norm"):
+                if key in host:
+                    record[f"{key}_mean"] = float(np.mean(np.asarray(host[key])[0]))
             if rate:
                 record["env_steps_per_s"] = rate
             history.append(record)
@@ -296,6 +299,10 @@ def train_population(
                     f"train success mean {np.nanmean(success):.2f} "
                     f"min {np.nanmin(success):.2f} max {np.nanmax(success):.2f}"
                 )
+            parts.append(
+                f"reward {np.mean(record['reward_mean']):.3f} kl {record['approx_kl_mean']:.4f} "
+                f"clip {record['clip_fraction_mean']:.2f} v_loss {record['value_loss_mean']:.3g}"
+            )
             print_fn("  ".join(parts))
             step = done * samples
             writer.add_scalar("population/train_success_mean", float(np.nanmean(success)), step)

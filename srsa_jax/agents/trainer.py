@@ -180,8 +180,21 @@ def make_layout(config: ConfigDict, episode_length: int, num_devices: int, membe
     )
 
 
-def _optimizer(learning_rate: float, max_grad_norm: float) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(learning_rate))
+def _optimizer(
+    learning_rate: float, max_grad_norm: float | None, critic_learning_rate: float | None = None
+) -> optax.GradientTransformation:
+    """Adam over AgentParams, the critic at its own rate when given; the global-norm clip (over
+    actor and critic together) only when max_grad_norm is set."""
+    if critic_learning_rate is None:
+        adam = optax.adam(learning_rate)
+    else:
+        adam = optax.multi_transform(
+            {"actor": optax.adam(learning_rate), "critic": optax.adam(critic_learning_rate)},
+            lambda params: AgentParams(actor="actor", critic="critic"),
+        )
+    if not max_grad_norm:
+        return adam
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), adam)
 
 
 def _tree_where(flag, new, old):
@@ -229,7 +242,9 @@ class Trainer:
         self.env = wrappers.wrap_for_training(env, self.episode_length, config.reset_mode)
         self.sil_enabled = bool(config.sil.enabled)
         ppo = config.ppo
-        self.ppo_optimizer = _optimizer(ppo.learning_rate, ppo.max_grad_norm)
+        self.ppo_optimizer = _optimizer(
+            ppo.learning_rate, ppo.max_grad_norm, ppo.critic_learning_rate
+        )
         self.sil_optimizer = _optimizer(config.sil.learning_rate, ppo.max_grad_norm)
         self.iteration = jax.pmap(self._iteration, axis_name=DEVICE_AXIS, donate_argnums=0)
         self._reset_envs = jax.pmap(self._device_env_reset, axis_name=DEVICE_AXIS)
