@@ -79,9 +79,11 @@ def presets() -> dict[str, dict]:
     return {
         "gpu": {"num_envs": 4096, "ppo.minibatch_size": 8192, "sil.batch_size": 8192},
         # AutoMate's rl_games setting behind the paper's epochs: 256 envs x horizon 32 a member,
-        # 16 minibatches of 512 transitions in LSTM sequences of 4, 8 mini-epochs; SIL takes the
-        # same samples an iteration in 16 updates of 512
+        # 16 minibatches of 512 transitions in LSTM sequences of 4, 8 mini-epochs, no global
+        # gradient clip, the critic at 1e-3; SIL takes an iteration's samples in 16 updates of 512
         "paper": {
+            "ppo.max_grad_norm": None,
+            "ppo.critic_learning_rate": 1e-3,
             "num_envs": 256,
             "ppo.minibatch_size": 512,
             "ppo.sequence_length": 4,
