@@ -1,10 +1,13 @@
-"""Atomic file writes: a crash mid-write leaves the old file or the new one, never half of one."""
+"""Atomic file writes (a crash mid-write leaves the old file or the new one, never half of one) and
+checked reads: a truncated or corrupt file is one SrsaError naming it, not a decoder traceback."""
 
 import json
 import os
 import tempfile
 from pathlib import Path
 from typing import Any
+
+from srsa_jax.errors import SrsaError
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -58,3 +61,56 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"cannot write {type(obj).__name__} as JSON")
+
+
+def corrupt_file_error(path: str | os.PathLike, what: str, detail: str, fix: str = "") -> SrsaError:
+    """The one-line error for a file that exists but cannot be read back whole."""
+    detail = " ".join(str(detail).split())
+    if len(detail) > 160:
+        detail = detail[:157] + "..."
+    fix = fix or "delete it and write it again (rebuild, retrain or rerun what made it)"
+    return SrsaError(f"{what} {path} is corrupt or incomplete ({detail}); {fix}")
+
+
+def read_json(path: str | os.PathLike, what: str = "JSON file", fix: str = "") -> Any:
+    """The parsed JSON of `path`; SrsaError naming the file if it is missing, unreadable or not
+    whole JSON (e.g. truncated by a full disk or a copy cut short)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise SrsaError(f"{what} {path} is missing") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise corrupt_file_error(path, what, err, fix) from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise corrupt_file_error(path, what, f"not valid JSON: {err}", fix) from None
+
+
+def load_npz(
+    path: str | os.PathLike,
+    what: str = "array file",
+    required: tuple[str, ...] = (),
+    fix: str = "",
+) -> dict:
+    """Every array of the .npz at `path`, read now (np.load is lazy: a truncated member would
+    otherwise fail later, far from here); SrsaError naming the file if it is missing, corrupt,
+    or lacks one of the `required` arrays."""
+    import zipfile
+    import zlib
+
+    import numpy as np
+
+    path = Path(path)
+    if not path.exists():
+        raise SrsaError(f"{what} {path} is missing")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {name: data[name] for name in data.files}
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+        raise corrupt_file_error(path, what, f"{type(err).__name__}: {err}", fix) from None
+    missing = [name for name in required if name not in arrays]
+    if missing:
+        raise corrupt_file_error(path, what, f"no {', '.join(missing)} array", fix)
+    return arrays

@@ -16,11 +16,17 @@ have done. With checkpoint.save_env_state=False the env is re-seeded instead (a 
 a key derived from the seed and the iteration, zero carries, an emptied episode ring): smaller
 checkpoints, the same learning state, but not the same random stream. With
 checkpoint.save_replay=False the replay restarts empty. A resume needs the same device count.
+
+Paths are made absolute here (orbax refuses relative ones). A checkpoint that cannot be read back
+whole (truncated, half-copied) is one SrsaError naming it; a resume whose config does not fit the
+checkpoint names the first differing array instead.
 """
 
 import dataclasses
 import json
+import logging
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +40,57 @@ from brax.training.acme import running_statistics
 from srsa_jax.agents import networks
 from srsa_jax.agents.networks import AgentParams, PolicyParams
 from srsa_jax.errors import SrsaError
+from srsa_jax.io import corrupt_file_error, read_json
 
 POLICY_FORMAT = "srsa_jax.policy/1"
+CORRUPT_FIX = "delete that step folder (an earlier checkpoint, if any, is then used) or retrain"
+
+
+def _from_orbax(exc: BaseException | None) -> bool:
+    """Whether `exc` was raised inside orbax or tensorstore (or by asyncio after their loop
+    closed): leftovers of a failed read whose own error is reported."""
+    if exc is None:
+        return False
+    if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+        return True
+    if "tensorstore" in str(exc).lower():
+        return True
+    tb = exc.__traceback__
+    while tb is not None:
+        name = tb.tb_frame.f_code.co_filename
+        if "/orbax/" in name or "/tensorstore/" in name:
+            return True
+        tb = tb.tb_next
+    return False
+
+
+class _OrbaxNoiseFilter(logging.Filter):
+    """Drops orbax's absl INFO/WARNING records ("Metadata file does not exist" and the like) and
+    asyncio's "Task exception was never retrieved" for orbax's own tasks."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.name == "absl":
+            return record.levelno >= logging.ERROR or "orbax" not in record.pathname
+        return not (record.exc_info and _from_orbax(record.exc_info[1]))
+
+
+def _quiet_unraisable(previous):
+    """A sys.unraisablehook that drops what a failed orbax read leaves behind (tensorstore
+    callbacks into its closed asyncio loop, its coroutines closed mid-read); anything else goes
+    to the previous hook."""
+
+    def hook(unraisable):
+        if not _from_orbax(unraisable.exc_value):
+            previous(unraisable)
+
+    hook.srsa_quiet = True
+    return hook
+
+
+for _logger in ("absl", "asyncio"):
+    logging.getLogger(_logger).addFilter(_OrbaxNoiseFilter())
+if not getattr(sys.unraisablehook, "srsa_quiet", False):
+    sys.unraisablehook = _quiet_unraisable(sys.unraisablehook)
 
 
 def normalizer_to_dict(normalizer) -> dict:
@@ -96,7 +151,7 @@ class CheckpointStore:
         save_env_state: bool = True,
         save_replay: bool = True,
     ):
-        self.out_dir = Path(out_dir)
+        self.out_dir = Path(out_dir).absolute()  # orbax refuses relative paths
         self.save_env_state = save_env_state
         self.save_replay = save_replay
         self.directory = self.out_dir / "checkpoints"
@@ -169,19 +224,19 @@ class CheckpointStore:
         """(TrainingState, history, best success) of the latest checkpoint; parts that were not
         saved come from a fresh init (env re-seeded from `seed` and the iteration)."""
         step = self.latest_step()
+        step_dir = self.directory / str(step)
         fresh = trainer.init_state(seed)
-        target = _to_host(self._saved_part(fresh))
-        try:
-            restored = self._manager.restore(
-                step,
-                args=ocp.args.Composite(state=ocp.args.StandardRestore(_placeholder_empty(target))),
-            ).state
-        except (ValueError, KeyError, TypeError) as err:
-            raise SrsaError(
-                f"checkpoint {self.directory / str(step)} does not match this run's config or "
-                f"device count ({err}); resume with the config it was saved with"
-            ) from err
-        restored = _restore_empty(restored, target)
+        target = _placeholder_empty(_to_host(self._saved_part(fresh)))
+        _check_saved_layout(step_dir / "state", target)
+        restored = _read(
+            step_dir,
+            lambda: (
+                self._manager.restore(
+                    step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target))
+                ).state
+            ),
+        )
+        restored = _restore_empty(restored, _to_host(self._saved_part(fresh)))
         iteration = int(np.asarray(restored.iteration)[0])
         if not self.save_env_state:
             restored = restored.replace(
@@ -195,7 +250,7 @@ class CheckpointStore:
             restored = restored.replace(replay=fresh.replay)
         # the same device placement as a fresh state, so the compiled iteration is reused
         restored = jax.tree.map(lambda x, ref: jax.device_put(x, ref.sharding), restored, fresh)
-        meta = read_meta(self.directory / str(step))
+        meta = read_meta(step_dir)
         return restored, list(meta.get("history", [])), self.best_success()
 
 
@@ -223,17 +278,67 @@ def _json_default(obj):
     return str(obj)
 
 
+def _read(step_dir: Path, restore):
+    """`restore()`, with any failure to read the checkpoint at `step_dir` as one SrsaError."""
+    try:
+        return restore()
+    except SrsaError:
+        raise
+    except Exception as err:  # tensorstore and orbax raise ValueError, OSError, KeyError, ...
+        raise corrupt_file_error(step_dir, "checkpoint", err, CORRUPT_FIX) from None
+
+
+def _leaf_name(path) -> str:
+    parts = []
+    for key in path:
+        for attr in ("key", "name", "idx"):
+            if hasattr(key, attr):
+                parts.append(str(getattr(key, attr)))
+                break
+    return ".".join(parts)
+
+
+def _check_saved_layout(item_dir: Path, target) -> None:
+    """SrsaError naming the first array whose presence or shape differs between the checkpoint's
+    own metadata and `target` (the state this run's config builds). Read failures of the
+    metadata itself are corruption, not a mismatch."""
+    metadata = _read(item_dir.parent, lambda: ocp.StandardCheckpointer().metadata(item_dir))
+    tree = getattr(metadata, "item_metadata", metadata)
+    saved = {
+        _leaf_name(k): tuple(getattr(v, "shape", ()) or ())
+        for k, v in jax.tree_util.tree_leaves_with_path(tree)
+    }
+    wanted = {
+        _leaf_name(k): tuple(np.shape(v)) for k, v in jax.tree_util.tree_leaves_with_path(target)
+    }
+    for name, shape in wanted.items():
+        have = saved.get(name)
+        if have is None or have != shape:
+            found = "is missing" if have is None else f"has shape {have}, this run needs {shape}"
+            raise SrsaError(
+                f"checkpoint {item_dir.parent} does not match this run: array {name} {found}; "
+                "resume with the config (and device count) it was saved with"
+            )
+    extra = sorted(set(saved) - set(wanted))
+    if extra:
+        raise SrsaError(
+            f"checkpoint {item_dir.parent} does not match this run: it has arrays this run lacks "
+            f"({', '.join(extra[:3])}); resume with the config it was saved with"
+        )
+
+
 def read_meta(step_dir: Path) -> dict:
+    """The JSON metadata beside a checkpoint ({} if it has none)."""
     path = Path(step_dir) / "meta" / "metadata"
     if not path.exists():
         return {}
-    return json.loads(path.read_text())
+    return read_json(path, "checkpoint metadata", CORRUPT_FIX)
 
 
 def resolve_policy_dir(path: str | Path) -> Path:
     """A step folder holding `policy/` from a step folder, a manager folder or a run folder
-    (the run's best checkpoint, else its latest)."""
-    path = Path(path)
+    (the run's best checkpoint, else its latest), as an absolute path (orbax needs one)."""
+    path = Path(path).absolute()
     if (path / "policy").is_dir():
         return path
     for sub in ("best", "checkpoints", "."):
@@ -254,7 +359,12 @@ def resolve_policy_dir(path: str | Path) -> Path:
 def load_agent_bundle(path: str | Path) -> AgentBundle:
     """Actor, critic and normaliser of a saved policy (no training script needed)."""
     step_dir = resolve_policy_dir(path)
-    tree = ocp.StandardCheckpointer().restore(step_dir / "policy")
+    tree = _read(step_dir, lambda: ocp.StandardCheckpointer().restore(step_dir / "policy"))
+    missing = {"actor", "critic", "normalizer"} - set(tree if isinstance(tree, dict) else ())
+    if missing:
+        raise corrupt_file_error(
+            step_dir, "checkpoint", f"no {', '.join(sorted(missing))} in policy/", CORRUPT_FIX
+        )
     tree = jax.tree.map(jnp.asarray, tree)
     params = AgentParams(actor=tree["actor"], critic=tree["critic"])
     return AgentBundle(params, normalizer_from_dict(tree["normalizer"]), read_meta(step_dir))
