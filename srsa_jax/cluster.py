@@ -174,7 +174,8 @@ def specialist_jobs(
     jobs = []
     for task in task_ids:
         command = ["srsa", "train", "--task", task, "--preset", preset]
-        command += ["--out", str(Path(runs_dir) / task), "--resume"]
+        # absolute: a Ray worker runs in its own folder, not where the jobs were made
+        command += ["--out", str(Path(runs_dir).absolute() / task), "--resume"]
         if seed is not None:
             command += ["--seed", str(seed)]
         jobs.append(Job(f"train-{task}", tuple(command + list(extra)), num_gpus=num_gpus))
@@ -225,9 +226,10 @@ def transfer_shard_jobs(
     out_dir/shard-k (resumable); `merge_transfer_shards` joins them."""
     jobs = []
     for k, group in enumerate(split_evenly(list(source_ids), shards)):
-        command = ["srsa", "transfer-matrix", "--library", str(library), "--targets", targets]
+        library_dir = str(Path(library).absolute())
+        command = ["srsa", "transfer-matrix", "--library", library_dir, "--targets", targets]
         command += ["--sources", ",".join(group), "--episodes", str(episodes)]
-        command += ["--seed", str(seed), "--out", str(shard_dir(out_dir, k))]
+        command += ["--seed", str(seed), "--out", str(shard_dir(Path(out_dir).absolute(), k))]
         if chunk is not None:
             command += ["--chunk", str(chunk)]
         jobs.append(Job(f"transfer-shard-{k}", tuple(command + list(extra)), num_gpus=num_gpus))
@@ -403,7 +405,10 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, num_gpus: 
     try:
         import ray
     except ImportError:
-        raise SrsaError("Ray is not installed: pip install 'ray>=2.9'") from None
+        raise SrsaError(
+            "the cluster commands need Ray, which is optional: pip install -e '.[cluster]' "
+            "(or .venv/bin/pip install 'ray>=2.9')"
+        ) from None
     if ray.is_initialized():
         return ray
     kwargs = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
@@ -437,6 +442,13 @@ def run_jobs(
     if not jobs:
         raise SrsaError("no jobs to run")
     check_unique(jobs)
+    # A command's relative paths mean what they meant where `srsa cluster run` was started:
+    # a Ray worker's own working directory is a session folder of Ray's.
+    here = Path.cwd()
+    jobs = [
+        dataclasses.replace(job, cwd=str(here / (job.cwd or ""))) if job.command else job
+        for job in jobs
+    ]
     ray = init_ray(address, num_cpus, num_gpus)
     remote = ray.remote(execute)
     pending = {}

@@ -2,7 +2,9 @@
 
 import argparse
 import importlib
+import os
 import sys
+from pathlib import Path
 
 from srsa_jax.errors import SrsaError
 
@@ -52,6 +54,14 @@ def _maybe_initialize_distributed(args) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="srsa", description=__doc__)
+    parser.add_argument(
+        "--max-hole-opening",
+        type=float,
+        metavar="MM",
+        default=None,
+        help="accept AutoMate tasks whose convex pieces open the hole by up to MM (default 0.2; "
+        "inf: any); also $SRSA_MAX_HOLE_OPENING_MM",
+    )
     _add_distributed_flags(parser)
     subparsers = parser.add_subparsers(dest="command", required=True)
     for name in SUBCOMMAND_MODULES:
@@ -65,9 +75,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def absolute_paths(args: argparse.Namespace) -> argparse.Namespace:
+    """Every Path argument (or list of them) made absolute against the working directory, once,
+    here: code below may hand them to orbax (which refuses relative paths) or to Ray workers
+    (which run elsewhere)."""
+    for name, value in vars(args).items():
+        if isinstance(value, Path):
+            setattr(args, name, value.expanduser().absolute())
+        elif isinstance(value, list) and value and all(isinstance(v, Path) for v in value):
+            setattr(args, name, [v.expanduser().absolute() for v in value])
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = absolute_paths(parser.parse_args(argv))
+    if args.max_hole_opening is not None:
+        from srsa_jax.tasks.automate import MAX_HOLE_OPENING_ENV
+
+        os.environ[MAX_HOLE_OPENING_ENV] = repr(args.max_hole_opening)
     try:
         _maybe_initialize_distributed(args)
         return int(args.func(args) or 0)

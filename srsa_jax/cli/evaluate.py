@@ -1,6 +1,7 @@
 """`srsa eval`: deterministic success rate of a saved policy on a task, with a Wilson interval."""
 
 import argparse
+from pathlib import Path
 
 from srsa_jax.config import add_override_option
 
@@ -10,14 +11,14 @@ def register(subparsers) -> None:
         "eval",
         help="evaluate a policy's deterministic success rate on a task",
         description="Run N deterministic episodes of a saved policy and report its success rate "
-        "with a Wilson 95%% interval.",
+        "with a Wilson 95% interval.",
     )
     p.add_argument("--task", required=True, help="task id")
-    p.add_argument("--policy", required=True, help="run folder, checkpoints folder or step folder")
+    p.add_argument("--policy", required=True, type=Path, help="run folder, checkpoints folder or step folder")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--reward", choices=("dense", "sparse"), default="dense")
-    p.add_argument("--json", help="also write the result to this JSON file")
+    p.add_argument("--json", type=Path, help="also write the result to this JSON file")
     add_override_option(p, "--env-set", "env config")
     p.set_defaults(func=run)
 

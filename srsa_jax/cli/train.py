@@ -1,6 +1,7 @@
 """`srsa train`: train a specialist (or fine-tune one with --init) on an insertion task."""
 
 import argparse
+from pathlib import Path
 
 from srsa_jax.config import add_override_option
 from srsa_jax.errors import SrsaError
@@ -21,10 +22,10 @@ def register(subparsers) -> None:
         "--minutes", type=float, help="wall-clock budget, compilation included (then eval + save)"
     )
     p.add_argument("--reward", choices=("dense", "sparse"), default="dense")
-    p.add_argument("--init", help="start from this policy checkpoint (run or step folder)")
+    p.add_argument("--init", type=Path, help="start from this policy checkpoint (run or step folder)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--no-sil", action="store_true", help="plain PPO (the AutoMate baseline)")
-    p.add_argument("--out", help="run folder (default runs/<task>)")
+    p.add_argument("--out", type=Path, help="run folder (default runs/<task>)")
     add_override_option(p, "--set", "learner config")
     add_override_option(p, "--env-set", "env config")
     p.set_defaults(func=run)
@@ -67,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     env_config.reward_mode = args.reward
     config.episode_length = int(env_config.episode_length)
     env = envs.make_env([args.task], env_config)
-    out = args.out or f"runs/{args.task}"
+    out = args.out or Path("runs", args.task).absolute()
     summary = train(
         env,
         config,

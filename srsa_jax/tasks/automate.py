@@ -8,7 +8,9 @@ version.
 
 import dataclasses
 import json
+import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -37,6 +39,12 @@ MAX_OPENED_SOCKET_PIECES = 24
 HARD_PLUG_PIECES = 16
 HARD_SOCKET_PIECES = 32
 OVERLAP_TOLERANCE = 2e-4  # m
+# A task whose socket pieces had to be moved apart by more than this to keep the hole open is
+# refused: its fit would be looser than the real parts'. $SRSA_MAX_HOLE_OPENING_MM (or
+# `srsa --max-hole-opening MM`) raises the limit; "inf" accepts every task.
+MAX_HOLE_OPENING = OVERLAP_TOLERANCE  # m
+MAX_HOLE_OPENING_ENV = "SRSA_MAX_HOLE_OPENING_MM"
+PART_FILES = ("asset_plug.obj", "asset_socket.obj")
 DEFAULT_DENSITY = 8000.0
 DEFAULT_FRICTION = 0.5
 
@@ -51,16 +59,71 @@ def resolve_root(root: str | os.PathLike | None = None) -> Path:
     return automate_dir(root)
 
 
-def list_automate_ids(root: str | os.PathLike | None = None) -> list[str]:
-    """Sorted folder names under mesh/ that hold both asset_plug.obj and asset_socket.obj."""
+def list_automate_ids(root: str | os.PathLike | None = None, warn=None) -> list[str]:
+    """Sorted folder names under mesh/ that hold both asset_plug.obj and asset_socket.obj; a
+    folder that lacks one is left out with a warning naming the missing file (`warn`, default:
+    a line on stderr)."""
     mesh_root = resolve_root(root) / "mesh"
-    return sorted(
-        entry.name
-        for entry in os.scandir(mesh_root)
-        if entry.is_dir()
-        and os.path.isfile(os.path.join(entry.path, "asset_plug.obj"))
-        and os.path.isfile(os.path.join(entry.path, "asset_socket.obj"))
-    )
+    warn = warn or (lambda line: print(f"srsa: warning: {line}", file=sys.stderr))
+    ids = []
+    for entry in sorted(os.scandir(mesh_root), key=lambda e: e.name):
+        if not entry.is_dir():
+            continue
+        missing = [f for f in PART_FILES if not os.path.isfile(os.path.join(entry.path, f))]
+        if not missing:
+            ids.append(entry.name)
+        else:
+            files = " and ".join(str(Path(entry.path) / f) for f in missing)
+            warn(f"AutoMate task {entry.name} left out: {files} does not exist")
+    return ids
+
+
+def max_hole_opening() -> float:
+    """The hole-opening limit (m): $SRSA_MAX_HOLE_OPENING_MM, else MAX_HOLE_OPENING."""
+    text = os.environ.get(MAX_HOLE_OPENING_ENV, "").strip()
+    if not text:
+        return MAX_HOLE_OPENING
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not value >= 0.0:
+        raise SrsaError(f"{MAX_HOLE_OPENING_ENV}={text!r}: give a limit in mm (>= 0, or inf)")
+    return value * 1e-3
+
+
+def check_hole_opening(task: Task, limit: float | None = None) -> Task:
+    """`task`, or SrsaError when its pieces open the hole by more than `limit` (m; default
+    max_hole_opening())."""
+    limit = max_hole_opening() if limit is None else limit
+    if task.hole_opening > limit:
+        allowed = "any" if math.isinf(limit) else f"{limit * 1e3:g} mm"
+        raise SrsaError(
+            f"AutoMate task {task.id}: its convex pieces open the hole by "
+            f"{task.hole_opening * 1e3:.2f} mm (limit {allowed}; clearance "
+            f"{task.clearance * 1e3:.2f} mm), so its fit is looser than the real parts'; "
+            f"to use it anyway pass `srsa --max-hole-opening {task.hole_opening * 1e3:.2f} ...` "
+            f"or set {MAX_HOLE_OPENING_ENV}={task.hole_opening * 1e3:.2f}"
+        )
+    return task
+
+
+def open_edge_count(mesh: trimesh.Trimesh) -> int:
+    """Edges that belong to one triangle only: the rims of holes in the surface. (A surface
+    with edges shared by three or more triangles is closed but not watertight: that is kept.)"""
+    return len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
+
+
+def check_closed(mesh: trimesh.Trimesh, path: str | os.PathLike) -> trimesh.Trimesh:
+    """`mesh`, or SrsaError naming `path` when its surface has holes: the plug/socket fit, the
+    insertion depth and the convex pieces all need a closed surface."""
+    holes = open_edge_count(mesh)
+    if holes:
+        raise SrsaError(
+            f"mesh file {path} is not closed: {holes} triangle edges border a hole, so its "
+            "inside is undefined; close the holes (e.g. a mesh editor's fill-holes) and retry"
+        )
+    return mesh
 
 
 # ---------------------------------------------------------------------------------------------
@@ -316,12 +379,14 @@ def build_automate_task(
     meta_path, npz_path = folder / f"{asset_id}-{key}.json", folder / f"{asset_id}-{key}.npz"
     cached = _load_cached(asset_id, meta_path, npz_path, start)
     if cached is not None:
+        check_closed(cached.task.plug_mesh, plug_path)
+        check_closed(cached.task.socket_mesh, socket_path)
         return cached
     if cached_only:
         raise SrsaError(f"AutoMate task {asset_id} is not in the cache {folder} yet")
 
-    plug = mesh_from_obj_bytes(plug_bytes, plug_path)
-    socket = mesh_from_obj_bytes(socket_bytes, socket_path)
+    plug = check_closed(mesh_from_obj_bytes(plug_bytes, plug_path), plug_path)
+    socket = check_closed(mesh_from_obj_bytes(socket_bytes, socket_path), socket_path)
     depth = insertion_depth_from_meshes(plug, socket)
     clearance = estimate_clearance(plug, socket, depth)
     plug_dec = cached_decompose(plug, plug_bytes, MAX_PLUG_PIECES)
@@ -397,8 +462,9 @@ def pieces_cached(asset_id: str, root: str | os.PathLike | None = None) -> bool:
 
 
 def load_automate_task(asset_id: str, root: str | os.PathLike | None = None) -> Task:
-    """The AutoMate task `asset_id` (source "automate", shape "automate", geometry_id = id)."""
-    return build_automate_task(asset_id, root).task
+    """The AutoMate task `asset_id` (source "automate", shape "automate", geometry_id = id);
+    SrsaError when its hole opening is over max_hole_opening()."""
+    return check_hole_opening(build_automate_task(asset_id, root).task)
 
 
 def _pack(name: str, pieces) -> dict:

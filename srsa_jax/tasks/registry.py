@@ -98,7 +98,8 @@ def _get_task(task_id: str, automate_dir: str | None) -> Task:
     if task_id in specs:
         return procedural.build_task(specs[task_id])
     root = _resolve_automate_dir(automate_dir, required=False)
-    if root is not None and task_id in _automate_ids(root):
+    # A folder left out of the listing (a mesh missing) still gets the error naming the file.
+    if root is not None and (task_id in _automate_ids(root) or (root / "mesh" / task_id).is_dir()):
         return _automate_module().load_automate_task(task_id, root)
     raise _unknown_task(task_id, automate_dir)
 

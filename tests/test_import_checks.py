@@ -1,0 +1,97 @@
+"""The AutoMate importer refuses or warns, never passes silently: a folder missing a mesh, a mesh
+with holes, a decomposition that opens the hole past the limit. Meshes are written here."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from srsa_jax.cli import main
+from srsa_jax.errors import SrsaError
+from srsa_jax.tasks import automate, procedural, registry
+
+
+def obj(mesh: trimesh.Trimesh) -> bytes:
+    return trimesh.exchange.obj.export_obj(mesh).encode()
+
+
+def cube(size=0.01) -> trimesh.Trimesh:
+    return trimesh.creation.box(extents=(size, size, size))
+
+
+def write_folder(root, asset_id, plug: bytes | None, socket: bytes | None):
+    folder = root / "mesh" / asset_id
+    folder.mkdir(parents=True)
+    for name, data in (("asset_plug.obj", plug), ("asset_socket.obj", socket)):
+        if data is not None:
+            (folder / name).write_bytes(data)
+    grasps = root / "plug_grasps.json"
+    known = json.loads(grasps.read_text()) if grasps.exists() else {}
+    known[f"asset_{asset_id}"] = [0, 0, 0.013, 0, 1, 0, 0]
+    grasps.write_text(json.dumps(known))
+
+
+@pytest.fixture
+def root(tmp_path, monkeypatch):
+    monkeypatch.setenv("SRSA_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv(automate.MAX_HOLE_OPENING_ENV, raising=False)
+    registry._automate_ids.cache_clear()
+    registry._get_task.cache_clear()
+    yield tmp_path / "automate"
+    registry._automate_ids.cache_clear()
+    registry._get_task.cache_clear()
+
+
+def test_a_folder_missing_its_socket_is_named_in_the_listing_and_on_show(root, capsys):
+    write_folder(root, "90001", obj(cube()), obj(cube(0.02)))
+    write_folder(root, "90002", obj(cube()), None)
+    assert main(["tasks", "list", "--source", "automate", "--automate-dir", str(root)]) == 0
+    out, err = capsys.readouterr()
+    assert "90001" in out and "90002" not in out and "1 tasks" in out
+    missing = root / "mesh" / "90002" / "asset_socket.obj"
+    assert f"AutoMate task 90002 left out: {missing} does not exist" in err
+    assert main(["tasks", "show", "90002", "--automate-dir", str(root)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{missing} does not exist" in err
+
+
+def test_a_plug_mesh_with_a_hole_is_refused_naming_the_file(root):
+    holed = cube()
+    holed.update_faces(np.arange(len(holed.faces)) != 0)  # one triangle gone: a hole
+    assert automate.open_edge_count(holed) == 3 and automate.open_edge_count(cube()) == 0
+    write_folder(root, "90003", obj(holed), obj(cube(0.02)))
+    plug = root / "mesh" / "90003" / "asset_plug.obj"
+    with pytest.raises(SrsaError, match=rf"mesh file {plug} is not closed: 3 triangle edges"):
+        automate.load_automate_task("90003", root)
+
+
+def loose_task(opening: float):
+    task = procedural.build_task(procedural.catalogue()[procedural.EASY_TASK_ID])
+    return dataclasses.replace(task, id="90004", source="automate", hole_opening=opening)
+
+
+def test_a_hole_opened_past_the_limit_is_refused_unless_the_flag_allows_it(root, monkeypatch):
+    task = loose_task(3.6e-3)
+    build = automate.AutomateBuild(task, 0, 0, 0, 0, 0, ("", ""), (), True, 0, 0, True)
+    monkeypatch.setattr(automate, "build_automate_task", lambda *a, **k: build)
+    with pytest.raises(SrsaError, match=r"90004: .* open the hole by 3\.60 mm \(limit 0\.2 mm"):
+        automate.load_automate_task("90004", root)
+    assert automate.check_hole_opening(loose_task(1.5e-4)).id == "90004"  # under the limit
+    monkeypatch.setenv(automate.MAX_HOLE_OPENING_ENV, "4")
+    assert automate.load_automate_task("90004", root) is task
+    monkeypatch.setenv(automate.MAX_HOLE_OPENING_ENV, "1")
+    with pytest.raises(SrsaError, match=r"limit 1 mm"):
+        automate.load_automate_task("90004", root)
+    monkeypatch.setenv(automate.MAX_HOLE_OPENING_ENV, "lots")
+    with pytest.raises(SrsaError, match="give a limit in mm"):
+        automate.load_automate_task("90004", root)
+
+
+def test_the_cli_flag_sets_the_limit(root, monkeypatch, capsys):
+    monkeypatch.setattr(automate, "build_automate_task", lambda *a, **k: None)
+    monkeypatch.setenv(automate.MAX_HOLE_OPENING_ENV, "0.2")  # restored after the test
+    assert main(["--max-hole-opening", "inf", "tasks", "list", "--source", "procedural"]) == 0
+    capsys.readouterr()
+    assert automate.max_hole_opening() == float("inf")
