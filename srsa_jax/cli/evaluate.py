@@ -14,7 +14,9 @@ def register(subparsers) -> None:
         "with a Wilson 95% interval.",
     )
     p.add_argument("--task", required=True, help="task id")
-    p.add_argument("--policy", required=True, type=Path, help="run folder, checkpoints folder or step folder")
+    p.add_argument(
+        "--policy", required=True, type=Path, help="run folder, checkpoints folder or step folder"
+    )
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--reward", choices=("dense", "sparse"), default="dense")

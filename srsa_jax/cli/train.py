@@ -22,7 +22,9 @@ def register(subparsers) -> None:
         "--minutes", type=float, help="wall-clock budget, compilation included (then eval + save)"
     )
     p.add_argument("--reward", choices=("dense", "sparse"), default="dense")
-    p.add_argument("--init", type=Path, help="start from this policy checkpoint (run or step folder)")
+    p.add_argument(
+        "--init", type=Path, help="start from this policy checkpoint (run or step folder)"
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--no-sil", action="store_true", help="plain PPO (the AutoMate baseline)")
     p.add_argument("--out", type=Path, help="run folder (default runs/<task>)")
