@@ -195,6 +195,9 @@ def test_progress_gives_a_rate_and_time_left_only_after_the_window_with_the_comp
     assert "env_steps_per_s" not in first and first["first_window_s"] > 0
     assert all(record["env_steps_per_s"] > 0 and "first_window_s" not in record for record in rest)
     assert summary.env_steps_per_s > 0 and summary.steady_env_steps_per_s > 0
+    # the summary's rate is the printed windows' together (evaluations and saves left out)
+    rates = [record["env_steps_per_s"] for record in rest]
+    assert min(rates) * 0.999 <= summary.steady_env_steps_per_s <= max(rates) * 1.001
     progress = [line for line in lines if line.startswith("it ")]
     assert [line.split()[1] for line in progress] == ["1/3", "2/3", "3/3"]
     assert "incl. any compile" in progress[0] and "left" not in progress[0]

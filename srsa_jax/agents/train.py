@@ -526,7 +526,8 @@ class TrainSummary:
     env_steps: int
     wall_time_s: float
     env_steps_per_s: float  # over the whole wall time: compile, evaluations and saves included
-    # after the first log window (its compile excluded); None when there was only one window
+    # over the log windows after the first (its compile excluded), their evaluations and saves
+    # excluded as in the rates the log lines print; None when there was only one window
     steady_env_steps_per_s: float | None
     train_success_rate: float  # stochastic policy, episodes ended in the last iteration(s)
     eval_success_rate: float | None  # deterministic, last evaluation
@@ -612,7 +613,7 @@ def train(
     eval_success = None
     t_start = time.time()
     t_window, steps_window, first_window = t_start, 0, True
-    first_window_end = None  # (time, iteration) when the first log window closed
+    steady_steps, steady_s = 0, 0.0  # the windows after the first, as their log lines measure
     episode_keys = ("episodes", "successes", "return_sum")
     recent = None  # episode counts summed on device since the last log line
     last_train_success = float("nan")
@@ -639,6 +640,8 @@ def train(
         recent = None
         now = time.time()
         rate = steps_window / max(now - t_window, 1e-9)
+        if not first_window:
+            steady_steps, steady_s = steady_steps + steps_window, steady_s + now - t_window
         record = {"iteration": done, "env_steps": done * steps_per_iteration, **host}
         if host["episodes"] > 0:
             last_train_success = host["successes"] / host["episodes"]
@@ -675,8 +678,6 @@ def train(
         for k, v in record.items():
             if k != "iteration" and isinstance(v, float) and math.isfinite(v):
                 writer.add_scalar(k, v, record["env_steps"])
-        if first_window:
-            first_window_end = (time.time(), done)
         t_window, steps_window, first_window = time.time(), 0, False
         if ckpt_now:
             metrics_for_ckpt = {
@@ -692,12 +693,7 @@ def train(
     wall = time.time() - t_start
     done = int(np.asarray(state.iteration)[0])
     steps_done = (done - start_iteration) * steps_per_iteration
-    steady_rate = None
-    if first_window_end is not None and done > first_window_end[1]:
-        t_end_first, first_done = first_window_end
-        steady_rate = (
-            (done - first_done) * steps_per_iteration / max(t_start + wall - t_end_first, 1e-9)
-        )
+    steady_rate = steady_steps / steady_s if steady_s > 0 else None
     summary = TrainSummary(
         out_dir=str(out),
         iterations=done,
