@@ -20,11 +20,13 @@ EPISODES ?= 100
 EXPERIMENT_PRESET ?= smoke
 BUDGET ?= 540
 PER_TASK ?=
+NAN_TASKS ?= all
+NAN_STEPS ?=
 # pytest-xdist processes; a test file stays in one process, so its module fixtures compile once
 TEST_WORKERS ?= 2
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
-	features experiments bench-env bench-train bench-matrix bench-suite bench-scaling scripted-table decomposition-report \
+	features experiments bench-env bench-train bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
 	pair-count diagnose
 
 install:  ## create .venv and install the package with its test tools (CPU jax)
@@ -83,6 +85,9 @@ bench-matrix:
 
 bench-suite:  ## the benchmarks of docs/benchmarks.md in one run within BUDGET seconds (gpu plan on a GPU, else cpu)
 	$(BIN)/python -m srsa_jax.bench_suite --budget $(BUDGET) --out runs/bench-suite
+
+bench-nan:  ## random actions on all 217 tasks (NAN_TASKS=procedural on a CPU): NaN count and deepest penetration to results/bench/nan-sweep.json [NAN_STEPS=]
+	$(BIN)/python -m srsa_jax.tools.nan_sweep --tasks $(NAN_TASKS) $(if $(NAN_STEPS),--steps $(NAN_STEPS)) --out results/bench
 
 bench-scaling:  ## learner and transfer-matrix throughput on 1, 2, 4, 8 local GPUs
 	$(BIN)/python -m srsa_jax.scaling_bench --markdown scaling.md

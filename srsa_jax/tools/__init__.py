@@ -1,0 +1,1 @@
+"""Benchmark and sweep tools run as `python -m srsa_jax.tools.<name>`."""

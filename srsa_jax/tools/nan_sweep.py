@@ -1,0 +1,296 @@
+"""NaN and penetration sweep: random actions on every task of a set, `make bench-nan`.
+
+Envs of one batch take the tasks in turn (env slot i runs task i mod T), each episode starts from
+a fresh randomised reset and runs `episode_length` policy steps of uniform random actions in
+[-1, 1]. After every policy step each env is checked: a state whose qpos or qvel is not finite
+counts once per episode in `nan_count`; the deepest penetration is the most negative contact
+distance (mjx contact `dist`, from the collision of the step's last substep) of a finite state.
+Procedural and AutoMate tasks run as separate envs (the AutoMate ones have more convex pieces,
+so sharing a scene layout would slow the procedural ones down), with the physics steps split by
+task count. Writes <out>/nan-sweep.json: card, commit, date, tasks, steps (physics steps),
+nan_count, max_penetration_mm, and per group the worst tasks.
+
+AutoMate tasks not yet in the cache ($SRSA_CACHE) are decomposed first, in `--build-workers`
+processes; every AutoMate task is swept, whatever its hole opening.
+"""
+
+import argparse
+import datetime
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from srsa_jax.errors import SrsaError
+
+DEFAULT_GPU_STEPS = 100_000_000  # physics steps
+DEFAULT_CPU_STEPS = 512
+PENETRATION_LIMIT_MM = 1.0  # env-episodes deeper than this are counted apart
+RESULT_FILE = "nan-sweep.json"
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m srsa_jax.tools.nan_sweep", description=__doc__.split("\n")[0]
+    )
+    p.add_argument("--tasks", default="all", help="all (procedural + automate), a set or ids")
+    p.add_argument(
+        "--steps", type=float, default=None, help="physics steps in all (GPU 1e8, CPU 512)"
+    )
+    p.add_argument("--batch", type=int, default=None, help="envs a group (GPU 8192, CPU 4)")
+    p.add_argument("--episode-length", type=int, default=None, help="policy steps an episode")
+    p.add_argument("--minutes", type=float, default=None, help="stop a group's episodes then")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("results/bench"), help="writes nan-sweep.json")
+    p.add_argument("--commit", default=None, help="recorded commit (default: git rev-parse)")
+    p.add_argument("--automate-dir", default=None)
+    p.add_argument("--build-workers", type=int, default=None, help="AutoMate builds in parallel")
+    p.add_argument("--cache", type=Path, default=None, help="sets $SRSA_CACHE")
+    return p.parse_args(argv)
+
+
+def task_groups(name: str, automate_dir) -> list[tuple[str, list[str]]]:
+    """[(group name, task ids)]: "all" is the procedural set and the AutoMate set apart."""
+    from srsa_jax.tasks import registry
+
+    if name == "all":
+        groups = [("procedural", registry.task_set("procedural"))]
+        automate = registry.list_task_ids("automate", automate_dir)  # SrsaError if none
+        return groups + [("automate", automate)]
+    ids = registry.task_set(name, automate_dir)
+    procedural = set(registry.task_set("procedural"))
+    return [
+        (group, members)
+        for group, members in (
+            ("procedural", [t for t in ids if t in procedural]),
+            ("automate", [t for t in ids if t not in procedural]),
+        )
+        if members
+    ]
+
+
+def _build_one(args: tuple[str, str | None]) -> tuple[str, float]:
+    from srsa_jax.tasks import automate
+
+    asset_id, root = args
+    start = time.perf_counter()
+    automate.build_automate_task(asset_id, root)
+    return asset_id, time.perf_counter() - start
+
+
+def build_missing_automate(ids: list[str], automate_dir, workers: int | None, print_fn=print):
+    """Decomposes the AutoMate tasks of `ids` not in the cache yet, in parallel processes."""
+    import concurrent.futures
+    import multiprocessing
+
+    from srsa_jax.tasks import automate
+
+    missing = []
+    for asset_id in ids:
+        try:
+            automate.build_automate_task(asset_id, automate_dir, cached_only=True)
+        except SrsaError:
+            missing.append(asset_id)
+    if not missing:
+        return
+    workers = max(1, workers or os.cpu_count() or 1)
+    print_fn(
+        f"decomposing {len(missing)} AutoMate tasks not in the cache, {workers} at a time "
+        "(coacd; tens of seconds to minutes each, once: later runs read the cache)"
+    )
+    root = None if automate_dir is None else str(automate_dir)
+    start = time.perf_counter()
+    context = multiprocessing.get_context("spawn")  # no fork of a process that may run jax
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+        jobs = [pool.submit(_build_one, (asset_id, root)) for asset_id in missing]
+        for done, job in enumerate(concurrent.futures.as_completed(jobs), 1):
+            asset_id, seconds = job.result()
+            elapsed = time.perf_counter() - start
+            print_fn(
+                f"  built {asset_id} in {seconds:.0f} s ({done}/{len(missing)}, {elapsed:.0f} s)"
+            )
+
+
+def make_episode(env, batch: int, episode_length: int):
+    """jitted fn(key) -> (nan [B] bool, penetration [B] m, task index [B]): one episode of
+    random actions on `batch` envs, env slot i on task i mod T."""
+    import jax
+    import jax.numpy as jnp
+
+    task_index = jnp.arange(batch) % env.num_tasks
+    reset = jax.vmap(env.reset_task)
+    step = jax.vmap(env.step)
+
+    def check(state):
+        d = state.pipeline_state
+        finite = jnp.isfinite(d.qpos).all(-1) & jnp.isfinite(d.qvel).all(-1)
+        dist = d._impl.contact.dist.reshape(batch, -1)
+        deepest = jnp.maximum(0.0, -jnp.min(dist, axis=-1, initial=jnp.inf))
+        return ~finite, jnp.where(finite, deepest, 0.0)
+
+    @jax.jit
+    def episode(key):
+        key_reset, key_actions = jax.random.split(key)
+        state = reset(jax.random.split(key_reset, batch), task_index)
+        nan0, pen0 = check(state)
+
+        def body(carry, key):
+            state, nan, pen = carry
+            action = jax.random.uniform(key, (batch, env.action_size), minval=-1.0, maxval=1.0)
+            state = step(state, action)
+            nan_now, pen_now = check(state)
+            return (state, nan | nan_now, jnp.maximum(pen, pen_now)), None
+
+        keys = jax.random.split(key_actions, episode_length)
+        (_, nan, pen), _ = jax.lax.scan(body, (state, nan0, pen0), keys)
+        return nan, pen, task_index
+
+    return episode
+
+
+def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, minutes, print_fn):
+    """Runs episodes until `steps` physics steps (or `minutes`) are done; per-task results."""
+    import jax
+
+    physics_per_episode = batch * episode_length * env.n_substeps
+    episodes = max(1, math.ceil(steps / physics_per_episode))
+    episode = make_episode(env, batch, episode_length)
+    t0 = time.perf_counter()
+    key = jax.random.PRNGKey(seed)
+    compiled = episode.lower(key).compile()
+    compile_s = time.perf_counter() - t0
+    print_fn(
+        f"  compiled in {compile_s:.0f} s; {episodes} episodes of {physics_per_episode:,} steps"
+    )
+    nan_by_task = np.zeros(env.num_tasks, np.int64)
+    pen_by_task = np.zeros(env.num_tasks)
+    deep_episodes = 0
+    done = 0
+    start = time.perf_counter()
+    for k in range(episodes):
+        nan, pen, tasks = jax.device_get(compiled(jax.random.fold_in(key, k)))
+        np.add.at(nan_by_task, tasks, nan.astype(np.int64))
+        np.maximum.at(pen_by_task, tasks, pen)
+        deep_episodes += int(np.sum(pen * 1e3 > PENETRATION_LIMIT_MM))
+        done += 1
+        elapsed = time.perf_counter() - start
+        if done == 1 or done == episodes or done % 10 == 0:
+            rate = done * physics_per_episode / max(elapsed, 1e-9)
+            print_fn(
+                f"  episode {done}/{episodes}: {int(nan_by_task.sum())} NaN, deepest "
+                f"{pen_by_task.max() * 1e3:.3f} mm, {rate:,.0f} physics steps/s"
+            )
+        if minutes is not None and time.perf_counter() - t0 >= 60.0 * minutes:
+            print_fn(f"  stopped after {done} episodes: --minutes {minutes:g} reached")
+            break
+    return {
+        "tasks": env.num_tasks,
+        "steps": done * physics_per_episode,
+        "episodes": done * batch,
+        "nan_count": int(nan_by_task.sum()),
+        "max_penetration_mm": round(float(pen_by_task.max()) * 1e3, 4),
+        "episodes_over_1mm": deep_episodes,
+        "compile_s": round(compile_s, 1),
+        "run_s": round(time.perf_counter() - start, 1),
+        "nan_by_task": {t: int(n) for t, n in zip(env.task_ids, nan_by_task, strict=True) if n},
+        "deepest_tasks_mm": {
+            env.task_ids[i]: round(float(pen_by_task[i]) * 1e3, 4)
+            for i in np.argsort(-pen_by_task)[:5]
+        },
+    }
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).resolve().parent,
+            timeout=10,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 else "unknown"
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.cache is not None:
+        os.environ["SRSA_CACHE"] = str(args.cache.absolute())
+    from srsa_jax.tasks import automate
+
+    os.environ[automate.MAX_HOLE_OPENING_ENV] = "inf"  # the sweep is about the physics of all
+    import jax
+
+    import srsa_jax  # noqa: F401  (XLA flags before the backend starts)
+    from envs.insertion import default_config, make_env
+    from srsa_jax.io import atomic_write_json
+    from srsa_jax.tasks import get_task
+
+    def say(line):
+        print(line, flush=True)
+
+    on_cpu = jax.default_backend() == "cpu"
+    steps = int(
+        args.steps
+        if args.steps is not None
+        else (DEFAULT_CPU_STEPS if on_cpu else DEFAULT_GPU_STEPS)
+    )
+    batch = args.batch or (4 if on_cpu else 8192)
+    if steps <= 0 or batch <= 0:
+        raise SrsaError("--steps and --batch must be positive")
+    config = default_config()
+    episode_length = args.episode_length or (8 if on_cpu else int(config.episode_length))
+    groups = task_groups(args.tasks, args.automate_dir)
+    total_tasks = sum(len(ids) for _, ids in groups)
+    device = jax.devices()[0]
+    say(
+        f"NaN sweep: {total_tasks} tasks, {steps:,} physics steps, batch {batch}, "
+        f"{episode_length}-step episodes, on {device.device_kind}"
+    )
+    results = {}
+    for name, ids in groups:
+        if name == "automate":
+            build_missing_automate(ids, args.automate_dir, args.build_workers, say)
+        t0 = time.perf_counter()
+        env = make_env([get_task(t, args.automate_dir) for t in ids], config)
+        say(
+            f"{name}: {len(ids)} tasks, env built in {time.perf_counter() - t0:.0f} s; "
+            "compiling reset and step (minutes on a CPU, about a minute on a GPU)"
+        )
+        share = max(1, round(steps * len(ids) / total_tasks))
+        results[name] = sweep_group(env, share, batch, episode_length, args.seed, args.minutes, say)
+    result = {
+        "card": device.device_kind,
+        "backend": jax.default_backend(),
+        "commit": args.commit or git_commit(),
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "tasks": total_tasks,
+        "task_set": args.tasks,
+        "steps": sum(r["steps"] for r in results.values()),
+        "steps_requested": steps,
+        "batch": batch,
+        "episode_length": episode_length,
+        "nan_count": sum(r["nan_count"] for r in results.values()),
+        "max_penetration_mm": max(r["max_penetration_mm"] for r in results.values()),
+        "episodes_over_1mm": sum(r["episodes_over_1mm"] for r in results.values()),
+        "groups": results,
+    }
+    path = args.out.absolute() / RESULT_FILE
+    atomic_write_json(path, result)
+    say(
+        f"{result['steps']:,} physics steps over {total_tasks} tasks: {result['nan_count']} NaN, "
+        f"deepest penetration {result['max_penetration_mm']:.3f} mm; {path}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    from srsa_jax.errors import run_cli
+
+    run_cli(lambda: main(sys.argv[1:]), "python -m srsa_jax.tools.nan_sweep")

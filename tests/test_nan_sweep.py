@@ -1,0 +1,67 @@
+"""The NaN/penetration sweep counts non-finite states once per env-episode and reads the
+deepest contact distance, on a fake env whose task 1 blows up and task 2 penetrates 2 mm."""
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State
+from flax import struct
+
+from srsa_jax.tools import nan_sweep
+
+
+@struct.dataclass
+class Contact:
+    dist: jax.Array
+
+
+@struct.dataclass
+class Impl:
+    contact: Contact
+
+
+@struct.dataclass
+class Data:
+    qpos: jax.Array
+    qvel: jax.Array
+    _impl: Impl
+    t: jax.Array
+    task: jax.Array
+
+
+class FakeEnv:
+    task_ids = ("t0", "t1", "t2")
+    num_tasks = 3
+    action_size = 2
+    n_substeps = 4
+
+    def _state(self, t, task):
+        blown = (task == 1) & (t >= 3)
+        qvel = jnp.where(blown, jnp.nan, 0.0) * jnp.ones(2)
+        dist = jnp.array([0.01, jnp.where(task == 2, -0.002, 0.003)])
+        data = Data(jnp.zeros(3), qvel, Impl(Contact(dist)), t, task)
+        zero = jnp.zeros(())
+        return State(data, {"state": jnp.zeros(1)}, zero, zero, {})
+
+    def reset_task(self, rng, task_index):
+        return self._state(jnp.int32(0), task_index)
+
+    def step(self, state, action):
+        d = state.pipeline_state
+        return self._state(d.t + 1, d.task)
+
+
+def test_sweep_counts_each_blown_episode_once_and_the_deepest_contact():
+    env = FakeEnv()
+    steps = 2 * 6 * 5 * env.n_substeps  # two episodes of 6 envs x 5 policy steps
+    result = nan_sweep.sweep_group(env, steps, 6, 5, seed=0, minutes=None, print_fn=lambda *_: 0)
+    assert result["steps"] == steps and result["episodes"] == 12
+    assert result["nan_count"] == 4  # 2 envs on task 1, 2 episodes
+    assert result["nan_by_task"] == {"t1": 4}
+    assert result["max_penetration_mm"] == 2.0
+    assert next(iter(result["deepest_tasks_mm"])) == "t2"
+    assert result["episodes_over_1mm"] == 4
+
+
+def test_task_groups_split_procedural_and_automate():
+    groups = nan_sweep.task_groups("procedural", None)
+    assert [name for name, _ in groups] == ["procedural"] and len(groups[0][1]) == 117
