@@ -637,6 +637,8 @@ def train(
             continue
         host = {k: float(v[0]) for k, v in jax.device_get(metrics).items()}
         host.update({k: float(v[0]) for k, v in jax.device_get(recent).items()})
+        if "nan_resets" in state.env_state.info:  # envs reset because their state went NaN
+            host["nan_resets"] = float(jnp.sum(state.env_state.info["nan_resets"]))
         recent = None
         now = time.time()
         rate = steps_window / max(now - t_window, 1e-9)
@@ -671,6 +673,8 @@ def train(
                 parts.append(f"return {record['train_return']:.3f}")
             if eval_now:
                 parts.append(f"eval success {eval_success:.2f}")
+            if host.get("nan_resets"):
+                parts.append(f"NaN resets {host['nan_resets']:.0f}")
             if not first_window:
                 left = (num_iterations - done) * steps_per_iteration / max(rate, 1e-9)
                 parts.append(f"left {format_duration(left)}")

@@ -16,7 +16,14 @@ from brax.envs.wrappers.training import VmapWrapper
 
 # info keys owned by TimeLimit / AutoResetFinalObs: they must survive an auto-reset.
 _EPISODE_KEYS = ("steps", "truncation", "episode_return")
-_OWN_KEYS = ("first_pipeline_state", "first_obs", "first_info", "final_obs", "reset_rng")
+_OWN_KEYS = (
+    "first_pipeline_state",
+    "first_obs",
+    "first_info",
+    "final_obs",
+    "reset_rng",
+    "nan_resets",
+)
 
 
 def episode_length_of(env: Env, default: int | None = None) -> int:
@@ -47,6 +54,14 @@ def select(done: jax.Array, reset_tree, stepped_tree):
         return jnp.where(mask.astype(bool), reset_leaf, stepped_leaf)
 
     return jax.tree.map(where, reset_tree, stepped_tree)
+
+
+def finite_rows(state: State) -> jax.Array:
+    """[B] bool: every observation entry and the reward of that env are finite."""
+    ok = jnp.isfinite(state.reward)
+    for leaf in jax.tree.leaves(state.obs):
+        ok = ok & jnp.all(jnp.isfinite(leaf).reshape(leaf.shape[0], -1), axis=-1)
+    return ok
 
 
 class TimeLimit(Wrapper):
@@ -109,6 +124,7 @@ class AutoResetFinalObs(Wrapper):
         state = self.env.reset(rng)
         state.info["final_obs"] = state.obs
         state.info["reset_rng"] = jax.vmap(lambda k: jax.random.fold_in(k, 1))(rng)
+        state.info["nan_resets"] = jnp.zeros(rng.shape[:-1], jnp.int32)
         if self.reset_mode != "every_step":
             state.info["first_pipeline_state"] = state.pipeline_state
             state.info["first_obs"] = state.obs
@@ -129,9 +145,23 @@ class AutoResetFinalObs(Wrapper):
                 state.info[key] = jnp.where(started, 0.0, state.info[key])
         state = state.replace(done=jnp.zeros_like(state.done))
         state = self.env.step(state, action)
-        done = state.done
+        # An env whose state went non-finite is reset like a finished episode and counted in
+        # info["nan_resets"] (per env, cumulative); its step becomes a termination with reward
+        # 0 and the reset obs as final obs, so nothing non-finite reaches the learner.
+        blown = ~finite_rows(state)
+        done = jnp.maximum(state.done, blown.astype(state.done.dtype))
         info = state.info
-        info["final_obs"] = state.obs
+        info["nan_resets"] = info["nan_resets"] + blown.astype(jnp.int32)
+        for key in ("truncation", "episode_return"):
+            if key in info:
+                info[key] = jnp.where(blown, 0.0, info[key])
+        metrics = {
+            k: jnp.where(blown, 0.0, v) if jnp.issubdtype(v.dtype, jnp.floating) else v
+            for k, v in state.metrics.items()
+        }
+        state = state.replace(
+            done=done, reward=jnp.where(blown, 0.0, state.reward), metrics=metrics
+        )
         if self.reset_mode == "every_step":
             first_pipeline, first_obs, first_info, info["reset_rng"] = self._fresh(
                 info["reset_rng"]
@@ -154,6 +184,7 @@ class AutoResetFinalObs(Wrapper):
             info["first_pipeline_state"] = first_pipeline
             info["first_obs"] = first_obs
             info["first_info"] = first_info
+        info["final_obs"] = select(blown, first_obs, state.obs)
         pipeline_state = select(done, first_pipeline, state.pipeline_state)
         obs = select(done, first_obs, state.obs)
         own_info = _env_info(info)
