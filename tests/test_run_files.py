@@ -161,3 +161,33 @@ def test_checked_json_and_npz_readers(tmp_path):
     truncate(matrix)
     with pytest.raises(SrsaError, match=rf"transfer matrix {matrix} is corrupt or incomplete"):
         io.load_npz(matrix, "transfer matrix")
+
+
+def test_chunked_evaluation_equals_one_call_and_reports_progress(relative_run, env):
+    here, _ = relative_run
+    params = checkpoint.load_policy_params(here / "runs/pm")
+    whole = evaluate.evaluate_policy(env, params, 10, seed=3)
+    calls = []
+    chunked = evaluate.evaluate_policy(
+        env, params, 10, seed=3, chunk=4, progress=lambda *a: calls.append(a)
+    )
+    assert chunked == whole
+    assert [c[:2] for c in calls] == [(4, 10), (8, 10), (10, 10)]
+    assert calls[-1][2] == whole.successes
+
+
+def test_heartbeat_speaks_only_in_silences():
+    import io as text_io
+    import time
+
+    from srsa_jax.progress import Heartbeat
+
+    stream = text_io.StringIO()
+    with Heartbeat("compiling", every_s=0.1, stream=stream) as beat:
+        time.sleep(0.35)
+        beat.set("training")
+        for _ in range(5):
+            beat.say("a line")
+            time.sleep(0.02)
+    lines = stream.getvalue().splitlines()
+    assert lines and all(line.startswith("  ... compiling: 0:00:00 so far") for line in lines)

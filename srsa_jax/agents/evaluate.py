@@ -89,16 +89,37 @@ def rollout_outcomes(
     return final.success, final.ret
 
 
-def make_evaluator(env: Env, episodes: int, episode_length: int, success_key: str = "success"):
-    """Compiles once; returns evaluate(policy_params, seed) -> EvalResult."""
+def make_evaluator(
+    env: Env,
+    episodes: int,
+    episode_length: int,
+    success_key: str = "success",
+    chunk: int | None = None,
+):
+    """Compiles once; returns evaluate(policy_params, seed, progress=None) -> EvalResult.
+
+    chunk: episodes run per call (default all at once); the last call is padded to the same
+    size, so there is one compile. progress(done, episodes, successes) is called after each."""
+    chunk = max(1, min(episodes, chunk or episodes))
 
     @jax.jit
-    def run(policy_params, key):
-        keys = jax.random.split(key, episodes)
+    def run(policy_params, keys):
         return rollout_outcomes(env, policy_params, keys, episode_length, success_key)
 
-    def evaluate(policy_params: PolicyParams, seed: int) -> EvalResult:
-        success, ret = jax.device_get(run(policy_params, jax.random.PRNGKey(seed)))
+    def evaluate(policy_params: PolicyParams, seed: int, progress=None) -> EvalResult:
+        keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+        success, ret = [], []
+        for start in range(0, episodes, chunk):
+            part = keys[start : start + chunk]
+            n = part.shape[0]
+            if n < chunk:
+                part = jnp.concatenate([part, keys[: chunk - n]])  # padding, dropped below
+            s, r = jax.device_get(run(policy_params, part))
+            success.append(np.asarray(s)[:n])
+            ret.append(np.asarray(r)[:n])
+            if progress is not None:
+                progress(start + n, episodes, int(sum(np.sum(x) for x in success)))
+        success, ret = np.concatenate(success), np.concatenate(ret)
         successes = int(np.sum(success))
         low, high = wilson_interval(successes, episodes)
         return EvalResult(
@@ -120,8 +141,12 @@ def evaluate_policy(
     seed: int,
     episode_length: int | None = None,
     success_key: str = "success",
+    chunk: int | None = None,
+    progress=None,
 ) -> EvalResult:
     """Deterministic success rate of `policy_params` on `env` (unbatched brax Env) over
-    `episodes` episodes from seed `seed`, with a Wilson 95% interval."""
+    `episodes` episodes from seed `seed`, with a Wilson 95% interval; `chunk` and `progress`
+    as in make_evaluator."""
     length = episode_length or wrappers.episode_length_of(env)
-    return make_evaluator(env, episodes, length, success_key)(policy_params, seed)
+    evaluate = make_evaluator(env, episodes, length, success_key, chunk)
+    return evaluate(policy_params, seed, progress)

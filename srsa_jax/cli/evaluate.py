@@ -1,9 +1,13 @@
 """`srsa eval`: deterministic success rate of a saved policy on a task, with a Wilson interval."""
 
 import argparse
+import math
+import time
 from pathlib import Path
 
 from srsa_jax.config import add_override_option
+
+EVAL_CHUNKS = 5  # progress lines: the episodes run in this many batches
 
 
 def register(subparsers) -> None:
@@ -35,13 +39,42 @@ def run(args: argparse.Namespace) -> int:
 
     if args.episodes <= 0:
         raise SrsaError(f"--episodes {args.episodes}: give a positive number of episodes")
+    import jax
+
+    from srsa_jax.progress import Heartbeat, format_duration
+
     params = load_policy_params(args.policy)
     env_config = apply_overrides(env_default_config(), args.env_set)
     env_config.reward_mode = args.reward
-    env = envs.make_env([args.task], env_config)
-    result = evaluate_policy(
-        env, params, args.episodes, args.seed, episode_length=int(env_config.episode_length)
-    )
+    with Heartbeat(f"building the env of {args.task}") as beat:
+        beat.say(f"building the env of {args.task} (an AutoMate task is decomposed the first time)")
+        env = envs.make_env([args.task], env_config)
+        chunk = math.ceil(args.episodes / EVAL_CHUNKS)
+        beat.say(
+            f"evaluating {args.episodes} episodes, {chunk} at a time, on "
+            f"{jax.default_backend()}; the first batch waits for the compile (minutes on a "
+            "CPU, about a minute on a GPU)"
+        )
+        beat.set("compiling the env and the evaluation rollout")
+        start = time.monotonic()
+
+        def progress(done, total, successes):
+            left = (total - done) * (time.monotonic() - start) / max(done, 1)
+            beat.say(
+                f"  {done}/{total} episodes, {successes} successes, "
+                f"{format_duration(time.monotonic() - start)} so far, left {format_duration(left)}"
+            )
+            beat.set("evaluating")
+
+        result = evaluate_policy(
+            env,
+            params,
+            args.episodes,
+            args.seed,
+            episode_length=int(env_config.episode_length),
+            chunk=chunk,
+            progress=progress,
+        )
     print(
         f"{args.task}: success {result.success_rate:.3f} ({result.successes}/{result.episodes}), "
         f"95% CI [{result.ci_low:.3f}, {result.ci_high:.3f}], mean return {result.mean_return:.3f}"

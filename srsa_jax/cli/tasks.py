@@ -104,7 +104,10 @@ def run_list(args: argparse.Namespace) -> int:
 
 
 def run_show(args: argparse.Namespace) -> int:
-    task = registry.get_task(args.task_id, args.automate_dir)
+    from srsa_jax.progress import Heartbeat
+
+    with Heartbeat(f"building task {args.task_id}"):
+        task = registry.get_task(args.task_id, args.automate_dir)
     summary = task.summary()
     width = max(len(k) for k in summary)
     for key, value in summary.items():

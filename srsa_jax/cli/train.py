@@ -60,27 +60,45 @@ def learner_config(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    import jax
+
     import envs
     from envs.insertion import default_config as env_default_config
     from srsa_jax.agents.train import train
     from srsa_jax.config import apply_overrides
+    from srsa_jax.progress import Heartbeat
 
     config = learner_config(args)
     env_config = apply_overrides(env_default_config(), args.env_set)
     env_config.reward_mode = args.reward
     config.episode_length = int(env_config.episode_length)
-    env = envs.make_env([args.task], env_config)
     out = args.out or Path("runs", args.task).absolute()
-    summary = train(
-        env,
-        config,
-        out,
-        init_path=args.init,
-        resume=args.resume,
-        extra_meta={"task_id": args.task, "env_config": env_config.to_dict()},
-    )
+    with Heartbeat(f"building the env of {args.task}") as beat:
+        beat.say(f"building the env of {args.task} (an AutoMate task is decomposed the first time)")
+        env = envs.make_env([args.task], env_config)
+        beat.say(
+            f"compiling the env reset and the training iteration on {jax.default_backend()}: "
+            "the first iteration's line comes after it (minutes on a CPU, about a minute on a GPU)"
+        )
+        beat.set("compiling the env reset and the training iteration")
+
+        def say(line):
+            beat.say(line)
+            if line.startswith("it "):
+                beat.set("training (with evaluations and saves)")
+
+        summary = train(
+            env,
+            config,
+            out,
+            init_path=args.init,
+            resume=args.resume,
+            extra_meta={"task_id": args.task, "env_config": env_config.to_dict()},
+            print_fn=say,
+        )
     rate = summary.eval_success_rate
     steady = summary.steady_env_steps_per_s
+    # the log lines' rate: the windows after the first (the compile), evaluations excluded
     after_compile = "" if steady is None else f", {steady:,.0f}/s after the first window"
     print(
         f"done: {summary.env_steps:,} env steps in {summary.wall_time_s:.0f} s "

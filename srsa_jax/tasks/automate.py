@@ -384,6 +384,12 @@ def build_automate_task(
         return cached
     if cached_only:
         raise SrsaError(f"AutoMate task {asset_id} is not in the cache {folder} yet")
+    print(
+        f"decomposing AutoMate task {asset_id} into convex pieces (first time only: tens of "
+        f"seconds to a few minutes; then read from {folder})",
+        file=sys.stderr,
+        flush=True,
+    )
 
     plug = check_closed(mesh_from_obj_bytes(plug_bytes, plug_path), plug_path)
     socket = check_closed(mesh_from_obj_bytes(socket_bytes, socket_path), socket_path)
