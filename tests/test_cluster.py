@@ -4,6 +4,7 @@ into exactly the one-run matrix."""
 
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -136,11 +137,21 @@ def test_bad_jobs_files_are_one_line_errors(tmp_path, content, words):
         cluster.load_jobs(path)
 
 
+def test_cluster_run_without_ray_says_how_to_install_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray then raises ImportError
+    jobs_file = tmp_path / "jobs.json"
+    jobs_file.write_text(json.dumps([{"name": "a", "command": ["true"]}]))
+    assert main(["cluster", "run", "--jobs", str(jobs_file)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "pip install -e '.[cluster]'" in err
+
+
 def test_job_lists_for_specialists_seeds_and_transfer_shards(tmp_path, capsys):
     jobs = cluster.specialist_jobs(TASKS[:2], "runs", preset="cpu-smoke", seed=4)
+    # absolute: a Ray worker does not run where the jobs were made
     assert jobs[1].command == (
         "srsa", "train", "--task", TASKS[1], "--preset", "cpu-smoke",
-        "--out", f"runs/{TASKS[1]}", "--resume", "--seed", "4",
+        "--out", str(Path("runs").absolute() / TASKS[1]), "--resume", "--seed", "4",
     )  # fmt: skip
     assert jobs[0].num_gpus == 1.0
     seeds = cluster.seed_jobs("pm", ["srsa", "train", "--seed", "{seed}"], [0, 7])
@@ -149,7 +160,10 @@ def test_job_lists_for_specialists_seeds_and_transfer_shards(tmp_path, capsys):
     assert cluster.split_evenly(list("ab"), 5) == [["a"], ["b"]]
     shards = cluster.transfer_shard_jobs("lib", "smoke", list("abcde"), 2, "out", 10, seed=1)
     assert [j.name for j in shards] == ["transfer-shard-0", "transfer-shard-1"]
-    assert "a,b,c" in shards[0].command and "out/shard-1" in shards[1].command
+    assert (
+        "a,b,c" in shards[0].command
+        and str(Path("out").absolute() / "shard-1") in shards[1].command
+    )
     # The jobs file the CLI writes loads back into the same jobs.
     out = tmp_path / "jobs.json"
     argv = ["cluster", "jobs", "specialists", "--tasks", ",".join(TASKS), "--preset", "cpu-smoke"]
