@@ -24,15 +24,17 @@ NAN_TASKS ?= all
 NAN_STEPS ?=
 # pytest-xdist processes; a test file stays in one process, so its module fixtures compile once
 TEST_WORKERS ?= 2
+# optional dependencies `make install` adds: dev (tests, ruff); cluster (Ray, for srsa cluster run)
+EXTRAS ?= dev
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
 	features experiments bench-env bench-train bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
 	pair-count diagnose
 
-install:  ## create .venv and install the package with its test tools (CPU jax)
+install:  ## create .venv and install the package with its test tools (CPU jax) [EXTRAS=dev,cluster for Ray]
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e '.[$(EXTRAS)]'
 
 test:  ## ruff (lint and format), then the CPU test suite (slow tests excluded), TEST_WORKERS processes; the 25 slowest listed
 	$(BIN)/ruff check .
