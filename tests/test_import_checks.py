@@ -10,7 +10,7 @@ import trimesh
 
 from srsa_jax.cli import main
 from srsa_jax.errors import SrsaError
-from srsa_jax.tasks import automate, procedural, registry
+from srsa_jax.tasks import automate, meshio, procedural, registry
 
 
 def obj(mesh: trimesh.Trimesh) -> bytes:
@@ -57,14 +57,42 @@ def test_a_folder_missing_its_socket_is_named_in_the_listing_and_on_show(root, c
     assert len(err.splitlines()) == 1 and f"{missing} does not exist" in err
 
 
-def test_a_plug_mesh_with_a_hole_is_refused_naming_the_file(root):
+def test_a_plug_mesh_with_a_hole_is_repaired_and_the_repair_named(root, capsys):
     holed = cube()
     holed.update_faces(np.arange(len(holed.faces)) != 0)  # one triangle gone: a hole
     assert automate.open_edge_count(holed) == 3 and automate.open_edge_count(cube()) == 0
+    said = []
+    closed, how = automate.closed_mesh(holed, "plug.obj", say=said.append)
+    assert automate.open_edge_count(closed) == 0 and closed.is_watertight
+    assert closed.volume == pytest.approx(cube().volume, rel=1e-9)  # the cap fills the face
+    assert said == [f"mesh file plug.obj is not closed: {how}"]
+    assert how == "3 open triangle edges: filled 1 holes with a fan of triangles to each centre"
+    # in the importer, before anything is built from it (cached_only: nothing is built here)
     write_folder(root, "90003", obj(holed), obj(cube(0.02)))
+    with pytest.raises(SrsaError, match="not in the cache"):
+        automate.build_automate_task("90003", root, cached_only=True)
     plug = root / "mesh" / "90003" / "asset_plug.obj"
-    with pytest.raises(SrsaError, match=rf"mesh file {plug} is not closed: 3 triangle edges"):
-        automate.load_automate_task("90003", root)
+    assert (
+        f"mesh file {plug} is not closed: 3 open triangle edges: filled 1"
+        in capsys.readouterr().err
+    )
+
+
+def test_duplicate_vertices_are_merged_and_seams_left_are_measured():
+    box = cube()
+    corners = box.vertices[box.faces].reshape(-1, 3)
+    split = trimesh.Trimesh(corners, np.arange(36).reshape(12, 3), process=False)
+    assert automate.open_edge_count(split) == 36  # every triangle on its own vertices
+    closed, how = automate.closed_mesh(split, "x.obj", say=lambda _: None)
+    assert automate.open_edge_count(closed) == 0 and how.endswith("merged 28 duplicate vertices")
+    slit = trimesh.Trimesh(  # two triangles meeting along a T-junction: a seam, no loop
+        [[0, 0, 0], [2, 0, 0], [1, 1e-3, 0], [1, -1, 0], [1, 0, 0]],
+        [[0, 1, 2], [0, 4, 3]],
+        process=False,
+    )
+    _, repair = meshio.close_holes(slit)
+    assert repair.filled_holes == 0 and repair.left_edges == 6
+    assert 0 < repair.left_width < 1.5
 
 
 def loose_task(opening: float):

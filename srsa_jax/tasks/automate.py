@@ -25,7 +25,13 @@ from srsa_jax.paths import AUTOMATE_ENV, automate_dir, cache_dir
 from srsa_jax.tasks.base import Task
 from srsa_jax.tasks.carve import keep_hole_open
 from srsa_jax.tasks.decompose import DECOMPOSE_VERSION, cached_decompose
-from srsa_jax.tasks.meshio import content_hash, mesh_from_obj_bytes, read_mesh_bytes
+from srsa_jax.tasks.meshio import (
+    close_holes,
+    content_hash,
+    mesh_from_obj_bytes,
+    open_edges,
+    read_mesh_bytes,
+)
 from srsa_jax.tasks.overlap import insertion_overlap_details
 
 # Bump when anything below changes what a task contains: it is part of the cache key.
@@ -111,19 +117,21 @@ def check_hole_opening(task: Task, limit: float | None = None) -> Task:
 def open_edge_count(mesh: trimesh.Trimesh) -> int:
     """Edges that belong to one triangle only: the rims of holes in the surface. (A surface
     with edges shared by three or more triangles is closed but not watertight: that is kept.)"""
-    return len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
+    return len(open_edges(mesh))
 
 
-def check_closed(mesh: trimesh.Trimesh, path: str | os.PathLike) -> trimesh.Trimesh:
-    """`mesh`, or SrsaError naming `path` when its surface has holes: the plug/socket fit, the
-    insertion depth and the convex pieces all need a closed surface."""
-    holes = open_edge_count(mesh)
-    if holes:
-        raise SrsaError(
-            f"mesh file {path} is not closed: {holes} triangle edges border a hole, so its "
-            "inside is undefined; close the holes (e.g. a mesh editor's fill-holes) and retry"
-        )
-    return mesh
+def closed_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, say=None) -> tuple:
+    """(`mesh` with its holes closed, what was done: "" when it had no open edge), said on
+    stderr (`say`). Open edges a repair cannot close (seams whose rim is no simple loop) are
+    kept and named in the same line: the convex decomposition closes them, and a loose fit
+    that results is refused by check_hole_opening."""
+    closed, repair = close_holes(mesh)
+    if repair is None:
+        return mesh, ""
+    how = repair.describe()
+    say = say or (lambda line: print(f"srsa: warning: {line}", file=sys.stderr, flush=True))
+    say(f"mesh file {path} is not closed: {how}")
+    return closed, how
 
 
 # ---------------------------------------------------------------------------------------------
@@ -378,10 +386,19 @@ def build_automate_task(
     folder = cache_dir() / "automate"
     meta_path, npz_path = folder / f"{asset_id}-{key}.json", folder / f"{asset_id}-{key}.npz"
     cached = _load_cached(asset_id, meta_path, npz_path, start)
-    if cached is not None:
-        check_closed(cached.task.plug_mesh, plug_path)
-        check_closed(cached.task.socket_mesh, socket_path)
+    # A cached build of meshes with holes predates their repair: built again, repaired.
+    if cached is not None and not (
+        open_edge_count(cached.task.plug_mesh) or open_edge_count(cached.task.socket_mesh)
+    ):
         return cached
+    plug, plug_repair = closed_mesh(mesh_from_obj_bytes(plug_bytes, plug_path), plug_path)
+    socket, socket_repair = closed_mesh(mesh_from_obj_bytes(socket_bytes, socket_path), socket_path)
+    if plug_repair or socket_repair:
+        key = content_hash(key, "holes closed", plug_repair, socket_repair)
+        meta_path, npz_path = folder / f"{asset_id}-{key}.json", folder / f"{asset_id}-{key}.npz"
+        cached = _load_cached(asset_id, meta_path, npz_path, start)
+        if cached is not None:
+            return cached
     if cached_only:
         raise SrsaError(f"AutoMate task {asset_id} is not in the cache {folder} yet")
     print(
@@ -391,12 +408,11 @@ def build_automate_task(
         flush=True,
     )
 
-    plug = check_closed(mesh_from_obj_bytes(plug_bytes, plug_path), plug_path)
-    socket = check_closed(mesh_from_obj_bytes(socket_bytes, socket_path), socket_path)
     depth = insertion_depth_from_meshes(plug, socket)
     clearance = estimate_clearance(plug, socket, depth)
-    plug_dec = cached_decompose(plug, plug_bytes, MAX_PLUG_PIECES)
-    socket_dec = cached_decompose(socket, socket_bytes, MAX_SOCKET_PIECES)
+    # the pieces are cached by the bytes they come from: a repaired mesh's include the repair
+    plug_dec = cached_decompose(plug, _keyed(plug_bytes, plug_repair), MAX_PLUG_PIECES)
+    socket_dec = cached_decompose(socket, _keyed(socket_bytes, socket_repair), MAX_SOCKET_PIECES)
     socket_points, _ = surface_points(socket, 3e-4, seed=4, max_points=300_000)
     plug_points, _ = surface_points(plug, 3e-4, seed=5, max_points=300_000)
     opening = keep_hole_open(
@@ -434,6 +450,7 @@ def build_automate_task(
         "max_shrink": max(plug_dec.max_shrink, socket_dec.max_shrink),
         "methods": [plug_dec.method, socket_dec.method],
         "attempts": list(plug_dec.attempts + socket_dec.attempts),
+        "repairs": {"plug": plug_repair, "socket": socket_repair},
         "plug_watertight": bool(plug.is_watertight),
         "socket_watertight": bool(socket.is_watertight),
         "build_seconds": time.perf_counter() - start,
@@ -451,6 +468,10 @@ def build_automate_task(
     return _from_parts(meta, plug, socket, opening.plug_pieces, opening.socket_pieces, start, False)
 
 
+def _keyed(data: bytes, repair: str) -> bytes:
+    return data if not repair else data + f"\n# srsa_jax: {repair}\n".encode()
+
+
 def pieces_cached(asset_id: str, root: str | os.PathLike | None = None) -> bool:
     """Whether both parts' convex pieces are in the cache (no decomposition is run)."""
     from srsa_jax.tasks.decompose import MAX_PIECE_VERTICES, attempt_schedule, decomposition_key
@@ -459,9 +480,9 @@ def pieces_cached(asset_id: str, root: str | os.PathLike | None = None) -> bool:
     caps = (MAX_PLUG_PIECES, MAX_SOCKET_PIECES)
     for path, cap in zip(_asset_paths(asset_id, root), caps, strict=True):
         data = read_mesh_bytes(path)
-        mesh = mesh_from_obj_bytes(data, path)
+        mesh, repair = closed_mesh(mesh_from_obj_bytes(data, path), path, say=lambda _: None)
         attempts = attempt_schedule(cap, bool(mesh.is_watertight))
-        key = decomposition_key(data, cap, attempts, MAX_PIECE_VERTICES)
+        key = decomposition_key(_keyed(data, repair), cap, attempts, MAX_PIECE_VERTICES)
         if not (cache_dir() / "pieces" / f"{key}.npz").exists():
             return False
     return True
