@@ -12,6 +12,7 @@ from srsa_jax.tools import nan_sweep
 @struct.dataclass
 class Contact:
     dist: jax.Array
+    geom: jax.Array
 
 
 @struct.dataclass
@@ -33,12 +34,15 @@ class FakeEnv:
     num_tasks = 3
     action_size = 2
     n_substeps = 4
+    num_geoms, plug_geoms, socket_geoms = 3, (1,), (2,)
 
     def _state(self, t, task):
         blown = (task == 1) & (t >= 3)
         qvel = jnp.where(blown, jnp.nan, 0.0) * jnp.ones(2)
-        dist = jnp.array([0.01, jnp.where(task == 2, -0.002, 0.003)])
-        data = Data(jnp.zeros(3), qvel, Impl(Contact(dist)), t, task)
+        # contact 0: plug-socket, 0.5 mm deep on task 0; contact 1: plug-other, 2 mm on task 2
+        dist = jnp.array([jnp.where(task == 0, -0.0005, 0.01), jnp.where(task == 2, -0.002, 0.003)])
+        geom = jnp.array([[1, 2], [1, 0]])
+        data = Data(jnp.zeros(3), qvel, Impl(Contact(dist, geom)), t, task)
         zero = jnp.zeros(())
         return State(data, {"state": jnp.zeros(1)}, zero, zero, {})
 
@@ -58,6 +62,7 @@ def test_sweep_counts_each_blown_episode_once_and_the_deepest_contact():
     assert result["nan_count"] == 4  # 2 envs on task 1, 2 episodes
     assert result["nan_by_task"] == {"t1": 4}
     assert result["max_penetration_mm"] == 2.0
+    assert result["max_plug_socket_penetration_mm"] == 0.5
     assert next(iter(result["deepest_tasks_mm"])) == "t2"
     assert result["episodes_over_1mm"] == 4
 

@@ -116,38 +116,51 @@ def build_missing_automate(ids: list[str], automate_dir, workers: int | None, pr
 
 
 def make_episode(env, batch: int, episode_length: int):
-    """jitted fn(key) -> (nan [B] bool, penetration [B] m, task index [B]): one episode of
-    random actions on `batch` envs, env slot i on task i mod T."""
+    """jitted fn(key) -> (nan [B] bool, penetration [B] m, plug-socket penetration [B] m, task
+    index [B]): one episode of random actions on `batch` envs, env slot i on task i mod T.
+    `env` has num_geoms, plug_geoms and socket_geoms (see insertion_geoms)."""
     import jax
     import jax.numpy as jnp
 
     task_index = jnp.arange(batch) % env.num_tasks
     reset = jax.vmap(env.reset_task)
     step = jax.vmap(env.step)
+    kind = np.zeros(env.num_geoms, np.int32)  # 1 plug piece, 2 socket piece, 0 anything else
+    kind[list(env.plug_geoms)], kind[list(env.socket_geoms)] = 1, 2
+    kind = jnp.asarray(kind)
 
     def check(state):
+        """(non-finite [B], deepest penetration [B] m, deepest plug-socket penetration [B] m)."""
         d = state.pipeline_state
         finite = jnp.isfinite(d.qpos).all(-1) & jnp.isfinite(d.qvel).all(-1)
-        dist = d._impl.contact.dist.reshape(batch, -1)
-        deepest = jnp.maximum(0.0, -jnp.min(dist, axis=-1, initial=jnp.inf))
-        return ~finite, jnp.where(finite, deepest, 0.0)
+        contact = d._impl.contact
+        depth = jnp.maximum(0.0, -contact.dist.reshape(batch, -1))
+        pair = kind[contact.geom.reshape(batch, -1, 2)]
+        plug_socket = pair[..., 0] + pair[..., 1] == 3
+        deepest = jnp.max(depth, axis=-1, initial=0.0)
+        deepest_ps = jnp.max(jnp.where(plug_socket, depth, 0.0), axis=-1, initial=0.0)
+        return ~finite, jnp.where(finite, deepest, 0.0), jnp.where(finite, deepest_ps, 0.0)
 
     @jax.jit
     def episode(key):
         key_reset, key_actions = jax.random.split(key)
         state = reset(jax.random.split(key_reset, batch), task_index)
-        nan0, pen0 = check(state)
 
         def body(carry, key):
-            state, nan, pen = carry
+            state, nan, pen, pen_ps = carry
             action = jax.random.uniform(key, (batch, env.action_size), minval=-1.0, maxval=1.0)
             state = step(state, action)
-            nan_now, pen_now = check(state)
-            return (state, nan | nan_now, jnp.maximum(pen, pen_now)), None
+            nan_now, pen_now, ps_now = check(state)
+            return (
+                state,
+                nan | nan_now,
+                jnp.maximum(pen, pen_now),
+                jnp.maximum(pen_ps, ps_now),
+            ), None
 
         keys = jax.random.split(key_actions, episode_length)
-        (_, nan, pen), _ = jax.lax.scan(body, (state, nan0, pen0), keys)
-        return nan, pen, task_index
+        (_, nan, pen, pen_ps), _ = jax.lax.scan(body, (state, *check(state)), keys)
+        return nan, pen, pen_ps, task_index
 
     return episode
 
@@ -168,13 +181,15 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
     )
     nan_by_task = np.zeros(env.num_tasks, np.int64)
     pen_by_task = np.zeros(env.num_tasks)
+    plug_socket_by_task = np.zeros(env.num_tasks)
     deep_episodes = 0
     done = 0
     start = time.perf_counter()
     for k in range(episodes):
-        nan, pen, tasks = jax.device_get(compiled(jax.random.fold_in(key, k)))
+        nan, pen, pen_ps, tasks = jax.device_get(compiled(jax.random.fold_in(key, k)))
         np.add.at(nan_by_task, tasks, nan.astype(np.int64))
         np.maximum.at(pen_by_task, tasks, pen)
+        np.maximum.at(plug_socket_by_task, tasks, pen_ps)
         deep_episodes += int(np.sum(pen * 1e3 > PENETRATION_LIMIT_MM))
         done += 1
         elapsed = time.perf_counter() - start
@@ -193,6 +208,7 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
         "episodes": done * batch,
         "nan_count": int(nan_by_task.sum()),
         "max_penetration_mm": round(float(pen_by_task.max()) * 1e3, 4),
+        "max_plug_socket_penetration_mm": round(float(plug_socket_by_task.max()) * 1e3, 4),
         "episodes_over_1mm": deep_episodes,
         "compile_s": round(compile_s, 1),
         "run_s": round(time.perf_counter() - start, 1),
@@ -202,6 +218,13 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
             for i in np.argsort(-pen_by_task)[:5]
         },
     }
+
+
+def insertion_geoms(env):
+    """`env` (an InsertionEnv) with the geom facts make_episode reads."""
+    env.num_geoms = int(env.mj_model.ngeom)
+    env.plug_geoms, env.socket_geoms = env.index.plug_geoms, env.index.socket_geoms
+    return env
 
 
 def git_commit() -> str:
@@ -258,7 +281,7 @@ def main(argv=None) -> int:
         if name == "automate":
             build_missing_automate(ids, args.automate_dir, args.build_workers, say)
         t0 = time.perf_counter()
-        env = make_env([get_task(t, args.automate_dir) for t in ids], config)
+        env = insertion_geoms(make_env([get_task(t, args.automate_dir) for t in ids], config))
         say(
             f"{name}: {len(ids)} tasks, env built in {time.perf_counter() - t0:.0f} s; "
             "compiling reset and step (minutes on a CPU, about a minute on a GPU)"
@@ -278,6 +301,9 @@ def main(argv=None) -> int:
         "episode_length": episode_length,
         "nan_count": sum(r["nan_count"] for r in results.values()),
         "max_penetration_mm": max(r["max_penetration_mm"] for r in results.values()),
+        "max_plug_socket_penetration_mm": max(
+            r["max_plug_socket_penetration_mm"] for r in results.values()
+        ),
         "episodes_over_1mm": sum(r["episodes_over_1mm"] for r in results.values()),
         "groups": results,
     }
