@@ -50,6 +50,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--automate-dir", default=None)
     p.add_argument("--build-workers", type=int, default=None, help="AutoMate builds in parallel")
     p.add_argument("--cache", type=Path, default=None, help="sets $SRSA_CACHE")
+    when = p.add_mutually_exclusive_group()
+    when.add_argument(
+        "--build-only", action="store_true", help="decompose the missing AutoMate tasks, then stop"
+    )
+    when.add_argument(
+        "--cached-only",
+        action="store_true",
+        help="sweep only the AutoMate tasks in the cache (the rest are listed as not swept)",
+    )
     return p.parse_args(argv)
 
 
@@ -82,11 +91,8 @@ def _build_one(args: tuple[str, str | None]) -> tuple[str, float]:
     return asset_id, time.perf_counter() - start
 
 
-def build_missing_automate(ids: list[str], automate_dir, workers: int | None, print_fn=print):
-    """Decomposes the AutoMate tasks of `ids` not in the cache yet, in parallel processes."""
-    import concurrent.futures
-    import multiprocessing
-
+def uncached_automate(ids: list[str], automate_dir) -> list[str]:
+    """The AutoMate tasks of `ids` not in the cache yet."""
     from srsa_jax.tasks import automate
 
     missing = []
@@ -95,6 +101,15 @@ def build_missing_automate(ids: list[str], automate_dir, workers: int | None, pr
             automate.build_automate_task(asset_id, automate_dir, cached_only=True)
         except SrsaError:
             missing.append(asset_id)
+    return missing
+
+
+def build_missing_automate(ids: list[str], automate_dir, workers: int | None, print_fn=print):
+    """Decomposes the AutoMate tasks of `ids` not in the cache yet, in parallel processes."""
+    import concurrent.futures
+    import multiprocessing
+
+    missing = uncached_automate(ids, automate_dir)
     if not missing:
         return
     workers = max(1, workers or os.cpu_count() or 1)
@@ -276,18 +291,35 @@ def main(argv=None) -> int:
         f"NaN sweep: {total_tasks} tasks, {steps:,} physics steps, batch {batch}, "
         f"{episode_length}-step episodes, on {device.device_kind}"
     )
-    results = {}
+    not_swept: list[str] = []
+    swept = []
     for name, ids in groups:
-        if name == "automate":
+        if name == "automate" and args.cached_only:
+            not_swept = uncached_automate(ids, args.automate_dir)
+            ids = [t for t in ids if t not in set(not_swept)]
+            if not_swept:
+                say(f"{len(not_swept)} AutoMate tasks not in the cache are not swept")
+        elif name == "automate":
             build_missing_automate(ids, args.automate_dir, args.build_workers, say)
+        if ids:
+            swept.append((name, ids))
+    results = {}
+    swept_tasks = sum(len(ids) for _, ids in swept)
+    for name, ids in [] if args.build_only else swept:
         t0 = time.perf_counter()
         env = insertion_geoms(make_env([get_task(t, args.automate_dir) for t in ids], config))
         say(
             f"{name}: {len(ids)} tasks, env built in {time.perf_counter() - t0:.0f} s; "
             "compiling reset and step (minutes on a CPU, about a minute on a GPU)"
         )
-        share = max(1, round(steps * len(ids) / total_tasks))
+        share = max(1, round(steps * len(ids) / swept_tasks))
         results[name] = sweep_group(env, share, batch, episode_length, args.seed, args.minutes, say)
+    if args.build_only:
+        say("the AutoMate tasks are in the cache; run again without --build-only to sweep")
+        return 0
+    if not results:
+        raise SrsaError("no task to sweep: --tasks names none, or none is in the cache")
+    total_tasks = sum(r["tasks"] for r in results.values())
     result = {
         "card": device.device_kind,
         "backend": jax.default_backend(),
@@ -306,6 +338,7 @@ def main(argv=None) -> int:
         ),
         "episodes_over_1mm": sum(r["episodes_over_1mm"] for r in results.values()),
         "groups": results,
+        "not_swept": not_swept,
     }
     path = args.out.absolute() / RESULT_FILE
     atomic_write_json(path, result)
