@@ -57,9 +57,15 @@ def run(args: argparse.Namespace) -> int:
         )
         beat.set("compiling the env and the evaluation rollout")
         start = time.monotonic()
+        first = []  # (time, episodes) after the first batch, which holds the compile
 
         def progress(done, total, successes):
-            left = (total - done) * (time.monotonic() - start) / max(done, 1)
+            now = time.monotonic()
+            left = None
+            if first:
+                left = (total - done) * (now - first[0]) / max(done - first[1], 1)
+            else:
+                first.extend((now, done))
             beat.say(
                 f"  {done}/{total} episodes, {successes} successes, "
                 f"{format_duration(time.monotonic() - start)} so far, left {format_duration(left)}"
