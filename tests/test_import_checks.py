@@ -95,22 +95,28 @@ def test_duplicate_vertices_are_merged_and_seams_left_are_measured():
     assert 0 < repair.left_width < 1.5
 
 
-def loose_task(opening: float):
+def loose_task(opening: float, clearance: float = 3e-4):
     task = procedural.build_task(procedural.catalogue()[procedural.EASY_TASK_ID])
-    return dataclasses.replace(task, id="90004", source="automate", hole_opening=opening)
+    return dataclasses.replace(
+        task, id="90004", source="automate", hole_opening=opening, clearance=clearance
+    )
 
 
 def test_a_hole_opened_past_the_limit_is_refused_unless_the_flag_allows_it(root, monkeypatch):
-    task = loose_task(3.6e-3)
+    task = loose_task(3.6e-3)  # the pieces 3.6 mm apart around a 0.3 mm clearance
     build = automate.AutomateBuild(task, 0, 0, 0, 0, 0, ("", ""), (), True, 0, 0, True)
     monkeypatch.setattr(automate, "build_automate_task", lambda *a, **k: build)
-    with pytest.raises(SrsaError, match=r"90004: .* open the hole by 3\.60 mm \(limit 0\.2 mm"):
+    with pytest.raises(SrsaError, match=r"90004: .* open the hole by 3\.60 mm \(limit 0\.30 mm: "):
         automate.load_automate_task("90004", root)
-    assert automate.check_hole_opening(loose_task(1.5e-4)).id == "90004"  # under the limit
+    # within the larger of 0.2 mm and the clearance: kept
+    assert automate.check_hole_opening(loose_task(1.5e-4, clearance=1e-4)).id == "90004"
+    assert automate.check_hole_opening(loose_task(6.8e-4, clearance=1.25e-3)).id == "90004"
+    with pytest.raises(SrsaError, match=r"limit 0\.20 mm"):
+        automate.check_hole_opening(loose_task(2.5e-4, clearance=1e-4))
     monkeypatch.setenv(automate.MAX_HOLE_OPENING_ENV, "4")
     assert automate.load_automate_task("90004", root) is task
     monkeypatch.setenv(automate.MAX_HOLE_OPENING_ENV, "1")
-    with pytest.raises(SrsaError, match=r"limit 1 mm"):
+    with pytest.raises(SrsaError, match=r"limit 1\.00 mm\), .* --max-hole-opening 3\.60"):
         automate.load_automate_task("90004", root)
     monkeypatch.setenv(automate.MAX_HOLE_OPENING_ENV, "lots")
     with pytest.raises(SrsaError, match="give a limit in mm"):

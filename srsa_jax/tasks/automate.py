@@ -45,9 +45,10 @@ MAX_OPENED_SOCKET_PIECES = 24
 HARD_PLUG_PIECES = 16
 HARD_SOCKET_PIECES = 32
 OVERLAP_TOLERANCE = 2e-4  # m
-# A task whose socket pieces had to be moved apart by more than this to keep the hole open is
-# refused: its fit would be looser than the real parts'. $SRSA_MAX_HOLE_OPENING_MM (or
-# `srsa --max-hole-opening MM`) raises the limit; "inf" accepts every task.
+# A task whose pieces had to open the hole by more than this, or than its clearance if that is
+# larger, is refused: past its clearance its fit is more than twice as loose as the real parts'.
+# $SRSA_MAX_HOLE_OPENING_MM (or `srsa --max-hole-opening MM`) sets a limit in mm instead; "inf"
+# accepts every task.
 MAX_HOLE_OPENING = OVERLAP_TOLERANCE  # m
 MAX_HOLE_OPENING_ENV = "SRSA_MAX_HOLE_OPENING_MM"
 PART_FILES = ("asset_plug.obj", "asset_socket.obj")
@@ -84,11 +85,11 @@ def list_automate_ids(root: str | os.PathLike | None = None, warn=None) -> list[
     return ids
 
 
-def max_hole_opening() -> float:
-    """The hole-opening limit (m): $SRSA_MAX_HOLE_OPENING_MM, else MAX_HOLE_OPENING."""
+def max_hole_opening() -> float | None:
+    """The hole-opening limit (m) $SRSA_MAX_HOLE_OPENING_MM sets, None when it is not set."""
     text = os.environ.get(MAX_HOLE_OPENING_ENV, "").strip()
     if not text:
-        return MAX_HOLE_OPENING
+        return None
     try:
         value = float(text)
     except ValueError:
@@ -98,18 +99,31 @@ def max_hole_opening() -> float:
     return value * 1e-3
 
 
+def hole_opening_limit(task: Task, limit: float | None = None) -> float:
+    """The most (m) `task`'s pieces may open its hole: `limit`, else $SRSA_MAX_HOLE_OPENING_MM,
+    else the larger of MAX_HOLE_OPENING and the task's clearance."""
+    if limit is None:
+        limit = max_hole_opening()
+    if limit is None:
+        clearance = task.clearance if math.isfinite(task.clearance) else 0.0
+        limit = max(MAX_HOLE_OPENING, clearance)
+    return limit
+
+
 def check_hole_opening(task: Task, limit: float | None = None) -> Task:
-    """`task`, or SrsaError when its pieces open the hole by more than `limit` (m; default
-    max_hole_opening())."""
-    limit = max_hole_opening() if limit is None else limit
+    """`task`, or SrsaError naming its hole opening when that is over hole_opening_limit()."""
+    default = limit is None and max_hole_opening() is None
+    limit = hole_opening_limit(task, limit)
     if task.hole_opening > limit:
-        allowed = "any" if math.isinf(limit) else f"{limit * 1e3:g} mm"
+        why = f"limit {limit * 1e3:.2f} mm"
+        if default:
+            why += f": the larger of {MAX_HOLE_OPENING * 1e3:g} mm and its clearance"
+        mm = f"{math.ceil(task.hole_opening * 1e5) / 1e2:.2f}"
         raise SrsaError(
             f"AutoMate task {task.id}: its convex pieces open the hole by "
-            f"{task.hole_opening * 1e3:.2f} mm (limit {allowed}; clearance "
-            f"{task.clearance * 1e3:.2f} mm), so its fit is looser than the real parts'; "
-            f"to use it anyway pass `srsa --max-hole-opening {task.hole_opening * 1e3:.2f} ...` "
-            f"or set {MAX_HOLE_OPENING_ENV}={task.hole_opening * 1e3:.2f}"
+            f"{task.hole_opening * 1e3:.2f} mm ({why}), so its fit is looser than the real "
+            f"parts'; to use it anyway pass `srsa --max-hole-opening {mm} ...` or set "
+            f"{MAX_HOLE_OPENING_ENV}={mm}"
         )
     return task
 
@@ -490,7 +504,7 @@ def pieces_cached(asset_id: str, root: str | os.PathLike | None = None) -> bool:
 
 def load_automate_task(asset_id: str, root: str | os.PathLike | None = None) -> Task:
     """The AutoMate task `asset_id` (source "automate", shape "automate", geometry_id = id);
-    SrsaError when its hole opening is over max_hole_opening()."""
+    SrsaError when its hole opening is over hole_opening_limit()."""
     return check_hole_opening(build_automate_task(asset_id, root).task)
 
 
