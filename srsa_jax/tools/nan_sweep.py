@@ -263,15 +263,22 @@ def main(argv=None) -> int:
     from srsa_jax.tasks import automate
 
     os.environ[automate.MAX_HOLE_OPENING_ENV] = "inf"  # the sweep is about the physics of all
+
+    def say(line):
+        print(line, flush=True)
+
+    if args.build_only:  # no accelerator is touched: it can run beside a sweep
+        for name, ids in task_groups(args.tasks, args.automate_dir):
+            if name == "automate":
+                build_missing_automate(ids, args.automate_dir, args.build_workers, say)
+        say("the AutoMate tasks are in the cache; run again without --build-only to sweep")
+        return 0
     import jax
 
     import srsa_jax  # noqa: F401  (XLA flags before the backend starts)
     from envs.insertion import default_config, make_env
     from srsa_jax.io import atomic_write_json
     from srsa_jax.tasks import get_task
-
-    def say(line):
-        print(line, flush=True)
 
     on_cpu = jax.default_backend() == "cpu"
     steps = int(
@@ -305,7 +312,7 @@ def main(argv=None) -> int:
             swept.append((name, ids))
     results = {}
     swept_tasks = sum(len(ids) for _, ids in swept)
-    for name, ids in [] if args.build_only else swept:
+    for name, ids in swept:
         t0 = time.perf_counter()
         env = insertion_geoms(make_env([get_task(t, args.automate_dir) for t in ids], config))
         say(
@@ -314,9 +321,6 @@ def main(argv=None) -> int:
         )
         share = max(1, round(steps * len(ids) / swept_tasks))
         results[name] = sweep_group(env, share, batch, episode_length, args.seed, args.minutes, say)
-    if args.build_only:
-        say("the AutoMate tasks are in the cache; run again without --build-only to sweep")
-        return 0
     if not results:
         raise SrsaError("no task to sweep: --tasks names none, or none is in the cache")
     total_tasks = sum(r["tasks"] for r in results.values())
