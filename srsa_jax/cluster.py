@@ -52,7 +52,7 @@ class Job:
     num_cpus: float = 1.0
     num_gpus: float = 0.0
     env: dict = dataclasses.field(default_factory=dict)  # extra environment for a command
-    cwd: str | None = None
+    cwd: str | None = None  # a command's; relative: to where run_jobs is called (default there)
     timeout_s: float | None = None  # a command still running then is killed and fails
 
     def __post_init__(self):
