@@ -1,5 +1,9 @@
 """Checkpoints: a killed-and-resumed run continues exactly; --init; load_policy needs no trainer."""
 
+import os
+import shutil
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,25 +55,33 @@ def trainer(env):
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory, env, trainer):
-    out = tmp_path_factory.mktemp("uninterrupted")
-    train.train(env, config_for(3), out, trainer=trainer, print_fn=quiet)
-    return out
+    """A 3-iteration run, trained into the relative folder runs/pm (orbax itself refuses
+    relative paths); returned as the absolute path."""
+    here = tmp_path_factory.mktemp("uninterrupted")
+    old = Path.cwd()
+    os.chdir(here)
+    try:
+        train.train(env, config_for(3), "runs/pm", trainer=trainer, print_fn=quiet)
+    finally:
+        os.chdir(old)
+    return here / "runs" / "pm"
 
 
 def saved_state(run_dir, step):
     return ocp.StandardCheckpointer().restore(run_dir / "checkpoints" / str(step) / "state")
 
 
-def test_killed_run_resumes_to_the_same_next_iteration(tmp_path, env, trainer, uninterrupted):
-    train.train(env, config_for(2), tmp_path, trainer=trainer, print_fn=quiet)
+def test_killed_run_resumes_to_the_same_next_iteration(
+    tmp_path, env, trainer, uninterrupted, monkeypatch
+):
+    monkeypatch.chdir(tmp_path)  # through a relative run folder, as `srsa train --out run`
+    train.train(env, config_for(2), "run", trainer=trainer, print_fn=quiet)
     # "kill": nothing of that run survives but its directory; the resumed run restores iteration
     # 2 (parameters, optimisers, normaliser, env states, carries, episode ring, replay, RNG) and
     # does iteration 3.
-    summary = train.train(
-        env, config_for(3), tmp_path, resume=True, trainer=trainer, print_fn=quiet
-    )
+    summary = train.train(env, config_for(3), "run", resume=True, trainer=trainer, print_fn=quiet)
     assert summary.iterations == 3
-    resumed, straight = saved_state(tmp_path, 3), saved_state(uninterrupted, 3)
+    resumed, straight = saved_state(tmp_path / "run", 3), saved_state(uninterrupted, 3)
     leaves_r = jax.tree_util.tree_leaves_with_path(resumed)
     leaves_s = dict(jax.tree_util.tree_leaves_with_path(straight))
     assert len(leaves_r) == len(leaves_s) > 20
@@ -203,3 +215,81 @@ def test_progress_gives_a_rate_and_time_left_only_after_the_window_with_the_comp
     assert "incl. any compile" in progress[0] and "left" not in progress[0]
     for line in progress[1:]:
         assert "steps/s" in line and "left" in line and "compile" not in line
+
+
+# ----- relative paths and broken files
+
+
+def test_evaluate_through_a_relative_policy_path(env, uninterrupted, monkeypatch):
+    monkeypatch.chdir(uninterrupted.parent.parent)
+    params = checkpoint.load_policy_params("runs/pm")  # as `srsa eval --policy runs/pm` gets it
+    assert 0 <= evaluate.evaluate_policy(env, params, 8, seed=0).successes <= 8
+
+
+def test_chunked_evaluation_equals_one_call_and_reports_progress(env, uninterrupted):
+    params = checkpoint.load_policy_params(uninterrupted)
+    whole = evaluate.evaluate_policy(env, params, 10, seed=3)
+    calls = []
+    chunked = evaluate.evaluate_policy(
+        env, params, 10, seed=3, chunk=4, progress=lambda *a: calls.append(a)
+    )
+    assert chunked == whole
+    assert [c[:2] for c in calls] == [(4, 10), (8, 10), (10, 10)]
+    assert calls[-1][2] == whole.successes
+
+
+def snapshot(folder: Path) -> dict:
+    return {p: (p.stat().st_size, p.stat().st_mtime_ns) for p in folder.rglob("*") if p.is_file()}
+
+
+def truncate(path: Path) -> None:
+    with open(path, "r+b") as f:
+        f.truncate(path.stat().st_size // 2)
+
+
+def largest(folder: Path) -> Path:
+    return max((p for p in folder.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+def test_a_truncated_policy_is_one_line_naming_it_and_nothing_is_touched(
+    uninterrupted, tmp_path, capfd
+):
+    run = Path(shutil.copytree(uninterrupted, tmp_path / "run"))
+    step = checkpoint.resolve_policy_dir(run)
+    truncate(largest(step / "policy" / "d"))
+    before = snapshot(run)
+    capfd.readouterr()
+    with pytest.raises(SrsaError) as err:
+        checkpoint.load_policy_params(run)
+    message = str(err.value)
+    assert "\n" not in message and f"checkpoint {step} is corrupt or incomplete" in message
+    assert snapshot(run) == before
+    printed = capfd.readouterr()
+    assert "Event loop is closed" not in printed.err + printed.out
+    assert "Traceback" not in printed.err
+
+
+def test_resume_from_a_truncated_state_says_corrupt_not_config(
+    uninterrupted, tmp_path, env, trainer
+):
+    run = Path(shutil.copytree(uninterrupted, tmp_path / "run"))
+    truncate(largest(run / "checkpoints" / "3" / "state"))
+    before = snapshot(run)
+    with pytest.raises(SrsaError, match=r"checkpoints/3 is corrupt or incomplete") as err:
+        train.train(env, config_for(4), run, resume=True, trainer=trainer, print_fn=quiet)
+    assert "config" not in str(err.value)
+    assert snapshot(run) == before
+
+
+def test_resume_with_another_network_names_the_differing_array(uninterrupted, env):
+    other = train.Trainer(env, config_for(3, "network.lstm_size=8"))
+    with pytest.raises(SrsaError, match=r"does not match this run: array params\.\S+ has shape"):
+        checkpoint.CheckpointStore(uninterrupted).restore_training(other, 0)
+
+
+def test_truncated_checkpoint_metadata_is_named(uninterrupted, tmp_path):
+    run = Path(shutil.copytree(uninterrupted, tmp_path / "run"))
+    meta = checkpoint.resolve_policy_dir(run) / "meta" / "metadata"
+    truncate(meta)
+    with pytest.raises(SrsaError, match=rf"checkpoint metadata {meta} is corrupt or incomplete"):
+        checkpoint.load_policy_params(run)
