@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from srsa_jax.config import add_override_option, apply_overrides
 from srsa_jax.errors import SrsaError
 
 DEFAULT_GPU_STEPS = 100_000_000  # physics steps
@@ -50,6 +51,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--automate-dir", default=None)
     p.add_argument("--build-workers", type=int, default=None, help="AutoMate builds in parallel")
     p.add_argument("--cache", type=Path, default=None, help="sets $SRSA_CACHE")
+    add_override_option(p, "--set", "env config", "physics.iterations=2")
     when = p.add_mutually_exclusive_group()
     when.add_argument(
         "--build-only", action="store_true", help="decompose the missing AutoMate tasks, then stop"
@@ -289,7 +291,7 @@ def main(argv=None) -> int:
     batch = args.batch or (4 if on_cpu else 8192)
     if steps <= 0 or batch <= 0:
         raise SrsaError("--steps and --batch must be positive")
-    config = default_config()
+    config = apply_overrides(default_config(), args.set)
     episode_length = args.episode_length or (8 if on_cpu else int(config.episode_length))
     groups = task_groups(args.tasks, args.automate_dir)
     total_tasks = sum(len(ids) for _, ids in groups)
@@ -335,6 +337,7 @@ def main(argv=None) -> int:
         "steps_requested": steps,
         "batch": batch,
         "episode_length": episode_length,
+        "env_overrides": list(args.set),
         "nan_count": sum(r["nan_count"] for r in results.values()),
         "max_penetration_mm": max(r["max_penetration_mm"] for r in results.values()),
         "max_plug_socket_penetration_mm": max(
