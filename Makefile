@@ -20,17 +20,21 @@ EPISODES ?= 100
 EXPERIMENT_PRESET ?= smoke
 BUDGET ?= 540
 PER_TASK ?=
+NAN_TASKS ?= all
+NAN_STEPS ?=
 # pytest-xdist processes; a test file stays in one process, so its module fixtures compile once
 TEST_WORKERS ?= 2
+# optional dependencies `make install` adds: dev (tests, ruff); cluster (Ray, for srsa cluster run)
+EXTRAS ?= dev
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
-	features experiments bench-env bench-train bench-matrix bench-suite bench-scaling scripted-table decomposition-report \
+	features experiments bench-env bench-train bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
 	pair-count diagnose
 
-install:  ## create .venv and install the package with its test tools (CPU jax)
+install:  ## create .venv and install the package with its test tools (CPU jax) [EXTRAS=dev,cluster for Ray]
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e '.[$(EXTRAS)]'
 
 test:  ## ruff (lint and format), then the CPU test suite (slow tests excluded), TEST_WORKERS processes; the 25 slowest listed
 	$(BIN)/ruff check .
@@ -83,6 +87,9 @@ bench-matrix:
 
 bench-suite:  ## the benchmarks of docs/benchmarks.md in one run within BUDGET seconds (gpu plan on a GPU, else cpu)
 	$(BIN)/python -m srsa_jax.bench_suite --budget $(BUDGET) --out runs/bench-suite
+
+bench-nan:  ## random actions on all 217 tasks (NAN_TASKS=procedural on a CPU): NaN count and deepest penetration to results/bench/nan-sweep.json [NAN_STEPS=]
+	$(BIN)/python -m srsa_jax.tools.nan_sweep --tasks $(NAN_TASKS) $(if $(NAN_STEPS),--steps $(NAN_STEPS)) --out results/bench
 
 bench-scaling:  ## learner and transfer-matrix throughput on 1, 2, 4, 8 local GPUs
 	$(BIN)/python -m srsa_jax.scaling_bench --markdown scaling.md

@@ -65,7 +65,8 @@ class TrainSummary:
     env_steps: int
     wall_time_s: float
     env_steps_per_s: float  # over the whole wall time: compile, evaluations and saves included
-    # after the first log window (its compile excluded); None when there was only one window
+    # over the log windows after the first (its compile excluded), their evaluations and saves
+    # excluded as in the rates the log lines print; None when there was only one window
     steady_env_steps_per_s: float | None
     train_success_rate: float  # stochastic policy, episodes ended in the last iteration(s)
     eval_success_rate: float | None  # deterministic, last evaluation
@@ -151,7 +152,7 @@ def train(
     eval_success = None
     t_start = time.time()
     t_window, steps_window, first_window = t_start, 0, True
-    first_window_end = None  # (time, iteration) when the first log window closed
+    steady_steps, steady_s = 0, 0.0  # the windows after the first, as their log lines measure
     episode_keys = ("episodes", "successes", "return_sum")
     recent = None  # episode counts summed on device since the last log line
     last_train_success = float("nan")
@@ -175,9 +176,13 @@ def train(
             continue
         host = {k: float(v[0, 0]) for k, v in jax.device_get(metrics).items()}
         host.update({k: float(v[0, 0]) for k, v in jax.device_get(recent).items()})
+        if "nan_resets" in state.env_state.info:  # envs reset because their state went NaN
+            host["nan_resets"] = float(jnp.sum(state.env_state.info["nan_resets"]))
         recent = None
         now = time.time()
         rate = steps_window / max(now - t_window, 1e-9)
+        if not first_window:
+            steady_steps, steady_s = steady_steps + steps_window, steady_s + now - t_window
         record = {"iteration": done, "env_steps": done * steps_per_iteration, **host}
         if host["episodes"] > 0:
             last_train_success = host["successes"] / host["episodes"]
@@ -205,6 +210,8 @@ def train(
                 parts.append(f"return {record['train_return']:.3f}")
             if eval_now:
                 parts.append(f"eval success {eval_success:.2f}")
+            if host.get("nan_resets"):
+                parts.append(f"NaN resets {host['nan_resets']:.0f}")
             if not first_window:
                 left = (num_iterations - done) * steps_per_iteration / max(rate, 1e-9)
                 parts.append(f"left {format_duration(left)}")
@@ -212,8 +219,6 @@ def train(
         for k, v in record.items():
             if k != "iteration" and isinstance(v, float) and math.isfinite(v):
                 writer.add_scalar(k, v, record["env_steps"])
-        if first_window:
-            first_window_end = (time.time(), done)
         t_window, steps_window, first_window = time.time(), 0, False
         if ckpt_now:
             metrics_for_ckpt = {
@@ -229,12 +234,7 @@ def train(
     wall = time.time() - t_start
     done = int(np.asarray(state.iteration)[0, 0])
     steps_done = (done - start_iteration) * steps_per_iteration
-    steady_rate = None
-    if first_window_end is not None and done > first_window_end[1]:
-        t_end_first, first_done = first_window_end
-        steady_rate = (
-            (done - first_done) * steps_per_iteration / max(t_start + wall - t_end_first, 1e-9)
-        )
+    steady_rate = steady_steps / steady_s if steady_s > 0 else None
     summary = TrainSummary(
         out_dir=str(out),
         iterations=done,

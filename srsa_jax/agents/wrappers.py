@@ -24,6 +24,7 @@ _OWN_KEYS = (
     "final_obs",
     "reset_rng",
     "slot_task",
+    "nan_resets",
 )
 
 
@@ -69,6 +70,12 @@ class TaskBatch(Wrapper):
 
     def step(self, state: State, action: jax.Array) -> State:
         return jax.vmap(self.env.step)(state, action)
+def finite_rows(state: State) -> jax.Array:
+    """[B] bool: every observation entry and the reward of that env are finite."""
+    ok = jnp.isfinite(state.reward)
+    for leaf in jax.tree.leaves(state.obs):
+        ok = ok & jnp.all(jnp.isfinite(leaf).reshape(leaf.shape[0], -1), axis=-1)
+    return ok
 
 
 class TimeLimit(Wrapper):
@@ -133,6 +140,7 @@ class AutoResetFinalObs(Wrapper):
             state.info["slot_task"] = jnp.asarray(task_index, jnp.int32)
         state.info["final_obs"] = state.obs
         state.info["reset_rng"] = jax.vmap(lambda k: jax.random.fold_in(k, 1))(rng)
+        state.info["nan_resets"] = jnp.zeros(rng.shape[:-1], jnp.int32)
         if self.reset_mode != "every_step":
             state.info["first_pipeline_state"] = state.pipeline_state
             state.info["first_obs"] = state.obs
@@ -153,9 +161,23 @@ class AutoResetFinalObs(Wrapper):
                 state.info[key] = jnp.where(started, 0.0, state.info[key])
         state = state.replace(done=jnp.zeros_like(state.done))
         state = self.env.step(state, action)
-        done = state.done
+        # An env whose state went non-finite is reset like a finished episode and counted in
+        # info["nan_resets"] (per env, cumulative); its step becomes a termination with reward
+        # 0 and the reset obs as final obs, so nothing non-finite reaches the learner.
+        blown = ~finite_rows(state)
+        done = jnp.maximum(state.done, blown.astype(state.done.dtype))
         info = state.info
-        info["final_obs"] = state.obs
+        info["nan_resets"] = info["nan_resets"] + blown.astype(jnp.int32)
+        for key in ("truncation", "episode_return"):
+            if key in info:
+                info[key] = jnp.where(blown, 0.0, info[key])
+        metrics = {
+            k: jnp.where(blown, 0.0, v) if jnp.issubdtype(v.dtype, jnp.floating) else v
+            for k, v in state.metrics.items()
+        }
+        state = state.replace(
+            done=done, reward=jnp.where(blown, 0.0, state.reward), metrics=metrics
+        )
         if self.reset_mode == "every_step":
             first_pipeline, first_obs, first_info, info["reset_rng"] = self._fresh(
                 info["reset_rng"], info.get("slot_task")
@@ -178,6 +200,7 @@ class AutoResetFinalObs(Wrapper):
             info["first_pipeline_state"] = first_pipeline
             info["first_obs"] = first_obs
             info["first_info"] = first_info
+        info["final_obs"] = select(blown, first_obs, state.obs)
         pipeline_state = select(done, first_pipeline, state.pipeline_state)
         obs = select(done, first_obs, state.obs)
         own_info = _env_info(info)

@@ -8,7 +8,9 @@ version.
 
 import dataclasses
 import json
+import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -23,7 +25,13 @@ from srsa_jax.paths import AUTOMATE_ENV, automate_dir, cache_dir
 from srsa_jax.tasks.base import Task
 from srsa_jax.tasks.carve import keep_hole_open
 from srsa_jax.tasks.decompose import DECOMPOSE_VERSION, cached_decompose
-from srsa_jax.tasks.meshio import content_hash, mesh_from_obj_bytes, read_mesh_bytes
+from srsa_jax.tasks.meshio import (
+    close_holes,
+    content_hash,
+    mesh_from_obj_bytes,
+    open_edges,
+    read_mesh_bytes,
+)
 from srsa_jax.tasks.overlap import insertion_overlap_details
 
 # Bump when anything below changes what a task contains: it is part of the cache key.
@@ -38,6 +46,13 @@ MAX_OPENED_SOCKET_PIECES = 24
 HARD_PLUG_PIECES = 16
 HARD_SOCKET_PIECES = 32
 OVERLAP_TOLERANCE = 2e-4  # m
+# A task whose pieces had to open the hole by more than this, or than its clearance if that is
+# larger, is refused: past its clearance its fit is more than twice as loose as the real parts'.
+# $SRSA_MAX_HOLE_OPENING_MM (or `srsa --max-hole-opening MM`) sets a limit in mm instead; "inf"
+# accepts every task.
+MAX_HOLE_OPENING = OVERLAP_TOLERANCE  # m
+MAX_HOLE_OPENING_ENV = "SRSA_MAX_HOLE_OPENING_MM"
+PART_FILES = ("asset_plug.obj", "asset_socket.obj")
 DEFAULT_DENSITY = 8000.0
 DEFAULT_FRICTION = 0.5
 
@@ -52,16 +67,86 @@ def resolve_root(root: str | os.PathLike | None = None) -> Path:
     return automate_dir(root)
 
 
-def list_automate_ids(root: str | os.PathLike | None = None) -> list[str]:
-    """Sorted folder names under mesh/ that hold both asset_plug.obj and asset_socket.obj."""
+def list_automate_ids(root: str | os.PathLike | None = None, warn=None) -> list[str]:
+    """Sorted folder names under mesh/ that hold both asset_plug.obj and asset_socket.obj; a
+    folder that lacks one is left out with a warning naming the missing file (`warn`, default:
+    a line on stderr)."""
     mesh_root = resolve_root(root) / "mesh"
-    return sorted(
-        entry.name
-        for entry in os.scandir(mesh_root)
-        if entry.is_dir()
-        and os.path.isfile(os.path.join(entry.path, "asset_plug.obj"))
-        and os.path.isfile(os.path.join(entry.path, "asset_socket.obj"))
-    )
+    warn = warn or (lambda line: print(f"srsa: warning: {line}", file=sys.stderr))
+    ids = []
+    for entry in sorted(os.scandir(mesh_root), key=lambda e: e.name):
+        if not entry.is_dir():
+            continue
+        missing = [f for f in PART_FILES if not os.path.isfile(os.path.join(entry.path, f))]
+        if not missing:
+            ids.append(entry.name)
+        else:
+            files = " and ".join(str(Path(entry.path) / f) for f in missing)
+            warn(f"AutoMate task {entry.name} left out: {files} does not exist")
+    return ids
+
+
+def max_hole_opening() -> float | None:
+    """The hole-opening limit (m) $SRSA_MAX_HOLE_OPENING_MM sets, None when it is not set."""
+    text = os.environ.get(MAX_HOLE_OPENING_ENV, "").strip()
+    if not text:
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not value >= 0.0:
+        raise SrsaError(f"{MAX_HOLE_OPENING_ENV}={text!r}: give a limit in mm (>= 0, or inf)")
+    return value * 1e-3
+
+
+def hole_opening_limit(task: Task, limit: float | None = None) -> float:
+    """The most (m) `task`'s pieces may open its hole: `limit`, else $SRSA_MAX_HOLE_OPENING_MM,
+    else the larger of MAX_HOLE_OPENING and the task's clearance."""
+    if limit is None:
+        limit = max_hole_opening()
+    if limit is None:
+        clearance = task.clearance if math.isfinite(task.clearance) else 0.0
+        limit = max(MAX_HOLE_OPENING, clearance)
+    return limit
+
+
+def check_hole_opening(task: Task, limit: float | None = None) -> Task:
+    """`task`, or SrsaError naming its hole opening when that is over hole_opening_limit()."""
+    default = limit is None and max_hole_opening() is None
+    limit = hole_opening_limit(task, limit)
+    if task.hole_opening > limit:
+        why = f"limit {limit * 1e3:.2f} mm"
+        if default:
+            why += f": the larger of {MAX_HOLE_OPENING * 1e3:g} mm and its clearance"
+        mm = f"{math.ceil(task.hole_opening * 1e5) / 1e2:.2f}"
+        raise SrsaError(
+            f"AutoMate task {task.id}: its convex pieces open the hole by "
+            f"{task.hole_opening * 1e3:.2f} mm ({why}), so its fit is looser than the real "
+            f"parts'; to use it anyway pass `srsa --max-hole-opening {mm} ...` or set "
+            f"{MAX_HOLE_OPENING_ENV}={mm}"
+        )
+    return task
+
+
+def open_edge_count(mesh: trimesh.Trimesh) -> int:
+    """Edges that belong to one triangle only: the rims of holes in the surface. (A surface
+    with edges shared by three or more triangles is closed but not watertight: that is kept.)"""
+    return len(open_edges(mesh))
+
+
+def closed_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, say=None) -> tuple:
+    """(`mesh` with its holes closed, what was done: "" when it had no open edge), said on
+    stderr (`say`). Open edges a repair cannot close (seams whose rim is no simple loop) are
+    kept and named in the same line: the convex decomposition closes them, and a loose fit
+    that results is refused by check_hole_opening."""
+    closed, repair = close_holes(mesh)
+    if repair is None:
+        return mesh, ""
+    how = repair.describe()
+    say = say or (lambda line: print(f"srsa: warning: {line}", file=sys.stderr, flush=True))
+    say(f"mesh file {path} is not closed: {how}")
+    return closed, how
 
 
 # ---------------------------------------------------------------------------------------------
@@ -388,17 +473,33 @@ def build_automate_task(
     folder = cache_dir() / "automate"
     meta_path, npz_path = folder / f"{asset_id}-{key}.json", folder / f"{asset_id}-{key}.npz"
     cached = _load_cached(asset_id, meta_path, npz_path, start)
-    if cached is not None:
+    # A cached build of meshes with holes predates their repair: built again, repaired.
+    if cached is not None and not (
+        open_edge_count(cached.task.plug_mesh) or open_edge_count(cached.task.socket_mesh)
+    ):
         return cached
+    plug, plug_repair = closed_mesh(mesh_from_obj_bytes(plug_bytes, plug_path), plug_path)
+    socket, socket_repair = closed_mesh(mesh_from_obj_bytes(socket_bytes, socket_path), socket_path)
+    if plug_repair or socket_repair:
+        key = content_hash(key, "holes closed", plug_repair, socket_repair)
+        meta_path, npz_path = folder / f"{asset_id}-{key}.json", folder / f"{asset_id}-{key}.npz"
+        cached = _load_cached(asset_id, meta_path, npz_path, start)
+        if cached is not None:
+            return cached
     if cached_only:
         raise SrsaError(f"AutoMate task {asset_id} is not in the cache {folder} yet")
+    print(
+        f"decomposing AutoMate task {asset_id} into convex pieces (first time only: tens of "
+        f"seconds to a few minutes; then read from {folder})",
+        file=sys.stderr,
+        flush=True,
+    )
 
-    plug = mesh_from_obj_bytes(plug_bytes, plug_path)
-    socket = mesh_from_obj_bytes(socket_bytes, socket_path)
     depth = insertion_depth_from_meshes(plug, socket)
     clearance = estimate_clearance(plug, socket, depth)
-    plug_dec = cached_decompose(plug, plug_bytes, MAX_PLUG_PIECES)
-    socket_dec = cached_decompose(socket, socket_bytes, MAX_SOCKET_PIECES)
+    # the pieces are cached by the bytes they come from: a repaired mesh's include the repair
+    plug_dec = cached_decompose(plug, _keyed(plug_bytes, plug_repair), MAX_PLUG_PIECES)
+    socket_dec = cached_decompose(socket, _keyed(socket_bytes, socket_repair), MAX_SOCKET_PIECES)
     socket_points, _ = surface_points(socket, 3e-4, seed=4, max_points=300_000)
     plug_points, _ = surface_points(plug, 3e-4, seed=5, max_points=300_000)
     opening = keep_hole_open(
@@ -436,6 +537,7 @@ def build_automate_task(
         "max_shrink": max(plug_dec.max_shrink, socket_dec.max_shrink),
         "methods": [plug_dec.method, socket_dec.method],
         "attempts": list(plug_dec.attempts + socket_dec.attempts),
+        "repairs": {"plug": plug_repair, "socket": socket_repair},
         "plug_watertight": bool(plug.is_watertight),
         "socket_watertight": bool(socket.is_watertight),
         "build_seconds": time.perf_counter() - start,
@@ -453,6 +555,10 @@ def build_automate_task(
     return _from_parts(meta, plug, socket, opening.plug_pieces, opening.socket_pieces, start, False)
 
 
+def _keyed(data: bytes, repair: str) -> bytes:
+    return data if not repair else data + f"\n# srsa_jax: {repair}\n".encode()
+
+
 def pieces_cached(asset_id: str, root: str | os.PathLike | None = None) -> bool:
     """Whether both parts' convex pieces are in the cache (no decomposition is run)."""
     from srsa_jax.tasks.decompose import MAX_PIECE_VERTICES, attempt_schedule, decomposition_key
@@ -461,17 +567,18 @@ def pieces_cached(asset_id: str, root: str | os.PathLike | None = None) -> bool:
     caps = (MAX_PLUG_PIECES, MAX_SOCKET_PIECES)
     for path, cap in zip(_asset_paths(asset_id, root), caps, strict=True):
         data = read_mesh_bytes(path)
-        mesh = mesh_from_obj_bytes(data, path)
+        mesh, repair = closed_mesh(mesh_from_obj_bytes(data, path), path, say=lambda _: None)
         attempts = attempt_schedule(cap, bool(mesh.is_watertight))
-        key = decomposition_key(data, cap, attempts, MAX_PIECE_VERTICES)
+        key = decomposition_key(_keyed(data, repair), cap, attempts, MAX_PIECE_VERTICES)
         if not (cache_dir() / "pieces" / f"{key}.npz").exists():
             return False
     return True
 
 
 def load_automate_task(asset_id: str, root: str | os.PathLike | None = None) -> Task:
-    """The AutoMate task `asset_id` (source "automate", shape "automate", geometry_id = id)."""
-    return build_automate_task(asset_id, root).task
+    """The AutoMate task `asset_id` (source "automate", shape "automate", geometry_id = id);
+    SrsaError when its hole opening is over hole_opening_limit()."""
+    return check_hole_opening(build_automate_task(asset_id, root).task)
 
 
 def _pack(name: str, pieces) -> dict:
