@@ -70,6 +70,8 @@ class TaskBatch(Wrapper):
 
     def step(self, state: State, action: jax.Array) -> State:
         return jax.vmap(self.env.step)(state, action)
+
+
 def finite_rows(state: State) -> jax.Array:
     """[B] bool: every observation entry and the reward of that env are finite."""
     ok = jnp.isfinite(state.reward)
