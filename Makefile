@@ -17,6 +17,8 @@ OUT ?= runs/$(TASK)
 LIBRARY ?= library
 POLICY ?= $(OUT)
 EPISODES ?= 100
+EPOCHS ?= 1000
+MEMBERS ?=
 EXPERIMENT_PRESET ?= smoke
 BUDGET ?= 540
 PER_TASK ?=
@@ -28,7 +30,7 @@ TEST_WORKERS ?= 2
 EXTRAS ?= dev
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
-	features experiments bench-env bench-train bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
+	features experiments bench-env bench-train bench-population bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
 	pair-count diagnose
 
 install:  ## create .venv and install the package with its test tools (CPU jax) [EXTRAS=dev,cluster for Ray]
@@ -60,8 +62,9 @@ render:  ## make render TASK=<id> [POLICY=scripted|<run dir>]
 	$(SRSA) render --task $(TASK) --policy $(if $(filter $(POLICY),$(OUT)),scripted,$(POLICY)) \
 		--out docs/rollout-$(TASK).mp4 --png docs/rollout-$(TASK).png
 
-library:  ## make library TASKS=<set> [PRESET=]
-	$(SRSA) library build --tasks $(TASKS) --preset $(PRESET) --library $(LIBRARY)
+library:  ## make library TASKS=<set> [EPOCHS= MEMBERS=]: the set's specialists as populations at the paper's epoch
+	$(SRSA) library build --tasks $(TASKS) --preset paper --library $(LIBRARY) \
+		$(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(MEMBERS),--members $(MEMBERS))
 
 transfer-matrix:  ## make transfer-matrix TASKS=<set> [EPISODES=]
 	$(SRSA) transfer-matrix --library $(LIBRARY) --targets $(TASKS) --episodes $(EPISODES)
@@ -81,6 +84,10 @@ bench-env:
 
 bench-train:
 	$(BIN)/python -m srsa_jax.agents.bench
+
+bench-population:  ## 117 procedural members x 256 envs against one 4096-env run: env steps/s, compile, memory
+	$(BIN)/python -m srsa_jax.tools.population_bench --tasks procedural --envs-per-member 256 \
+		--solo-envs 4096 --json results/bench/population.json
 
 bench-matrix:
 	$(BIN)/python -m srsa_jax.transfer_bench

@@ -9,7 +9,7 @@ from srsa_jax.errors import SrsaError
 
 DEFAULT_LIBRARY = "library"
 # Own-task evaluation episodes by learner preset when --episodes is not given.
-EVAL_EPISODES = {"gpu": 1000, "cpu-smoke": 8}
+EVAL_EPISODES = {"gpu": 1000, "paper": 128, "cpu-smoke": 8}
 
 
 def register(subparsers) -> None:
@@ -72,7 +72,24 @@ def register(subparsers) -> None:
     build.add_argument(
         "--tasks", required=True, help="a task set (procedural, smoke, automate, ...) or ids a,b,c"
     )
-    build.add_argument("--preset", default="gpu", help="learner preset (gpu, cpu-smoke)")
+    build.add_argument("--preset", default="paper", help="learner preset (paper, gpu, cpu-smoke)")
+    build.add_argument(
+        "--epochs",
+        type=float,
+        default=None,
+        help="paper epochs (256 x 32 samples) a specialist (default: the preset's total steps)",
+    )
+    build.add_argument(
+        "--members",
+        type=int,
+        default=None,
+        help="tasks trained side by side in one population (default: the whole set)",
+    )
+    build.add_argument(
+        "--one-at-a-time",
+        action="store_true",
+        help="train each task as its own run instead of populations",
+    )
     build.add_argument(
         "--episodes",
         type=int,
@@ -241,6 +258,8 @@ def run_build(args: argparse.Namespace) -> int:
     task_ids = task_set(args.tasks, args.automate_dir)
     episodes = args.episodes if args.episodes is not None else EVAL_EPISODES.get(args.preset, 256)
     library = _open(args, create=True)
+    if not args.one_at_a_time:
+        return _build_populations(args, library, task_ids, episodes)
     report = build_library(
         library,
         task_ids,
@@ -254,3 +273,45 @@ def run_build(args: argparse.Namespace) -> int:
         f"already present, {len(report.skipped)} skipped (bad entries)"
     )
     return 1 if report.skipped else 0
+
+
+def _build_populations(args, library, task_ids, episodes: int) -> int:
+    import time
+
+    from envs import default_config as env_default_config
+    from envs import make_env
+    from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES, default_config, presets
+    from srsa_jax.config import apply_overrides
+    from srsa_jax.specialists import build_library_population
+
+    table = presets()
+    if args.preset not in table:
+        raise SrsaError(f"unknown preset {args.preset!r}; known: {', '.join(sorted(table))}")
+    config = apply_overrides(
+        default_config(), [f"{k}={v!r}" for k, v in table[args.preset].items()]
+    )
+    config = apply_overrides(config, list(args.set))
+    config.eval.episodes = episodes
+    if args.epochs is not None:
+        config.total_env_steps = int(round(args.epochs * PAPER_EPOCH_SAMPLES))
+    env_config = apply_overrides(env_default_config(), list(args.env_set))
+    started = time.time()
+    print(f"building the env of {len(task_ids)} tasks (about a second a task)", flush=True)
+    env = make_env(task_ids, env_config)
+    print(f"env built in {time.time() - started:.0f} s", flush=True)
+    report = build_library_population(
+        library,
+        task_ids,
+        env,
+        config,
+        members=args.members,
+        seed=args.seed or 0,
+        task_set=args.tasks,
+        env_config=env_config.to_dict(),
+        print_fn=lambda line: print(line, flush=True),
+    )
+    print(
+        f"library {library.path}: {len(report.added)} added, {len(report.already_present)} "
+        f"already present, {report.epochs:g} epochs a specialist"
+    )
+    return 0
