@@ -284,7 +284,7 @@ def merge_transfer_shards(shard_dirs: Sequence[str | os.PathLike], out_dir: str 
     out = Path(out_dir)
     layout = transfer.ChunkLayout(*(int(x) for x in first["layout"]))
     npz = out / transfer.MATRIX_FILE
-    transfer._save(  # the matrix file format, so `srsa transfer-matrix --out` can resume it
+    transfer.save_partial(  # the matrix file format, so `srsa transfer-matrix --out` can resume it
         npz,
         identity,
         result.episodes,

@@ -220,10 +220,10 @@ def _matrix_rate(sizes: Sizes, devices: int, point_mass_env: bool) -> float:
     def stop(chunk_number, partial):
         raise WarmedUp
 
-    def run(**kwargs):
-        return transfer.evaluate_transfer(
-            sources, target_ids, episodes, 0, chunk, None, env=env, write_outputs=False, **kwargs
-        )
+    config = transfer.TransferConfig(episodes, 0, chunk, write_outputs=False)
+
+    def run(**hooks):
+        return transfer.evaluate_transfer(sources, target_ids, env, config, **hooks)
 
     try:  # compile on the first chunk, then time a whole run
         run(on_chunk=stop)

@@ -134,7 +134,7 @@ def main(argv=None) -> int:
     from envs.insertion import default_config as env_default_config
     from srsa_jax.config import apply_overrides
     from srsa_jax.tasks import task_set
-    from srsa_jax.transfer import evaluate_transfer, slot_utilisation
+    from srsa_jax.transfer import TransferConfig, evaluate_transfer, slot_utilisation
 
     all_ids = task_set(args.task_set)
     if args.targets > len(all_ids):
@@ -171,10 +171,14 @@ def main(argv=None) -> int:
     def stop_after_first_chunk(chunk_number, partial):
         raise _WarmedUp
 
-    matrix = functools.partial(
-        evaluate_transfer, sources, target_ids, args.episodes, args.seed, args.chunk, None,
-        env=env, policy=policy, write_outputs=False, stop_at_success=not args.full_episodes,
-    )  # fmt: skip
+    config = TransferConfig(
+        args.episodes,
+        args.seed,
+        args.chunk,
+        write_outputs=False,
+        stop_at_success=not args.full_episodes,
+    )
+    matrix = functools.partial(evaluate_transfer, sources, target_ids, env, config, policy=policy)
     # Warm-up: the first chunk compiles the rollout (cached per env), then the timed run.
     warm_start = time.perf_counter()
     try:

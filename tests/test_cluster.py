@@ -181,9 +181,8 @@ def test_merged_transfer_shards_equal_the_one_run_matrix(tmp_path, capsys):
     env = t.ToyMultiTaskEnv(t.TOY_IDS)
 
     def run(srcs, out):
-        return transfer.evaluate_transfer(
-            srcs, t.TOY_IDS, 6, 3, 12, out, env=env, policy=t.TOY_POLICY
-        )
+        config = transfer.TransferConfig(6, 3, 12, out)
+        return transfer.evaluate_transfer(srcs, t.TOY_IDS, env, config, policy=t.TOY_POLICY)
 
     whole = run(sources, tmp_path / "whole")
     groups = cluster.split_evenly([s.task_id for s in sources], 2)

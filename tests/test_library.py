@@ -17,7 +17,14 @@ from srsa_jax import library as lib
 from srsa_jax.agents import checkpoint, networks
 from srsa_jax.cli import main as srsa_main
 from srsa_jax.errors import SrsaError
-from srsa_jax.library import OwnTaskSuccess, SkillLibrary, TrainedSkill
+from srsa_jax.library import SkillLibrary
+from srsa_jax.library_build import (
+    OwnTaskSuccess,
+    TrainedSkill,
+    build_library,
+    learner_trainer,
+    transfer_evaluator,
+)
 
 
 def save_tiny_policy(
@@ -317,7 +324,7 @@ def test_build_resumes_after_a_kill_and_skips_present_tasks(tmp_path, checkpoint
     library = SkillLibrary(tmp_path / "lib")
     tasks = ["toy-a", "toy-b", "toy-c"]
     with pytest.raises(KeyboardInterrupt):
-        lib.build_library(
+        build_library(
             library,
             tasks,
             trainer=trainer,
@@ -327,7 +334,7 @@ def test_build_resumes_after_a_kill_and_skips_present_tasks(tmp_path, checkpoint
         )
     assert library.task_ids() == ["toy-a"]
     lines = []
-    report = lib.build_library(
+    report = build_library(
         library,
         tasks,
         trainer=trainer,
@@ -371,12 +378,12 @@ def test_build_with_the_real_learner_resumes_a_killed_training(tmp_path, monkeyp
         def reset_task(self, rng, task_index):
             return self.reset(rng)
 
-    trainer = lib.learner_trainer(
+    trainer = learner_trainer(
         "cpu-smoke",
         ["total_env_steps=1024", "checkpoint.interval=2", *TINY_NETWORK],
         env_factory=lambda task_id: PointMassTask(),
     )
-    evaluator = lib.transfer_evaluator(8, seed=0, env_factory=lambda task_id: PointMassTask())
+    evaluator = transfer_evaluator(8, seed=0, env_factory=lambda task_id: PointMassTask())
     library = SkillLibrary(tmp_path / "lib")
     real_save = checkpoint.CheckpointStore.save
 
@@ -388,7 +395,7 @@ def test_build_with_the_real_learner_resumes_a_killed_training(tmp_path, monkeyp
 
     monkeypatch.setattr(checkpoint.CheckpointStore, "save", save_then_die)
     with pytest.raises(KeyboardInterrupt):
-        lib.build_library(
+        build_library(
             library, ["pm-a"], trainer=trainer, evaluator=evaluator, print_fn=lambda *_: None
         )
     work = library.work_dir("pm-a")
@@ -400,7 +407,7 @@ def test_build_with_the_real_learner_resumes_a_killed_training(tmp_path, monkeyp
         "restore_training",
         _recording(checkpoint.CheckpointStore.restore_training, resumed),
     )
-    report = lib.build_library(
+    report = build_library(
         library,
         ["pm-a"],
         trainer=trainer,

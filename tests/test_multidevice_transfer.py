@@ -35,11 +35,8 @@ def _matrices() -> dict:
         result = transfer.evaluate_transfer(
             sources,
             t.TOY_IDS,
-            EPISODES,
-            SEED,
-            CHUNK,
-            None,
-            env=t.ToyMultiTaskEnv(t.TOY_IDS),
+            t.ToyMultiTaskEnv(t.TOY_IDS),
+            transfer.TransferConfig(EPISODES, SEED, CHUNK),
             devices=devices,
         )
         out[name] = {

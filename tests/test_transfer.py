@@ -142,17 +142,14 @@ def reference_matrix(seed, episodes, source_ids=TOY_IDS, target_ids=TOY_IDS):
     return successes
 
 
-def run(out_dir=None, episodes=8, seed=3, chunk=12, sources=None, **kwargs):
+def run(out_dir=None, episodes=8, seed=3, chunk=12, sources=None, on_chunk=None, **fields):
     return transfer.evaluate_transfer(
         sources or toy_sources(),
         TOY_IDS,
-        episodes,
-        seed,
-        chunk,
-        out_dir,
-        env=ToyMultiTaskEnv(TOY_IDS),
+        ToyMultiTaskEnv(TOY_IDS),
+        transfer.TransferConfig(episodes, seed, chunk, out_dir, **fields),
         policy=TOY_POLICY,
-        **kwargs,
+        on_chunk=on_chunk,
     )
 
 
@@ -302,7 +299,10 @@ def test_diagonal_equals_learner_evaluate_policy_on_a_single_task_env():
     sources = [Source(t, p) for t, p in zip(TOY_IDS, policies, strict=True)]
     matrix, full_length = (
         transfer.evaluate_transfer(
-            sources, TOY_IDS, 16, 2, 1024, None, env=ToyMultiTaskEnv(TOY_IDS), stop_at_success=stop
+            sources,
+            TOY_IDS,
+            ToyMultiTaskEnv(TOY_IDS),
+            transfer.TransferConfig(16, 2, 1024, stop_at_success=stop),
         )
         for stop in (True, False)
     )
@@ -373,11 +373,8 @@ def test_transfer_matrix_from_a_library_skips_bad_entries(tmp_path):
     direct = transfer.evaluate_transfer(
         [Source(t, library.load_policy_params(t)) for t in TOY_IDS],
         TOY_IDS,
-        4,
-        0,
-        64,
-        None,
-        env=ToyMultiTaskEnv(TOY_IDS),
+        ToyMultiTaskEnv(TOY_IDS),
+        transfer.TransferConfig(4, 0, 64),
     )
     np.testing.assert_array_equal(result.success_sum, direct.success_sum)
     saved = np.load(tmp_path / "out" / transfer.MATRIX_FILE)
@@ -429,7 +426,9 @@ def test_real_env_and_learner_matrix_resume_and_diagonal(tmp_path):
     # position in the flat env batch (vector lanes vs the loop's tail) moved the last bits of the
     # real env's returns (2026-12, jax 0.10.2), so returns are compared to 1e-5.
     first = library.load_policy_params(ids[0])
-    same = transfer.evaluate_transfer([Source(ids[0], first)] * 3, ids, 8, 0, 24, None, env=env)
+    same = transfer.evaluate_transfer(
+        [Source(ids[0], first)] * 3, ids, env, transfer.TransferConfig(8, 0, 24)
+    )
     for row in range(3):
         assert same.success_sum[row].tolist() == whole.success_sum[0].tolist()
         np.testing.assert_allclose(same.return_sum[row], same.return_sum[0], rtol=1e-5)

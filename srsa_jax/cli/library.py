@@ -167,7 +167,7 @@ def run_show(args: argparse.Namespace) -> int:
 
 
 def run_add(args: argparse.Namespace) -> int:
-    from srsa_jax.library import transfer_evaluator
+    from srsa_jax.library_build import transfer_evaluator
 
     library = _open(args, create=True)
     if args.task in library and not args.force:
@@ -235,7 +235,7 @@ def run_index(args: argparse.Namespace) -> int:
 
 
 def run_build(args: argparse.Namespace) -> int:
-    from srsa_jax.library import build_library, learner_trainer, transfer_evaluator
+    from srsa_jax.library_build import build_library, learner_trainer, transfer_evaluator
     from srsa_jax.tasks import task_set
 
     task_ids = task_set(args.tasks, args.automate_dir)
