@@ -49,7 +49,7 @@ import numpy as np
 from flax import struct
 
 from envs import controller as ctl
-from envs import insertion
+from envs import insertion, pose
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_save_npz, atomic_write_json
 
@@ -148,7 +148,7 @@ def sample_plan(
     goal_pos = lifted_pos + jnp.array([0.0, 0.0, cfg.goal_height]) + offset
     max_angle = math.radians(cfg.goal_rotation_noise_deg)
     rotvec = jax.random.uniform(rotation_rng, (3,), minval=-max_angle, maxval=max_angle)
-    goal_quat = ctl.quat_mul(ctl.quat_from_axis_angle(rotvec), start_quat)
+    goal_quat = pose.quat_mul(pose.quat_from_axis_angle(rotvec), start_quat)
     return DisassemblyPlan(
         start_pos=start_pos,
         start_quat=start_quat,
@@ -176,8 +176,8 @@ def waypoint(
         + (plan.lifted_pos - plan.start_pos) * lift_phase
         + (plan.goal_pos - plan.lifted_pos) * move_phase
     )
-    turn = ctl.quat_to_axis_angle(ctl.quat_mul(plan.goal_quat, ctl.quat_conj(plan.start_quat)))
-    quat = ctl.quat_mul(ctl.quat_from_axis_angle(turn * move_phase), plan.start_quat)
+    turn = pose.quat_to_axis_angle(pose.quat_mul(plan.goal_quat, pose.quat_conj(plan.start_quat)))
+    quat = pose.quat_mul(pose.quat_from_axis_angle(turn * move_phase), plan.start_quat)
     return pos, quat
 
 
@@ -199,7 +199,7 @@ def disassembly_action(
     move = cfg.position_gain * (target_pos - fingertip_pos) / env_config.action_scale_pos
     turn = (
         cfg.rotation_gain
-        * ctl.rotation_error(target_quat, fingertip_quat)
+        * pose.rotation_error(target_quat, fingertip_quat)
         / env_config.action_scale_rot
     )
     return jnp.clip(jnp.concatenate([_norm_clip(move), _norm_clip(turn)]), -1.0, 1.0)
@@ -207,7 +207,7 @@ def disassembly_action(
 
 def _plug_in_hand(ft_pos, ft_quat, plug_pos):
     """Plug position in the fingertip frame."""
-    return ctl.quat_rotate(ctl.quat_conj(ft_quat), plug_pos - ft_pos)
+    return pose.quat_rotate(pose.quat_conj(ft_quat), plug_pos - ft_pos)
 
 
 class _Carry(struct.PyTreeNode):
@@ -251,10 +251,10 @@ def make_rollout(env: insertion.InsertionEnv, cfg: ml_collections.ConfigDict) ->
             action = disassembly_action(env_cfg, pos, quat, plan, t, cfg)
             record = Trajectory(
                 fingertip_pos=pos,
-                fingertip_quat=ctl.canonical_quat(quat, ctl.FINGERTIP_DOWN_QUAT),
+                fingertip_quat=pose.canonical_quat(quat, pose.FINGERTIP_DOWN_QUAT),
                 joint_pos=d.qpos[:7],
                 action=action,
-                plug_pose=jnp.concatenate([plug_pos, ctl.canonical_quat(plug_quat)]),
+                plug_pose=jnp.concatenate([plug_pos, pose.canonical_quat(plug_quat)]),
             )
             state = env.step(carry.state, action)
             at_lift_end = t == cfg.lift_steps - 1

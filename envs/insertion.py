@@ -1,34 +1,11 @@
-"""The MJX insertion environment (brax `Env`): the Panda holds a plug above a socket and inserts it.
+"""The MJX insertion env (brax `Env`): the Panda holds a plug above a socket and inserts it.
 
-Episode: `episode_length` policy steps at 1/ctrl_dt Hz, each `ctrl_dt / sim_dt` physics substeps
-with the impedance controller evaluated every substep (envs/controller.py). Actions are 6-D in
-[-1, 1] (clipped): position and axis-angle rotation increments of the fingertip target relative to
-the current fingertip pose, times `action_scale_pos` (m) and `action_scale_rot` (rad); the target
-is kept within `target_box` m of the goal.
-
-Termination vs truncation: there is no termination; episodes have a fixed length, and at the last
-step done = 1 with info["truncation"] = 1 (brax convention), so GAE bootstraps from the value of
-the final observation. Success (`SuccessTolerances`, config.success: near the assembled pose
-along the socket axis, from above and from below, and laterally) is latched in info["success"]
-and does not end the episode. Under
-brax's EpisodeWrapper set config.done_at_time_limit = False: that wrapper sets done and truncation
-itself and reads an env's own done as a termination.
-
-Many tasks, one program: every task of the env is compiled to an MJX model of one shared structure
-(envs/scene.py, `SceneLayout`); the model arrays that differ between tasks (mesh hulls, geom
-frames, friction, plug mass and inertia, ...) are stacked along a task axis, and each env picks its
-task's slice with info["task_index"] inside the jitted step, as do the per-task arrays of
-`TaskData` (grasp pose, depth, clearance, keypoints, surface points).
-
-Reset: socket uniform over config.reset.socket_x x socket_y (20 x 20 cm in front of the robot,
-yaw optional), plug from first contact (lifted by its insertion depth) up to 2 cm higher with up to
-1 cm of lateral noise (curriculum: start_inserted_fraction starts it partly inserted, without
-noise), arm by damped least squares IK to the fingertip pose, plug placed in the achieved grasp.
-With the default weld grasp (envs/scene.py) the grasp is exact at reset, so no settling is needed
-(config.reset.settle_time > 0 adds settling substeps inside reset, for the friction grasp).
-
-Measured (2026-12-13, this repo's 2-core CPU shared with other jobs at load 12-17, jax 0.10.2,
-mujoco-mjx 3.17.0); see MEASUREMENTS.
+An episode is `episode_length` policy steps of `ctrl_dt / sim_dt` physics substeps each, the
+impedance controller (envs.controller) evaluated every substep. Actions are 6-D increments of the
+fingertip target (position, axis-angle) in [-1, 1]. Episodes have a fixed length: done = 1 with
+info["truncation"] = 1 at the last step (under brax's EpisodeWrapper set done_at_time_limit =
+False); success is latched in info["success"]. Many tasks run in one program: each env picks its
+task's model (envs.model_bank) and `TaskData` by info["task_index"] inside the jitted step.
 """
 
 import dataclasses
@@ -37,54 +14,16 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 import ml_collections
-import mujoco
 import numpy as np
 from brax.envs.base import Env, State
 from flax import struct
 from mujoco import mjx
 
 from envs import controller as ctl
-from envs import panda, scene, solver
+from envs import panda, pose, scene, solver, substep
+from envs.model_bank import ModelBank
 from srsa_jax.errors import SrsaError
 from srsa_jax.tasks.base import Task
-
-MEASUREMENTS = """
-- Compile (CPU, load ~15): reset 79 s, brax-wrapped batched step 180 s (tests/test_env.py:
-  EASY_TASK_ID + a square, batch 8). Collision alone on EASY_TASK_ID (1 x 9 pieces):
-  mjx.collision 163 s, envs.scene.batched_collision 78 s, same contacts.
-- Step cost (CPU, load ~15): 16 envs x 128 scripted steps in 15.9 s: 129 policy steps/s,
-  515 physics steps/s.
-- Random actions, EASY_TASK_ID alone, 16-step jitted scans (CPU saturated by other jobs): batch
-  32: 127 policy / 507 physics steps/s (reset compile 125 s, scan compile 284 s); batch 128:
-  109 / 434 (compile 84 s / 315 s). Two cores are saturated at batch 32 already.
-- Scripted insertion: 16/16 on EASY_TASK_ID + square-w8-d8-c0.50-f0.5 side by side.
-- Twelve procedural tasks, one per shape family, clearance >= 0.3 mm, in one env (layout 4 x 12
-  slots, the procedural set's): scripted insertion 96/96 (8 episodes a task, 100% on every task,
-  no NaN); one compile of reset + 128-step scan at batch 96 took 1343 s on the loaded CPU, and
-  the rollout 697 s (70 physics steps/s: every pair's hull is padded to the set's largest,
-  24 vertices / 18 faces / 40 edges, so the SAT costs ~7x the single-task env's).
-- Procedural set in one env: 117 tasks, layout 4 plug x 12 socket slots (48 pairs), 100 model
-  arrays differ between tasks (8 MB stacked), building the env takes 157 s (scene compile and
-  mjx.put_model per task).
-- The batched collision was not taken from the pin to mujoco 4.0 (2026-12-13) to commit f86c686
-  (2026-12-15): every figure above the next line is of MJX's own function per mesh pair.
-- Since f86c686 (2-core CPU, alone): 117 tasks, batch 64, `python -m envs.bench --tasks procedural
-  --batches 64 --steps 32`: step compile 34 s (136 s before), 432 physics steps/s (387 before).
-- Face-axis broad phase (f96a107; 2-core CPU, alone, same command): 16 of the 48 pairs to the
-  SAT (the default, 4 per plug piece slot) 948 physics steps/s, all 48: 441; at most 7 pairs
-  within their margin per env and step on the procedural set, 15 on 01053 (envs.pair_count).
-- SAT only on the batch's touching pairs (5da0838; same command, on a CPU that ran f96a107's code
-  at 549): 1,505 physics steps/s; on an H200, batch 16384: 773k physics steps/s (the H100 ran
-  e9bdade at 303k at 8192). Mean pairs within their margin an env: 1.22 scripted, 0.36 random.
-- One SAT slot an env instead of four (2026-12-18, 2-core CPU, batch 128, random actions):
-  4,409 physics steps/s against 2,872 (0.5 slots: 4,580); scripted table of the 117 procedural
-  tasks, batch 117: 222 s against 287 s wall, the same rate on every task.
-- AutoMate: one task an env compiles in about 1-13 min on the CPU before f86c686 (2 x 12 pieces
-  to 15 x 32: one SAT program per pair); ten tasks in one env ran out of 24 GB compiling. The
-  layout pads every task to the set's largest piece counts (up to 16 x 32 = 512 pairs), so one
-  compile serves a set, at the SAT cost of its largest task for every env; group tasks by piece
-  count to limit that.
-"""
 
 STATE_OBS_SIZE = 28
 PRIVILEGED_OBS_SIZE = 44
@@ -94,7 +33,7 @@ def default_config() -> ml_collections.ConfigDict:
     cfg = ml_collections.ConfigDict()
     cfg.impl = "jax"  # MJX implementation; "warp" needs warp-lang (not used here)
     cfg.ctrl_dt = 1.0 / 60.0
-    cfg.sim_dt = 1.0 / 240.0
+    cfg.sim_dt = scene.SIM_DT
     cfg.episode_length = 128
     # done = truncation = 1 at the last step. Set False under brax's EpisodeWrapper, which sets
     # done and truncation itself and would read an env's done as a termination (truncation 0).
@@ -225,143 +164,6 @@ def _sample_surface(mesh, count, rng):
     u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
     pts = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
     return pts, faces
-
-
-# ----------------------------------------------------------------------------- model bank
-
-
-class ModelBank:
-    """One mjx.Model per task, stored as a shared model plus the leaves that differ, stacked."""
-
-    def __init__(self, models: Sequence[mjx.Model]):
-        models = _pad_convex([_without_degenerate_faces(m) for m in models])
-        leaves0, self.treedef = jax.tree.flatten(models[0])
-        all_leaves = [jax.tree.flatten(m)[0] for m in models]
-        if any(len(leaves) != len(leaves0) for leaves in all_leaves):
-            raise SrsaError("tasks of one env compile to different model structures")
-        self.base_leaves = leaves0
-        self.varying = []
-        stacked = []
-        for i in range(len(leaves0)):
-            values = [np.asarray(leaves[i]) for leaves in all_leaves]
-            if any(v.shape != values[0].shape for v in values):
-                raise SrsaError(f"model leaf {i} has different shapes across tasks")
-            if any(not np.array_equal(v, values[0]) for v in values[1:]):
-                self.varying.append(i)
-                stacked.append(jnp.asarray(np.stack(values)))
-        self.stacked = tuple(stacked)
-        self.base = models[0]
-
-    def model(self, task_index: jax.Array) -> mjx.Model:
-        """The model of task `task_index` (a traced int)."""
-        if not self.varying:
-            return self.base
-        leaves = list(self.base_leaves)
-        for i, arr in zip(self.varying, self.stacked, strict=True):
-            leaves[i] = arr[task_index]
-        return jax.tree.unflatten(self.treedef, leaves)
-
-
-def _mesh_bodies(model: mjx.Model) -> dict[int, int]:
-    """Mesh id -> id of the body whose geom uses it (the plug's or the socket's pieces)."""
-    is_mesh = np.asarray(model.geom_type) == int(mujoco.mjtGeom.mjGEOM_MESH)
-    ids = np.asarray(model.geom_dataid)[is_mesh]
-    bodies = np.asarray(model.geom_bodyid)[is_mesh]
-    return {int(i): int(b) for i, b in zip(ids, bodies, strict=True)}
-
-
-def _pad_convex(models: Sequence[mjx.Model], by_body: bool = True) -> list[mjx.Model]:
-    """Pads every mesh's convex data to the largest shape among the meshes of the same body in
-    all `models` (repeating entries), so every task has one structure and envs/scene.py's
-    batched_collision can stack the meshes of each side of the plug-socket pairs. With
-    `by_body=False` every mesh gets the one largest shape (what the env did before; kept for the
-    test that both give the same contacts). The models share one scene layout, so the mesh ->
-    body map of the first holds for all.
-
-    Padding per body rather than to one shape for all meshes keeps the socket's small pieces
-    small: the separating-axis test costs plug edges x socket edges, and one shared shape made
-    every 12-edge socket piece pay for the 40 edges of the largest plug piece.
-    Repeated vertices, faces (with their normals) and edges change no support function, no
-    separating-axis maximum and no contact face choice; MJX itself pads faces this way.
-    """
-    bodies = _mesh_bodies(models[0]) if by_body else {}
-    size: dict[int, tuple[int, int, int, int]] = {}
-    for model in models:
-        for mesh_id, c in enumerate(model._impl.mesh_convex):
-            body = bodies.get(mesh_id, -1)
-            shape = (c.vert.shape[0], c.face.shape[0], c.face.shape[1], c.edge.shape[0])
-            size[body] = tuple(max(a, b) for a, b in zip(size.get(body, shape), shape, strict=True))
-
-    def pad(model: mjx.Model) -> mjx.Model:
-        convex = []
-        for mesh_id, mesh in enumerate(model._impl.mesh_convex):
-            nvert, nface, width, nedge = size[bodies.get(mesh_id, -1)]
-            face = _repeat_last(mesh.face, width, axis=1)
-            convex.append(
-                mesh.replace(
-                    vert=_repeat_last(mesh.vert, nvert, 0),
-                    face=_repeat_last(face, nface, 0),
-                    face_normal=_repeat_last(mesh.face_normal, nface, 0),
-                    edge=_repeat_last(mesh.edge, nedge, 0),
-                    edge_face_normal=_repeat_last(mesh.edge_face_normal, nedge, 0),
-                )
-            )
-        return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
-
-    return [pad(model) for model in models]
-
-
-def _without_degenerate_faces(model: mjx.Model) -> mjx.Model:
-    """`model` whose convex meshes have no face or edge with a non-finite normal.
-
-    MJX takes a face's normal from the cross product of two of its edges at its first vertex
-    (mjx/_src/mesh.py); a face polygon with fewer than three distinct vertices there (seen on
-    decomposed AutoMate pieces: 00320's socket_piece3 has two) gets 0/0, a NaN normal, and a
-    separating-axis test that meets it returns NaN contacts: the physics went NaN mid-insertion
-    in 5 of 8 scripted episodes of 00320. Such a face has no area and so no separating axis; it
-    and any edge with a NaN adjacent normal become copies of the mesh's first sound one, which,
-    like the padding, changes no support function, SAT maximum or contact face.
-    """
-    convex, changed = [], False
-    for mesh_id, mesh in enumerate(model._impl.mesh_convex):
-        sound_face = np.isfinite(np.asarray(mesh.face_normal)).all(axis=1)
-        efn = np.asarray(mesh.edge_face_normal)
-        sound_edge = np.isfinite(efn.reshape(efn.shape[0], -1)).all(axis=1)
-        if sound_face.all() and sound_edge.all():
-            convex.append(mesh)
-            continue
-        if not sound_face.any() or (sound_edge.size and not sound_edge.any()):
-            raise SrsaError(
-                f"mesh {mesh_id}: no face or edge of its convex hull has a finite normal "
-                "(a degenerate piece: check the task's decomposition)"
-            )
-        faces = np.where(sound_face, np.arange(sound_face.size), np.argmax(sound_face))
-        edges = np.arange(sound_edge.size)
-        if sound_edge.size:
-            edges = np.where(sound_edge, edges, np.argmax(sound_edge))
-        convex.append(
-            mesh.replace(
-                face=jnp.asarray(mesh.face)[faces],
-                face_normal=jnp.asarray(mesh.face_normal)[faces],
-                edge=jnp.asarray(mesh.edge)[edges],
-                edge_face_normal=jnp.asarray(mesh.edge_face_normal)[edges],
-            )
-        )
-        changed = True
-    if not changed:
-        return model
-    return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
-
-
-def _repeat_last(x, size, axis):
-    x = jnp.asarray(x)
-    n = x.shape[axis]
-    if n == size:
-        return x
-    last = jnp.take(x, jnp.array([n - 1]), axis=axis)
-    reps = [1] * x.ndim
-    reps[axis] = size - n
-    return jnp.concatenate([x, jnp.tile(last, reps)], axis=axis)
 
 
 # ----------------------------------------------------------------------------- the env
@@ -531,9 +333,9 @@ class InsertionEnv(Env):
             lateral_rng, (2,), minval=-cfg.lateral_noise, maxval=cfg.lateral_noise
         ) * (1.0 if inserted == 0.0 else 0.0)
         plug_in_socket = jnp.array([lateral[0], lateral[1], rise])
-        plug_pos = socket_pos + ctl.quat_rotate(socket_quat, plug_in_socket)
+        plug_pos = socket_pos + pose.quat_rotate(socket_quat, plug_in_socket)
         plug_quat = socket_quat
-        tip_pos, tip_quat = ctl.pose_mul(plug_pos, plug_quat, td.grasp_pos, td.grasp_quat)
+        tip_pos, tip_quat = pose.pose_mul(plug_pos, plug_quat, td.grasp_pos, td.grasp_quat)
 
         d = mjx.make_data(self.bank.base)
         d = d.replace(
@@ -545,8 +347,8 @@ class InsertionEnv(Env):
         d = mjx.kinematics(m, d)
         ft_pos, ft_quat = ctl.fingertip_pose(d, self.index.robot)
         # Plug placed in the achieved grasp: plug = fingertip * grasp^-1.
-        inv_pos, inv_quat = ctl.pose_inv(td.grasp_pos, td.grasp_quat)
-        plug_pos, plug_quat = ctl.pose_mul(ft_pos, ft_quat, inv_pos, inv_quat)
+        inv_pos, inv_quat = pose.pose_inv(td.grasp_pos, td.grasp_quat)
+        plug_pos, plug_quat = pose.pose_mul(ft_pos, ft_quat, inv_pos, inv_quat)
         qp = self.index.plug_qpos
         qpos = d.qpos.at[qp : qp + 3].set(plug_pos).at[qp + 3 : qp + 7].set(plug_quat)
         qpos = qpos.at[7:9].set(td.grasp_half_width)
@@ -555,14 +357,14 @@ class InsertionEnv(Env):
         ctrl_fn = self._ctrl_fn(ft_pos, ft_quat, td.grasp_half_width)
 
         def settle(d, _):
-            return ctl.physics_substep(m, d, ctrl_fn, self.constraint_solve), None
+            return substep.physics_substep(m, d, ctrl_fn, self.constraint_solve), None
 
         if self.settle_substeps > 0:
             d, _ = jax.lax.scan(settle, d, None, length=self.settle_substeps)
         d = mjx.kinematics(m, d)
         d = mjx.com_pos(m, d)
 
-        goal_pos, goal_quat = ctl.pose_mul(socket_pos, socket_quat, td.grasp_pos, td.grasp_quat)
+        goal_pos, goal_quat = pose.pose_mul(socket_pos, socket_quat, td.grasp_pos, td.grasp_quat)
         info = {
             "task_index": task_index,
             "step": jnp.int32(0),
@@ -599,13 +401,13 @@ class InsertionEnv(Env):
         target_pos = ft_pos + cfg.action_scale_pos * action[:3]
         box = cfg.target_box
         target_pos = jnp.clip(target_pos, info["goal_pos"] - box, info["goal_pos"] + box)
-        target_quat = ctl.quat_mul(
-            ctl.quat_from_axis_angle(cfg.action_scale_rot * action[3:]), ft_quat
+        target_quat = pose.quat_mul(
+            pose.quat_from_axis_angle(cfg.action_scale_rot * action[3:]), ft_quat
         )
         ctrl_fn = self._ctrl_fn(target_pos, target_quat, td.grasp_half_width)
 
         def substep(d, _):
-            return ctl.physics_substep(m, d, ctrl_fn, self.constraint_solve), None
+            return substep.physics_substep(m, d, ctrl_fn, self.constraint_solve), None
 
         d, _ = jax.lax.scan(substep, d, None, length=self.n_substeps)
         # Kinematics of the new state (mjx.step leaves positions of the substep's start).
@@ -647,7 +449,7 @@ class InsertionEnv(Env):
         (which restores a cached first pipeline_state and obs but not info) stays consistent."""
         socket_pos = d.mocap_pos[self.index.socket_mocap]
         socket_quat = d.mocap_quat[self.index.socket_mocap]
-        goal_pos, goal_quat = ctl.pose_mul(socket_pos, socket_quat, td.grasp_pos, td.grasp_quat)
+        goal_pos, goal_quat = pose.pose_mul(socket_pos, socket_quat, td.grasp_pos, td.grasp_quat)
         finished = info["step"] >= self._config.episode_length
         return dict(
             info,
@@ -679,7 +481,7 @@ class InsertionEnv(Env):
             dd = mjx.kinematics(m, dd)
             dd = mjx.com_pos(m, dd)
             pos, quat = ctl.fingertip_pose(dd, self.index.robot)
-            err = jnp.concatenate([tip_pos - pos, ctl.rotation_error(tip_quat, quat)])
+            err = jnp.concatenate([tip_pos - pos, pose.rotation_error(tip_quat, quat)])
             jac = ctl.fingertip_jacobian(m, dd, self.index.robot)
             dq = jac.T @ jnp.linalg.solve(jac @ jac.T + lam2 * jnp.eye(6), err)
             return jnp.clip(q + dq, lower, upper), None
@@ -703,13 +505,13 @@ class InsertionEnv(Env):
         plug_pos, plug_quat = self.plug_pose(d)
         s_pos, s_quat = info["socket_pos"], info["socket_quat"]
         # Goal plug pose = socket pose (assembled plug pose is the identity in the socket frame).
-        rel = ctl.quat_rotate(ctl.quat_conj(s_quat), plug_pos - s_pos)
+        rel = pose.quat_rotate(pose.quat_conj(s_quat), plug_pos - s_pos)
         tolerances = success_tolerances(cfg.success, td.insertion_depth, td.clearance)
         lateral = jnp.linalg.norm(rel[:2])
         success = tolerances.holds(rel[2], lateral).astype(jnp.float32)
 
         def world(points, pos, quat):
-            return pos + ctl.quat_rotate(quat[None], points)
+            return pos + pose.quat_rotate(quat[None], points)
 
         kp_now = world(td.keypoints, plug_pos, plug_quat)
         kp_goal = world(td.keypoints, s_pos, s_quat)
@@ -736,10 +538,10 @@ class InsertionEnv(Env):
 
     def _observe(self, d, info) -> dict:
         ft_pos, ft_quat = ctl.fingertip_pose(d, self.index.robot)
-        ft_quat = ctl.canonical_quat(ft_quat, ctl.FINGERTIP_DOWN_QUAT)
+        ft_quat = pose.canonical_quat(ft_quat, pose.FINGERTIP_DOWN_QUAT)
         goal_pos = info["goal_pos"]
-        goal_quat = ctl.canonical_quat(info["goal_quat"], ctl.FINGERTIP_DOWN_QUAT)
-        rel_quat = ctl.canonical_quat(ctl.quat_mul(ctl.quat_conj(goal_quat), ft_quat))
+        goal_quat = pose.canonical_quat(info["goal_quat"], pose.FINGERTIP_DOWN_QUAT)
+        rel_quat = pose.canonical_quat(pose.quat_mul(pose.quat_conj(goal_quat), ft_quat))
         jacp, jacr = mjx.jac(
             self.bank.base, d, ft_pos, self.index.robot.hand_body
         )  # the Jacobian's structure is shared by every task
@@ -761,7 +563,7 @@ class InsertionEnv(Env):
                 goal_pos,
                 goal_quat,
                 plug_pos,
-                ctl.canonical_quat(plug_quat),
+                pose.canonical_quat(plug_quat),
                 goal_pos - ft_pos,
             ]
         )

@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs import controller as ctl
-from envs import scene
+from envs import collision, pose, scene
+from envs.insertion import default_config, make_env
 from srsa_jax.config import add_override_option
 
 ALIGN_TOLERANCE = 0.0003  # m; at 1 mm the plug landed on the rim of 0.5 mm-clearance holes
@@ -42,7 +42,7 @@ def scripted_insertion_action(
     move_xy = lateral_gain * error[..., :2] / cfg.action_scale_pos
     aligned = lateral < align_tolerance
     descend = jnp.where(aligned, -1.0, jnp.where(lateral > LIFT_ABOVE, 0.3, 0.0))
-    rot = ctl.rotation_error(goal_quat, ft_quat) / cfg.action_scale_rot
+    rot = pose.rotation_error(goal_quat, ft_quat) / cfg.action_scale_rot
     action = jnp.concatenate([move_xy, descend, rot], axis=-1)
     return jnp.clip(action, -1.0, 1.0)
 
@@ -56,7 +56,7 @@ class EpisodeTrace(struct.PyTreeNode):
 
 def episode_trace(env, state) -> EpisodeTrace:
     d = state.pipeline_state
-    return EpisodeTrace(env.plug_spin(d), jax.vmap(scene.active_contacts)(d))
+    return EpisodeTrace(env.plug_spin(d), jax.vmap(collision.active_contacts)(d))
 
 
 _RUNNERS = {}
@@ -84,8 +84,8 @@ def episode_runner(env, policy=None, trace=episode_trace):
 
 def runner(env, policy=None):
     """The one compiled rollout (`episode_runner`) of `env` and `policy` (the scripted insertion
-    by default) that the scripted table and its diagnosis (envs.diagnose) share: same program,
-    so the same episodes end the same way in both."""
+    by default) that the scripted table and its diagnosis (srsa_jax.tools.diagnose) share: same
+    program, so the same episodes end the same way in both."""
     key = (id(env), policy)
     if key not in _RUNNERS:  # keeps env alive so its id is not reused
         _RUNNERS[key] = (env, episode_runner(env, policy))
@@ -110,7 +110,7 @@ class EpisodeBatch:
 def episode_batches(num_tasks: int, episodes: int, batch_size: int) -> list[EpisodeBatch]:
     """`episodes` episodes of each task, task by task, in calls of `batch_size` envs (fewer if
     that is all there are); the last call padded so every call has the same shape. Every tool
-    that replays the scripted table's episodes (envs.diagnose) takes them from here."""
+    that replays the scripted table's episodes (srsa_jax.tools.diagnose) takes them from here."""
     order = np.repeat(np.arange(num_tasks, dtype=np.int32), episodes)
     size = min(batch_size, len(order))
     out = []
@@ -141,7 +141,6 @@ def insertion_success_table(
     compiling on the CPU); `load_task(id)`, if given, builds each task only when its turn comes,
     and `on_task(rates so far)` is called after each task.
     """
-    from envs.insertion import make_env
 
     if per_task:
         rates = {}
@@ -195,8 +194,6 @@ def task_details(task, config=None) -> dict:
     """The columns `--details` adds for `task` in its own scene: piece counts, the pieces'
     overlap along the insertion path (`scene.path_interference`) and the plug x socket pairs
     sent to the exact collision test (`scene.exact_mesh_pairs`)."""
-    from envs import scene
-    from envs.insertion import default_config
 
     config = config or default_config()
     layout = scene.layout_for([task])
@@ -236,7 +233,6 @@ def main(argv=None) -> int:
     import argparse
     import json
 
-    from envs.insertion import default_config
     from srsa_jax.config import apply_overrides
     from srsa_jax.io import atomic_write_text
     from srsa_jax.tasks import get_task, task_set

@@ -153,7 +153,7 @@ def newton_solve(
     """mjx.solve's Newton solver (pyramidal cones) with `line_search(m, d, ctx) -> ctx`
     (`exact_line_search`, or MJX's own zoom `_mjx_solver._linesearch`, which makes this
     mjx.solve's loop). Unlike mjx.solve it records each env's iteration count in
-    `d._impl.solver_niter` (envs.newton_iterations).
+    `d._impl.solver_niter` (srsa_jax.tools.newton_iterations).
 
     compact_after > 0 changes what a vmapped batch computes, not what an env iterates (see
     `_compacted`): every env makes up to `compact_after` iterations, then the unfinished ones

@@ -5,8 +5,8 @@ import sys
 
 import pytest
 
-from srsa_jax import bench_suite
-from srsa_jax.bench_suite import BenchStep
+from srsa_jax.tools import bench_suite
+from srsa_jax.tools.bench_suite import BenchStep
 
 # runpy warns that the module was imported before; running it again as __main__ is the point.
 pytestmark = pytest.mark.filterwarnings("ignore:.*found in sys.modules:RuntimeWarning")
@@ -71,11 +71,11 @@ def test_unknown_only_step_is_one_line(monkeypatch, capsys):
     with pytest.raises(SystemExit) as exit_info:
         import runpy
 
-        runpy.run_module("srsa_jax.bench_suite", run_name="__main__", alter_sys=False)
+        runpy.run_module("srsa_jax.tools.bench_suite", run_name="__main__", alter_sys=False)
     err = capsys.readouterr().err.strip()
     assert exit_info.value.code == 2
     assert err == (
-        "python -m srsa_jax.bench_suite: error: --only nope: not a step of the cpu plan; its "
+        "python -m srsa_jax.tools.bench_suite: error: --only nope: not a step of the cpu plan; its "
         "steps are env-64, matrix-2x2-scripted, train-point-mass"
     )
 

@@ -11,14 +11,14 @@ import srsa_jax  # noqa: F401  (XLA flags before jax)
 pytestmark = pytest.mark.filterwarnings("ignore:.*found in sys.modules:RuntimeWarning")
 
 BAD_INPUT = [
-    ("envs.bench", ["--tasks", "no-such-task"], "unknown task"),
+    ("srsa_jax.tools.env_bench", ["--tasks", "no-such-task"], "unknown task"),
     ("envs.scripted", ["--tasks", "no-such-task"], "unknown task"),
-    ("envs.diagnose", ["--tasks", "no-such-task"], "unknown task"),
-    ("envs.pair_count", ["--tasks", "no-such-task"], "unknown task"),
-    ("envs.profile", ["/no/such/trace/dir"], "no such directory"),
-    ("srsa_jax.transfer_bench", ["--task-set", "no-such-task"], "unknown task"),
-    ("srsa_jax.transfer_bench", ["--task-set", "smoke", "--targets", "999"], "--targets 999"),
-    ("srsa_jax.agents.bench", ["--task", "no-such-task"], "unknown task"),
+    ("srsa_jax.tools.diagnose", ["--tasks", "no-such-task"], "unknown task"),
+    ("srsa_jax.tools.pair_count", ["--tasks", "no-such-task"], "unknown task"),
+    ("srsa_jax.tools.profile", ["/no/such/trace/dir"], "no such directory"),
+    ("srsa_jax.tools.transfer_bench", ["--task-set", "no-such-task"], "unknown task"),
+    ("srsa_jax.tools.transfer_bench", ["--task-set", "smoke", "--targets", "999"], "--targets 999"),
+    ("srsa_jax.tools.train_bench", ["--task", "no-such-task"], "unknown task"),
     ("srsa_jax.features.bench", ["--pools", "/no/such/pools.npz"], "--pools /no/such/pools.npz"),
     (
         "srsa_jax.tasks.report",

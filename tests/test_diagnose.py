@@ -1,9 +1,9 @@
-"""envs.diagnose: the outcome names by hand, and the pair kinds of contacts by geom."""
+"""srsa_jax.tools.diagnose: the outcome names by hand, and the pair kinds of contacts by geom."""
 
 import numpy as np
 
-from envs import diagnose
 from envs.insertion import SuccessTolerances
+from srsa_jax.tools import diagnose
 
 DEPTH = 0.01  # m: a 10 mm-deep task with 0.5 mm clearance and its tolerances
 TOLERANCES = SuccessTolerances(depth=0.001, lateral=0.0025, sink=0.0025)

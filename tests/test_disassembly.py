@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import srsa_jax  # noqa: F401  (XLA CPU flag first)
-from envs import controller as ctl
 from envs import disassembly as dis
+from envs import pose
 from envs.insertion import default_config as env_default_config
 from srsa_jax.tasks import EASY_TASK_ID, get_task
 
@@ -42,7 +42,9 @@ def _plan():
         start_quat=start_quat,
         lifted_pos=jnp.array([0.5, 0.0, 0.095]),
         goal_pos=jnp.array([0.53, -0.02, 0.16]),
-        goal_quat=ctl.quat_mul(ctl.quat_from_axis_angle(jnp.array([0.1, 0.0, -0.05])), start_quat),
+        goal_quat=pose.quat_mul(
+            pose.quat_from_axis_angle(jnp.array([0.1, 0.0, -0.05])), start_quat
+        ),
     )
 
 
@@ -92,7 +94,7 @@ def test_random_goals_stay_in_their_ranges():
     offset = np.asarray(plans.goal_pos - plans.lifted_pos - jnp.array([0.0, 0.0, 0.05]))
     assert np.all(np.abs(offset) <= 0.05 + 1e-7) and np.abs(offset).max() > 0.04
     turn = np.asarray(
-        jax.vmap(lambda q: ctl.quat_to_axis_angle(ctl.quat_mul(q, ctl.quat_conj(start_quat))))(
+        jax.vmap(lambda q: pose.quat_to_axis_angle(pose.quat_mul(q, pose.quat_conj(start_quat))))(
             plans.goal_quat
         )
     )
@@ -156,7 +158,7 @@ def test_paths_start_assembled_and_lift_the_plug_out(collected):
     # Step 0: the plug at its assembled pose (= the socket's pose) to within a millimetre.
     np.testing.assert_allclose(plug[:, 0, :3], socket[:, :3], atol=1e-3)
     # Fingertip at the grasp pose of the assembled plug.
-    grasp = np.asarray(ctl.pose_mul(socket[:, :3], socket[:, 3:], task.grasp_pose[:3],
+    grasp = np.asarray(pose.pose_mul(socket[:, :3], socket[:, 3:], task.grasp_pose[:3],
                                     task.grasp_pose[3:])[0])  # fmt: skip
     np.testing.assert_allclose(data["fingertip_pos"][:, 0], grasp, atol=3e-3)
     # By the end of the lift (step STEPS // 2) the plug rose more than its insertion depth.

@@ -16,8 +16,9 @@ from mujoco import mjx
 from mujoco.mjx._src import solver as _mjx_solver
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
-from envs import controller, diagnose, insertion, scene, scripted, solver, wrappers
+from envs import collision, insertion, model_bank, pose, scene, scripted, solver, substep, wrappers
 from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS, get_task
+from srsa_jax.tools import diagnose
 
 BATCH = 8
 SEED = 3
@@ -78,7 +79,7 @@ def _rollout(wrapped, state, policy, steps):
                 done=np.asarray(state.done),
                 truncation=np.asarray(state.info["truncation"]),
                 spin=np.asarray(_ENV[0].plug_spin(d)),
-                active=np.asarray(jax.vmap(scene.active_contacts)(d)),
+                active=np.asarray(jax.vmap(collision.active_contacts)(d)),
             )
         )
     stacked = {k: np.stack([r[k] for r in records]) for k in records[0]}
@@ -238,7 +239,7 @@ def test_success_holds_only_within_its_tolerances_above_and_below_the_goal(env, 
     body = env.index.plug_body
     for name, (offset, inside) in offsets.items():
         rel = jnp.stack(offset, axis=-1)
-        world = info["socket_pos"] + jax.vmap(controller.quat_rotate)(info["socket_quat"], rel)
+        world = info["socket_pos"] + jax.vmap(pose.quat_rotate)(info["socket_quat"], rel)
         moved = d.replace(
             xpos=d.xpos.at[:, body].set(world), xquat=d.xquat.at[:, body].set(info["socket_quat"])
         )
@@ -419,7 +420,7 @@ def pre_solve(env, pushed_down):
     final, _ = pushed_down
 
     def stages(i, d):
-        return controller.pre_solve(env.bank.model(i), d)
+        return substep.pre_solve(env.bank.model(i), d)
 
     index = final.info["task_index"]
     return index, jax.jit(jax.vmap(stages))(index, final.pipeline_state)
@@ -427,7 +428,7 @@ def pre_solve(env, pushed_down):
 
 def test_exact_newton_solve_matches_mjx_solve_on_contact_states(env, pre_solve):
     index, data = pre_solve
-    active = np.asarray(jax.vmap(scene.active_contacts)(data))
+    active = np.asarray(jax.vmap(collision.active_contacts)(data))
     assert (active > 0).sum() >= 2, active  # the comparison covers contact rows
 
     def solves(i, d):
@@ -504,14 +505,14 @@ def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, pushed_down):
     assert (rec["min_dist"][-1] < 0).sum() >= 2  # plug-socket contacts in several envs
     d = final.pipeline_state
     models = [env.bank.model(k) for k in range(len(env.tasks))]
-    one_shape = insertion._pad_convex(models, by_body=False)
+    one_shape = model_bank.pad_convex(models, by_body=False)
 
     def edge_counts(m):
         return {c.edge.shape[0] for c in m._impl.mesh_convex}
 
     assert len(edge_counts(models[0])) == 2  # socket pieces and plug pieces differ
     assert all(len(edge_counts(m)) == 1 for m in one_shape)
-    collide = jax.jit(scene.batched_collision)
+    collide = jax.jit(collision.batched_collision)
     for b, task in enumerate(_task(env, final)):
         d_b = jax.tree.map(lambda x, b=b: x[b], d)
         got = collide(models[task], d_b)._impl.contact
@@ -547,13 +548,13 @@ def test_degenerate_hull_faces_are_replaced_so_contacts_stay_those_of_the_sound_
             )
         return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
 
-    collide = jax.jit(scene.batched_collision)
+    collide = jax.jit(collision.batched_collision)
     differed = 0
     for b, task in enumerate(_task(env, final)):
         d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
         sound = env.bank.model(task)
         bad = degenerate(sound)
-        fixed = insertion._without_degenerate_faces(bad)
+        fixed = model_bank.without_degenerate_faces(bad)
         assert all(np.isfinite(np.asarray(c.face_normal)).all() for c in fixed._impl.mesh_convex)
         want = collide(sound, d_b)._impl.contact
         got = collide(fixed, d_b)._impl.contact
@@ -564,7 +565,7 @@ def test_degenerate_hull_faces_are_replaced_so_contacts_stay_those_of_the_sound_
         differed += not np.array_equal(np.asarray(broken.dist), np.asarray(want.dist))
     assert differed > 0  # the degenerate faces do change contacts: the test can fail
     clean = env.bank.model(0)
-    assert insertion._without_degenerate_faces(clean) is clean  # sound hulls are left as they are
+    assert model_bank.without_degenerate_faces(clean) is clean  # sound hulls are left as they are
 
 
 def _active_by_pair(contact) -> dict:
@@ -583,7 +584,7 @@ def _assert_same_active_contacts_as_mjx(bank, final, reference_bank=None):
     many active points and the same deepest distance. (Which points of a face contact are
     kept can differ: where a plug face and a socket face are parallel, the SAT's two face
     axes tie exactly and float rounding picks the reference face.)"""
-    ours, theirs = jax.jit(scene.batched_collision), jax.jit(mjx.collision)
+    ours, theirs = jax.jit(collision.batched_collision), jax.jit(mjx.collision)
     checked = 0
     for b, task in enumerate(_task(None, final)):
         d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
@@ -604,11 +605,11 @@ def test_batched_collision_batches_the_mesh_pairs_and_matches_mjx(env, pushed_do
     final, _ = pushed_down
     d = final.pipeline_state
     calls = []
-    traced = scene._convex_convex
+    traced = collision._convex_convex
     monkeypatch.setattr(scene, "_convex_convex", lambda c1, c2: calls.append(1) or traced(c1, c2))
     d_0 = jax.tree.map(lambda x: x[0], d)
     # A fresh function: jax caches traces of batched_collision itself (the padding test jits it).
-    jax.make_jaxpr(lambda m, dd: scene.batched_collision(m, dd))(env.bank.model(0), d_0)
+    jax.make_jaxpr(lambda m, dd: collision.batched_collision(m, dd))(env.bank.model(0), d_0)
     assert len(calls) == 1
     _assert_same_active_contacts_as_mjx(env.bank, final)
 
@@ -622,7 +623,7 @@ def test_face_separation_of_two_cubes_by_hand():
     turn = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, np.sqrt(2.0)]]) / np.sqrt(2.0)
 
     def cube(x, mat):
-        return scene._ConvexInfo(
+        return collision._ConvexInfo(
             pos=jnp.array([x, 0.0, 0.0]),
             mat=jnp.asarray(mat),
             size=None,
@@ -633,11 +634,11 @@ def test_face_separation_of_two_cubes_by_hand():
             edge_face_normal=None,
         )
 
-    gap = scene._face_separation(cube(0.0, np.eye(3)), cube(1.5, turn))
+    gap = collision._face_separation(cube(0.0, np.eye(3)), cube(1.5, turn))
     np.testing.assert_allclose(float(gap), 1.0 - np.sqrt(0.5), atol=1e-6)
-    gap_swapped = scene._face_separation(cube(1.5, turn), cube(0.0, np.eye(3)))
+    gap_swapped = collision._face_separation(cube(1.5, turn), cube(0.0, np.eye(3)))
     np.testing.assert_allclose(float(gap_swapped), float(gap), atol=1e-6)
-    assert float(scene._face_separation(cube(0.0, np.eye(3)), cube(0.9, turn))) < 0.0
+    assert float(collision._face_separation(cube(0.0, np.eye(3)), cube(0.9, turn))) < 0.0
 
 
 def test_face_separation_of_off_centre_hulls_equals_the_world_frame_gap():
@@ -651,7 +652,7 @@ def test_face_separation_of_off_centre_hulls_equals_the_world_frame_gap():
     normals = np.concatenate([np.eye(3), -np.eye(3)])
 
     def hull(half, shift, pos, quat):
-        return scene._ConvexInfo(
+        return collision._ConvexInfo(
             pos=jnp.asarray(pos, jnp.float32), size=None, face=None, edge=None,
             mat=mjx_math.quat_to_mat(jnp.asarray(quat / np.linalg.norm(quat), jnp.float32)),
             vert=jnp.asarray(corners * half + shift, jnp.float32),
@@ -672,18 +673,18 @@ def test_face_separation_of_off_centre_hulls_equals_the_world_frame_gap():
         b = hull(rng.uniform(0.01, 0.03, 3), rng.uniform(-0.02, 0.02, 3), rng.normal(size=3) * 0.03,
                  rng.normal(size=4))  # fmt: skip
         want = world_gap(a, b)
-        given = scene._face_separation(
+        given = collision._face_separation(
             a,
             b,
-            scene.hull_supports(a.vert, a.face_normal),
-            scene.hull_supports(b.vert, b.face_normal),
+            collision.hull_supports(a.vert, a.face_normal),
+            collision.hull_supports(b.vert, b.face_normal),
         )
-        np.testing.assert_allclose(float(scene._face_separation(a, b)), want, atol=1e-6)
+        np.testing.assert_allclose(float(collision._face_separation(a, b)), want, atol=1e-6)
         np.testing.assert_allclose(float(given), want, atol=1e-6)
 
 
 def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
-    """envs.scene._convex_convex (the SAT with its edge x edge axes as fused broadcasts) returns
+    """envs.collision._convex_convex (the SAT with its edge x edge axes as fused broadcasts) returns
     what MJX's convex-convex collider does, contact for contact, on the env's own plug and
     socket hulls at 512 random poses near contact; both face and edge contacts occur."""
     from mujoco.mjx._src import collision_convex as mjx_convex
@@ -702,7 +703,7 @@ def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
     offsets = jnp.asarray(rng.normal(size=(n, 3)) * 0.4 * reach, jnp.float32)
 
     def placed(hull, pos, mat):
-        return scene._ConvexInfo(
+        return collision._ConvexInfo(
             pos=pos, mat=mat, size=None, vert=hull.vert, face=hull.face,
             face_normal=hull.face_normal, edge=hull.edge, edge_face_normal=hull.edge_face_normal,
         )  # fmt: skip
@@ -717,7 +718,7 @@ def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
 
         return jax.jit(jax.vmap(one))(offsets, mats[0], mats[1])
 
-    got, want = run(scene._convex_convex), run(theirs)
+    got, want = run(collision._convex_convex), run(theirs)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=1e-6)
     dist = np.asarray(want[0])
@@ -731,7 +732,7 @@ def _first_corners_and_shift(hulls, side):
 
 
 def test_gathered_evaluates_exactly_the_selected_pairs_in_one_or_more_rounds():
-    """scene._gathered under vmap: fn's value on the selected pairs (their hull rows looked up
+    """collision._gathered under vmap: fn's value on the selected pairs (their hull rows looked up
     in a table that differs between envs, or one they share), the fill elsewhere, alike with
     slots for every selected pair of the batch (one round) and for a third of them."""
     rng = np.random.default_rng(0)
@@ -740,7 +741,7 @@ def test_gathered_evaluates_exactly_the_selected_pairs_in_one_or_more_rounds():
     def normal(*shape):
         return jnp.asarray(rng.normal(size=shape), jnp.float32)
 
-    table = scene.HullTable(
+    table = collision.HullTable(
         vert=normal(envs, rows, 7, 3),
         face=normal(rows, 2, 3, 3),  # shared by every env
         face_normal=normal(envs, rows, 2, 3),
@@ -748,10 +749,10 @@ def test_gathered_evaluates_exactly_the_selected_pairs_in_one_or_more_rounds():
         edge_face_normal=normal(envs, rows, 3, 2, 3),
         support=normal(envs, rows, 2),
     )
-    table_axes = scene.HullTable(
+    table_axes = collision.HullTable(
         vert=0, face=None, face_normal=0, edge=None, edge_face_normal=0, support=0
     )
-    side = scene.Placed(
+    side = collision.Placed(
         pos=normal(envs, pairs, 3),
         mat=normal(envs, pairs, 3, 3),
         size=normal(envs, pairs, 3),
@@ -771,7 +772,7 @@ def test_gathered_evaluates_exactly_the_selected_pairs_in_one_or_more_rounds():
     table_0 = table.replace(**{k: getattr(table, k)[0] for k in varying})
     count = int(selected.sum())
     for per_env in (count / envs, count / (3 * envs)):
-        gathered = scene._gathered(_first_corners_and_shift, per_env)
+        gathered = collision._gathered(_first_corners_and_shift, per_env)
         run = jax.vmap(
             lambda s, f, t, p, g=gathered: g(s, f, (t,), (p,)), in_axes=(0, 0, table_axes, 0)
         )
@@ -790,7 +791,7 @@ def test_batch_gathered_sat_and_face_gap_give_the_contacts_of_every_pair(
     spheres are near, in gap_pairs_per_env slots; with room for them in one round (4 and 48 an
     env) and in several (0.5 and 0.5 an env) the active contacts equal those of the SAT on every
     kept pair after every pair's face gap."""
-    from envs import pair_count
+    from srsa_jax.tools import pair_count
 
     final, _ = pushed_down
     d, task = final.pipeline_state, final.info["task_index"]
@@ -801,14 +802,16 @@ def test_batch_gathered_sat_and_face_gap_give_the_contacts_of_every_pair(
     )
     assert kept < touching <= BATCH * 4 < BATCH * kept  # 1 round at 4 an env, 2+ at 0.5
     assert near > BATCH  # 2+ rounds of the face gap at 0.5 an env
-    numeric = scene._numeric_value
+    numeric = collision._numeric_value
     contacts = {}
     for per_env in ((-1.0, -1.0), (4.0, 48.0), (0.5, 0.5)):
         values = dict(zip(("sat_pairs_per_env", "gap_pairs_per_env"), per_env, strict=True))
         monkeypatch.setattr(
             scene, "_numeric_value", lambda m, name, v=values: v.get(name, numeric(m, name))
         )
-        collide = jax.jit(jax.vmap(lambda t, dd: scene.batched_collision(env.bank.model(t), dd)))
+        collide = jax.jit(
+            jax.vmap(lambda t, dd: collision.batched_collision(env.bank.model(t), dd))
+        )
         contacts[per_env] = collide(task, d)._impl.contact
     want = contacts[(-1.0, -1.0)]
     active = np.asarray(want.dist) < 0
@@ -868,10 +871,10 @@ def test_exact_mesh_pairs_per_plug_piece_explicit_and_all():
 
 
 def test_pair_count_finds_the_pairs_in_contact(env, pushed_down):
-    """envs.pair_count: every pair with an active plug-socket contact is within its margin
+    """srsa_jax.tools.pair_count: every pair with an active plug-socket contact is within its margin
     along the face axes, and far pieces are not. The contacts are mjx.collision's at the
     state's positions (the state's own contacts are of its last substep's start)."""
-    from envs import pair_count
+    from srsa_jax.tools import pair_count
 
     final, _ = pushed_down
     within, spheres = jax.jit(jax.vmap(lambda d, t: pair_count._pair_counts(env, d, t)))(

@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from srsa_jax import scaling_bench
-from srsa_jax.scaling_bench import Row
+from srsa_jax.tools import scaling_bench
+from srsa_jax.tools.scaling_bench import Row
 
 
 def test_table_gives_speedup_and_efficiency_against_one_device():

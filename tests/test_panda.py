@@ -106,14 +106,14 @@ def test_mjx_compiles_and_agrees(model):
 def test_fingertip_quaternions_keep_one_sign_across_w_zero():
     import jax.numpy as jnp
 
-    from envs import controller as ctl
+    from envs import pose
 
     # two nearby downward fingertip orientations on either side of w = 0, each given with
     # either sign: all four must come out as (nearly) the same 4-vector
     a = jnp.array([0.002, 1.0, 0.01, 0.0])
     b = jnp.array([-0.002, 1.0, -0.01, 0.0])
-    out = ctl.canonical_quat(jnp.stack([a, -a, b, -b]), ctl.FINGERTIP_DOWN_QUAT)
+    out = pose.canonical_quat(jnp.stack([a, -a, b, -b]), pose.FINGERTIP_DOWN_QUAT)
     assert float(jnp.max(jnp.abs(out - out[0]))) < 0.03
     assert float(out[0, 1]) > 0.99
-    upright = ctl.canonical_quat(jnp.array([-0.99, 0.0, 0.0, 0.14]))
+    upright = pose.canonical_quat(jnp.array([-0.99, 0.0, 0.0, 0.14]))
     assert float(upright[0]) > 0

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from envs import scene
+from envs import collision, scene
 from envs.insertion import default_config, make_env
 from srsa_jax.tasks import get_task
 
@@ -86,7 +86,7 @@ def test_env_contacts_push_only_where_the_clearance_is_used_up(press_fit):
 
     def contact_violation(model, data):
         """dist - includemargin of the plug-socket contacts (what the constraint pushes on)."""
-        c = scene.batched_collision(model, mjx.kinematics(model, data))._impl.contact
+        c = collision.batched_collision(model, mjx.kinematics(model, data))._impl.contact
         socket = jnp.asarray(np.isin(np.arange(model.ngeom), env.index.socket_geoms))
         return c.dist - c.includemargin, socket[c.geom[:, 0]] | socket[c.geom[:, 1]]
 

@@ -1,13 +1,13 @@
-"""envs.profile: device time by Python function from a trace and the compiled program's text."""
+"""srsa_jax.tools.profile: device time by Python function from a trace and the program's text."""
 
 import jax
 import jax.numpy as jnp
 import pytest
 
 import srsa_jax  # noqa: F401  (XLA flags before jax)
-from envs import profile
-from envs.profile import Frame
 from srsa_jax.errors import SrsaError
+from srsa_jax.tools import profile
+from srsa_jax.tools.profile import Frame
 
 
 def _inner(x):

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
-from envs import diagnose, insertion, scene, scripted
+from envs import insertion, scene, scripted
 from srsa_jax.tasks import SMOKE_TASK_IDS, get_task
+from srsa_jax.tools import diagnose
 
 
 def _fake(tip_pos, goal_pos, tip_quat=(0.0, 1.0, 0.0, 0.0), goal_quat=(0.0, 1.0, 0.0, 0.0)):
@@ -64,7 +65,7 @@ def two_task_env():
 
 @pytest.fixture(scope="module")
 def diagnosed(two_task_env):
-    """Four scripted episodes of each of two tasks in one env, diagnosed (envs.diagnose)."""
+    """Four scripted episodes of each of two tasks in one env, diagnosed (tools.diagnose)."""
     return diagnose.diagnose_tasks(two_task_env, episodes=4, seed=0, batch_size=8)
 
 

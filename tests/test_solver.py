@@ -1,4 +1,4 @@
-"""envs.solver's line-search names and envs.newton_iterations' summary, by hand. The exact
+"""envs.solver's line-search names and srsa_jax.tools.newton_iterations' summary, by hand. The exact
 search's physics is tested on contact states in test_env.py, which has them (its pushed-down
 plugs) compiled already."""
 
@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from envs import newton_iterations, solver
+from envs import solver
 from srsa_jax.errors import SrsaError
+from srsa_jax.tools import newton_iterations
 
 
 def test_constraint_solver_names_the_choices():

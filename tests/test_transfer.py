@@ -495,7 +495,7 @@ def test_scripted_bench_sources_are_the_scripted_insertion_at_their_own_gains():
 
     from envs import scripted
     from envs.insertion import default_config as env_config
-    from srsa_jax import transfer_bench
+    from srsa_jax.tools import transfer_bench
 
     cfg = env_config()
     policy = transfer_bench.scripted_policy_fns(cfg.action_scale_pos, cfg.action_scale_rot)

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import controller
+from envs import pose
 from srsa_jax.errors import SrsaError
 
 PARTS = ("plug", "socket", "assembled")
@@ -146,9 +146,7 @@ def trajectory_states(arrays: dict[str, np.ndarray], include_joint_pos: bool) ->
     """
     pos = arrays["fingertip_pos"] - arrays["fingertip_pos"][:, :1]
     quat = np.asarray(
-        controller.canonical_quat(
-            jnp.asarray(arrays["fingertip_quat"]), controller.FINGERTIP_DOWN_QUAT
-        )
+        pose.canonical_quat(jnp.asarray(arrays["fingertip_quat"]), pose.FINGERTIP_DOWN_QUAT)
     )
     parts = [pos, quat]
     if include_joint_pos:

@@ -1,6 +1,6 @@
 """Benchmark of the transfer matrix: pairs x episodes per second on whatever backend jax has.
 
-    python -m srsa_jax.transfer_bench --sources 10 --targets 10 --episodes 64 --chunk 16384
+    python -m srsa_jax.tools.transfer_bench --sources 10 --targets 10 --episodes 64 --chunk 16384
 
 Sources are randomly initialised policies of the learner's real network (default sizes), targets
 the first T tasks of a task set on the real insertion env. Prints one summary line, then one JSON
@@ -93,7 +93,7 @@ def _commit() -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m srsa_jax.transfer_bench",
+        prog="python -m srsa_jax.tools.transfer_bench",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -239,4 +239,4 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from srsa_jax.errors import run_cli
 
-    run_cli(main, "python -m srsa_jax.transfer_bench")
+    run_cli(main, "python -m srsa_jax.tools.transfer_bench")

@@ -1,6 +1,6 @@
 """The benchmarks behind docs/benchmarks.md in one run under a time budget: `make bench-suite`.
 
-    python -m srsa_jax.bench_suite --budget 540 --out runs/bench-suite [--plan gpu|cpu]
+    python -m srsa_jax.tools.bench_suite --budget 540 --out runs/bench-suite [--plan gpu|cpu]
 
 Each step of the plan runs in its own process (an out-of-memory or a crash ends that step only),
 with the time left as its limit; a step whose estimate no longer fits is skipped and said so, so a
@@ -52,8 +52,8 @@ def _step(name: str, need_s: float, command: str, xla_flags: str = "") -> BenchS
 NO_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer="
 
 
-ENV = "envs.bench --tasks procedural --steps 32"
-MATRIX = "srsa_jax.transfer_bench --chunk 16384"
+ENV = "srsa_jax.tools.env_bench --tasks procedural --steps 32"
+MATRIX = "srsa_jax.tools.transfer_bench --chunk 16384"
 # In the order a short lease should get them: the env figure with its breakdown, the transfer
 # matrix at its full shape (episodes ending at success, then full-length ones as the baseline),
 # the env's solver variants and profile, the 10-target matrices, the other batch size, then the
@@ -76,7 +76,7 @@ PLANS: dict[str, tuple[BenchStep, ...]] = {
         _step(
             "matrix-100x100-scripted",
             210,
-            "srsa_jax.transfer_bench --chunk 8192 --sources 100 --targets 100 --episodes 6 "
+            "srsa_jax.tools.transfer_bench --chunk 8192 --sources 100 --targets 100 --episodes 6 "
             "--policy scripted",
         ),
         _step(
@@ -92,7 +92,8 @@ PLANS: dict[str, tuple[BenchStep, ...]] = {
         _step(
             "profile-8192",
             120,
-            "envs.bench --tasks procedural --steps 8 --batches 8192 --profile {out}/profile-8192",
+            "srsa_jax.tools.env_bench --tasks procedural --steps 8 --batches 8192 "
+            "--profile {out}/profile-8192",
             xla_flags=NO_COMMAND_BUFFERS,
         ),
         _step("matrix-10x10-random", 90, f"{MATRIX} --sources 10 --targets 10 --episodes 100"),
@@ -102,18 +103,18 @@ PLANS: dict[str, tuple[BenchStep, ...]] = {
             f"{MATRIX} --sources 10 --targets 10 --episodes 100 --policy scripted",
         ),
         _step("env-16384", 120, f"{ENV} --batches 16384"),
-        _step("train-4096", 200, "srsa_jax.agents.bench --envs 4096"),
+        _step("train-4096", 200, "srsa_jax.tools.train_bench --envs 4096"),
     ),
     # Minutes on a 2-core CPU: the same programs at sizes that say whether they run.
     "cpu": (
-        _step("env-64", 120, "envs.bench --batches 64 --steps 8"),
+        _step("env-64", 120, "srsa_jax.tools.env_bench --batches 64 --steps 8"),
         _step(
             "matrix-2x2-scripted",
             150,
-            "srsa_jax.transfer_bench --sources 2 --targets 2 --episodes 16 --chunk 64 "
+            "srsa_jax.tools.transfer_bench --sources 2 --targets 2 --episodes 16 --chunk 64 "
             "--policy scripted --task-set smoke",
         ),
-        _step("train-point-mass", 60, "srsa_jax.agents.bench --point-mass --iterations 2"),
+        _step("train-point-mass", 60, "srsa_jax.tools.train_bench --point-mass --iterations 2"),
     ),
 }
 
@@ -272,7 +273,7 @@ def unfinished(suite: dict) -> list[str]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m srsa_jax.bench_suite",
+        prog="python -m srsa_jax.tools.bench_suite",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -309,4 +310,4 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from srsa_jax.errors import run_cli
 
-    run_cli(main, "python -m srsa_jax.bench_suite")
+    run_cli(main, "python -m srsa_jax.tools.bench_suite")

@@ -1,13 +1,13 @@
 """Where a compiled program's time goes, by Python function, from a jax.profiler trace.
 
-    python -m envs.profile DIR [--top 25]
+    python -m srsa_jax.tools.profile DIR [--top 25]
 
-DIR holds a trace (`jax.profiler.trace(DIR)`, as `python -m envs.bench --profile DIR` writes)
-and the compiled program's text as `program.hlo.txt` (`compiled.as_text()`). Each timed op of
-the trace (a GPU kernel, or on the CPU an XLA thunk) is an HLO instruction, and the compiled
-text records the Python stack that built each instruction, so an op's time is charged to every
-function on its stack: a function's inclusive time is what its code cost, fused kernels charged
-to the stack of the op they end in.
+DIR holds a trace (`jax.profiler.trace(DIR)`, as `python -m srsa_jax.tools.env_bench --profile
+DIR` writes) and the compiled program's text as `program.hlo.txt` (`compiled.as_text()`). Each
+timed op of the trace (a GPU kernel, or on the CPU an XLA thunk) is an HLO instruction, and the
+compiled text records the Python stack that built each instruction, so an op's time is charged
+to every function on its stack: a function's inclusive time is what its code cost, fused kernels
+charged to the stack of the op they end in.
 """
 
 import argparse
@@ -213,7 +213,7 @@ def command_buffer_hint(seconds: dict[str, float]) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m envs.profile", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m srsa_jax.tools.profile", description=__doc__)
     parser.add_argument("directory")
     parser.add_argument("--top", type=int, default=25)
     args = parser.parse_args(argv)
@@ -224,4 +224,4 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from srsa_jax.errors import run_cli
 
-    run_cli(main, "python -m envs.profile")
+    run_cli(main, "python -m srsa_jax.tools.profile")

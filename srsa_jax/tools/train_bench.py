@@ -3,7 +3,7 @@
 Uses the insertion env (envs.make_env) when it is importable, else the point-mass test env.
 A benchmark script, not a test: it prints, it asserts nothing.
 
-    python -m srsa_jax.agents.bench [--task ID] [--envs 1024 4096] [--iterations 5] [--no-sil]
+    python -m srsa_jax.tools.train_bench [--task ID] [--envs 1024 4096] [--iterations 5] [--no-sil]
 """
 
 import argparse
@@ -94,4 +94,4 @@ def main(argv=None) -> None:
 if __name__ == "__main__":
     from srsa_jax.errors import run_cli
 
-    run_cli(main, "python -m srsa_jax.agents.bench")
+    run_cli(main, "python -m srsa_jax.tools.train_bench")

@@ -1,4 +1,4 @@
-"""Throughput of the full insertion env: `make bench-env` (= `python -m envs.bench`).
+"""Throughput of the full insertion env: `make bench-env` (= `python -m srsa_jax.tools.env_bench`).
 
 Random actions in [-1, 1] through the impedance controller, `--steps` policy steps in one jitted
 scan of the vmapped env step, at each batch size of `--batches`; envs of all `--tasks` side by
@@ -8,7 +8,7 @@ policy steps/s, physics steps/s (policy steps times substeps), compile times, de
 
   --profile DIR   a jax.profiler trace of one timed call at the last batch size (TensorBoard's
                   profile plugin or Perfetto read it) and the device time by Python function
-                  (`python -m envs.profile DIR` prints it again)
+                  (`python -m srsa_jax.tools.profile DIR` prints it again)
   --breakdown     times, separately and at the last batch size, the pieces of one physics substep
                   (each jitted and vmapped like the env): kinematics, collision detection, the
                   rest of the position stage, the controller (Jacobian, mass matrix, torque),
@@ -30,10 +30,13 @@ from mujoco.mjx._src import support as _mjx_support
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computation)
 from envs import controller as ctl
-from envs import profile, scene, solver
+from envs import solver
+from envs.collision import active_contacts, batched_collision
 from envs.insertion import default_config, make_env
+from envs.substep import fwd_position, physics_substep
 from srsa_jax.config import add_override_option, apply_overrides
 from srsa_jax.errors import SrsaError
+from srsa_jax.tools import profile
 
 GPU_BATCHES = (1024, 4096, 16384)
 # mjx.solve options the breakdown also times (same states; cheaper, less converged solves).
@@ -113,7 +116,7 @@ def bench_batch(
             with jax.profiler.trace(profile_dir):
                 _block(run_c(state, jax.random.PRNGKey(seed + 4)))
             (Path(profile_dir) / profile.HLO_FILE).write_text(run_c.as_text())
-            print(f"Where the time goes at batch {batch} (envs.profile):")
+            print(f"Where the time goes at batch {batch} (srsa_jax.tools.profile):")
             print(profile.summarise(Path(profile_dir)), flush=True)
         except Exception as err:  # the profiler is optional: keep the numbers
             print(f"profile not written ({type(err).__name__}: {err})", file=sys.stderr)
@@ -164,13 +167,9 @@ def breakdown(env, state) -> dict:
     def kinematics(m, d, i):
         return mjx.com_pos(m, mjx.kinematics(m, d))
 
-    # The env's own position stage and collision where envs.scene has them (its batched
-    # mesh-mesh collision), else MJX's.
-    collide = getattr(scene, "batched_collision", mjx.collision)
-    fwd_position = getattr(scene, "fwd_position", mjx.fwd_position)
-
+    # The env's own position stage and collision (its batched mesh-mesh collision).
     def collision(m, d, i):
-        return collide(m, d)
+        return batched_collision(m, d)
 
     def position_stage(m, d, i):
         return fwd_position(m, d)
@@ -207,7 +206,7 @@ def breakdown(env, state) -> dict:
 
     def substep(m, d, i):
         pos, quat = ctl.fingertip_pose(d, robot)
-        return ctl.physics_substep(
+        return physics_substep(
             m, d, lambda mm, dd: control(mm, dd, i, pos + 0.001, quat), env.constraint_solve
         )
 
@@ -243,7 +242,7 @@ def breakdown(env, state) -> dict:
     measure("substep", substep, data)
     # Within their margin (on AutoMate tasks the socket margin is minus the path interference,
     # so dist < 0 would count contacts that do not push).
-    active = np.asarray(jax.vmap(scene.active_contacts)(staged))
+    active = np.asarray(jax.vmap(active_contacts)(staged))
     out["contacts_active"] = round(float(np.mean(active)), 2)
     whole = out["seconds"]["substep"]
     out["fraction_of_substep"] = {
@@ -286,7 +285,7 @@ def _breakdown_table(b: dict) -> str:
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
-        prog="python -m envs.bench", description=__doc__.split("\n")[0]
+        prog="python -m srsa_jax.tools.env_bench", description=__doc__.split("\n")[0]
     )
     parser.add_argument("--batches", default=None, help="comma-separated batch sizes")
     parser.add_argument("--steps", type=int, default=128, help="policy steps a timed call")
@@ -376,4 +375,4 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from srsa_jax.errors import run_cli
 
-    run_cli(main, "python -m envs.bench")
+    run_cli(main, "python -m srsa_jax.tools.env_bench")

@@ -5,7 +5,7 @@ Under `jax.vmap` the solver's while loop runs until the slowest env of the batch
 batch pays its maximum, not each env's own count. This prints both: the per-env histogram and
 the histogram of the batch maximum, at the last substep of every policy step.
 
-    python -m envs.newton_iterations --tasks procedural --episodes 1 --cap 30
+    python -m srsa_jax.tools.newton_iterations --tasks procedural --episodes 1 --cap 30
 """
 
 import argparse
@@ -49,7 +49,9 @@ def summary(counts: np.ndarray) -> dict:
 def main(argv=None) -> int:
     from srsa_jax.tasks import get_task, task_set
 
-    parser = argparse.ArgumentParser(prog="python -m envs.newton_iterations", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m srsa_jax.tools.newton_iterations", description=__doc__
+    )
     parser.add_argument("--tasks", default="procedural")
     parser.add_argument("--episodes", type=int, default=1, help="episodes a task")
     parser.add_argument("--cap", type=int, default=30, help="physics.iterations for the count")
@@ -74,4 +76,4 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from srsa_jax.errors import run_cli
 
-    run_cli(main, "python -m envs.newton_iterations")
+    run_cli(main, "python -m srsa_jax.tools.newton_iterations")

@@ -1,4 +1,4 @@
-"""Why a policy's insertions fail: `python -m envs.diagnose --tasks IDS --episodes 8`.
+"""Why a policy's insertions fail: `python -m srsa_jax.tools.diagnose --tasks IDS --episodes 8`.
 
 Replays the episodes of the scripted table (`envs.scripted`, same seeds and batches: all tasks
 in one env, or one env a task with `--per-task`; the scripted insertion unless told otherwise)
@@ -26,8 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computation)
-from envs import controller as ctl
-from envs import panda, scene
+from envs import panda, pose, scene
 from envs.insertion import SuccessTolerances, success_tolerances
 from envs.scripted import EpisodeTrace, episode_batches, release_runners, runner
 from srsa_jax.config import add_override_option
@@ -132,8 +131,10 @@ def diagnose(env, state, trace: EpisodeTrace) -> list:
     d = state.pipeline_state
     plug_pos, plug_quat = jax.vmap(env.plug_pose)(d)
     s_quat = state.info["socket_quat"]
-    rel_quat = ctl.quat_mul(ctl.quat_conj(s_quat), plug_quat)
-    plug_z = ctl.quat_rotate(rel_quat, jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), plug_pos.shape))
+    rel_quat = pose.quat_mul(pose.quat_conj(s_quat), plug_quat)
+    plug_z = pose.quat_rotate(
+        rel_quat, jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), plug_pos.shape)
+    )
     tilt = np.degrees(np.arccos(np.clip(np.asarray(plug_z[:, 2]), -1.0, 1.0)))
     height = np.asarray(state.metrics["plug_height"])  # the env's own, in the socket frame
     lateral = np.asarray(state.metrics["plug_lateral_error"])
@@ -141,7 +142,7 @@ def diagnose(env, state, trace: EpisodeTrace) -> list:
     finite = np.isfinite(np.asarray(d.qpos)).all(-1)
     task_index = np.asarray(state.info["task_index"])
     ft_pos = d.site_xpos[:, env.index.robot.fingertip_site]
-    tip_in_plug = ctl.quat_rotate(ctl.quat_conj(plug_quat), ft_pos - plug_pos)
+    tip_in_plug = pose.quat_rotate(pose.quat_conj(plug_quat), ft_pos - plug_pos)
     slip = np.linalg.norm(np.asarray(tip_in_plug - env.task_data.grasp_pos[task_index]), axis=-1)
 
     contact = d._impl.contact
@@ -219,7 +220,7 @@ def main(argv=None) -> int:
     from srsa_jax.io import atomic_write_text
     from srsa_jax.tasks import get_task, task_set
 
-    parser = argparse.ArgumentParser(prog="python -m envs.diagnose", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m srsa_jax.tools.diagnose", description=__doc__)
     parser.add_argument("--tasks", required=True, help="task set or comma-separated ids")
     parser.add_argument("--episodes", type=int, default=16, help="as envs.scripted's")
     parser.add_argument("--seed", type=int, default=0)
@@ -260,4 +261,4 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from srsa_jax.errors import run_cli
 
-    run_cli(main, "python -m envs.diagnose")
+    run_cli(main, "python -m srsa_jax.tools.diagnose")

@@ -1,9 +1,9 @@
-"""How many plug x socket piece pairs could hold an active contact: `python -m envs.pair_count`.
+"""How many plug x socket piece pairs could hold an active contact, per env and step.
 
 The measurement behind `physics.mesh_pairs_per_plug_piece` (envs/scene.py). Rolls out
 `--batch` envs of `--tasks` for one episode, even envs under the scripted insertion, odd ones
 under uniform random actions, and after every policy step counts per env the pairs whose
-face-axis gap (`scene._face_separation`) is within their contact margin, and for comparison the
+face-axis gap (`collision._face_separation`) is within their contact margin, and for comparison the
 pairs whose bounding spheres overlap. Prints the maxima and histograms, and the number of pairs
 the env sends to the exact test; a maximum above that number means contacts are dropped. It
 also counts the env's contacts inside their margin (the constraint rows that can push) against
@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag; before any jax computation)
-from envs import scene
+from envs import collision, scene
 from envs.insertion import default_config, make_env
 from envs.scripted import scripted_insertion_action
 from srsa_jax.config import add_override_option, apply_overrides
@@ -36,10 +36,10 @@ def _pair_counts(env, d, task_index):
     dataid = np.asarray(env.bank.base.geom_dataid)
 
     def hulls(pair_geoms):
-        stack, rows = scene.stack_hulls(m, dataid[pair_geoms])
-        return scene.convex_info(m, d, stack, pair_geoms, rows)
+        stack, rows = collision.stack_hulls(m, dataid[pair_geoms])
+        return collision.convex_info(m, d, stack, pair_geoms, rows)
 
-    gap = jax.vmap(scene._face_separation)(hulls(pp), hulls(ss))
+    gap = jax.vmap(collision._face_separation)(hulls(pp), hulls(ss))
     within = gap <= m.geom_margin[pp] + m.geom_margin[ss]
     centres = jnp.linalg.norm(d.geom_xpos[pp] - d.geom_xpos[ss], axis=-1)
     spheres = centres < m.geom_rbound[pp] + m.geom_rbound[ss]
@@ -62,13 +62,13 @@ def count_pairs(env, batch: int, seed: int = 0) -> dict:
             counts = jax.vmap(lambda d, t: _pair_counts(env, d, t))(
                 state.pipeline_state, state.info["task_index"]
             )
-            return state, (*counts, jax.vmap(scene.active_contacts)(state.pipeline_state))
+            return state, (*counts, jax.vmap(collision.active_contacts)(state.pipeline_state))
 
         keys = jax.random.split(action_key, env.config.episode_length)
         return jax.lax.scan(body, state, keys)[1]
 
     within, spheres, active = (np.asarray(x) for x in run())
-    # The batch-wide gather of touching pairs (scene._gathered) takes more than one
+    # The batch-wide gather of touching pairs (collision._gathered) takes more than one
     # round when the batch's mean exceeds sat_pairs_per_env (these counts are over all pairs,
     # so an upper bound on the kept ones).
     # Likewise the face-axis gap's gather over the pairs with near spheres, against
@@ -93,7 +93,9 @@ def count_pairs(env, batch: int, seed: int = 0) -> dict:
 def main(argv=None) -> int:
     from srsa_jax.tasks import get_task, task_set
 
-    parser = argparse.ArgumentParser(prog="python -m envs.pair_count", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m srsa_jax.tools.pair_count", description=__doc__
+    )
     parser.add_argument("--tasks", default="procedural", help="task set or comma-separated ids")
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
@@ -122,4 +124,4 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from srsa_jax.errors import run_cli
 
-    run_cli(main, "python -m envs.pair_count")
+    run_cli(main, "python -m srsa_jax.tools.pair_count")

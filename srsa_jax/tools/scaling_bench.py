@@ -1,17 +1,17 @@
 """Scaling over the GPUs of one machine: training env steps/s and transfer-matrix pair-episodes/s
 on 1, 2, 4, 8 devices, as a markdown table.
 
-    python -m srsa_jax.scaling_bench                         # every count up to the GPUs present
-    python -m srsa_jax.scaling_bench --devices 1 2 4 8 --markdown scaling.md --json scaling.json
-    python -m srsa_jax.scaling_bench --virtual-cpu --devices 1 2 --tiny    # the table code on CPU
+    python -m srsa_jax.tools.scaling_bench              # every count up to the GPUs present
+    python -m srsa_jax.tools.scaling_bench --devices 1 2 4 8 --markdown s.md --json s.json
+    python -m srsa_jax.tools.scaling_bench --virtual-cpu --devices 1 2 --tiny   # on the CPU
 
 Each device count runs in its own Python (CUDA_VISIBLE_DEVICES=0..n-1, or n virtual CPU devices
 with --virtual-cpu), so no process holds GPUs it does not bench. Weak scaling: the work per
 device is fixed (envs, minibatch and SIL batch per device; matrix chunk and episodes per device),
 so perfect scaling is n times the 1-device rate; efficiency = rate_n / (n * rate_1), and the
 issue's target is at least 90 % for both. The learner and matrix workloads are those of
-`srsa_jax.agents.bench` and `srsa_jax.transfer_bench` (insertion env, real network sizes, random
-policies); `--point-mass` puts both on the point-mass env instead (no MJX).
+`srsa_jax.tools.train_bench` and `srsa_jax.tools.transfer_bench` (insertion env, real network
+sizes, random policies); `--point-mass` puts both on the point-mass env instead (no MJX).
 """
 
 import argparse
@@ -166,7 +166,7 @@ class _PointMassTasks:
 
 
 def _learner_rate(sizes: Sizes, devices: int, point_mass_env: bool) -> float:
-    from srsa_jax.agents import bench
+    from srsa_jax.tools import train_bench as bench
 
     env, _ = bench.make_env(None, point_mass_env)
     overrides = [
@@ -187,7 +187,8 @@ def _learner_rate(sizes: Sizes, devices: int, point_mass_env: bool) -> float:
 
 
 def _matrix_rate(sizes: Sizes, devices: int, point_mass_env: bool) -> float:
-    from srsa_jax import transfer, transfer_bench
+    from srsa_jax import transfer
+    from srsa_jax.tools import transfer_bench
 
     if point_mass_env:
         env = _PointMassTasks(sizes.matrix_targets, sizes.episode_length)
@@ -291,7 +292,7 @@ def run_child(
             "workloads": workloads,
         }
     )
-    command = [sys.executable, "-m", "srsa_jax.scaling_bench", "--child", payload]
+    command = [sys.executable, "-m", "srsa_jax.tools.scaling_bench", "--child", payload]
     try:
         done = subprocess.run(
             command,
@@ -345,7 +346,7 @@ def report(rows: list[Row], sizes: Sizes, point_mass_env: bool, virtual_cpu: boo
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m srsa_jax.scaling_bench",
+        prog="python -m srsa_jax.tools.scaling_bench",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -422,4 +423,4 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from srsa_jax.errors import run_cli
 
-    run_cli(main, "python -m srsa_jax.scaling_bench")
+    run_cli(main, "python -m srsa_jax.tools.scaling_bench")

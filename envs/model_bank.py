@@ -1,0 +1,148 @@
+"""The env's models of many tasks as one: a shared mjx.Model plus the leaves that differ, stacked.
+
+Every task of an env compiles to a model of one structure (envs.scene's SceneLayout); the convex
+mesh data is padded to one shape per body and cleaned of degenerate faces, so one jitted step
+picks any task's model by index.
+"""
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from srsa_jax.errors import SrsaError
+
+
+class ModelBank:
+    """One mjx.Model per task, stored as a shared model plus the leaves that differ, stacked."""
+
+    def __init__(self, models: Sequence[mjx.Model]):
+        models = pad_convex([without_degenerate_faces(m) for m in models])
+        leaves0, self.treedef = jax.tree.flatten(models[0])
+        all_leaves = [jax.tree.flatten(m)[0] for m in models]
+        if any(len(leaves) != len(leaves0) for leaves in all_leaves):
+            raise SrsaError("tasks of one env compile to different model structures")
+        self.base_leaves = leaves0
+        self.varying = []
+        stacked = []
+        for i in range(len(leaves0)):
+            values = [np.asarray(leaves[i]) for leaves in all_leaves]
+            if any(v.shape != values[0].shape for v in values):
+                raise SrsaError(f"model leaf {i} has different shapes across tasks")
+            if any(not np.array_equal(v, values[0]) for v in values[1:]):
+                self.varying.append(i)
+                stacked.append(jnp.asarray(np.stack(values)))
+        self.stacked = tuple(stacked)
+        self.base = models[0]
+
+    def model(self, task_index: jax.Array) -> mjx.Model:
+        """The model of task `task_index` (a traced int)."""
+        if not self.varying:
+            return self.base
+        leaves = list(self.base_leaves)
+        for i, arr in zip(self.varying, self.stacked, strict=True):
+            leaves[i] = arr[task_index]
+        return jax.tree.unflatten(self.treedef, leaves)
+
+
+def _mesh_bodies(model: mjx.Model) -> dict[int, int]:
+    """Mesh id -> id of the body whose geom uses it (the plug's or the socket's pieces)."""
+    is_mesh = np.asarray(model.geom_type) == int(mujoco.mjtGeom.mjGEOM_MESH)
+    ids = np.asarray(model.geom_dataid)[is_mesh]
+    bodies = np.asarray(model.geom_bodyid)[is_mesh]
+    return {int(i): int(b) for i, b in zip(ids, bodies, strict=True)}
+
+
+def pad_convex(models: Sequence[mjx.Model], by_body: bool = True) -> list[mjx.Model]:
+    """Pads every mesh's convex data to the largest shape among the meshes of the same body in
+    all `models` (repeating entries), so every task has one structure and envs.collision's
+    batched_collision can stack the meshes of each side of the plug-socket pairs. With
+    `by_body=False` every mesh gets the one largest shape (a test compares the two's contacts).
+    The models share one scene layout, so the mesh -> body map of the first holds for all.
+
+    Padding per body rather than to one shape for all meshes keeps the socket's small pieces
+    small: the separating-axis test costs plug edges x socket edges. Repeated vertices, faces
+    (with their normals) and edges change no support function, no separating-axis maximum and
+    no contact face choice; MJX itself pads faces this way.
+    """
+    bodies = _mesh_bodies(models[0]) if by_body else {}
+    size: dict[int, tuple[int, int, int, int]] = {}
+    for model in models:
+        for mesh_id, c in enumerate(model._impl.mesh_convex):
+            body = bodies.get(mesh_id, -1)
+            shape = (c.vert.shape[0], c.face.shape[0], c.face.shape[1], c.edge.shape[0])
+            size[body] = tuple(max(a, b) for a, b in zip(size.get(body, shape), shape, strict=True))
+
+    def pad(model: mjx.Model) -> mjx.Model:
+        convex = []
+        for mesh_id, mesh in enumerate(model._impl.mesh_convex):
+            nvert, nface, width, nedge = size[bodies.get(mesh_id, -1)]
+            face = _repeat_last(mesh.face, width, axis=1)
+            convex.append(
+                mesh.replace(
+                    vert=_repeat_last(mesh.vert, nvert, 0),
+                    face=_repeat_last(face, nface, 0),
+                    face_normal=_repeat_last(mesh.face_normal, nface, 0),
+                    edge=_repeat_last(mesh.edge, nedge, 0),
+                    edge_face_normal=_repeat_last(mesh.edge_face_normal, nedge, 0),
+                )
+            )
+        return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+
+    return [pad(model) for model in models]
+
+
+def without_degenerate_faces(model: mjx.Model) -> mjx.Model:
+    """`model` whose convex meshes have no face or edge with a non-finite normal.
+
+    MJX takes a face's normal from the cross product of two of its edges at its first vertex
+    (mjx/_src/mesh.py); a face polygon with fewer than three distinct vertices there (seen on
+    decomposed AutoMate pieces: 00320's socket_piece3 has two) gets 0/0, a NaN normal, and a
+    separating-axis test that meets it returns NaN contacts: the physics went NaN mid-insertion
+    in 5 of 8 scripted episodes of 00320. Such a face has no area and so no separating axis; it
+    and any edge with a NaN adjacent normal become copies of the mesh's first sound one, which,
+    like the padding, changes no support function, SAT maximum or contact face.
+    """
+    convex, changed = [], False
+    for mesh_id, mesh in enumerate(model._impl.mesh_convex):
+        sound_face = np.isfinite(np.asarray(mesh.face_normal)).all(axis=1)
+        efn = np.asarray(mesh.edge_face_normal)
+        sound_edge = np.isfinite(efn.reshape(efn.shape[0], -1)).all(axis=1)
+        if sound_face.all() and sound_edge.all():
+            convex.append(mesh)
+            continue
+        if not sound_face.any() or (sound_edge.size and not sound_edge.any()):
+            raise SrsaError(
+                f"mesh {mesh_id}: no face or edge of its convex hull has a finite normal "
+                "(a degenerate piece: check the task's decomposition)"
+            )
+        faces = np.where(sound_face, np.arange(sound_face.size), np.argmax(sound_face))
+        edges = np.arange(sound_edge.size)
+        if sound_edge.size:
+            edges = np.where(sound_edge, edges, np.argmax(sound_edge))
+        convex.append(
+            mesh.replace(
+                face=jnp.asarray(mesh.face)[faces],
+                face_normal=jnp.asarray(mesh.face_normal)[faces],
+                edge=jnp.asarray(mesh.edge)[edges],
+                edge_face_normal=jnp.asarray(mesh.edge_face_normal)[edges],
+            )
+        )
+        changed = True
+    if not changed:
+        return model
+    return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+
+
+def _repeat_last(x, size, axis):
+    x = jnp.asarray(x)
+    n = x.shape[axis]
+    if n == size:
+        return x
+    last = jnp.take(x, jnp.array([n - 1]), axis=axis)
+    reps = [1] * x.ndim
+    reps[axis] = size - n
+    return jnp.concatenate([x, jnp.tile(last, reps)], axis=axis)
