@@ -15,18 +15,10 @@ import numpy as np
 
 from srsa_jax.errors import SrsaError
 from srsa_jax.features.data import TaskSplit, TransferMatrix
-from srsa_jax.features.predictor import predict_success
+from srsa_jax.features.predictor import TrainedPredictor, predict_success
 from srsa_jax.features.record import TaskFeatures
 
 METHODS = ("srsa", "geometry", "forward", "behavior", "signature", "l1", "l2", "cosine")
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainedPredictor:
-    """F for retrieval: one seed's params and its hidden width."""
-
-    params: dict
-    hidden: int = 128
 
 
 def _check(method: str, sources: Sequence[TaskFeatures], library: str | None) -> None:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import srsa_jax  # noqa: F401  (XLA CPU flag first)
-from envs import render
+from srsa_jax import render
 from srsa_jax.errors import SrsaError
 from srsa_jax.tasks import EASY_TASK_ID
 

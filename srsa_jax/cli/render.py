@@ -28,8 +28,8 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # Heavy imports here, so `srsa --help` stays fast; envs.render picks the GL backend.
-    from envs import render
     from envs.insertion import default_config, make_env
+    from srsa_jax import render
     from srsa_jax.tasks import get_task
 
     # Clear errors before building and compiling the env.

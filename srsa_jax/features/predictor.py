@@ -47,6 +47,14 @@ def default_config() -> ConfigDict:
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class TrainedPredictor:
+    """F for retrieval: one seed's params and its hidden width."""
+
+    params: dict
+    hidden: int = 128
+
+
 class TransferPredictor(nn.Module):
     hidden: int = 128
 

@@ -164,8 +164,7 @@ def save_predictor(directory: str | os.PathLike, result, description: dict) -> s
 
 def load_predictor(directory: str | os.PathLike, seed_index: int = 0):
     """(TrainedPredictor, fine-tuned encoder params, predictor config, description) of one seed."""
-    from srsa_jax.features.predictor import seed_params
-    from srsa_jax.retrieval import TrainedPredictor
+    from srsa_jax.features.predictor import TrainedPredictor, seed_params
 
     directory = Path(directory)
     description = _read_description(directory, "trained transfer predictor", "srsa predictor train")

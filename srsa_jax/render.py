@@ -1,4 +1,4 @@
-"""Rendering rollouts of the insertion env: MJX rollout, then mujoco.Renderer frame by frame.
+"""Videos of a policy (scripted or learned) on the insertion env: MJX rollout, mujoco.Renderer.
 
 The rollout runs in MJX (vmapped over episodes, one jitted scan) and records qpos, qvel and the
 mocap poses at every policy step; each recorded state is copied into a mujoco.MjData of the
