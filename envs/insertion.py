@@ -20,8 +20,9 @@ from flax import struct
 from mujoco import mjx
 
 from envs import controller as ctl
-from envs import panda, pose, scene, solver, substep
+from envs import panda, pose, scene, solver
 from envs.model_bank import ModelBank
+from envs.substep import physics_substep
 from srsa_jax.errors import SrsaError
 from srsa_jax.tasks.base import Task
 
@@ -357,7 +358,7 @@ class InsertionEnv(Env):
         ctrl_fn = self._ctrl_fn(ft_pos, ft_quat, td.grasp_half_width)
 
         def settle(d, _):
-            return substep.physics_substep(m, d, ctrl_fn, self.constraint_solve), None
+            return physics_substep(m, d, ctrl_fn, self.constraint_solve), None
 
         if self.settle_substeps > 0:
             d, _ = jax.lax.scan(settle, d, None, length=self.settle_substeps)
@@ -407,7 +408,7 @@ class InsertionEnv(Env):
         ctrl_fn = self._ctrl_fn(target_pos, target_quat, td.grasp_half_width)
 
         def substep(d, _):
-            return substep.physics_substep(m, d, ctrl_fn, self.constraint_solve), None
+            return physics_substep(m, d, ctrl_fn, self.constraint_solve), None
 
         d, _ = jax.lax.scan(substep, d, None, length=self.n_substeps)
         # Kinematics of the new state (mjx.step leaves positions of the substep's start).
