@@ -1,38 +1,14 @@
-"""Scripted disassembly demonstrations (seed A.4.1): lift the grasped plug out of its socket and
+"""Scripted disassembly demonstrations (paper A.4.1): lift the grasped plug out of its socket and
 carry it to a random pose, recording the path for the dynamics and action features.
 
-Each trajectory starts from the assembled, grasped state (the insertion env's reset with
-`reset.start_inserted_fraction = 1`: plug fully inserted, fingers closed on it, grasp settled).
-A waypoint schedule then drives the fingertip through the env's own action interface, so every
-recorded action is a valid policy action in [-1, 1] passed through the same impedance controller:
-
-  phase 1 (`lift_steps` steps): straight up along the socket axis by
-      lift = max(lift_factor * insertion depth, insertion depth + lift_extra),
-      the orientation held;
-  phase 2 (the remaining steps): to a random pose, the lifted pose + `goal_height` in z plus a
-      uniform offset of +- `goal_position_noise` per axis, the orientation turned by a uniform
-      +- `goal_rotation_noise_deg` per world axis (REFERENCES.md, "Disassembly demos").
-
-Within a phase the waypoint follows a smoothstep in time over the first `move_fraction` of the
-phase and then holds. The action is the waypoint error over the action scales (a gain of 1 makes
-the impedance target the waypoint itself), its translation and rotation parts each scaled down
-as a whole when they exceed 1, so the direction is kept. The env's controller puts its target one
-action scale ahead of the fingertip, which the damped impedance follows at about kp * scale / kd
-(about 1.3 mm and 0.1 deg a policy step at the default gains), so far waypoints saturate the
-action and are reached late, or, for the random pose, not within the phase. Measured on the easy
-procedural task (depth 15 mm, lift 45 mm): 42 mm of lift by the end of the lift phase.
-
-At every step t (before its action) the fingertip pose, joint positions, plug pose and the action
-a_t are recorded, so trajectory step t holds (s_t, a_t). A trajectory is kept when it succeeded:
-the plug rose more than `clear_margin` above its insertion depth (cleared the socket) by the end
-of the lift, is still clear at the end, is still held (its pose in the fingertip frame moved less
-than `hold_tolerance`), and every recorded number is finite. More envs than trajectories are run
-(`oversample`) and, while a task has too few successes, further rounds with fresh keys.
-
-Dataset layout: `<dataset_dir>/<task_id>.npz` with fingertip_pos (N, T, 3), fingertip_quat
-(N, T, 4) wxyz with w >= 0, joint_pos (N, T, 7), action (N, T, 6), plug_pose (N, T, 7) (position,
-quaternion wxyz w >= 0), socket_pose (N, 7), all world frame, float32; and `<task_id>.json` with
-counts and settings. Tasks whose `.npz` exists are skipped (resumable).
+A trajectory starts from the assembled, grasped state (the env's reset with
+`reset.start_inserted_fraction = 1`) and follows waypoints through the env's own action interface,
+so every action is a valid policy action: a lift along the socket axis, then a move to a random
+pose above it (smoothstep in time, then hold). Step t holds the state before action a_t and a_t.
+A trajectory is kept when the plug cleared the socket by the end of the lift, is still clear and
+held at the end, and every number is finite. Output: `<dataset_dir>/<task_id>.npz` (fingertip
+pose, joints, action, plug and socket poses, world frame, quaternions wxyz with w >= 0) and its
+`.json`; tasks whose `.npz` exists are skipped (resumable).
 """
 
 import dataclasses

@@ -163,7 +163,7 @@ def network_fingerprint(params: Any) -> str:
 @functools.cache
 def code_version() -> str:
     """srsa_jax.__version__, plus $SRSA_COMMIT when set (a copy of the tree whose .git, if any,
-    is not its own, as on a GPU lease), else `git describe` of a git checkout."""
+    is not its own, as on a copy on another machine), else `git describe` of a git checkout."""
     if os.environ.get("SRSA_COMMIT"):
         return f"{srsa_jax.__version__}+{os.environ['SRSA_COMMIT']}"
     try:

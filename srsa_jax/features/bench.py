@@ -5,13 +5,8 @@
 Times steady-state steps of every trainer with the default configs (2000-point clouds, batch 64;
 segments batch 128; F over all tasks' sampled features) on synthetic trajectories (random walks of
 the dataset's shape) and the given point-cloud pools (`pools` (K, 3, P, 3) normalised; random
-blobs without one), and prints ms/step and the time the default epochs would take.
-
-Measured 2026-12-13 on one H100 (jax 0.11.2), 117 procedural tasks, pools of 4000 points:
-geometry 2.55 ms/step (6 steps an epoch, 23000 epochs: 5.9 min), dynamics 0.164 ms/step
-(92 steps an epoch, 200 epochs: 3 s), action 0.158, behavior 0.086, predictor with encoder
-fine-tuning (every task's features re-sampled each step) 5.7 ms/step (54 steps an epoch, 50
-epochs: 0.3 min); compile 8-24 s per model.
+blobs without one), and prints ms/step and the time the default epochs would take
+(docs/benchmarks.md).
 """
 
 import argparse

@@ -3,12 +3,12 @@
     python -m srsa_jax.tools.bench_suite --budget 540 --out runs/bench-suite [--plan gpu|cpu]
 
 Each step of the plan runs in its own process (an out-of-memory or a crash ends that step only),
-with the time left as its limit; a step whose estimate no longer fits is skipped and said so, so a
-short GPU lease still gets its first figures. The parent never touches jax, so the children have
-the accelerator to themselves. Writes <out>/<step>.log (the step's output), <out>/suite.json
-(card, commit, and per step its command, status, seconds and the JSON records it printed;
-rewritten after every step) and prints a table of the headline figures. On a copy of the tree
-whose .git, if any, is not its own (a GPU lease), set SRSA_COMMIT to the commit it holds: every
+with the time left as its limit; a step whose estimate no longer fits is skipped and said so, so
+a run under a short time limit still gets its first figures. The parent never touches jax, so
+the children have the accelerator to themselves. Writes <out>/<step>.log (the step's output),
+<out>/suite.json (card, commit, and per step its command, status, seconds and the JSON records it
+printed; rewritten after every step) and prints a table of the headline figures. On a copy of
+the tree whose .git, if any, is not its own, set SRSA_COMMIT to the commit it holds: every
 record then names it (srsa_jax.library.code_version).
 """
 
@@ -54,14 +54,13 @@ NO_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer="
 
 ENV = "srsa_jax.tools.env_bench --tasks procedural --steps 32"
 MATRIX = "srsa_jax.tools.transfer_bench --chunk 16384"
-# In the order a short lease should get them: the env figure with its breakdown, the transfer
+# In the order a short run should get them: the env figure with its breakdown, the transfer
 # matrix at its full shape (episodes ending at success, then full-length ones as the baseline),
 # the env's solver variants and profile, the 10-target matrices, the other batch size, then the
 # learner.
 PLANS: dict[str, tuple[BenchStep, ...]] = {
-    # The needs are the steps' times on an H200 (2026-12-19, 7428956) or, where longer, on an
-    # H100 (2026-12-21, e26f6df), rounded up: the whole plan is about 40 minutes, more than one
-    # session's device time, so a lease runs it from the top with --only.
+    # The needs are the steps' measured times on an H100 or H200, rounded up; the whole plan
+    # is about 40 minutes, so it can be run in parts with --only.
     "gpu": (
         # The batch sweep of issue #2's table, with the breakdown at its last size.
         _step("env-sweep", 520, f"{ENV} --batches 1024,4096,8192,16384 --breakdown"),
@@ -84,7 +83,7 @@ PLANS: dict[str, tuple[BenchStep, ...]] = {
             280,
             f"{MATRIX} --sources 100 --targets 100 --episodes 3 --policy scripted --full-episodes",
         ),
-        # The solver was 78% of a GPU substep (H200, 7428956). The GPU's default line search is
+        # The solver is the largest piece of a GPU substep. The GPU's default line search is
         # the exact one now (envs/solver.py); mjx.solve's zoom is the same-card baseline, and CG
         # (which takes the zoom) the other knob.
         _step("env-8192-zoom", 120, f"{ENV} --batches 8192 --set physics.line_search=zoom"),
