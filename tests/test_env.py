@@ -10,13 +10,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from brax.envs.base import Env, State
 from brax.envs.wrappers import training as brax_training
 from mujoco import mjx
 from mujoco.mjx._src import solver as _mjx_solver
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
-from envs import collision, insertion, model_bank, pose, scene, scripted, solver, substep, wrappers
+from envs import collision, insertion, model_bank, pose, scene, scripted, solver, substep
 from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS, get_task
 from srsa_jax.tools import diagnose
 
@@ -323,84 +322,6 @@ def test_multi_task_uses_each_tasks_data(env, start):
     assert env.bank.varying  # some model arrays differ between the two tasks
 
 
-# ----------------------------------------------------------------------------- our auto-reset
-
-
-class _CounterEnv(Env):
-    """A tiny brax Env (no physics) to test RandomizedAutoReset's logic exactly."""
-
-    episode_length = 3
-    num_tasks = 2
-
-    def reset_task(self, rng, task_index):
-        rng, draw = jax.random.split(rng)
-        obs = jax.random.uniform(draw, (2,))
-        info = {"task_index": task_index, "step": jnp.int32(0), "rng": rng, "truncation": 0.0}
-        return State(None, obs, jnp.float32(0), jnp.float32(0), {"m": jnp.float32(0)}, info)
-
-    def reset(self, rng):
-        return self.reset_task(rng, 0)
-
-    def step(self, state, action):
-        step = state.info["step"] + 1
-        done = (step >= self.episode_length).astype(jnp.float32)
-        info = dict(state.info, step=step, truncation=done)
-        obs = state.obs + action
-        return state.replace(
-            obs=obs,
-            reward=jnp.float32(1),
-            done=done,
-            info=info,
-            metrics={"m": step.astype(jnp.float32)},
-        )
-
-    @property
-    def observation_size(self):
-        return 2
-
-    @property
-    def action_size(self):
-        return 2
-
-    @property
-    def backend(self):
-        return "none"
-
-
-def test_randomized_auto_reset_draws_fresh_episodes():
-    env = wrappers.RandomizedAutoReset(_CounterEnv(), num_envs=4)
-    np.testing.assert_array_equal(np.asarray(env.task_indices), [0, 1, 0, 1])
-    step = jax.jit(env.step)
-    s0 = env.reset(jax.random.PRNGKey(0))
-    s = s0
-    for _ in range(2):
-        s = step(s, jnp.ones((4, 2)))
-        assert not np.asarray(s.done).any()
-    s = step(s, jnp.ones((4, 2)))
-    assert np.asarray(s.done).all() and np.asarray(s.info["truncation"]).all()
-    np.testing.assert_allclose(np.asarray(s.info["final_obs"]), np.asarray(s0.obs) + 3.0)
-    assert np.all(np.asarray(s.metrics["m"]) == 3)  # the finished episode's metrics stay
-    assert np.all(np.asarray(s.info["step"]) == 0)  # a new episode started
-    assert not np.allclose(np.asarray(s.obs), np.asarray(s0.obs))  # with fresh randomness
-    np.testing.assert_array_equal(np.asarray(s.info["task_index"]), [0, 1, 0, 1])
-    s = step(s, jnp.zeros((4, 2)))
-    assert not np.asarray(s.done).any()
-
-
-@pytest.mark.slow
-def test_training_env_on_the_real_env():
-    train = wrappers.make_training_env([EASY_TASK_ID, SMOKE_TASK_IDS[0]], num_envs=4)
-    step = jax.jit(train.step)
-    s0 = train.reset(jax.random.PRNGKey(0))
-    s = s0
-    for _ in range(train.env.config.episode_length):
-        s = step(s, jnp.zeros((4, 6)))
-    assert np.asarray(s.done).all()
-    assert np.all(np.asarray(s.info["step"]) == 0)
-    assert not np.allclose(np.asarray(s.info["socket_pos"]), np.asarray(s0.info["socket_pos"]))
-    assert np.isfinite(np.asarray(s.obs["state"])).all()
-
-
 @pytest.fixture(scope="module")
 def pushed_down(wrapped, start):
     """(final state, records) of 30 random actions pushing down, so the plugs meet their
@@ -614,75 +535,6 @@ def test_batched_collision_batches_the_mesh_pairs_and_matches_mjx(env, pushed_do
     _assert_same_active_contacts_as_mjx(env.bank, final)
 
 
-def test_face_separation_of_two_cubes_by_hand():
-    """Unit cubes, the second turned 45 degrees about z with its centre 1.5 m along x: along
-    the first cube's x face the gap is 1.5 - 0.5 - sqrt(2)/2; the turned cube's face normals see
-    them overlap; the lower bound is the larger. Moved to 0.9 m the cubes overlap."""
-    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
-    normals = np.concatenate([np.eye(3), -np.eye(3)])
-    turn = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, np.sqrt(2.0)]]) / np.sqrt(2.0)
-
-    def cube(x, mat):
-        return collision._ConvexInfo(
-            pos=jnp.array([x, 0.0, 0.0]),
-            mat=jnp.asarray(mat),
-            size=None,
-            vert=jnp.asarray(corners),
-            face=None,
-            face_normal=jnp.asarray(normals),
-            edge=None,
-            edge_face_normal=None,
-        )
-
-    gap = collision._face_separation(cube(0.0, np.eye(3)), cube(1.5, turn))
-    np.testing.assert_allclose(float(gap), 1.0 - np.sqrt(0.5), atol=1e-6)
-    gap_swapped = collision._face_separation(cube(1.5, turn), cube(0.0, np.eye(3)))
-    np.testing.assert_allclose(float(gap_swapped), float(gap), atol=1e-6)
-    assert float(collision._face_separation(cube(0.0, np.eye(3)), cube(0.9, turn))) < 0.0
-
-
-def test_face_separation_of_off_centre_hulls_equals_the_world_frame_gap():
-    """Hulls whose vertices sit off their origin, at random poses: the gap (each hull's faces
-    tested in its own frame, its extents given or computed) equals the largest of
-    min(other's vertices . n) - max(own vertices . n) over both hulls' world-frame normals."""
-    from mujoco.mjx._src import math as mjx_math
-
-    rng = np.random.default_rng(3)
-    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
-    normals = np.concatenate([np.eye(3), -np.eye(3)])
-
-    def hull(half, shift, pos, quat):
-        return collision._ConvexInfo(
-            pos=jnp.asarray(pos, jnp.float32), size=None, face=None, edge=None,
-            mat=mjx_math.quat_to_mat(jnp.asarray(quat / np.linalg.norm(quat), jnp.float32)),
-            vert=jnp.asarray(corners * half + shift, jnp.float32),
-            face_normal=jnp.asarray(normals, jnp.float32), edge_face_normal=None,
-        )  # fmt: skip
-
-    def world_gap(a, b):
-        va, vb = (np.asarray(h.vert) @ np.asarray(h.mat).T + np.asarray(h.pos) for h in (a, b))
-        best = -np.inf
-        for own, other, h in ((va, vb, a), (vb, va, b)):
-            for n in np.asarray(h.face_normal) @ np.asarray(h.mat).T:
-                best = max(best, (other @ n).min() - (own @ n).max())
-        return best
-
-    for _ in range(20):
-        a = hull(rng.uniform(0.01, 0.03, 3), rng.uniform(-0.02, 0.02, 3), rng.normal(size=3) * 0.03,
-                 rng.normal(size=4))  # fmt: skip
-        b = hull(rng.uniform(0.01, 0.03, 3), rng.uniform(-0.02, 0.02, 3), rng.normal(size=3) * 0.03,
-                 rng.normal(size=4))  # fmt: skip
-        want = world_gap(a, b)
-        given = collision._face_separation(
-            a,
-            b,
-            collision.hull_supports(a.vert, a.face_normal),
-            collision.hull_supports(b.vert, b.face_normal),
-        )
-        np.testing.assert_allclose(float(collision._face_separation(a, b)), want, atol=1e-6)
-        np.testing.assert_allclose(float(given), want, atol=1e-6)
-
-
 def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
     """envs.collision._convex_convex (the SAT with its edge x edge axes as fused broadcasts) returns
     what MJX's convex-convex collider does, contact for contact, on the env's own plug and
@@ -725,62 +577,6 @@ def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
     edge = (dist[:, 0] < 0) & np.all(dist[:, 1:] == 1.0, axis=1)  # one deepest point
     face = np.sum(dist < 0, axis=1) >= 2
     assert edge.sum() > 10 and face.sum() > 10
-
-
-def _first_corners_and_shift(hulls, side):
-    return hulls.vert[:, 0, 0] + hulls.face[:, 0, 0, 0], side.pos + 1.0
-
-
-def test_gathered_evaluates_exactly_the_selected_pairs_in_one_or_more_rounds():
-    """collision._gathered under vmap: fn's value on the selected pairs (their hull rows looked up
-    in a table that differs between envs, or one they share), the fill elsewhere, alike with
-    slots for every selected pair of the batch (one round) and for a third of them."""
-    rng = np.random.default_rng(0)
-    envs, pairs, rows = 6, 5, 4
-
-    def normal(*shape):
-        return jnp.asarray(rng.normal(size=shape), jnp.float32)
-
-    table = collision.HullTable(
-        vert=normal(envs, rows, 7, 3),
-        face=normal(rows, 2, 3, 3),  # shared by every env
-        face_normal=normal(envs, rows, 2, 3),
-        edge=jnp.zeros((rows, 3, 2), jnp.int32),
-        edge_face_normal=normal(envs, rows, 3, 2, 3),
-        support=normal(envs, rows, 2),
-    )
-    table_axes = collision.HullTable(
-        vert=0, face=None, face_normal=0, edge=None, edge_face_normal=0, support=0
-    )
-    side = collision.Placed(
-        pos=normal(envs, pairs, 3),
-        mat=normal(envs, pairs, 3, 3),
-        size=normal(envs, pairs, 3),
-        row=jnp.asarray(rng.integers(0, rows, size=(envs, pairs)), jnp.int32),
-    )
-    selected = jnp.asarray(rng.random((envs, pairs)) < 0.4)
-    fill = (jnp.full((envs, pairs), -7.0), jnp.zeros((envs, pairs, 3)))
-    row = np.asarray(side.row)
-    corners = np.asarray(table.vert)[np.arange(envs)[:, None], row, 0, 0]
-    corners = corners + np.asarray(table.face)[row, 0, 0, 0]
-    want = (
-        np.where(selected, corners, -7.0),
-        np.where(selected[..., None], np.asarray(side.pos) + 1.0, 0.0),
-    )
-    first = jax.tree.map(lambda x: x[0], (selected, fill, side))
-    varying = [k for k, axis in vars(table_axes).items() if axis == 0]
-    table_0 = table.replace(**{k: getattr(table, k)[0] for k in varying})
-    count = int(selected.sum())
-    for per_env in (count / envs, count / (3 * envs)):
-        gathered = collision._gathered(_first_corners_and_shift, per_env)
-        run = jax.vmap(
-            lambda s, f, t, p, g=gathered: g(s, f, (t,), (p,)), in_axes=(0, 0, table_axes, 0)
-        )
-        got = jax.jit(run)(selected, fill, table, side)
-        for g, w in zip(got, want, strict=True):
-            np.testing.assert_array_equal(np.asarray(g), w)
-        alone = gathered(first[0], first[1], (table_0,), (first[2],))
-        np.testing.assert_array_equal(np.asarray(alone[0]), want[0][0])
 
 
 def test_batch_gathered_sat_and_face_gap_give_the_contacts_of_every_pair(
@@ -849,25 +645,6 @@ def test_face_axis_broad_phase_keeps_every_active_contact(env, pushed_down):
     assert pairs > 4
     # mjx.collision ignores the pair cap; the env's model of the same tasks is its reference.
     _assert_same_active_contacts_as_mjx(capped.bank, final, reference_bank=env.bank)
-
-
-def test_exact_mesh_pairs_per_plug_piece_explicit_and_all():
-    """4 pairs per plug piece slot, at least enough for max_contact_points, -1 when that is
-    every pair; an explicit max_mesh_pairs wins and is checked against max_contact_points."""
-    phys = scene.default_physics_config()
-    procedural = scene.SceneLayout(plug_vertices=(8,) * 4, socket_vertices=(8,) * 12)
-    one_plug_piece = scene.SceneLayout(plug_vertices=(8,), socket_vertices=(8,) * 9)
-    assert scene.exact_mesh_pairs(phys, procedural) == 16
-    assert scene.exact_mesh_pairs(phys, one_plug_piece) == 8  # 4 pairs hold < 32 contacts
-    phys.mesh_pairs_per_plug_piece = 12
-    assert scene.exact_mesh_pairs(phys, procedural) == -1  # 48 = every pair
-    phys.mesh_pairs_per_plug_piece = 0
-    assert scene.exact_mesh_pairs(phys, procedural) == -1
-    phys.max_mesh_pairs = 10
-    assert scene.exact_mesh_pairs(phys, procedural) == 10
-    phys.max_mesh_pairs = 4
-    with pytest.raises(srsa_jax.errors.SrsaError, match="max_contact_points <= 4 \\* max_mesh"):
-        scene.exact_mesh_pairs(phys, procedural)
 
 
 def test_pair_count_finds_the_pairs_in_contact(env, pushed_down):

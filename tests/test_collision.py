@@ -1,0 +1,153 @@
+"""envs.collision without an env: the face-axis gap by hand, the batch gather, the pair cap."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
+from envs import collision, scene
+
+
+def test_face_separation_of_two_cubes_by_hand():
+    """Unit cubes, the second turned 45 degrees about z with its centre 1.5 m along x: along
+    the first cube's x face the gap is 1.5 - 0.5 - sqrt(2)/2; the turned cube's face normals see
+    them overlap; the lower bound is the larger. Moved to 0.9 m the cubes overlap."""
+    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+    normals = np.concatenate([np.eye(3), -np.eye(3)])
+    turn = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, np.sqrt(2.0)]]) / np.sqrt(2.0)
+
+    def cube(x, mat):
+        return collision._ConvexInfo(
+            pos=jnp.array([x, 0.0, 0.0]),
+            mat=jnp.asarray(mat),
+            size=None,
+            vert=jnp.asarray(corners),
+            face=None,
+            face_normal=jnp.asarray(normals),
+            edge=None,
+            edge_face_normal=None,
+        )
+
+    gap = collision._face_separation(cube(0.0, np.eye(3)), cube(1.5, turn))
+    np.testing.assert_allclose(float(gap), 1.0 - np.sqrt(0.5), atol=1e-6)
+    gap_swapped = collision._face_separation(cube(1.5, turn), cube(0.0, np.eye(3)))
+    np.testing.assert_allclose(float(gap_swapped), float(gap), atol=1e-6)
+    assert float(collision._face_separation(cube(0.0, np.eye(3)), cube(0.9, turn))) < 0.0
+
+
+def test_face_separation_of_off_centre_hulls_equals_the_world_frame_gap():
+    """Hulls whose vertices sit off their origin, at random poses: the gap (each hull's faces
+    tested in its own frame, its extents given or computed) equals the largest of
+    min(other's vertices . n) - max(own vertices . n) over both hulls' world-frame normals."""
+    from mujoco.mjx._src import math as mjx_math
+
+    rng = np.random.default_rng(3)
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    normals = np.concatenate([np.eye(3), -np.eye(3)])
+
+    def hull(half, shift, pos, quat):
+        return collision._ConvexInfo(
+            pos=jnp.asarray(pos, jnp.float32), size=None, face=None, edge=None,
+            mat=mjx_math.quat_to_mat(jnp.asarray(quat / np.linalg.norm(quat), jnp.float32)),
+            vert=jnp.asarray(corners * half + shift, jnp.float32),
+            face_normal=jnp.asarray(normals, jnp.float32), edge_face_normal=None,
+        )  # fmt: skip
+
+    def world_gap(a, b):
+        va, vb = (np.asarray(h.vert) @ np.asarray(h.mat).T + np.asarray(h.pos) for h in (a, b))
+        best = -np.inf
+        for own, other, h in ((va, vb, a), (vb, va, b)):
+            for n in np.asarray(h.face_normal) @ np.asarray(h.mat).T:
+                best = max(best, (other @ n).min() - (own @ n).max())
+        return best
+
+    for _ in range(20):
+        a = hull(rng.uniform(0.01, 0.03, 3), rng.uniform(-0.02, 0.02, 3), rng.normal(size=3) * 0.03,
+                 rng.normal(size=4))  # fmt: skip
+        b = hull(rng.uniform(0.01, 0.03, 3), rng.uniform(-0.02, 0.02, 3), rng.normal(size=3) * 0.03,
+                 rng.normal(size=4))  # fmt: skip
+        want = world_gap(a, b)
+        given = collision._face_separation(
+            a,
+            b,
+            collision.hull_supports(a.vert, a.face_normal),
+            collision.hull_supports(b.vert, b.face_normal),
+        )
+        np.testing.assert_allclose(float(collision._face_separation(a, b)), want, atol=1e-6)
+        np.testing.assert_allclose(float(given), want, atol=1e-6)
+
+
+def _first_corners_and_shift(hulls, side):
+    return hulls.vert[:, 0, 0] + hulls.face[:, 0, 0, 0], side.pos + 1.0
+
+
+def test_gathered_evaluates_exactly_the_selected_pairs_in_one_or_more_rounds():
+    """collision._gathered under vmap: fn's value on the selected pairs (their hull rows looked up
+    in a table that differs between envs, or one they share), the fill elsewhere, alike with
+    slots for every selected pair of the batch (one round) and for a third of them."""
+    rng = np.random.default_rng(0)
+    envs, pairs, rows = 6, 5, 4
+
+    def normal(*shape):
+        return jnp.asarray(rng.normal(size=shape), jnp.float32)
+
+    table = collision.HullTable(
+        vert=normal(envs, rows, 7, 3),
+        face=normal(rows, 2, 3, 3),  # shared by every env
+        face_normal=normal(envs, rows, 2, 3),
+        edge=jnp.zeros((rows, 3, 2), jnp.int32),
+        edge_face_normal=normal(envs, rows, 3, 2, 3),
+        support=normal(envs, rows, 2),
+    )
+    table_axes = collision.HullTable(
+        vert=0, face=None, face_normal=0, edge=None, edge_face_normal=0, support=0
+    )
+    side = collision.Placed(
+        pos=normal(envs, pairs, 3),
+        mat=normal(envs, pairs, 3, 3),
+        size=normal(envs, pairs, 3),
+        row=jnp.asarray(rng.integers(0, rows, size=(envs, pairs)), jnp.int32),
+    )
+    selected = jnp.asarray(rng.random((envs, pairs)) < 0.4)
+    fill = (jnp.full((envs, pairs), -7.0), jnp.zeros((envs, pairs, 3)))
+    row = np.asarray(side.row)
+    corners = np.asarray(table.vert)[np.arange(envs)[:, None], row, 0, 0]
+    corners = corners + np.asarray(table.face)[row, 0, 0, 0]
+    want = (
+        np.where(selected, corners, -7.0),
+        np.where(selected[..., None], np.asarray(side.pos) + 1.0, 0.0),
+    )
+    first = jax.tree.map(lambda x: x[0], (selected, fill, side))
+    varying = [k for k, axis in vars(table_axes).items() if axis == 0]
+    table_0 = table.replace(**{k: getattr(table, k)[0] for k in varying})
+    count = int(selected.sum())
+    for per_env in (count / envs, count / (3 * envs)):
+        gathered = collision._gathered(_first_corners_and_shift, per_env)
+        run = jax.vmap(
+            lambda s, f, t, p, g=gathered: g(s, f, (t,), (p,)), in_axes=(0, 0, table_axes, 0)
+        )
+        got = jax.jit(run)(selected, fill, table, side)
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_array_equal(np.asarray(g), w)
+        alone = gathered(first[0], first[1], (table_0,), (first[2],))
+        np.testing.assert_array_equal(np.asarray(alone[0]), want[0][0])
+
+
+def test_exact_mesh_pairs_per_plug_piece_explicit_and_all():
+    """4 pairs per plug piece slot, at least enough for max_contact_points, -1 when that is
+    every pair; an explicit max_mesh_pairs wins and is checked against max_contact_points."""
+    phys = scene.default_physics_config()
+    procedural = scene.SceneLayout(plug_vertices=(8,) * 4, socket_vertices=(8,) * 12)
+    one_plug_piece = scene.SceneLayout(plug_vertices=(8,), socket_vertices=(8,) * 9)
+    assert scene.exact_mesh_pairs(phys, procedural) == 16
+    assert scene.exact_mesh_pairs(phys, one_plug_piece) == 8  # 4 pairs hold < 32 contacts
+    phys.mesh_pairs_per_plug_piece = 12
+    assert scene.exact_mesh_pairs(phys, procedural) == -1  # 48 = every pair
+    phys.mesh_pairs_per_plug_piece = 0
+    assert scene.exact_mesh_pairs(phys, procedural) == -1
+    phys.max_mesh_pairs = 10
+    assert scene.exact_mesh_pairs(phys, procedural) == 10
+    phys.max_mesh_pairs = 4
+    with pytest.raises(srsa_jax.errors.SrsaError, match="max_contact_points <= 4 \\* max_mesh"):
+        scene.exact_mesh_pairs(phys, procedural)
