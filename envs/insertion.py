@@ -4,8 +4,10 @@ An episode is `episode_length` policy steps of `ctrl_dt / sim_dt` physics subste
 impedance controller (envs.controller) evaluated every substep. Actions are 6-D increments of the
 fingertip target (position, axis-angle) in [-1, 1]. Episodes have a fixed length: done = 1 with
 info["truncation"] = 1 at the last step (under brax's EpisodeWrapper set done_at_time_limit =
-False); success is latched in info["success"]. Many tasks run in one program: each env picks its
-task's model (envs.model_bank) and `TaskData` by info["task_index"] inside the jitted step.
+False); success is latched in info["success"]. Reset: socket uniform over config.reset's box,
+plug from first contact up to 2 cm higher with lateral noise (or partly inserted), arm by damped
+least squares IK, plug in the achieved (weld) grasp. Many tasks run in one program: each env
+picks its task's model (envs.model_bank) and `TaskData` by info["task_index"] in the jitted step.
 """
 
 import dataclasses
