@@ -85,9 +85,9 @@ def _dot3(x: jax.Array, y: jax.Array) -> jax.Array:
     """[...] dot products over the last (xyz) axis of x, y [..., 3], broadcasting.
 
     Written out as three products rather than a reduction: XLA's CPU backend (jaxlib 0.10)
-    turns a sum over a size-3 axis into a YNNPACK reduce that took 5.6x as long as these
-    elementwise terms in the edge test (2-core CPU, 128 pairs of 40 x 18 edges), and on every
-    backend it stays full float32 (a matmul may run in TF32 on a GPU)."""
+    turns a sum over a size-3 axis into a YNNPACK reduce several times slower than these
+    elementwise terms, and on every backend it stays full float32 (a matmul may run in TF32 on
+    a GPU)."""
     return x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1] + x[..., 2] * y[..., 2]
 
 

@@ -241,9 +241,9 @@ def constraint_solver(
     """fn(m, d) -> d: the constraint solve of physics.line_search (and .solver, .cone,
     .compact_after, .compact_fraction; see newton_solve).
 
-    "auto" is "exact" where it is faster, on a GPU with the Newton solver and pyramidal cones
-    (1.86x the env's physics steps/s on an H200), and "zoom" elsewhere: on the CPU it was no
-    faster, so the CPU keeps mjx.solve's line search (docs/benchmarks.md). compact_after
+    "auto" is "exact" where it is faster, on a GPU with the Newton solver and pyramidal cones,
+    and "zoom" elsewhere: on the CPU it was no faster, so the CPU keeps mjx.solve's line search
+    (docs/physics.md). compact_after
     applies to the Newton solver with pyramidal cones, the loop newton_solve writes; the other
     solvers and cones are mjx.solve's as they are.
     """

@@ -47,7 +47,7 @@ def _step(name: str, need_s: float, command: str, xla_flags: str = "") -> BenchS
 
 
 # XLA runs a GPU program's kernels inside command buffers (CUDA graphs), and a trace then has no
-# Python stack for them (92% of the traced time at batch 8192 on an H200): the profile step turns
+# Python stack for them (most of the traced time): the profile step turns
 # them off, in its own process, so the timed figures stay those of the default program.
 NO_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer="
 
