@@ -527,7 +527,9 @@ def test_batched_collision_batches_the_mesh_pairs_and_matches_mjx(env, pushed_do
     d = final.pipeline_state
     calls = []
     traced = collision._convex_convex
-    monkeypatch.setattr(scene, "_convex_convex", lambda c1, c2: calls.append(1) or traced(c1, c2))
+    monkeypatch.setattr(
+        collision, "_convex_convex", lambda c1, c2: calls.append(1) or traced(c1, c2)
+    )
     d_0 = jax.tree.map(lambda x: x[0], d)
     # A fresh function: jax caches traces of batched_collision itself (the padding test jits it).
     jax.make_jaxpr(lambda m, dd: collision.batched_collision(m, dd))(env.bank.model(0), d_0)
@@ -603,7 +605,7 @@ def test_batch_gathered_sat_and_face_gap_give_the_contacts_of_every_pair(
     for per_env in ((-1.0, -1.0), (4.0, 48.0), (0.5, 0.5)):
         values = dict(zip(("sat_pairs_per_env", "gap_pairs_per_env"), per_env, strict=True))
         monkeypatch.setattr(
-            scene, "_numeric_value", lambda m, name, v=values: v.get(name, numeric(m, name))
+            collision, "_numeric_value", lambda m, name, v=values: v.get(name, numeric(m, name))
         )
         collide = jax.jit(
             jax.vmap(lambda t, dd: collision.batched_collision(env.bank.model(t), dd))

@@ -168,7 +168,7 @@ def test_per_task_table_loads_each_task_when_its_turn_comes(monkeypatch, tmp_pat
 
     monkeypatch.setattr(srsa_jax.tasks, "get_task", load)
     monkeypatch.setattr(
-        insertion, "make_env", lambda tasks, config=None: types.SimpleNamespace(tasks=tasks)
+        scripted, "make_env", lambda tasks, config=None: types.SimpleNamespace(tasks=tasks)
     )
     monkeypatch.setattr(scripted, "success_rates", rollouts)
     argv = ["--tasks", ",".join(ids), "--episodes", "2", "--per-task", "--out", str(out)]
