@@ -38,9 +38,10 @@ install:  ## create .venv and install the package with its test tools (CPU jax) 
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[$(EXTRAS)]'
 
-test:  ## ruff (lint and format), then the CPU test suite (slow tests excluded), TEST_WORKERS processes; the 25 slowest listed
+test:  ## ruff (lint and format), import-linter's layer contracts, then the CPU test suite (slow tests excluded), TEST_WORKERS processes; the 25 slowest listed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=25
 
 test-slow:  ## the tests marked slow (env compiles on CPU take minutes each)
@@ -49,6 +50,7 @@ test-slow:  ## the tests marked slow (env compiles on CPU take minutes each)
 lint:
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/lint-imports
 
 train:  ## make train TASK=<id> [ENVS= STEPS= MINUTES= SEED= REWARD=dense|sparse INIT= PRESET=gpu|cpu-smoke]
 	$(SRSA) train --task $(TASK) --preset $(PRESET) --seed $(SEED) --reward $(REWARD) \
@@ -80,35 +82,35 @@ experiments:  ## every paper experiment at EXPERIMENT_PRESET=test|smoke|full
 		$(BIN)/python -m experiments.$$e --preset $(EXPERIMENT_PRESET) --out results/ || exit 1; done
 
 bench-env:
-	$(BIN)/python -m envs.bench
+	$(BIN)/python -m srsa_jax.tools.env_bench
 
 bench-train:
-	$(BIN)/python -m srsa_jax.agents.bench
+	$(BIN)/python -m srsa_jax.tools.train_bench
 
 bench-population:  ## 117 procedural members x 256 envs against one 4096-env run: env steps/s, compile, memory
 	$(BIN)/python -m srsa_jax.tools.population_bench --tasks procedural --envs-per-member 256 \
 		--solo-envs 4096 --json results/bench/population.json
 
 bench-matrix:
-	$(BIN)/python -m srsa_jax.transfer_bench
+	$(BIN)/python -m srsa_jax.tools.transfer_bench
 
 bench-suite:  ## the benchmarks of docs/benchmarks.md in one run within BUDGET seconds (gpu plan on a GPU, else cpu)
-	$(BIN)/python -m srsa_jax.bench_suite --budget $(BUDGET) --out runs/bench-suite
+	$(BIN)/python -m srsa_jax.tools.bench_suite --budget $(BUDGET) --out runs/bench-suite
 
 bench-nan:  ## random actions on all 217 tasks (NAN_TASKS=procedural on a CPU): NaN count and deepest penetration to results/bench/nan-sweep.json [NAN_STEPS=]
 	$(BIN)/python -m srsa_jax.tools.nan_sweep --tasks $(NAN_TASKS) $(if $(NAN_STEPS),--steps $(NAN_STEPS)) --out results/bench
 
 bench-scaling:  ## learner and transfer-matrix throughput on 1, 2, 4, 8 local GPUs
-	$(BIN)/python -m srsa_jax.scaling_bench --markdown scaling.md
+	$(BIN)/python -m srsa_jax.tools.scaling_bench --markdown scaling.md
 
 scripted-table:  ## scripted insertion success per task of TASKS [PER_TASK=1: one env a task, for AutoMate]
 	$(BIN)/python -m envs.scripted --tasks $(TASKS) --episodes 16 $(if $(PER_TASK),--per-task)
 
 diagnose:  ## why scripted insertions of TASKS fail: each episode's outcome, plug spin, contacts [PER_TASK=1]
-	$(BIN)/python -m envs.diagnose --tasks $(TASKS) --episodes 16 $(if $(PER_TASK),--per-task)
+	$(BIN)/python -m srsa_jax.tools.diagnose --tasks $(TASKS) --episodes 16 $(if $(PER_TASK),--per-task)
 
 pair-count:  ## plug x socket pairs within their contact margin per env and step, for TASKS
-	$(BIN)/python -m envs.pair_count --tasks $(TASKS)
+	$(BIN)/python -m srsa_jax.tools.pair_count --tasks $(TASKS)
 
 decomposition-report:
 	$(BIN)/python -m srsa_jax.tasks.report --source all --out docs/decomposition.md

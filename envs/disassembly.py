@@ -1,38 +1,14 @@
-"""Scripted disassembly demonstrations (seed A.4.1): lift the grasped plug out of its socket and
+"""Scripted disassembly demonstrations (paper A.4.1): lift the grasped plug out of its socket and
 carry it to a random pose, recording the path for the dynamics and action features.
 
-Each trajectory starts from the assembled, grasped state (the insertion env's reset with
-`reset.start_inserted_fraction = 1`: plug fully inserted, fingers closed on it, grasp settled).
-A waypoint schedule then drives the fingertip through the env's own action interface, so every
-recorded action is a valid policy action in [-1, 1] passed through the same impedance controller:
-
-  phase 1 (`lift_steps` steps): straight up along the socket axis by
-      lift = max(lift_factor * insertion depth, insertion depth + lift_extra),
-      the orientation held;
-  phase 2 (the remaining steps): to a random pose, the lifted pose + `goal_height` in z plus a
-      uniform offset of +- `goal_position_noise` per axis, the orientation turned by a uniform
-      +- `goal_rotation_noise_deg` per world axis (REFERENCES.md, "Disassembly demos").
-
-Within a phase the waypoint follows a smoothstep in time over the first `move_fraction` of the
-phase and then holds. The action is the waypoint error over the action scales (a gain of 1 makes
-the impedance target the waypoint itself), its translation and rotation parts each scaled down
-as a whole when they exceed 1, so the direction is kept. The env's controller puts its target one
-action scale ahead of the fingertip, which the damped impedance follows at about kp * scale / kd
-(about 1.3 mm and 0.1 deg a policy step at the default gains), so far waypoints saturate the
-action and are reached late, or, for the random pose, not within the phase. Measured on the easy
-procedural task (depth 15 mm, lift 45 mm): 42 mm of lift by the end of the lift phase.
-
-At every step t (before its action) the fingertip pose, joint positions, plug pose and the action
-a_t are recorded, so trajectory step t holds (s_t, a_t). A trajectory is kept when it succeeded:
-the plug rose more than `clear_margin` above its insertion depth (cleared the socket) by the end
-of the lift, is still clear at the end, is still held (its pose in the fingertip frame moved less
-than `hold_tolerance`), and every recorded number is finite. More envs than trajectories are run
-(`oversample`) and, while a task has too few successes, further rounds with fresh keys.
-
-Dataset layout: `<dataset_dir>/<task_id>.npz` with fingertip_pos (N, T, 3), fingertip_quat
-(N, T, 4) wxyz with w >= 0, joint_pos (N, T, 7), action (N, T, 6), plug_pose (N, T, 7) (position,
-quaternion wxyz w >= 0), socket_pose (N, 7), all world frame, float32; and `<task_id>.json` with
-counts and settings. Tasks whose `.npz` exists are skipped (resumable).
+A trajectory starts from the assembled, grasped state (the env's reset with
+`reset.start_inserted_fraction = 1`) and follows waypoints through the env's own action interface,
+so every action is a valid policy action: a lift along the socket axis, then a move to a random
+pose above it (smoothstep in time, then hold). Step t holds the state before action a_t and a_t.
+A trajectory is kept when the plug cleared the socket by the end of the lift, is still clear and
+held at the end, and every number is finite. Output: `<dataset_dir>/<task_id>.npz` (fingertip
+pose, joints, action, plug and socket poses, world frame, quaternions wxyz with w >= 0) and its
+`.json`; tasks whose `.npz` exists are skipped (resumable).
 """
 
 import dataclasses
@@ -49,33 +25,24 @@ import numpy as np
 from flax import struct
 
 from envs import controller as ctl
-from envs import insertion
+from envs import insertion, pose
+from envs.disassembly_plan import (  # noqa: F401  (re-exported: the plan is part of this API)
+    FORMAT,
+    TRAJECTORY_KEYS,
+    DisassemblyPlan,
+    _smoothstep,
+    lift_distance,
+    load_disassembly,
+    plan_config,
+    sample_plan,
+    waypoint,
+)
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_save_npz, atomic_write_json
 
-TRAJECTORY_KEYS = ("fingertip_pos", "fingertip_quat", "joint_pos", "action", "plug_pose")
-FORMAT = "srsa_jax.disassembly/1"
-
 
 def default_config() -> ml_collections.ConfigDict:
-    cfg = ml_collections.ConfigDict()
-    cfg.steps = 128  # policy steps a trajectory
-    cfg.lift_steps = 64  # of which the lift
-    cfg.move_fraction = 0.8  # of each phase spent moving; the rest holds the waypoint
-    cfg.lift_factor = 3.0
-    cfg.lift_extra = 0.02  # m: lift at least insertion depth + this
-    cfg.goal_height = 0.05  # m above the lifted pose
-    cfg.goal_position_noise = 0.05  # m, +- per axis
-    cfg.goal_rotation_noise_deg = 10.0  # +- per world axis
-    cfg.position_gain = 1.0
-    cfg.rotation_gain = 1.0
-    cfg.clear_margin = 0.001  # m above the insertion depth counts as cleared
-    cfg.hold_tolerance = 0.01  # m the plug may slip in the hand and still count as held
-    cfg.oversample = 1.28  # envs per trajectory wanted (128 envs for 100 trajectories)
-    cfg.max_rounds = 3  # rollouts per task at most while successes are short
-    # Tasks rolled out side by side in one call; 0 = automatic (1 on CPU, 64 on an accelerator,
-    # i.e. 8192 envs for 100 trajectories a task).
-    cfg.tasks_per_call = 0
+    cfg = plan_config()
     cfg.env = disassembly_env_config()
     return cfg
 
@@ -95,16 +62,6 @@ def disassembly_env_config(
 
 
 # ----------------------------------------------------------------------------- the scripted path
-
-
-class DisassemblyPlan(struct.PyTreeNode):
-    """Waypoints of one trajectory (world frame)."""
-
-    start_pos: jax.Array  # (3,) fingertip at the assembled grasp
-    start_quat: jax.Array  # (4,)
-    lifted_pos: jax.Array  # (3,) after the lift
-    goal_pos: jax.Array  # (3,) the random final pose
-    goal_quat: jax.Array  # (4,)
 
 
 class Trajectory(struct.PyTreeNode):
@@ -128,59 +85,6 @@ class Outcome(struct.PyTreeNode):
     socket_pose: jax.Array  # (..., 7)
 
 
-def lift_distance(insertion_depth: jax.Array, cfg: ml_collections.ConfigDict) -> jax.Array:
-    return jnp.maximum(cfg.lift_factor * insertion_depth, insertion_depth + cfg.lift_extra)
-
-
-def sample_plan(
-    rng: jax.Array,
-    start_pos: jax.Array,
-    start_quat: jax.Array,
-    insertion_depth: jax.Array,
-    cfg: ml_collections.ConfigDict,
-) -> DisassemblyPlan:
-    """The waypoints of one trajectory from the assembled fingertip pose."""
-    position_rng, rotation_rng = jax.random.split(rng)
-    lifted_pos = start_pos + jnp.array([0.0, 0.0, 1.0]) * lift_distance(insertion_depth, cfg)
-    offset = jax.random.uniform(
-        position_rng, (3,), minval=-cfg.goal_position_noise, maxval=cfg.goal_position_noise
-    )
-    goal_pos = lifted_pos + jnp.array([0.0, 0.0, cfg.goal_height]) + offset
-    max_angle = math.radians(cfg.goal_rotation_noise_deg)
-    rotvec = jax.random.uniform(rotation_rng, (3,), minval=-max_angle, maxval=max_angle)
-    goal_quat = ctl.quat_mul(ctl.quat_from_axis_angle(rotvec), start_quat)
-    return DisassemblyPlan(
-        start_pos=start_pos,
-        start_quat=start_quat,
-        lifted_pos=lifted_pos,
-        goal_pos=goal_pos,
-        goal_quat=goal_quat,
-    )
-
-
-def _smoothstep(x: jax.Array) -> jax.Array:
-    x = jnp.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
-def waypoint(
-    plan: DisassemblyPlan, t: jax.Array, cfg: ml_collections.ConfigDict
-) -> tuple[jax.Array, jax.Array]:
-    """Fingertip waypoint (pos (3,), quat (4,)) the action of step t aims at (reached at t + 1)."""
-    lift_steps = cfg.lift_steps
-    move_steps = cfg.steps - lift_steps
-    lift_phase = _smoothstep((t + 1.0) / (cfg.move_fraction * lift_steps))
-    move_phase = _smoothstep((t + 1.0 - lift_steps) / (cfg.move_fraction * move_steps))
-    pos = (
-        plan.start_pos
-        + (plan.lifted_pos - plan.start_pos) * lift_phase
-        + (plan.goal_pos - plan.lifted_pos) * move_phase
-    )
-    turn = ctl.quat_to_axis_angle(ctl.quat_mul(plan.goal_quat, ctl.quat_conj(plan.start_quat)))
-    quat = ctl.quat_mul(ctl.quat_from_axis_angle(turn * move_phase), plan.start_quat)
-    return pos, quat
-
-
 def _norm_clip(x: jax.Array) -> jax.Array:
     """x scaled down as a whole so its largest component is at most 1 in magnitude."""
     return x / jnp.maximum(1.0, jnp.max(jnp.abs(x)))
@@ -199,7 +103,7 @@ def disassembly_action(
     move = cfg.position_gain * (target_pos - fingertip_pos) / env_config.action_scale_pos
     turn = (
         cfg.rotation_gain
-        * ctl.rotation_error(target_quat, fingertip_quat)
+        * pose.rotation_error(target_quat, fingertip_quat)
         / env_config.action_scale_rot
     )
     return jnp.clip(jnp.concatenate([_norm_clip(move), _norm_clip(turn)]), -1.0, 1.0)
@@ -207,7 +111,7 @@ def disassembly_action(
 
 def _plug_in_hand(ft_pos, ft_quat, plug_pos):
     """Plug position in the fingertip frame."""
-    return ctl.quat_rotate(ctl.quat_conj(ft_quat), plug_pos - ft_pos)
+    return pose.quat_rotate(pose.quat_conj(ft_quat), plug_pos - ft_pos)
 
 
 class _Carry(struct.PyTreeNode):
@@ -251,10 +155,10 @@ def make_rollout(env: insertion.InsertionEnv, cfg: ml_collections.ConfigDict) ->
             action = disassembly_action(env_cfg, pos, quat, plan, t, cfg)
             record = Trajectory(
                 fingertip_pos=pos,
-                fingertip_quat=ctl.canonical_quat(quat, ctl.FINGERTIP_DOWN_QUAT),
+                fingertip_quat=pose.canonical_quat(quat, pose.FINGERTIP_DOWN_QUAT),
                 joint_pos=d.qpos[:7],
                 action=action,
-                plug_pose=jnp.concatenate([plug_pos, ctl.canonical_quat(plug_quat)]),
+                plug_pose=jnp.concatenate([plug_pos, pose.canonical_quat(plug_quat)]),
             )
             state = env.step(carry.state, action)
             at_lift_end = t == cfg.lift_steps - 1
@@ -472,14 +376,3 @@ def _save_task(
         socket_pose=socket_pose.astype(np.float32),
     )
     return path
-
-
-def load_disassembly(path) -> dict[str, np.ndarray]:
-    """The arrays of one saved task."""
-    path = Path(path)
-    if not path.is_file():
-        raise SrsaError(
-            f"no disassembly file at {path}: run `srsa disassembly` for this task first"
-        )
-    with np.load(path) as data:
-        return {k: np.asarray(data[k]) for k in data.files}

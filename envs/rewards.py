@@ -22,7 +22,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from envs import soft_dtw
+from envs import disassembly_plan, soft_dtw
 
 REWARD_MODES = ("keypoint", "automate", "sparse")
 _ALIASES = {"dense": "keypoint"}
@@ -51,7 +51,7 @@ def default_automate_config() -> ml_collections.ConfigDict:
             gamma=0.01,  # soft-DTW smoothing
             num_demos=16,
             # Folder of `srsa disassembly` recordings (<task>.npz); empty: the scripted
-            # disassembly plan's waypoint paths (envs/disassembly.py) stand in.
+            # disassembly plan's waypoint paths (envs/disassembly_plan.py) stand in.
             demo_dir="",
             demo_seed=0,
             # m around the demos' xy spread at the nearest demo step (the reset's lateral
@@ -193,27 +193,25 @@ def planned_demo_paths(
     insertion_depth: float, num: int, seed: int, disassembly_cfg: ml_collections.ConfigDict
 ) -> np.ndarray:
     """Reversed fingertip paths (num, L, 3) of the scripted disassembly plan, relative to the
-    assembled fingertip: the waypoints (envs/disassembly.py) a recorded demo follows, without
+    assembled fingertip: the waypoints (envs/disassembly_plan.py) a recorded demo follows, without
     the controller's lag. Step 0 is the far end, step L - 1 the goal."""
-    from envs import disassembly
-
     start = jnp.zeros(3)
     quat = jnp.array([1.0, 0.0, 0.0, 0.0])
     keys = jax.random.split(jax.random.PRNGKey(seed), num)
     steps = jnp.arange(-1, disassembly_cfg.steps - 1, dtype=jnp.float32)
 
     def path(key):
-        plan = disassembly.sample_plan(
+        plan = disassembly_plan.sample_plan(
             key, start, quat, jnp.float32(insertion_depth), disassembly_cfg
         )
-        return jax.vmap(lambda t: disassembly.waypoint(plan, t, disassembly_cfg)[0])(steps)
+        return jax.vmap(lambda t: disassembly_plan.waypoint(plan, t, disassembly_cfg)[0])(steps)
 
     return np.asarray(jax.vmap(path)(keys))[:, ::-1]
 
 
 def recorded_demo_paths(data: dict, num: int) -> np.ndarray:
     """Reversed fingertip paths (num, T, 3) of recorded disassembly demos
-    (envs.disassembly.load_disassembly), in the socket frame relative to each demo's first
+    (envs.disassembly_plan.load_disassembly), in the socket frame relative to each demo's first
     (assembled) fingertip position; demos repeat when fewer than `num` were recorded."""
     pos = np.asarray(data["fingertip_pos"], np.float64)
     socket_quat = np.asarray(data["socket_pose"], np.float64)[:, 3:]

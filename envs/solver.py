@@ -153,7 +153,7 @@ def newton_solve(
     """mjx.solve's Newton solver (pyramidal cones) with `line_search(m, d, ctx) -> ctx`
     (`exact_line_search`, or MJX's own zoom `_mjx_solver._linesearch`, which makes this
     mjx.solve's loop). Unlike mjx.solve it records each env's iteration count in
-    `d._impl.solver_niter` (envs.newton_iterations).
+    `d._impl.solver_niter` (srsa_jax.tools.newton_iterations).
 
     compact_after > 0 changes what a vmapped batch computes, not what an env iterates (see
     `_compacted`): every env makes up to `compact_after` iterations, then the unfinished ones
@@ -241,9 +241,9 @@ def constraint_solver(
     """fn(m, d) -> d: the constraint solve of physics.line_search (and .solver, .cone,
     .compact_after, .compact_fraction; see newton_solve).
 
-    "auto" is "exact" where it is faster, on a GPU with the Newton solver and pyramidal cones
-    (1.86x the env's physics steps/s on an H200), and "zoom" elsewhere: on the CPU it was no
-    faster, so the CPU keeps mjx.solve's line search (docs/benchmarks.md). compact_after
+    "auto" is "exact" where it is faster, on a GPU with the Newton solver and pyramidal cones,
+    and "zoom" elsewhere: on the CPU it was no faster, so the CPU keeps mjx.solve's line search
+    (docs/physics.md). compact_after
     applies to the Newton solver with pyramidal cones, the loop newton_solve writes; the other
     solvers and cones are mjx.solve's as they are.
     """

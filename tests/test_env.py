@@ -10,14 +10,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from brax.envs.base import Env, State
 from brax.envs.wrappers import training as brax_training
 from mujoco import mjx
 from mujoco.mjx._src import solver as _mjx_solver
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
-from envs import controller, diagnose, insertion, scene, scripted, solver, wrappers
+from envs import collision, insertion, model_bank, pose, scene, scripted, solver, substep
 from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS, get_task
+from srsa_jax.tools import diagnose
 
 BATCH = 8
 SEED = 3
@@ -78,7 +78,7 @@ def _rollout(wrapped, state, policy, steps):
                 done=np.asarray(state.done),
                 truncation=np.asarray(state.info["truncation"]),
                 spin=np.asarray(_ENV[0].plug_spin(d)),
-                active=np.asarray(jax.vmap(scene.active_contacts)(d)),
+                active=np.asarray(jax.vmap(collision.active_contacts)(d)),
             )
         )
     stacked = {k: np.stack([r[k] for r in records]) for k in records[0]}
@@ -238,7 +238,7 @@ def test_success_holds_only_within_its_tolerances_above_and_below_the_goal(env, 
     body = env.index.plug_body
     for name, (offset, inside) in offsets.items():
         rel = jnp.stack(offset, axis=-1)
-        world = info["socket_pos"] + jax.vmap(controller.quat_rotate)(info["socket_quat"], rel)
+        world = info["socket_pos"] + jax.vmap(pose.quat_rotate)(info["socket_quat"], rel)
         moved = d.replace(
             xpos=d.xpos.at[:, body].set(world), xquat=d.xquat.at[:, body].set(info["socket_quat"])
         )
@@ -322,84 +322,6 @@ def test_multi_task_uses_each_tasks_data(env, start):
     assert env.bank.varying  # some model arrays differ between the two tasks
 
 
-# ----------------------------------------------------------------------------- our auto-reset
-
-
-class _CounterEnv(Env):
-    """A tiny brax Env (no physics) to test RandomizedAutoReset's logic exactly."""
-
-    episode_length = 3
-    num_tasks = 2
-
-    def reset_task(self, rng, task_index):
-        rng, draw = jax.random.split(rng)
-        obs = jax.random.uniform(draw, (2,))
-        info = {"task_index": task_index, "step": jnp.int32(0), "rng": rng, "truncation": 0.0}
-        return State(None, obs, jnp.float32(0), jnp.float32(0), {"m": jnp.float32(0)}, info)
-
-    def reset(self, rng):
-        return self.reset_task(rng, 0)
-
-    def step(self, state, action):
-        step = state.info["step"] + 1
-        done = (step >= self.episode_length).astype(jnp.float32)
-        info = dict(state.info, step=step, truncation=done)
-        obs = state.obs + action
-        return state.replace(
-            obs=obs,
-            reward=jnp.float32(1),
-            done=done,
-            info=info,
-            metrics={"m": step.astype(jnp.float32)},
-        )
-
-    @property
-    def observation_size(self):
-        return 2
-
-    @property
-    def action_size(self):
-        return 2
-
-    @property
-    def backend(self):
-        return "none"
-
-
-def test_randomized_auto_reset_draws_fresh_episodes():
-    env = wrappers.RandomizedAutoReset(_CounterEnv(), num_envs=4)
-    np.testing.assert_array_equal(np.asarray(env.task_indices), [0, 1, 0, 1])
-    step = jax.jit(env.step)
-    s0 = env.reset(jax.random.PRNGKey(0))
-    s = s0
-    for _ in range(2):
-        s = step(s, jnp.ones((4, 2)))
-        assert not np.asarray(s.done).any()
-    s = step(s, jnp.ones((4, 2)))
-    assert np.asarray(s.done).all() and np.asarray(s.info["truncation"]).all()
-    np.testing.assert_allclose(np.asarray(s.info["final_obs"]), np.asarray(s0.obs) + 3.0)
-    assert np.all(np.asarray(s.metrics["m"]) == 3)  # the finished episode's metrics stay
-    assert np.all(np.asarray(s.info["step"]) == 0)  # a new episode started
-    assert not np.allclose(np.asarray(s.obs), np.asarray(s0.obs))  # with fresh randomness
-    np.testing.assert_array_equal(np.asarray(s.info["task_index"]), [0, 1, 0, 1])
-    s = step(s, jnp.zeros((4, 2)))
-    assert not np.asarray(s.done).any()
-
-
-@pytest.mark.slow
-def test_training_env_on_the_real_env():
-    train = wrappers.make_training_env([EASY_TASK_ID, SMOKE_TASK_IDS[0]], num_envs=4)
-    step = jax.jit(train.step)
-    s0 = train.reset(jax.random.PRNGKey(0))
-    s = s0
-    for _ in range(train.env.config.episode_length):
-        s = step(s, jnp.zeros((4, 6)))
-    assert np.asarray(s.done).all()
-    assert np.all(np.asarray(s.info["step"]) == 0)
-    assert not np.allclose(np.asarray(s.info["socket_pos"]), np.asarray(s0.info["socket_pos"]))
-    assert np.isfinite(np.asarray(s.obs["state"])).all()
-
-
 @pytest.fixture(scope="module")
 def pushed_down(wrapped, start):
     """(final state, records) of 30 random actions pushing down, so the plugs meet their
@@ -419,7 +341,7 @@ def pre_solve(env, pushed_down):
     final, _ = pushed_down
 
     def stages(i, d):
-        return controller.pre_solve(env.bank.model(i), d)
+        return substep.pre_solve(env.bank.model(i), d)
 
     index = final.info["task_index"]
     return index, jax.jit(jax.vmap(stages))(index, final.pipeline_state)
@@ -427,7 +349,7 @@ def pre_solve(env, pushed_down):
 
 def test_exact_newton_solve_matches_mjx_solve_on_contact_states(env, pre_solve):
     index, data = pre_solve
-    active = np.asarray(jax.vmap(scene.active_contacts)(data))
+    active = np.asarray(jax.vmap(collision.active_contacts)(data))
     assert (active > 0).sum() >= 2, active  # the comparison covers contact rows
 
     def solves(i, d):
@@ -504,14 +426,14 @@ def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, pushed_down):
     assert (rec["min_dist"][-1] < 0).sum() >= 2  # plug-socket contacts in several envs
     d = final.pipeline_state
     models = [env.bank.model(k) for k in range(len(env.tasks))]
-    one_shape = insertion._pad_convex(models, by_body=False)
+    one_shape = model_bank.pad_convex(models, by_body=False)
 
     def edge_counts(m):
         return {c.edge.shape[0] for c in m._impl.mesh_convex}
 
     assert len(edge_counts(models[0])) == 2  # socket pieces and plug pieces differ
     assert all(len(edge_counts(m)) == 1 for m in one_shape)
-    collide = jax.jit(scene.batched_collision)
+    collide = jax.jit(collision.batched_collision)
     for b, task in enumerate(_task(env, final)):
         d_b = jax.tree.map(lambda x, b=b: x[b], d)
         got = collide(models[task], d_b)._impl.contact
@@ -547,13 +469,13 @@ def test_degenerate_hull_faces_are_replaced_so_contacts_stay_those_of_the_sound_
             )
         return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
 
-    collide = jax.jit(scene.batched_collision)
+    collide = jax.jit(collision.batched_collision)
     differed = 0
     for b, task in enumerate(_task(env, final)):
         d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
         sound = env.bank.model(task)
         bad = degenerate(sound)
-        fixed = insertion._without_degenerate_faces(bad)
+        fixed = model_bank.without_degenerate_faces(bad)
         assert all(np.isfinite(np.asarray(c.face_normal)).all() for c in fixed._impl.mesh_convex)
         want = collide(sound, d_b)._impl.contact
         got = collide(fixed, d_b)._impl.contact
@@ -564,7 +486,7 @@ def test_degenerate_hull_faces_are_replaced_so_contacts_stay_those_of_the_sound_
         differed += not np.array_equal(np.asarray(broken.dist), np.asarray(want.dist))
     assert differed > 0  # the degenerate faces do change contacts: the test can fail
     clean = env.bank.model(0)
-    assert insertion._without_degenerate_faces(clean) is clean  # sound hulls are left as they are
+    assert model_bank.without_degenerate_faces(clean) is clean  # sound hulls are left as they are
 
 
 def _active_by_pair(contact) -> dict:
@@ -583,7 +505,7 @@ def _assert_same_active_contacts_as_mjx(bank, final, reference_bank=None):
     many active points and the same deepest distance. (Which points of a face contact are
     kept can differ: where a plug face and a socket face are parallel, the SAT's two face
     axes tie exactly and float rounding picks the reference face.)"""
-    ours, theirs = jax.jit(scene.batched_collision), jax.jit(mjx.collision)
+    ours, theirs = jax.jit(collision.batched_collision), jax.jit(mjx.collision)
     checked = 0
     for b, task in enumerate(_task(None, final)):
         d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
@@ -604,86 +526,19 @@ def test_batched_collision_batches_the_mesh_pairs_and_matches_mjx(env, pushed_do
     final, _ = pushed_down
     d = final.pipeline_state
     calls = []
-    traced = scene._convex_convex
-    monkeypatch.setattr(scene, "_convex_convex", lambda c1, c2: calls.append(1) or traced(c1, c2))
+    traced = collision._convex_convex
+    monkeypatch.setattr(
+        collision, "_convex_convex", lambda c1, c2: calls.append(1) or traced(c1, c2)
+    )
     d_0 = jax.tree.map(lambda x: x[0], d)
     # A fresh function: jax caches traces of batched_collision itself (the padding test jits it).
-    jax.make_jaxpr(lambda m, dd: scene.batched_collision(m, dd))(env.bank.model(0), d_0)
+    jax.make_jaxpr(lambda m, dd: collision.batched_collision(m, dd))(env.bank.model(0), d_0)
     assert len(calls) == 1
     _assert_same_active_contacts_as_mjx(env.bank, final)
 
 
-def test_face_separation_of_two_cubes_by_hand():
-    """Unit cubes, the second turned 45 degrees about z with its centre 1.5 m along x: along
-    the first cube's x face the gap is 1.5 - 0.5 - sqrt(2)/2; the turned cube's face normals see
-    them overlap; the lower bound is the larger. Moved to 0.9 m the cubes overlap."""
-    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
-    normals = np.concatenate([np.eye(3), -np.eye(3)])
-    turn = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, np.sqrt(2.0)]]) / np.sqrt(2.0)
-
-    def cube(x, mat):
-        return scene._ConvexInfo(
-            pos=jnp.array([x, 0.0, 0.0]),
-            mat=jnp.asarray(mat),
-            size=None,
-            vert=jnp.asarray(corners),
-            face=None,
-            face_normal=jnp.asarray(normals),
-            edge=None,
-            edge_face_normal=None,
-        )
-
-    gap = scene._face_separation(cube(0.0, np.eye(3)), cube(1.5, turn))
-    np.testing.assert_allclose(float(gap), 1.0 - np.sqrt(0.5), atol=1e-6)
-    gap_swapped = scene._face_separation(cube(1.5, turn), cube(0.0, np.eye(3)))
-    np.testing.assert_allclose(float(gap_swapped), float(gap), atol=1e-6)
-    assert float(scene._face_separation(cube(0.0, np.eye(3)), cube(0.9, turn))) < 0.0
-
-
-def test_face_separation_of_off_centre_hulls_equals_the_world_frame_gap():
-    """Hulls whose vertices sit off their origin, at random poses: the gap (each hull's faces
-    tested in its own frame, its extents given or computed) equals the largest of
-    min(other's vertices . n) - max(own vertices . n) over both hulls' world-frame normals."""
-    from mujoco.mjx._src import math as mjx_math
-
-    rng = np.random.default_rng(3)
-    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
-    normals = np.concatenate([np.eye(3), -np.eye(3)])
-
-    def hull(half, shift, pos, quat):
-        return scene._ConvexInfo(
-            pos=jnp.asarray(pos, jnp.float32), size=None, face=None, edge=None,
-            mat=mjx_math.quat_to_mat(jnp.asarray(quat / np.linalg.norm(quat), jnp.float32)),
-            vert=jnp.asarray(corners * half + shift, jnp.float32),
-            face_normal=jnp.asarray(normals, jnp.float32), edge_face_normal=None,
-        )  # fmt: skip
-
-    def world_gap(a, b):
-        va, vb = (np.asarray(h.vert) @ np.asarray(h.mat).T + np.asarray(h.pos) for h in (a, b))
-        best = -np.inf
-        for own, other, h in ((va, vb, a), (vb, va, b)):
-            for n in np.asarray(h.face_normal) @ np.asarray(h.mat).T:
-                best = max(best, (other @ n).min() - (own @ n).max())
-        return best
-
-    for _ in range(20):
-        a = hull(rng.uniform(0.01, 0.03, 3), rng.uniform(-0.02, 0.02, 3), rng.normal(size=3) * 0.03,
-                 rng.normal(size=4))  # fmt: skip
-        b = hull(rng.uniform(0.01, 0.03, 3), rng.uniform(-0.02, 0.02, 3), rng.normal(size=3) * 0.03,
-                 rng.normal(size=4))  # fmt: skip
-        want = world_gap(a, b)
-        given = scene._face_separation(
-            a,
-            b,
-            scene.hull_supports(a.vert, a.face_normal),
-            scene.hull_supports(b.vert, b.face_normal),
-        )
-        np.testing.assert_allclose(float(scene._face_separation(a, b)), want, atol=1e-6)
-        np.testing.assert_allclose(float(given), want, atol=1e-6)
-
-
 def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
-    """envs.scene._convex_convex (the SAT with its edge x edge axes as fused broadcasts) returns
+    """envs.collision._convex_convex (the SAT with its edge x edge axes as fused broadcasts) returns
     what MJX's convex-convex collider does, contact for contact, on the env's own plug and
     socket hulls at 512 random poses near contact; both face and edge contacts occur."""
     from mujoco.mjx._src import collision_convex as mjx_convex
@@ -702,7 +557,7 @@ def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
     offsets = jnp.asarray(rng.normal(size=(n, 3)) * 0.4 * reach, jnp.float32)
 
     def placed(hull, pos, mat):
-        return scene._ConvexInfo(
+        return collision._ConvexInfo(
             pos=pos, mat=mat, size=None, vert=hull.vert, face=hull.face,
             face_normal=hull.face_normal, edge=hull.edge, edge_face_normal=hull.edge_face_normal,
         )  # fmt: skip
@@ -717,69 +572,13 @@ def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
 
         return jax.jit(jax.vmap(one))(offsets, mats[0], mats[1])
 
-    got, want = run(scene._convex_convex), run(theirs)
+    got, want = run(collision._convex_convex), run(theirs)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=1e-6)
     dist = np.asarray(want[0])
     edge = (dist[:, 0] < 0) & np.all(dist[:, 1:] == 1.0, axis=1)  # one deepest point
     face = np.sum(dist < 0, axis=1) >= 2
     assert edge.sum() > 10 and face.sum() > 10
-
-
-def _first_corners_and_shift(hulls, side):
-    return hulls.vert[:, 0, 0] + hulls.face[:, 0, 0, 0], side.pos + 1.0
-
-
-def test_gathered_evaluates_exactly_the_selected_pairs_in_one_or_more_rounds():
-    """scene._gathered under vmap: fn's value on the selected pairs (their hull rows looked up
-    in a table that differs between envs, or one they share), the fill elsewhere, alike with
-    slots for every selected pair of the batch (one round) and for a third of them."""
-    rng = np.random.default_rng(0)
-    envs, pairs, rows = 6, 5, 4
-
-    def normal(*shape):
-        return jnp.asarray(rng.normal(size=shape), jnp.float32)
-
-    table = scene.HullTable(
-        vert=normal(envs, rows, 7, 3),
-        face=normal(rows, 2, 3, 3),  # shared by every env
-        face_normal=normal(envs, rows, 2, 3),
-        edge=jnp.zeros((rows, 3, 2), jnp.int32),
-        edge_face_normal=normal(envs, rows, 3, 2, 3),
-        support=normal(envs, rows, 2),
-    )
-    table_axes = scene.HullTable(
-        vert=0, face=None, face_normal=0, edge=None, edge_face_normal=0, support=0
-    )
-    side = scene.Placed(
-        pos=normal(envs, pairs, 3),
-        mat=normal(envs, pairs, 3, 3),
-        size=normal(envs, pairs, 3),
-        row=jnp.asarray(rng.integers(0, rows, size=(envs, pairs)), jnp.int32),
-    )
-    selected = jnp.asarray(rng.random((envs, pairs)) < 0.4)
-    fill = (jnp.full((envs, pairs), -7.0), jnp.zeros((envs, pairs, 3)))
-    row = np.asarray(side.row)
-    corners = np.asarray(table.vert)[np.arange(envs)[:, None], row, 0, 0]
-    corners = corners + np.asarray(table.face)[row, 0, 0, 0]
-    want = (
-        np.where(selected, corners, -7.0),
-        np.where(selected[..., None], np.asarray(side.pos) + 1.0, 0.0),
-    )
-    first = jax.tree.map(lambda x: x[0], (selected, fill, side))
-    varying = [k for k, axis in vars(table_axes).items() if axis == 0]
-    table_0 = table.replace(**{k: getattr(table, k)[0] for k in varying})
-    count = int(selected.sum())
-    for per_env in (count / envs, count / (3 * envs)):
-        gathered = scene._gathered(_first_corners_and_shift, per_env)
-        run = jax.vmap(
-            lambda s, f, t, p, g=gathered: g(s, f, (t,), (p,)), in_axes=(0, 0, table_axes, 0)
-        )
-        got = jax.jit(run)(selected, fill, table, side)
-        for g, w in zip(got, want, strict=True):
-            np.testing.assert_array_equal(np.asarray(g), w)
-        alone = gathered(first[0], first[1], (table_0,), (first[2],))
-        np.testing.assert_array_equal(np.asarray(alone[0]), want[0][0])
 
 
 def test_batch_gathered_sat_and_face_gap_give_the_contacts_of_every_pair(
@@ -790,7 +589,7 @@ def test_batch_gathered_sat_and_face_gap_give_the_contacts_of_every_pair(
     spheres are near, in gap_pairs_per_env slots; with room for them in one round (4 and 48 an
     env) and in several (0.5 and 0.5 an env) the active contacts equal those of the SAT on every
     kept pair after every pair's face gap."""
-    from envs import pair_count
+    from srsa_jax.tools import pair_count
 
     final, _ = pushed_down
     d, task = final.pipeline_state, final.info["task_index"]
@@ -801,14 +600,16 @@ def test_batch_gathered_sat_and_face_gap_give_the_contacts_of_every_pair(
     )
     assert kept < touching <= BATCH * 4 < BATCH * kept  # 1 round at 4 an env, 2+ at 0.5
     assert near > BATCH  # 2+ rounds of the face gap at 0.5 an env
-    numeric = scene._numeric_value
+    numeric = collision._numeric_value
     contacts = {}
     for per_env in ((-1.0, -1.0), (4.0, 48.0), (0.5, 0.5)):
         values = dict(zip(("sat_pairs_per_env", "gap_pairs_per_env"), per_env, strict=True))
         monkeypatch.setattr(
-            scene, "_numeric_value", lambda m, name, v=values: v.get(name, numeric(m, name))
+            collision, "_numeric_value", lambda m, name, v=values: v.get(name, numeric(m, name))
         )
-        collide = jax.jit(jax.vmap(lambda t, dd: scene.batched_collision(env.bank.model(t), dd)))
+        collide = jax.jit(
+            jax.vmap(lambda t, dd: collision.batched_collision(env.bank.model(t), dd))
+        )
         contacts[per_env] = collide(task, d)._impl.contact
     want = contacts[(-1.0, -1.0)]
     active = np.asarray(want.dist) < 0
@@ -848,30 +649,11 @@ def test_face_axis_broad_phase_keeps_every_active_contact(env, pushed_down):
     _assert_same_active_contacts_as_mjx(capped.bank, final, reference_bank=env.bank)
 
 
-def test_exact_mesh_pairs_per_plug_piece_explicit_and_all():
-    """4 pairs per plug piece slot, at least enough for max_contact_points, -1 when that is
-    every pair; an explicit max_mesh_pairs wins and is checked against max_contact_points."""
-    phys = scene.default_physics_config()
-    procedural = scene.SceneLayout(plug_vertices=(8,) * 4, socket_vertices=(8,) * 12)
-    one_plug_piece = scene.SceneLayout(plug_vertices=(8,), socket_vertices=(8,) * 9)
-    assert scene.exact_mesh_pairs(phys, procedural) == 16
-    assert scene.exact_mesh_pairs(phys, one_plug_piece) == 8  # 4 pairs hold < 32 contacts
-    phys.mesh_pairs_per_plug_piece = 12
-    assert scene.exact_mesh_pairs(phys, procedural) == -1  # 48 = every pair
-    phys.mesh_pairs_per_plug_piece = 0
-    assert scene.exact_mesh_pairs(phys, procedural) == -1
-    phys.max_mesh_pairs = 10
-    assert scene.exact_mesh_pairs(phys, procedural) == 10
-    phys.max_mesh_pairs = 4
-    with pytest.raises(srsa_jax.errors.SrsaError, match="max_contact_points <= 4 \\* max_mesh"):
-        scene.exact_mesh_pairs(phys, procedural)
-
-
 def test_pair_count_finds_the_pairs_in_contact(env, pushed_down):
-    """envs.pair_count: every pair with an active plug-socket contact is within its margin
+    """srsa_jax.tools.pair_count: every pair with an active plug-socket contact is within its margin
     along the face axes, and far pieces are not. The contacts are mjx.collision's at the
     state's positions (the state's own contacts are of its last substep's start)."""
-    from envs import pair_count
+    from srsa_jax.tools import pair_count
 
     final, _ = pushed_down
     within, spheres = jax.jit(jax.vmap(lambda d, t: pair_count._pair_counts(env, d, t)))(

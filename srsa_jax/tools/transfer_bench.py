@@ -1,6 +1,6 @@
 """Benchmark of the transfer matrix: pairs x episodes per second on whatever backend jax has.
 
-    python -m srsa_jax.transfer_bench --sources 10 --targets 10 --episodes 64 --chunk 16384
+    python -m srsa_jax.tools.transfer_bench --sources 10 --targets 10 --episodes 64 --chunk 16384
 
 Sources are randomly initialised policies of the learner's real network (default sizes), targets
 the first T tasks of a task set on the real insertion env. Prints one summary line, then one JSON
@@ -93,7 +93,7 @@ def _commit() -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m srsa_jax.transfer_bench",
+        prog="python -m srsa_jax.tools.transfer_bench",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -134,7 +134,7 @@ def main(argv=None) -> int:
     from envs.insertion import default_config as env_default_config
     from srsa_jax.config import apply_overrides
     from srsa_jax.tasks import task_set
-    from srsa_jax.transfer import evaluate_transfer, slot_utilisation
+    from srsa_jax.transfer import TransferConfig, evaluate_transfer, slot_utilisation
 
     all_ids = task_set(args.task_set)
     if args.targets > len(all_ids):
@@ -171,10 +171,14 @@ def main(argv=None) -> int:
     def stop_after_first_chunk(chunk_number, partial):
         raise _WarmedUp
 
-    matrix = functools.partial(
-        evaluate_transfer, sources, target_ids, args.episodes, args.seed, args.chunk, None,
-        env=env, policy=policy, write_outputs=False, stop_at_success=not args.full_episodes,
-    )  # fmt: skip
+    config = TransferConfig(
+        args.episodes,
+        args.seed,
+        args.chunk,
+        write_outputs=False,
+        stop_at_success=not args.full_episodes,
+    )
+    matrix = functools.partial(evaluate_transfer, sources, target_ids, env, config, policy=policy)
     # Warm-up: the first chunk compiles the rollout (cached per env), then the timed run.
     warm_start = time.perf_counter()
     try:
@@ -235,4 +239,4 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from srsa_jax.errors import run_cli
 
-    run_cli(main, "python -m srsa_jax.transfer_bench")
+    run_cli(main, "python -m srsa_jax.tools.transfer_bench")

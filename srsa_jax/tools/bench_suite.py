@@ -1,14 +1,14 @@
 """The benchmarks behind docs/benchmarks.md in one run under a time budget: `make bench-suite`.
 
-    python -m srsa_jax.bench_suite --budget 540 --out runs/bench-suite [--plan gpu|cpu]
+    python -m srsa_jax.tools.bench_suite --budget 540 --out runs/bench-suite [--plan gpu|cpu]
 
 Each step of the plan runs in its own process (an out-of-memory or a crash ends that step only),
-with the time left as its limit; a step whose estimate no longer fits is skipped and said so, so a
-short GPU lease still gets its first figures. The parent never touches jax, so the children have
-the accelerator to themselves. Writes <out>/<step>.log (the step's output), <out>/suite.json
-(card, commit, and per step its command, status, seconds and the JSON records it printed;
-rewritten after every step) and prints a table of the headline figures. On a copy of the tree
-whose .git, if any, is not its own (a GPU lease), set SRSA_COMMIT to the commit it holds: every
+with the time left as its limit; a step whose estimate no longer fits is skipped and said so, so
+a run under a short time limit still gets its first figures. The parent never touches jax, so
+the children have the accelerator to themselves. Writes <out>/<step>.log (the step's output),
+<out>/suite.json (card, commit, and per step its command, status, seconds and the JSON records it
+printed; rewritten after every step) and prints a table of the headline figures. On a copy of
+the tree whose .git, if any, is not its own, set SRSA_COMMIT to the commit it holds: every
 record then names it (srsa_jax.library.code_version).
 """
 
@@ -47,21 +47,20 @@ def _step(name: str, need_s: float, command: str, xla_flags: str = "") -> BenchS
 
 
 # XLA runs a GPU program's kernels inside command buffers (CUDA graphs), and a trace then has no
-# Python stack for them (92% of the traced time at batch 8192 on an H200): the profile step turns
+# Python stack for them (most of the traced time): the profile step turns
 # them off, in its own process, so the timed figures stay those of the default program.
 NO_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer="
 
 
-ENV = "envs.bench --tasks procedural --steps 32"
-MATRIX = "srsa_jax.transfer_bench --chunk 16384"
-# In the order a short lease should get them: the env figure with its breakdown, the transfer
+ENV = "srsa_jax.tools.env_bench --tasks procedural --steps 32"
+MATRIX = "srsa_jax.tools.transfer_bench --chunk 16384"
+# In the order a short run should get them: the env figure with its breakdown, the transfer
 # matrix at its full shape (episodes ending at success, then full-length ones as the baseline),
 # the env's solver variants and profile, the 10-target matrices, the other batch size, then the
 # learner.
 PLANS: dict[str, tuple[BenchStep, ...]] = {
-    # The needs are the steps' times on an H200 (2026-12-19, 7428956) or, where longer, on an
-    # H100 (2026-12-21, e26f6df), rounded up: the whole plan is about 40 minutes, more than one
-    # session's device time, so a lease runs it from the top with --only.
+    # The needs are the steps' measured times on an H100 or H200, rounded up; the whole plan
+    # is about 40 minutes, so it can be run in parts with --only.
     "gpu": (
         # The batch sweep of issue #2's table, with the breakdown at its last size.
         _step("env-sweep", 520, f"{ENV} --batches 1024,4096,8192,16384 --breakdown"),
@@ -76,7 +75,7 @@ PLANS: dict[str, tuple[BenchStep, ...]] = {
         _step(
             "matrix-100x100-scripted",
             210,
-            "srsa_jax.transfer_bench --chunk 8192 --sources 100 --targets 100 --episodes 6 "
+            "srsa_jax.tools.transfer_bench --chunk 8192 --sources 100 --targets 100 --episodes 6 "
             "--policy scripted",
         ),
         _step(
@@ -84,7 +83,7 @@ PLANS: dict[str, tuple[BenchStep, ...]] = {
             280,
             f"{MATRIX} --sources 100 --targets 100 --episodes 3 --policy scripted --full-episodes",
         ),
-        # The solver was 78% of a GPU substep (H200, 7428956). The GPU's default line search is
+        # The solver is the largest piece of a GPU substep. The GPU's default line search is
         # the exact one now (envs/solver.py); mjx.solve's zoom is the same-card baseline, and CG
         # (which takes the zoom) the other knob.
         _step("env-8192-zoom", 120, f"{ENV} --batches 8192 --set physics.line_search=zoom"),
@@ -92,7 +91,8 @@ PLANS: dict[str, tuple[BenchStep, ...]] = {
         _step(
             "profile-8192",
             120,
-            "envs.bench --tasks procedural --steps 8 --batches 8192 --profile {out}/profile-8192",
+            "srsa_jax.tools.env_bench --tasks procedural --steps 8 --batches 8192 "
+            "--profile {out}/profile-8192",
             xla_flags=NO_COMMAND_BUFFERS,
         ),
         _step("matrix-10x10-random", 90, f"{MATRIX} --sources 10 --targets 10 --episodes 100"),
@@ -102,18 +102,18 @@ PLANS: dict[str, tuple[BenchStep, ...]] = {
             f"{MATRIX} --sources 10 --targets 10 --episodes 100 --policy scripted",
         ),
         _step("env-16384", 120, f"{ENV} --batches 16384"),
-        _step("train-4096", 200, "srsa_jax.agents.bench --envs 4096"),
+        _step("train-4096", 200, "srsa_jax.tools.train_bench --envs 4096"),
     ),
     # Minutes on a 2-core CPU: the same programs at sizes that say whether they run.
     "cpu": (
-        _step("env-64", 120, "envs.bench --batches 64 --steps 8"),
+        _step("env-64", 120, "srsa_jax.tools.env_bench --batches 64 --steps 8"),
         _step(
             "matrix-2x2-scripted",
             150,
-            "srsa_jax.transfer_bench --sources 2 --targets 2 --episodes 16 --chunk 64 "
+            "srsa_jax.tools.transfer_bench --sources 2 --targets 2 --episodes 16 --chunk 64 "
             "--policy scripted --task-set smoke",
         ),
-        _step("train-point-mass", 60, "srsa_jax.agents.bench --point-mass --iterations 2"),
+        _step("train-point-mass", 60, "srsa_jax.tools.train_bench --point-mass --iterations 2"),
     ),
 }
 
@@ -272,7 +272,7 @@ def unfinished(suite: dict) -> list[str]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m srsa_jax.bench_suite",
+        prog="python -m srsa_jax.tools.bench_suite",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -309,4 +309,4 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from srsa_jax.errors import run_cli
 
-    run_cli(main, "python -m srsa_jax.bench_suite")
+    run_cli(main, "python -m srsa_jax.tools.bench_suite")
