@@ -132,6 +132,7 @@ def test_train_population_exports_loadable_members(env, tmp_path):
         bundle = checkpoint.load_agent_bundle(m["policy"])
         assert bundle.meta["task_id"] == m["task_id"]
     assert json.loads((tmp_path / "summary.json").read_text())["epochs"] == 2 * 16 * 8 / 8192
+    assert (tmp_path / "learning_curves.png").stat().st_size > 0
 
 
 KILL_SCRIPT = """
@@ -221,3 +222,47 @@ def test_library_build_as_population_adds_every_task_once(env, tmp_path):
     assert not list((tmp_path / "lib" / ".work").glob("population-*"))
     again = build_library_population(library, ids, env, config, print_fn=lambda *_: None)
     assert again.added == [] and sorted(again.already_present) == ids
+
+
+def test_adaptation_grid_is_one_population_of_its_cells(env, tmp_path):
+    from srsa_jax.adapt_grid import adapt_grid, grid_cells, grid_members
+    from srsa_jax.library import SkillLibrary
+    from srsa_jax.specialists import build_library_population
+
+    config = small_config(f"total_env_steps={2 * 16 * 8}", "eval.episodes=8", "log_interval=1")
+    library = SkillLibrary(tmp_path / "lib")
+    build_library_population(library, ["pm-0", "pm-1"], env, config, print_fn=lambda *_: 0)
+    index = {"pm-0": 0, "pm-1": 1, "pm-2": 2}
+
+    def retriever(target, sources):  # pm-1 ranks first for every target
+        return sorted(((s, float(s == "pm-1")) for s in sources), key=lambda x: -x[1])
+
+    cells = grid_cells(["pm-2"], [0, 1], ["srsa", "automate", "srsa-nosil"], ["dense", "sparse"])
+    members = grid_members(cells, library, index, retriever)
+    assert len(members) == 12
+    skill = checkpoint.load_agent_bundle(library.get("pm-1").checkpoint_path)
+    for cell, m in zip(cells, members, strict=True):
+        assert m.init.task_index == 2 and m.init.seed == cell.seed
+        assert m.init.sparse_reward == (cell.reward == "sparse")
+        assert m.init.sil == (cell.method == "srsa")
+        if cell.method == "automate":
+            assert m.init.params is None and m.meta["retrieval"]["source_id"] is None
+        else:
+            assert m.meta["retrieval"]["source_id"] == "pm-1"
+            assert_close(jax.tree.leaves(m.init.params), jax.tree.leaves(skill.params))
+    with pytest.raises(Exception, match="unknown method"):
+        grid_cells(["pm-2"], [0], ["srsa-typo"], ["dense"])
+
+    results = adapt_grid(
+        library,
+        cells[:4],
+        env,
+        config,
+        tmp_path / "grid",
+        target_index=index,
+        retriever=retriever,
+        print_fn=lambda *_: 0,
+    )
+    assert [r.variant for r in results] == ["SRSA", "SRSA", "AutoMate", "AutoMate"]
+    assert all(r.curve and 0 <= r.final_eval_success <= 1 for r in results)
+    assert len(json.loads((tmp_path / "grid" / "grid.json").read_text())) == 4

@@ -26,6 +26,7 @@ from srsa_jax.agents import networks, wrappers
 from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES
 from srsa_jax.agents.evaluate import wilson_interval
 from srsa_jax.agents.networks import ACTOR_OBS_KEY, PolicyParams
+from srsa_jax.agents.run_logs import plot_success_curves, tensorboard_writer
 from srsa_jax.agents.trainer import MemberInit, Trainer, member
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_write_json
@@ -252,7 +253,7 @@ def train_population(
         f"{samples:,} samples a member ({samples / PAPER_EPOCH_SAMPLES:g} paper epochs each); "
         "the first iteration compiles (minutes on a CPU, 1-2 on a GPU)"
     )
-    writer = _tensorboard(out / "tb")
+    writer = tensorboard_writer(out / "tb")
     t_start = time.time()
     t_first, t_window, done_window = None, None, 0
     for iteration in range(start, num_iterations):
@@ -331,7 +332,26 @@ def train_population(
         history=history,
     )
     atomic_write_json(out / "summary.json", summary.to_json())
+    _plot_population(history, names, out / "learning_curves.png")
     return summary
+
+
+def _plot_population(history: list[dict], names: list[str], path: Path) -> None:
+    """Training success over epochs: every member when they are few, else mean, min and max."""
+    rows = [r for r in history if any(s is not None for s in r["train_success"])]
+    epochs = [r["epochs"] for r in rows]
+    rates = np.array([[np.nan if s is None else s for s in r["train_success"]] for r in rows])
+    if not rows:
+        return
+    if len(names) <= 8:
+        series = {name: (epochs, list(rates[:, i])) for i, name in enumerate(names)}
+    else:
+        series = {
+            f"mean of {len(names)}": (epochs, list(np.nanmean(rates, axis=1))),
+            "min": (epochs, list(np.nanmin(rates, axis=1))),
+            "max": (epochs, list(np.nanmax(rates, axis=1))),
+        }
+    plot_success_curves(series, "epochs (256 x 32 samples)", path)
 
 
 def _evaluate_and_export(trainer, state, members, out, config, done, print_fn) -> list[dict]:
@@ -367,19 +387,3 @@ def _evaluate_and_export(trainer, state, members, out, config, done, print_fn) -
             }
         )
     return results
-
-
-class _NullWriter:
-    def add_scalar(self, *args, **kwargs):
-        pass
-
-    def close(self):
-        pass
-
-
-def _tensorboard(path: Path):
-    try:
-        from tensorboardX import SummaryWriter
-    except ImportError:
-        return _NullWriter()
-    return SummaryWriter(str(path))

@@ -20,7 +20,8 @@ from brax.envs.base import Env
 from ml_collections import ConfigDict
 
 from srsa_jax.agents import networks
-from srsa_jax.agents.config import default_config
+from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES, default_config
+from srsa_jax.agents.run_logs import plot_success_curves, tensorboard_writer
 from srsa_jax.agents.trainer import (
     DEVICE_AXIS,
     Layout,
@@ -63,6 +64,7 @@ class TrainSummary:
     out_dir: str
     iterations: int
     env_steps: int
+    epochs: float  # paper epochs: env_steps / (256 envs x 32 steps)
     wall_time_s: float
     env_steps_per_s: float  # over the whole wall time: compile, evaluations and saves included
     # over the log windows after the first (its compile excluded), their evaluations and saves
@@ -140,7 +142,7 @@ def train(
     atomic_write_json(out / "config.json", meta_base)
 
     evaluator = trainer.evaluator(config.eval.episodes)
-    writer = _tensorboard(out / "tb")
+    writer = tensorboard_writer(out / "tb")
     num_iterations = max(1, math.ceil(config.total_env_steps / layout.env_steps_per_iteration))
     start_iteration = int(np.asarray(state.iteration)[0, 0])
     steps_per_iteration = layout.env_steps_per_iteration
@@ -183,7 +185,12 @@ def train(
         rate = steps_window / max(now - t_window, 1e-9)
         if not first_window:
             steady_steps, steady_s = steady_steps + steps_window, steady_s + now - t_window
-        record = {"iteration": done, "env_steps": done * steps_per_iteration, **host}
+        record = {
+            "iteration": done,
+            "env_steps": done * steps_per_iteration,
+            "epochs": done * steps_per_iteration / PAPER_EPOCH_SAMPLES,
+            **host,
+        }
         if host["episodes"] > 0:
             last_train_success = host["successes"] / host["episodes"]
             record["train_success_rate"] = last_train_success
@@ -199,7 +206,10 @@ def train(
             record.update(eval_success_rate=result.success_rate, eval_return=result.mean_return)
         history.append(record)
         if log_now:
-            parts = [f"it {done}/{num_iterations}", f"steps {record['env_steps']:,}"]
+            parts = [
+                f"it {done}/{num_iterations}",
+                f"steps {record['env_steps']:,} ({record['epochs']:g} epochs)",
+            ]
             # The first window holds the jit compile: its rate would promise hours for minutes.
             if first_window:
                 parts.append(f"{now - t_window:.0f} s incl. any compile")
@@ -239,6 +249,7 @@ def train(
         out_dir=str(out),
         iterations=done,
         env_steps=done * steps_per_iteration,
+        epochs=done * steps_per_iteration / PAPER_EPOCH_SAMPLES,
         wall_time_s=wall,
         env_steps_per_s=steps_done / max(wall, 1e-9),
         steady_env_steps_per_s=steady_rate,
@@ -255,47 +266,14 @@ def train(
     return summary
 
 
-class _NullWriter:
-    def add_scalar(self, *args, **kwargs):
-        pass
-
-    def close(self):
-        pass
-
-
-def _tensorboard(path: Path):
-    try:
-        from tensorboardX import SummaryWriter
-    except ImportError:  # optional at run time
-        return _NullWriter()
-    return SummaryWriter(str(path))
-
-
 def _plot_curve(history: list[dict], path: Path) -> None:
-    if not history:
-        return
-    try:
-        import matplotlib
-    except ImportError:  # a bare accelerator image; metrics.jsonl holds the same numbers
-        return
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
+    series = {}
     for key, label in (
         ("train_success_rate", "train (stochastic)"),
         ("eval_success_rate", "eval (deterministic)"),
     ):
-        xs = [r["env_steps"] for r in history if key in r]
-        ys = [r[key] for r in history if key in r]
-        if xs:
-            ax.plot(xs, ys, marker="o" if len(xs) < 30 else None, label=label)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+        series[label] = (
+            [r["env_steps"] for r in history if key in r],
+            [r[key] for r in history if key in r],
+        )
+    plot_success_curves(series, "env steps", path)

@@ -12,7 +12,19 @@ def register(subparsers) -> None:
         "adapt",
         help="retrieve a skill for a target task and fine-tune it (SRSA, ablations, AutoMate)",
     )
-    parser.add_argument("--target", required=True, help="the target task id")
+    parser.add_argument("--target", help="the target task id (one run)")
+    parser.add_argument(
+        "--targets",
+        help="a grid instead of one run: target ids a,b,c (or a task set), trained as one "
+        "population of targets x --seeds x --methods x --rewards members",
+    )
+    parser.add_argument("--seeds", default="0", help="grid: seeds, comma-separated")
+    parser.add_argument(
+        "--methods",
+        default="srsa,automate",
+        help="grid: srsa, srsa-nosil, srsa-noretr, automate (comma-separated)",
+    )
+    parser.add_argument("--rewards", default="dense", help="grid: dense, sparse (comma-separated)")
     parser.add_argument("--library", type=Path, default=Path("library"))
     parser.add_argument(
         "--retrieval",
@@ -91,6 +103,10 @@ def run(args: argparse.Namespace) -> int:
     from srsa_jax.errors import SrsaError
     from srsa_jax.library import SkillLibrary
 
+    if args.targets:
+        return run_grid(args)
+    if not args.target:
+        raise SrsaError("pass --target ID for one run, or --targets IDS for a grid")
     cfg = config_from_args(args)
     method = adapt.retrieval_method(cfg)
     retriever = None
@@ -117,4 +133,61 @@ def run(args: argparse.Namespace) -> int:
         f"final eval success {result.final_eval_success}, best {result.best_success}, "
         f"{result.epochs} epochs; summary in {Path(out) / adapt.SUMMARY_FILE}"
     )
+    return 0
+
+
+def run_grid(args: argparse.Namespace) -> int:
+    """The grid as one population at the paper's epoch (256 x 32 samples a member)."""
+    from envs import default_config as env_default_config
+    from envs import make_env
+    from srsa_jax import adapt
+    from srsa_jax.adapt_grid import adapt_grid, grid_cells
+    from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES, default_config, presets
+    from srsa_jax.config import apply_overrides
+    from srsa_jax.errors import SrsaError
+    from srsa_jax.library import SkillLibrary
+    from srsa_jax.tasks import task_set
+
+    targets = task_set(args.targets, args.automate_dir)
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    rewards = [r.strip() for r in args.rewards.split(",") if r.strip()]
+    cells = grid_cells(targets, seeds, methods, rewards)
+    preset = "paper" if args.preset == "gpu" else args.preset
+    table = presets()
+    if preset not in table:
+        raise SrsaError(f"unknown preset {preset!r}; known: {', '.join(sorted(table))}")
+    config = apply_overrides(default_config(), [f"{k}={v!r}" for k, v in table[preset].items()])
+    config = apply_overrides(config, list(args.set))
+    if args.epochs:
+        config.total_env_steps = int(args.epochs) * PAPER_EPOCH_SAMPLES
+    config.log_interval = 1  # one curve point per iteration
+    retriever = None
+    if any(m in ("srsa", "srsa-nosil") for m in methods):
+        if args.features is None:
+            raise SrsaError(
+                "--methods srsa or srsa-nosil need --features DIR (and --predictor DIR for "
+                "--retrieval srsa); or use --methods srsa-noretr,automate"
+            )
+        retriever = adapt.store_retriever(
+            args.retrieval, args.features, args.predictor, args.dataset, args.automate_dir
+        )
+    library = SkillLibrary(args.library).require_existing()
+    env_config = apply_overrides(env_default_config(), list(args.env_set))
+    print(f"building the env of {len(targets)} targets; {len(cells)} members", flush=True)
+    env = make_env(targets, env_config)
+    out = args.out or Path("runs") / "adapt" / "grid"
+    results = adapt_grid(
+        library,
+        cells,
+        env,
+        config,
+        out,
+        target_index={t: i for i, t in enumerate(targets)},
+        retriever=retriever,
+        retrieval_method=args.retrieval,
+    )
+    for r in results:
+        print(f"{r.variant} {r.reward_mode} seed {r.seed} on {r.target_id}: {r.final_eval_success}")
+    print(f"{len(results)} results in {Path(out) / 'grid.json'}")
     return 0
