@@ -12,6 +12,7 @@ from flax import struct
 
 from envs import pose
 from srsa_jax.errors import SrsaError
+from srsa_jax.io import load_npz
 
 TRAJECTORY_KEYS = ("fingertip_pos", "fingertip_quat", "joint_pos", "action", "plug_pose")
 FORMAT = "srsa_jax.disassembly/1"
@@ -110,5 +111,5 @@ def load_disassembly(path) -> dict[str, np.ndarray]:
         raise SrsaError(
             f"no disassembly file at {path}: run `srsa disassembly` for this task first"
         )
-    with np.load(path) as data:
-        return {k: np.asarray(data[k]) for k in data.files}
+    fix = "delete it and run `srsa disassembly` for this task again"
+    return load_npz(path, "disassembly file", fix=fix)

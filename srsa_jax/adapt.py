@@ -34,7 +34,7 @@ import numpy as np
 from ml_collections import ConfigDict
 
 from srsa_jax.errors import SrsaError
-from srsa_jax.io import atomic_write_json
+from srsa_jax.io import atomic_write_json, corrupt_file_error, read_json
 
 NO_RETRIEVAL = "none"
 SUMMARY_FILE = "adapt.json"
@@ -339,7 +339,10 @@ def load_result(out_dir: str | Path) -> AdaptResult | None:
     path = Path(out_dir) / SUMMARY_FILE
     if not path.is_file():
         return None
-    return AdaptResult.from_json(json.loads(path.read_text()))
+    data = read_json(path, "adaptation summary", "delete it and run the adaptation again")
+    if not isinstance(data, dict):
+        raise corrupt_file_error(path, "adaptation summary", "not a JSON object")
+    return AdaptResult.from_json(data)
 
 
 def run_identity(config: ConfigDict, target_id: str) -> dict:

@@ -37,7 +37,7 @@ from ml_collections import ConfigDict
 
 from srsa_jax import adapt as adaptation
 from srsa_jax.errors import SrsaError
-from srsa_jax.io import atomic_write_json
+from srsa_jax.io import atomic_write_json, corrupt_file_error, read_json
 
 STATE_FILE = "state.json"
 STRATEGIES = ("srsa", "automate")
@@ -297,7 +297,12 @@ def run_continual(
     identity = _identity(task_ids, config)
     state_path = work / STATE_FILE
     if state_path.is_file():
-        state = json.loads(state_path.read_text())
+        fix = "delete it to start the run over"
+        state = read_json(state_path, "continual-learning state", fix)
+        if not isinstance(state, dict) or not {"identity", "tasks", "batches_done"} <= set(state):
+            raise corrupt_file_error(
+                state_path, "continual-learning state", "no identity, tasks or batches_done", fix
+            )
         if state["identity"] != identity:
             raise SrsaError(
                 f"{state_path} belongs to a run with other tasks or settings: choose another "

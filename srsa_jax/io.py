@@ -4,10 +4,16 @@ checked reads: a truncated or corrupt file is one SrsaError naming it, not a dec
 import json
 import os
 import tempfile
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
 from srsa_jax.errors import SrsaError
+
+# What reading a truncated or corrupt .npz (or JSON) file can raise; np.load is lazy, so indexing
+# an array can raise them too.
+READ_ERRORS = (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error)
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -97,9 +103,6 @@ def load_npz(
     """Every array of the .npz at `path`, read now (np.load is lazy: a truncated member would
     otherwise fail later, far from here); SrsaError naming the file if it is missing, corrupt,
     or lacks one of the `required` arrays."""
-    import zipfile
-    import zlib
-
     import numpy as np
 
     path = Path(path)
@@ -108,7 +111,7 @@ def load_npz(
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {name: data[name] for name in data.files}
-    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+    except READ_ERRORS as err:
         raise corrupt_file_error(path, what, f"{type(err).__name__}: {err}", fix) from None
     missing = [name for name in required if name not in arrays]
     if missing:

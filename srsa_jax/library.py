@@ -35,7 +35,7 @@ from typing import Any
 
 import srsa_jax
 from srsa_jax.errors import SrsaError
-from srsa_jax.io import atomic_write_json
+from srsa_jax.io import atomic_write_json, corrupt_file_error, read_json
 from srsa_jax.paths import REPO_ROOT
 
 SKILL_FILE = "skill.json"
@@ -49,6 +49,9 @@ WORK_DIR = ".work"
 FORMAT_VERSION = 1
 
 _TASK_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+=-]*$")
+# What to do about a corrupt library.json: without it the entries' most common network is the
+# reference, and the library's next write records it again.
+LIBRARY_FILE_FIX = "delete it (the library's next write records the network again from its entries)"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -313,7 +316,7 @@ class SkillLibrary:
                 f"task {task_id!r} is not in the skill library {self.path}: "
                 "`srsa library list` shows what is"
             )
-        entry, reason = self._read_entry(child, self.reference_fingerprint(), task_id)
+        entry, reason = self._read_entry(child, self.reference_fingerprint(), task_id, strict=True)
         if entry is None:
             raise SrsaError(f"library entry {task_id!r} in {self.path} is unusable: {reason}")
         return entry
@@ -338,11 +341,9 @@ class SkillLibrary:
         return params
 
     def reference_fingerprint(self) -> str | None:
-        """The network every entry must have: library.json's, else the most common one."""
-        try:
-            recorded = json.loads((self.path / LIBRARY_FILE).read_text()).get("network_fingerprint")
-        except (OSError, ValueError, AttributeError):
-            recorded = None
+        """The network every entry must have: library.json's, else the most common one. A corrupt
+        library.json is a one-line SrsaError naming it (the entries are not guessed past it)."""
+        recorded = self._recorded_fingerprint()
         if recorded:
             return recorded
         counts: dict[str, int] = {}
@@ -359,17 +360,22 @@ class SkillLibrary:
         return max(counts, key=lambda k: counts[k]) if counts else None
 
     def _read_entry(
-        self, child: Path, reference: str | None, task_id: str | None = None
+        self, child: Path, reference: str | None, task_id: str | None = None, strict: bool = False
     ) -> tuple[Entry | None, str]:
+        """The entry in `child`, or None and why not. A corrupt or truncated skill.json is the
+        one-line corrupt-file error: raised when `strict` (one entry asked for), else the reason."""
         task_id = task_id or child.name
-        try:
-            meta = json.loads((child / SKILL_FILE).read_text())
-        except FileNotFoundError:
+        skill = child / SKILL_FILE
+        if not skill.is_file():
             return None, f"no {SKILL_FILE}"
-        except (OSError, ValueError) as err:
-            return None, f"unreadable {SKILL_FILE} ({type(err).__name__}: {err})"
-        if not isinstance(meta, dict):
-            return None, f"{SKILL_FILE} is not a JSON object"
+        try:
+            meta = read_json(skill, "library entry")
+            if not isinstance(meta, dict):
+                raise corrupt_file_error(skill, "library entry", "not a JSON object")
+        except SrsaError as err:
+            if strict:
+                raise
+            return None, str(err)
         if meta.get("task_id") != task_id:
             return None, f"{SKILL_FILE} names task {meta.get('task_id')!r}, not {task_id!r}"
         checkpoint = child / CHECKPOINT_DIR
@@ -409,6 +415,7 @@ class SkillLibrary:
                 "learner wrote (its run folder or a checkpoint step folder)"
             )
         checkpoint_dir = Path(self.policy_io.resolve(checkpoint_dir))
+        self._recorded_fingerprint()  # a corrupt library.json stops here, before any write
         self.path.mkdir(parents=True, exist_ok=True)
         self.cleanup()
         destination = self.path / task_id
@@ -497,6 +504,7 @@ class SkillLibrary:
         child = self.path / task_id
         if not child.is_dir():
             raise SrsaError(f"task {task_id!r} is not in the skill library {self.path}")
+        self._recorded_fingerprint()  # a corrupt library.json stops here, before any write
         self.cleanup()
         doomed = self.path / STAGING_DIR / f"{os.getpid()}-{uuid.uuid4().hex}-removed"
         doomed.parent.mkdir(parents=True, exist_ok=True)
@@ -541,10 +549,14 @@ class SkillLibrary:
                     shutil.rmtree(partial, ignore_errors=True)
 
     def _recorded_fingerprint(self) -> str | None:
-        try:
-            return json.loads((self.path / LIBRARY_FILE).read_text()).get("network_fingerprint")
-        except (OSError, ValueError, AttributeError):
+        """library.json's network; None when there is none; SrsaError when it is corrupt."""
+        path = self.path / LIBRARY_FILE
+        if not path.is_file():
             return None
+        recorded = read_json(path, "library index", LIBRARY_FILE_FIX)
+        if not isinstance(recorded, dict):
+            raise corrupt_file_error(path, "library index", "not a JSON object", LIBRARY_FILE_FIX)
+        return recorded.get("network_fingerprint")
 
     def work_dir(self, task_id: str) -> Path:
         """Where `srsa library build` trains the specialist of `task_id` before adding it."""

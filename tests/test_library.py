@@ -247,11 +247,16 @@ def test_bad_entries_are_reported_by_id_and_skipped(tmp_path, checkpoints):
     reasons = {p.task_id: p.reason for p in library.problems}
     assert set(reasons) == {"toy-b", "toy-c", "toy-w"}
     assert "missing checkpoint" in reasons["toy-b"]
-    assert "unreadable skill.json" in reasons["toy-c"]
+    assert (
+        reasons["toy-c"].startswith("library entry ")
+        and "skill.json is corrupt" in reasons["toy-c"]
+    )
     assert "mismatched network" in reasons["toy-w"]
     with pytest.raises(SrsaError, match="differs from the one recorded"):
         library.load_policy_params("toy-d")
     with pytest.raises(SrsaError, match="unusable"):
+        library.get("toy-b")
+    with pytest.raises(SrsaError, match=r"toy-c/skill.json is corrupt or incomplete"):
         library.get("toy-c")
     index = library.rebuild_index()
     assert {p["task_id"] for p in index["problems"]} == {"toy-b", "toy-c", "toy-w"}
@@ -264,7 +269,7 @@ def test_cli_list_show_remove(tmp_path, checkpoints, capsys):
     (tmp_path / "lib" / "toy-b" / lib.SKILL_FILE).write_text("not json")
     assert srsa_main(["library", "list", "--library", str(tmp_path / "lib")]) == 0
     out = capsys.readouterr().out
-    assert "toy-a" in out and "0.625" in out and "bad entry toy-b: unreadable" in out
+    assert "toy-a" in out and "0.625" in out and "bad entry toy-b: library entry" in out
     assert srsa_main(["library", "show", "toy-a", "--library", str(tmp_path / "lib")]) == 0
     assert json.loads(capsys.readouterr().out)["success"]["rate"] == 0.625
     assert srsa_main(["library", "remove", "toy-b", "--library", str(tmp_path / "lib")]) == 0
@@ -374,16 +379,12 @@ TINY_NETWORK = [
 def test_build_with_the_real_learner_resumes_a_killed_training(tmp_path, monkeypatch):
     from srsa_jax.agents.point_mass import PointMass
 
-    class PointMassTask(PointMass):
-        def reset_task(self, rng, task_index):
-            return self.reset(rng)
-
     trainer = learner_trainer(
         "cpu-smoke",
         ["total_env_steps=1024", "checkpoint.interval=2", *TINY_NETWORK],
-        env_factory=lambda task_id: PointMassTask(),
+        env_factory=lambda task_id: PointMass(),  # it has reset_task, as the trainer needs
     )
-    evaluator = transfer_evaluator(8, seed=0, env_factory=lambda task_id: PointMassTask())
+    evaluator = transfer_evaluator(8, seed=0, env_factory=lambda task_id: PointMass())
     library = SkillLibrary(tmp_path / "lib")
     real_save = checkpoint.CheckpointStore.save
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from envs import pose
 from srsa_jax.errors import SrsaError
+from srsa_jax.io import load_npz
 
 PARTS = ("plug", "socket", "assembled")
 TRAJECTORY_KEYS = ("fingertip_pos", "fingertip_quat", "joint_pos", "action", "plug_pose")
@@ -118,11 +119,13 @@ def load_trajectory_file(path: str | os.PathLike) -> dict[str, np.ndarray]:
             f"no disassembly trajectories at {path}: generate them for this task first "
             "(one <task_id>.npz per task in the dataset directory)"
         )
-    with np.load(path) as data:
-        missing = [k for k in ("fingertip_pos", "fingertip_quat", "action") if k not in data]
-        if missing:
-            raise SrsaError(f"{path} lacks arrays {missing}; expected {list(TRAJECTORY_KEYS)}")
-        arrays = {k: np.asarray(data[k], np.float32) for k in TRAJECTORY_KEYS if k in data}
+    data = load_npz(
+        path,
+        "disassembly trajectories",
+        required=("fingertip_pos", "fingertip_quat", "action"),
+        fix="delete it and generate the task's trajectories again",
+    )
+    arrays = {k: np.asarray(data[k], np.float32) for k in TRAJECTORY_KEYS if k in data}
     n, t = arrays["fingertip_pos"].shape[:2]
     for key, value in arrays.items():
         if value.shape[:2] != (n, t):
@@ -253,14 +256,16 @@ def load_transfer_matrix(path: str | os.PathLike) -> TransferMatrix:
     path = Path(path)
     if not path.is_file():
         raise SrsaError(f"no transfer matrix at {path}: run `srsa transfer-matrix` first")
-    with np.load(path, allow_pickle=False) as data:
-        missing = [k for k in ("success", "source_ids", "target_ids") if k not in data]
-        if missing:
-            raise SrsaError(f"transfer matrix {path} lacks arrays {missing}")
-        success = np.asarray(data["success"], np.float32)
-        counts = np.asarray(data["counts"], np.float32) if "counts" in data else None
-        sources = tuple(str(s) for s in data["source_ids"])
-        targets = tuple(str(t) for t in data["target_ids"])
+    data = load_npz(
+        path,
+        "transfer matrix",
+        required=("success", "source_ids", "target_ids"),
+        fix="delete it (or pass --fresh) and rerun `srsa transfer-matrix`",
+    )
+    success = np.asarray(data["success"], np.float32)
+    counts = np.asarray(data["counts"], np.float32) if "counts" in data else None
+    sources = tuple(str(s) for s in data["source_ids"])
+    targets = tuple(str(t) for t in data["target_ids"])
     if success.shape != (len(sources), len(targets)):
         raise SrsaError(
             f"transfer matrix {path}: success has shape {success.shape}, expected "

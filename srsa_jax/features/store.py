@@ -26,7 +26,7 @@ from srsa_jax.errors import SrsaError
 from srsa_jax.features.data import Normalizer
 from srsa_jax.features.pipeline import FeatureEncoders
 from srsa_jax.features.record import TaskFeatures
-from srsa_jax.io import atomic_save_npz, atomic_write_json
+from srsa_jax.io import atomic_save_npz, atomic_write_json, load_npz, read_json
 
 DESCRIPTION_FILE = "description.json"
 ENCODERS_DIR = "encoders"
@@ -62,12 +62,10 @@ def _load_tree(path: Path) -> Any:
 
 
 def _read_description(directory: Path, what: str, command: str) -> dict:
-    import json
-
     path = Path(directory) / DESCRIPTION_FILE
     if not path.is_file():
         raise SrsaError(f"no {what} at {directory} (missing {DESCRIPTION_FILE}): run {command}")
-    return json.loads(path.read_text())
+    return read_json(path, f"{what} description", f"delete {directory} and run {command} again")
 
 
 def _loss_summary(losses: dict[str, np.ndarray]) -> dict:
@@ -211,15 +209,9 @@ def save_task_features(
 
 def load_task_features(path: str | os.PathLike) -> tuple[TaskFeatures, dict]:
     """(record, {"encoders_id", "predictor_id"}) of a feature file."""
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError) as err:
-        raise SrsaError(f"cannot read task features {path}: {err}; re-encode the task") from err
     required = ("task_id", "encoders_id", "geometry", "dynamics", "action", "behavior")
-    missing = [k for k in (*required, "signatures") if k not in arrays]
-    if missing:
-        raise SrsaError(f"task features {path} lack {missing}; re-encode the task")
+    required += ("signatures",)
+    arrays = load_npz(path, "task features", required, fix="delete it and re-encode the task")
     record = TaskFeatures(
         task_id=str(arrays["task_id"]),
         geometry=arrays["geometry"].astype(np.float32),

@@ -20,7 +20,7 @@ from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from srsa_jax.errors import SrsaError
-from srsa_jax.io import atomic_save_npz, atomic_write_json
+from srsa_jax.io import READ_ERRORS, atomic_save_npz, atomic_write_json
 from srsa_jax.paths import AUTOMATE_ENV, automate_dir, cache_dir
 from srsa_jax.tasks.base import Task
 from srsa_jax.tasks.carve import keep_hole_open
@@ -607,8 +607,8 @@ def _load_cached(asset_id, meta_path: Path, npz_path: Path, start: float) -> Aut
                 _unpack(data, "socket_pieces"),
             )
         return _from_parts(meta, plug, socket, plug_pieces, socket_pieces, start, True)
-    except (OSError, ValueError, KeyError):
-        return None  # a damaged entry is rebuilt
+    except READ_ERRORS:
+        return None  # a damaged (e.g. truncated) entry is rebuilt
 
 
 def _from_parts(meta, plug, socket, plug_pieces, socket_pieces, start, from_cache) -> AutomateBuild:

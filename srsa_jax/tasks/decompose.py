@@ -22,7 +22,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
-from srsa_jax.io import atomic_save_npz, atomic_write_json
+from srsa_jax.io import READ_ERRORS, atomic_save_npz, atomic_write_json
 from srsa_jax.paths import cache_dir
 from srsa_jax.tasks.meshio import content_hash
 from srsa_jax.tasks.overlap import insertion_overlap_details
@@ -626,8 +626,8 @@ def cached_decompose(
                 max_shrink=meta["max_shrink"],
                 seconds=meta["seconds"],
             )
-        except (OSError, ValueError, KeyError):
-            pass  # a damaged entry is rebuilt below
+        except READ_ERRORS:
+            pass  # a damaged (e.g. truncated) entry is rebuilt below
     result = decompose(mesh, max_pieces, attempts, max_vertices, timeout_s)
     atomic_save_npz(npz_path, **_pack_pieces(result.pieces))
     atomic_write_json(

@@ -14,13 +14,25 @@ from typing import Any
 
 import numpy as np
 
-from srsa_jax.io import atomic_save_npz, atomic_write_text
+from srsa_jax.io import atomic_save_npz, atomic_write_text, corrupt_file_error, load_npz
 from srsa_jax.plots import heatmap
 from srsa_jax.transfer.plan import ChunkLayout
 
 MATRIX_FILE = "transfer_matrix.npz"
 CSV_FILE = "transfer_matrix.csv"
 HEATMAP_FILE = "transfer_matrix.png"
+# The arrays `load_partial` needs of a matrix file (save_partial writes them all).
+MATRIX_ARRAYS = (
+    "identity",
+    "success_sum",
+    "counts",
+    "return_sum",
+    "source_ids",
+    "target_ids",
+    "episodes",
+    "complete",
+)
+MATRIX_FIX = "delete it (or pass --fresh) and rerun the transfer matrix"
 
 
 def wilson_interval(successes, trials, z: float = 1.96) -> tuple[np.ndarray, np.ndarray]:
@@ -130,13 +142,19 @@ def env_config_of(env) -> Any:
 
 
 def load_partial(path: str | os.PathLike) -> dict | None:
-    """A saved (maybe partial) matrix file: a dict of arrays plus `identity`; None if absent."""
+    """A saved (maybe partial) matrix file: a dict of arrays plus `identity`; None if absent; a
+    one-line SrsaError naming the file when it is truncated, corrupt or lacks an array."""
     path = Path(path)
     if not path.exists():
         return None
-    with np.load(path, allow_pickle=False) as data:
-        arrays = {key: data[key] for key in data.files}
-    arrays["identity"] = json.loads(str(arrays["identity"]))
+    arrays = load_npz(path, "transfer matrix", required=MATRIX_ARRAYS, fix=MATRIX_FIX)
+    try:
+        identity = json.loads(str(arrays["identity"]))
+    except json.JSONDecodeError as err:
+        raise corrupt_file_error(path, "transfer matrix", f"identity: {err}", MATRIX_FIX) from None
+    if not isinstance(identity, dict):
+        raise corrupt_file_error(path, "transfer matrix", "identity is not an object", MATRIX_FIX)
+    arrays["identity"] = identity
     return arrays
 
 
