@@ -22,7 +22,7 @@ from flax import struct
 from mujoco import mjx
 
 from envs import controller as ctl
-from envs import disassembly_plan, panda, pose, rewards, scene, solver
+from envs import panda, pose, rewards, scene, solver
 from envs.model_bank import ModelBank
 from envs.substep import physics_substep
 from srsa_jax.errors import SrsaError
@@ -150,32 +150,12 @@ def _grasp_half_width(task: Task) -> float:
 def _automate_arrays(task: Task, config) -> dict:
     """The SDF grid, SDF samples and demo paths of the "automate" reward (placeholders in the
     other modes)."""
-    ac = config.reward_automate
     if rewards.canonical_mode(config.reward_mode) != "automate":
-        return dict(
-            sdf_grid=np.zeros((2, 2, 2), np.float32),
-            sdf_origin=np.zeros(3, np.float32),
-            sdf_spacing=np.ones(3, np.float32),
-            sdf_points=np.zeros((1, 3), np.float32),
-            demo_paths=np.zeros((1, 2, 3), np.float32),
-        )
-    grid, origin, spacing = rewards.sdf_grid(
-        task.plug_mesh, task.plug_pieces, ac.sdf_resolution, ac.sdf_margin
-    )
-    points, _ = _sample_surface(task.plug_mesh, ac.sdf_points, np.random.default_rng(1))
-    if ac.demo_dir:
-        data = disassembly_plan.load_disassembly(f"{ac.demo_dir}/{task.id}.npz")
-        demos = rewards.recorded_demo_paths(data, ac.num_demos)
-    else:
-        demos = rewards.planned_demo_paths(
-            task.insertion_depth, ac.num_demos, ac.demo_seed, disassembly_plan.plan_config()
-        )
-    return dict(
-        sdf_grid=grid,
-        sdf_origin=origin,
-        sdf_spacing=spacing,
-        sdf_points=points.astype(np.float32),
-        demo_paths=demos.astype(np.float32),
+        return rewards.automate_placeholder_arrays()
+    ac = config.reward_automate
+    demo_file = f"{ac.demo_dir}/{task.id}.npz" if ac.demo_dir else None
+    return rewards.automate_task_arrays(
+        task.plug_mesh, task.plug_pieces, task.insertion_depth, ac, demo_file
     )
 
 
@@ -187,7 +167,7 @@ def _task_arrays(task: Task, config) -> dict:
     zs = np.linspace(lo[2], hi[2], config.num_keypoints)
     keypoints = np.stack([np.full_like(zs, centre[0]), np.full_like(zs, centre[1]), zs], axis=1)
     rng = np.random.default_rng(0)
-    points, _ = _sample_surface(task.plug_mesh, config.num_surface_points, rng)
+    points, _ = rewards.sample_surface(task.plug_mesh, config.num_surface_points, rng)
     return dict(
         grasp_pos=np.asarray(task.grasp_pose[:3], np.float32),
         grasp_quat=_quat_np(task.grasp_pose[3:]).astype(np.float32),
@@ -199,18 +179,6 @@ def _task_arrays(task: Task, config) -> dict:
         socket_lift=np.float32(max(0.0, -lowest)),
         **_automate_arrays(task, config),
     )
-
-
-def _sample_surface(mesh, count, rng):
-    """`count` area-weighted surface points of a trimesh, deterministic for a given rng."""
-    areas = np.asarray(mesh.area_faces, dtype=np.float64)
-    faces = rng.choice(len(areas), size=count, p=areas / areas.sum())
-    tri = np.asarray(mesh.triangles)[faces]
-    u, v = rng.random((2, count))
-    flip = u + v > 1.0
-    u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
-    pts = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
-    return pts, faces
 
 
 # ----------------------------------------------------------------------------- the env
@@ -584,40 +552,25 @@ class InsertionEnv(Env):
         return pose.quat_rotate(pose.quat_conj(info["socket_quat"]), ft_pos - info["goal_pos"])
 
     def _automate_reward(self, d, info, td, success, at_limit):
-        """AutoMate's reward terms (envs/rewards.py): info with the fingertip window moved on,
-        unscaled terms and scaled terms."""
-        ac = self._config.reward_automate
+        """AutoMate's reward terms (envs.rewards.automate_reward): info with the fingertip
+        window moved on, unscaled terms and scaled terms."""
         plug_pos, plug_quat = self.plug_pose(d)
-        # The plug's samples at its pose, in the frame of the plug placed at the goal (the
-        # socket frame: the assembled plug pose is the identity there).
-        world = plug_pos + pose.quat_rotate(plug_quat[None], td.sdf_points)
-        s_quat = info["socket_quat"]
-        local = pose.quat_rotate(pose.quat_conj(s_quat)[None], world - info["socket_pos"])
-        sdf = rewards.sdf_reward(
-            rewards.interpolate_sdf(td.sdf_grid, td.sdf_origin, td.sdf_spacing, local),
-            ac.sdf_epsilon,
-        )
-        tip = self._tip_in_goal_frame(d, info)
-        window = rewards.push_window(info["fingertip_window"], tip)
-        imitation = rewards.imitation_reward(window, td.demo_paths, ac.gamma)
-        contact = d._impl.contact
-        penetration = rewards.contact_penetration(
-            contact.dist,
-            contact.includemargin,
-            contact.geom,
+        window, terms, scaled = rewards.automate_reward(
+            self._config.reward_automate,
+            td,
+            plug_pos,
+            plug_quat,
+            info["socket_pos"],
+            info["socket_quat"],
+            self._tip_in_goal_frame(d, info),
+            info["fingertip_window"],
+            info["curriculum_band"],
+            d._impl.contact,
             self.is_plug_geom,
             self.is_socket_geom,
+            success,
+            at_limit,
         )
-        scale = rewards.interpenetration_scale(penetration, ac.interpen_threshold)
-        if ac.envelope_tolerance > 0:
-            scale = scale * rewards.envelope_mask(td.demo_paths, tip, ac.envelope_tolerance)
-        scale = scale * rewards.curriculum_reward_scale(info["curriculum_band"])
-        terms = {"sdf": sdf, "imitation": imitation, "interpenetration": penetration}
-        scaled = {
-            "sdf": ac.sdf_scale * sdf * scale,
-            "imitation": ac.imitation_scale * imitation * scale,
-            "success": rewards.success_bonus(success, at_limit, ac.success_bonus),
-        }
         return dict(info, fingertip_window=window), terms, scaled
 
     def plug_pose(self, d: mjx.Data) -> tuple[jax.Array, jax.Array]:

@@ -22,7 +22,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from envs import disassembly_plan, soft_dtw
+from envs import disassembly_plan, pose, soft_dtw
 
 REWARD_MODES = ("keypoint", "automate", "sparse")
 _ALIASES = {"dense": "keypoint"}
@@ -77,6 +77,63 @@ def default_curriculum_config() -> ml_collections.ConfigDict:
             raise_above=0.8,
             lower_below=0.5,
         )
+    )
+
+
+# ----------------------------------------------------------------------------- per-task arrays
+
+
+def sample_surface(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator):
+    """`count` area-weighted surface points (count, 3) of a trimesh and their face ids,
+    deterministic for a given rng."""
+    areas = np.asarray(mesh.area_faces, dtype=np.float64)
+    faces = rng.choice(len(areas), size=count, p=areas / areas.sum())
+    tri = np.asarray(mesh.triangles)[faces]
+    u, v = rng.random((2, count))
+    flip = u + v > 1.0
+    u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
+    pts = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
+    return pts, faces
+
+
+def automate_placeholder_arrays() -> dict:
+    """One-element stand-ins for automate_task_arrays' arrays in the other reward modes."""
+    return dict(
+        sdf_grid=np.zeros((2, 2, 2), np.float32),
+        sdf_origin=np.zeros(3, np.float32),
+        sdf_spacing=np.ones(3, np.float32),
+        sdf_points=np.zeros((1, 3), np.float32),
+        demo_paths=np.zeros((1, 2, 3), np.float32),
+    )
+
+
+def automate_task_arrays(
+    plug_mesh: trimesh.Trimesh,
+    plug_pieces,
+    insertion_depth: float,
+    config: ml_collections.ConfigDict,
+    demo_file: str | None = None,
+) -> dict:
+    """One task's arrays of the "automate" reward (config: default_automate_config()): the
+    plug's SDF grid (sdf_grid, sdf_origin, sdf_spacing) and surface samples (sdf_points) in the
+    plug frame, and reversed demo fingertip paths (demo_paths) relative to the goal in the socket
+    frame: the recorded disassembly `demo_file` (.npz) if given, else the planned ones."""
+    grid, origin, spacing = sdf_grid(
+        plug_mesh, plug_pieces, config.sdf_resolution, config.sdf_margin
+    )
+    points, _ = sample_surface(plug_mesh, config.sdf_points, np.random.default_rng(1))
+    if demo_file:
+        demos = recorded_demo_paths(disassembly_plan.load_disassembly(demo_file), config.num_demos)
+    else:
+        demos = planned_demo_paths(
+            insertion_depth, config.num_demos, config.demo_seed, disassembly_plan.plan_config()
+        )
+    return dict(
+        sdf_grid=grid,
+        sdf_origin=origin,
+        sdf_spacing=spacing,
+        sdf_points=points.astype(np.float32),
+        demo_paths=demos.astype(np.float32),
     )
 
 
@@ -221,6 +278,61 @@ def recorded_demo_paths(data: dict, num: int) -> np.ndarray:
     t = 2.0 * np.cross(u, rel)
     local = rel + w * t + np.cross(u, t)
     return local[:, ::-1].astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- the reward
+
+
+def automate_reward(
+    config: ml_collections.ConfigDict,
+    task,
+    plug_pos: jax.Array,
+    plug_quat: jax.Array,
+    socket_pos: jax.Array,
+    socket_quat: jax.Array,
+    tip: jax.Array,
+    window: jax.Array,
+    curriculum_band: jax.Array,
+    contact,
+    is_plug: jax.Array,
+    is_socket: jax.Array,
+    success: jax.Array,
+    last_step: jax.Array,
+) -> tuple[jax.Array, dict, dict]:
+    """AutoMate's reward of one step (config: default_automate_config()): the fingertip window
+    (W, 3) moved on by `tip` (3,), the unscaled terms (sdf, imitation, interpenetration) and the
+    scaled ones (sdf, imitation, success).
+
+    task: the task's automate_task_arrays (attributes sdf_grid, sdf_origin, sdf_spacing,
+    sdf_points, demo_paths); plug and socket poses in the world; tip: the fingertip relative to
+    the goal fingertip in socket axes; contact: the physics' contacts (dist, includemargin,
+    geom); is_plug, is_socket (G,) over geoms; success: latched; last_step: 1 at the episode's
+    last step.
+    """
+    # The plug's samples at its pose, in the frame of the plug placed at the goal (the socket
+    # frame: the assembled plug pose is the identity there).
+    world = plug_pos + pose.quat_rotate(plug_quat[None], task.sdf_points)
+    local = pose.quat_rotate(pose.quat_conj(socket_quat)[None], world - socket_pos)
+    sdf = sdf_reward(
+        interpolate_sdf(task.sdf_grid, task.sdf_origin, task.sdf_spacing, local),
+        config.sdf_epsilon,
+    )
+    window = push_window(window, tip)
+    imitation = imitation_reward(window, task.demo_paths, config.gamma)
+    penetration = contact_penetration(
+        contact.dist, contact.includemargin, contact.geom, is_plug, is_socket
+    )
+    scale = interpenetration_scale(penetration, config.interpen_threshold)
+    if config.envelope_tolerance > 0:
+        scale = scale * envelope_mask(task.demo_paths, tip, config.envelope_tolerance)
+    scale = scale * curriculum_reward_scale(curriculum_band)
+    terms = {"sdf": sdf, "imitation": imitation, "interpenetration": penetration}
+    scaled = {
+        "sdf": config.sdf_scale * sdf * scale,
+        "imitation": config.imitation_scale * imitation * scale,
+        "success": success_bonus(success, last_step, config.success_bonus),
+    }
+    return window, terms, scaled
 
 
 # ----------------------------------------------------------------------------- scales, bonus
