@@ -87,16 +87,16 @@ def _learner_runs(sil: bool) -> dict:
     for devices in (1, DEVICES):
         trainer = train.Trainer(env, config, devices)
         state = trainer.init_state(config.seed)
-        initial = state
+        initial = jax.device_get(state)  # the iteration donates (reuses) its input's buffers
         for _ in range(ITERATIONS):
             state, metrics = trainer.iteration(state)
         results[devices] = (trainer, initial, state, jax.device_get(metrics))
     _, init1, one, metrics1 = results[1]
     trainer4, init4, four, metrics4 = results[DEVICES]
 
-    def by_slot(x):  # [D, E/D, ...] -> [E, ...]
+    def by_slot(x):  # [D, P=1, E/D, ...] -> [E, ...]
         x = np.asarray(x)
-        return x.reshape(-1, *x.shape[2:])
+        return x.reshape(-1, *x.shape[3:])
 
     replicated = (four.params, four.ppo_opt_state, four.normalizer)
     spread = max(float(np.max(np.abs(leaf - leaf[:1]), initial=0.0)) for leaf in _flat(replicated))
@@ -128,7 +128,10 @@ def _learner_runs(sil: bool) -> dict:
         "param_change": param_change,
         "normalizer_rel": normalizer_rel,
         "final_obs_diff": obs_diff,
-        "reward_mean": [float(metrics1["reward_mean"][0]), float(metrics4["reward_mean"][0])],
+        "reward_mean": [
+            float(metrics1["reward_mean"][0, 0]),
+            float(metrics4["reward_mean"][0, 0]),
+        ],
         "envs_per_device": trainer4.layout.envs_per_device,
         "finite": bool(all(np.all(np.isfinite(x)) for x in p4)),
     }
