@@ -31,7 +31,6 @@ from srsa_jax.agents.trainer import (
     env_spec_of,
     make_layout,
     member,
-    unreplicate,
 )
 from srsa_jax.progress import format_duration
 
@@ -48,7 +47,6 @@ __all__ = [
     "make_trainer",
     "member",
     "train",
-    "unreplicate",
 ]
 
 

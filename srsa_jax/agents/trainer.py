@@ -112,7 +112,6 @@ class Layout:
     """Per-device, per-member sizes derived from the config and the device count."""
 
     num_devices: int
-    members: int
     envs_per_device: int
     horizon: int
     sequence_length: int
@@ -143,7 +142,7 @@ def env_spec_of(env: Env) -> EnvSpec:
     )
 
 
-def make_layout(config: ConfigDict, episode_length: int, num_devices: int, members: int = 1):
+def make_layout(config: ConfigDict, episode_length: int, num_devices: int) -> Layout:
     if config.num_envs % num_devices:
         raise SrsaError(
             f"num_envs={config.num_envs} is not divisible by the {num_devices} local devices; "
@@ -168,7 +167,6 @@ def make_layout(config: ConfigDict, episode_length: int, num_devices: int, membe
         )
     return Layout(
         num_devices=num_devices,
-        members=members,
         envs_per_device=envs,
         horizon=horizon,
         sequence_length=length,
@@ -238,7 +236,7 @@ class Trainer:
         )
         self.num_devices = num_devices or jax.local_device_count()
         self.members = int(members)
-        self.layout = make_layout(config, self.episode_length, self.num_devices, self.members)
+        self.layout = make_layout(config, self.episode_length, self.num_devices)
         self.env = wrappers.wrap_for_training(env, self.episode_length, config.reset_mode)
         self.sil_enabled = bool(config.sil.enabled)
         ppo = config.ppo
@@ -644,8 +642,3 @@ class Trainer:
 def member(tree, index: int = 0):
     """Member `index` of device 0 (host numpy) of a [D, P, ...] tree."""
     return jax.tree.map(lambda x: np.asarray(x[0, index]), jax.device_get(tree))
-
-
-def unreplicate(tree):
-    """Device 0's copy of replicated leaves (host numpy): [P, ...] for a population."""
-    return jax.tree.map(lambda x: np.asarray(x[0]), jax.device_get(tree))
