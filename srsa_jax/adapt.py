@@ -79,16 +79,9 @@ def retrieval_method(config: ConfigDict) -> str:
 
 def learner_config(config: ConfigDict) -> ConfigDict:
     """The learner config of an adaptation run: preset, overrides, seed, SIL, epochs, eval."""
-    from srsa_jax.agents.config import default_config as learner_default
-    from srsa_jax.agents.config import presets
-    from srsa_jax.config import apply_overrides
+    from srsa_jax.agents.config import preset_config
 
-    table = presets()
-    if config.preset not in table:
-        raise SrsaError(f"unknown learner preset {config.preset!r}; known: {', '.join(table)}")
-    preset = [f"{k}={v!r}" for k, v in table[config.preset].items()]
-    cfg = apply_overrides(learner_default(), preset)
-    cfg = apply_overrides(cfg, list(config.learner_overrides))
+    cfg = preset_config(config.preset, config.learner_overrides)
     cfg.seed = int(config.seed)
     cfg.sil.enabled = bool(config.sil)
     if config.epochs:

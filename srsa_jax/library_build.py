@@ -16,10 +16,8 @@ from typing import Any
 from envs import make_env
 from envs.insertion import default_config as env_default_config
 from srsa_jax.agents import train as learner
-from srsa_jax.agents.config import default_config as learner_default_config
-from srsa_jax.agents.config import presets
+from srsa_jax.agents.config import preset_config
 from srsa_jax.config import apply_overrides
-from srsa_jax.errors import SrsaError
 from srsa_jax.library import Problem, SkillLibrary
 from srsa_jax.progress import format_duration
 from srsa_jax.transfer import evaluate_single
@@ -85,12 +83,7 @@ def learner_trainer(
     env_factory = env_factory or insertion_env_factory(env_overrides)
 
     def train_task(task_id: str, work_dir: Path, resume: bool) -> TrainedSkill:
-        table = presets()
-        if preset not in table:
-            raise SrsaError(f"unknown preset {preset!r}; known: {', '.join(sorted(table))}")
-        config = learner_default_config()
-        config = apply_overrides(config, [f"{k}={v!r}" for k, v in table[preset].items()])
-        config = apply_overrides(config, list(overrides))
+        config = preset_config(preset, overrides)
         if seed is not None:
             config.seed = int(seed)
         env = env_factory(task_id)

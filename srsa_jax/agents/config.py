@@ -104,3 +104,15 @@ def presets() -> dict[str, dict]:
             "checkpoint.interval": 0,  # only at the end (each checkpoint is evaluated)
         },
     }
+
+
+def preset_config(name: str, overrides=()) -> ConfigDict:
+    """default_config() with the named preset's values, then `key=value` overrides."""
+    from srsa_jax.config import apply_overrides
+    from srsa_jax.errors import SrsaError
+
+    table = presets()
+    if name not in table:
+        raise SrsaError(f"unknown preset {name!r}; use one of: {', '.join(sorted(table))}")
+    config = apply_overrides(default_config(), [f"{k}={v!r}" for k, v in table[name].items()])
+    return apply_overrides(config, list(overrides))

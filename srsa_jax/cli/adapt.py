@@ -142,7 +142,7 @@ def run_grid(args: argparse.Namespace) -> int:
     from envs import make_env
     from srsa_jax import adapt
     from srsa_jax.adapt_grid import adapt_grid, grid_cells
-    from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES, default_config, presets
+    from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES, preset_config
     from srsa_jax.config import apply_overrides
     from srsa_jax.errors import SrsaError
     from srsa_jax.library import SkillLibrary
@@ -154,11 +154,7 @@ def run_grid(args: argparse.Namespace) -> int:
     rewards = [r.strip() for r in args.rewards.split(",") if r.strip()]
     cells = grid_cells(targets, seeds, methods, rewards)
     preset = "paper" if args.preset == "gpu" else args.preset
-    table = presets()
-    if preset not in table:
-        raise SrsaError(f"unknown preset {preset!r}; known: {', '.join(sorted(table))}")
-    config = apply_overrides(default_config(), [f"{k}={v!r}" for k, v in table[preset].items()])
-    config = apply_overrides(config, list(args.set))
+    config = preset_config(preset, args.set)
     if args.epochs:
         config.total_env_steps = int(args.epochs) * PAPER_EPOCH_SAMPLES
     config.log_interval = 1  # one curve point per iteration

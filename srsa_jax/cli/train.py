@@ -4,7 +4,6 @@ import argparse
 from pathlib import Path
 
 from srsa_jax.config import add_override_option
-from srsa_jax.errors import SrsaError
 
 
 def register(subparsers) -> None:
@@ -35,16 +34,9 @@ def register(subparsers) -> None:
 
 def learner_config(args: argparse.Namespace):
     """The learner config from defaults, the preset, --set and the shorthand flags."""
-    from srsa_jax.agents.config import default_config, presets
-    from srsa_jax.config import apply_overrides
+    from srsa_jax.agents.config import preset_config
 
-    table = presets()
-    if args.preset not in table:
-        raise SrsaError(f"unknown preset {args.preset!r}; use one of: {', '.join(sorted(table))}")
-    config = apply_overrides(
-        default_config(), [f"{k}={v!r}" for k, v in table[args.preset].items()]
-    )
-    config = apply_overrides(config, args.set)
+    config = preset_config(args.preset, args.set)
     if args.envs is not None:
         config.num_envs = args.envs
         config.ppo.minibatch_size = min(config.ppo.minibatch_size, args.envs * config.ppo.horizon)

@@ -16,17 +16,14 @@ import jax
 import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
 from srsa_jax import provenance
 from srsa_jax.agents import point_mass
-from srsa_jax.agents.config import default_config, presets
+from srsa_jax.agents.config import preset_config
 from srsa_jax.agents.trainer import MemberInit, Trainer
-from srsa_jax.config import add_override_option, apply_overrides
+from srsa_jax.config import add_override_option
 from srsa_jax.io import atomic_write_json
 
 
 def learner_config(envs: int, overrides) -> object:
-    config = apply_overrides(
-        default_config(), [f"{k}={v!r}" for k, v in presets()["paper"].items()]
-    )
-    config = apply_overrides(config, list(overrides))
+    config = preset_config("paper", overrides)
     config.num_envs = envs
     return config
 

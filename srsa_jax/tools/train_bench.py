@@ -14,9 +14,9 @@ import jax
 
 import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
 from srsa_jax.agents import point_mass
-from srsa_jax.agents.config import default_config, presets
+from srsa_jax.agents.config import preset_config
 from srsa_jax.agents.train import Trainer
-from srsa_jax.config import add_override_option, apply_overrides
+from srsa_jax.config import add_override_option
 
 
 def make_env(task: str | None, use_point_mass: bool):
@@ -35,8 +35,7 @@ def make_env(task: str | None, use_point_mass: bool):
 
 
 def bench_one(env, num_envs: int, iterations: int, sil: bool, overrides) -> dict:
-    config = apply_overrides(default_config(), [f"{k}={v!r}" for k, v in presets()["gpu"].items()])
-    config = apply_overrides(config, overrides)
+    config = preset_config("gpu", overrides)
     config.num_envs = num_envs
     config.ppo.minibatch_size = min(config.ppo.minibatch_size, num_envs * config.ppo.horizon)
     config.sil.enabled = sil
