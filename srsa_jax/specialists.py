@@ -16,8 +16,12 @@ from collections.abc import Sequence
 
 from ml_collections import ConfigDict
 
+from envs import default_config as env_default_config
+from envs import make_env
+from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES, preset_config
 from srsa_jax.agents.population import MemberSpec, train_population
 from srsa_jax.agents.trainer import MemberInit, Trainer
+from srsa_jax.config import apply_overrides
 from srsa_jax.library import SkillLibrary
 from srsa_jax.progress import format_duration
 
@@ -28,6 +32,8 @@ class PopulationBuildReport:
     already_present: list[str]
     success: dict[str, float]  # task id -> deterministic own-task success of the new skill
     epochs: float  # paper epochs per specialist
+    envs_per_member: int
+    eval_episodes: int
     wall_time_s: float
     populations: list[dict]
 
@@ -130,6 +136,50 @@ def build_library_population(
         already_present=already,
         success=success,
         epochs=epochs,
+        envs_per_member=int(config.num_envs),
+        eval_episodes=int(config.eval.episodes),
         wall_time_s=time.monotonic() - started,
         populations=records,
+    )
+
+
+def build_task_set(
+    library: SkillLibrary,
+    task_ids: Sequence[str],
+    *,
+    preset: str = "paper",
+    overrides=(),
+    env_overrides=(),
+    epochs: float | None = None,
+    eval_episodes: int | None = None,
+    time_limit_s: float | None = None,
+    members: int | None = None,
+    seed: int = 0,
+    task_set: str | None = None,
+    print_fn=print,
+) -> PopulationBuildReport:
+    """build_library_population over the insertion env of `task_ids`, the learner config from a
+    preset and `key=value` overrides; `epochs` in paper epochs (default: the preset's steps)."""
+    config = preset_config(preset, overrides)
+    if epochs is not None:
+        config.total_env_steps = int(round(epochs * PAPER_EPOCH_SAMPLES))
+    if eval_episodes is not None:
+        config.eval.episodes = eval_episodes
+    if time_limit_s:
+        config.time_limit_s = time_limit_s
+    env_config = apply_overrides(env_default_config(), list(env_overrides))
+    started = time.monotonic()
+    print_fn(f"building the env of {len(task_ids)} tasks (about a second a task)")
+    env = make_env(list(task_ids), env_config)
+    print_fn(f"env built in {time.monotonic() - started:.0f} s")
+    return build_library_population(
+        library,
+        task_ids,
+        env,
+        config,
+        members=members,
+        seed=seed,
+        task_set=task_set,
+        env_config=env_config.to_dict(),
+        print_fn=print_fn,
     )

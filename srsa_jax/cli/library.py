@@ -276,38 +276,19 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def _build_populations(args, library, task_ids, episodes: int) -> int:
-    import time
+    from srsa_jax.specialists import build_task_set
 
-    from envs import default_config as env_default_config
-    from envs import make_env
-    from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES, default_config, presets
-    from srsa_jax.config import apply_overrides
-    from srsa_jax.specialists import build_library_population
-
-    table = presets()
-    if args.preset not in table:
-        raise SrsaError(f"unknown preset {args.preset!r}; known: {', '.join(sorted(table))}")
-    config = apply_overrides(
-        default_config(), [f"{k}={v!r}" for k, v in table[args.preset].items()]
-    )
-    config = apply_overrides(config, list(args.set))
-    config.eval.episodes = episodes
-    if args.epochs is not None:
-        config.total_env_steps = int(round(args.epochs * PAPER_EPOCH_SAMPLES))
-    env_config = apply_overrides(env_default_config(), list(args.env_set))
-    started = time.time()
-    print(f"building the env of {len(task_ids)} tasks (about a second a task)", flush=True)
-    env = make_env(task_ids, env_config)
-    print(f"env built in {time.time() - started:.0f} s", flush=True)
-    report = build_library_population(
+    report = build_task_set(
         library,
         task_ids,
-        env,
-        config,
+        preset=args.preset,
+        overrides=args.set,
+        env_overrides=args.env_set,
+        epochs=args.epochs,
+        eval_episodes=episodes,
         members=args.members,
         seed=args.seed or 0,
         task_set=args.tasks,
-        env_config=env_config.to_dict(),
         print_fn=lambda line: print(line, flush=True),
     )
     print(

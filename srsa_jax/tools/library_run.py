@@ -12,11 +12,10 @@ import time
 
 import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
 from srsa_jax import provenance
-from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES, default_config, presets
-from srsa_jax.config import add_override_option, apply_overrides
+from srsa_jax.config import add_override_option
 from srsa_jax.io import atomic_write_json
 from srsa_jax.library import SkillLibrary
-from srsa_jax.specialists import build_library_population
+from srsa_jax.specialists import build_task_set
 
 
 def main(argv=None) -> None:
@@ -33,33 +32,20 @@ def main(argv=None) -> None:
     parser.add_argument("--json", help="write the record here")
     args = parser.parse_args(argv)
 
-    from envs import default_config as env_default_config
-    from envs import make_env
     from srsa_jax.tasks.registry import task_set
 
-    config = apply_overrides(
-        default_config(), [f"{k}={v!r}" for k, v in presets()[args.preset].items()]
-    )
-    config = apply_overrides(config, list(args.set))
-    config.total_env_steps = int(round(args.epochs * PAPER_EPOCH_SAMPLES))
-    if args.minutes:
-        config.time_limit_s = args.minutes * 60
-    env_config = apply_overrides(env_default_config(), list(args.env_set))
-    ids = task_set(args.tasks)
     t0 = time.time()
-    print(f"building the env of {len(ids)} tasks (minutes for a large set)", flush=True)
-    env = make_env(ids, env_config)
-    print(f"env built in {time.time() - t0:.0f} s", flush=True)
-    library = SkillLibrary(args.library)
-    report = build_library_population(
-        library,
-        ids,
-        env,
-        config,
+    report = build_task_set(
+        SkillLibrary(args.library),
+        task_set(args.tasks),
+        preset=args.preset,
+        overrides=args.set,
+        env_overrides=args.env_set,
+        epochs=args.epochs,
+        time_limit_s=(args.minutes or 0) * 60,
         members=args.members,
         seed=args.seed,
         task_set=args.tasks,
-        env_config=env_config.to_dict(),
         print_fn=lambda line: print(line, flush=True),
     )
     wall = time.time() - t0
@@ -70,10 +56,10 @@ def main(argv=None) -> None:
         + " ".join(sys.argv[1:] if argv is None else argv),
         "tasks": args.tasks,
         "preset": args.preset,
-        "envs_per_member": config.num_envs,
+        "envs_per_member": report.envs_per_member,
         "gpu_minutes": round(wall / 60, 2),
         "epochs": report.epochs,
-        "eval_episodes": config.eval.episodes,
+        "eval_episodes": report.eval_episodes,
         "populations": report.populations,
         "fraction_at_0.8": sum(r >= 0.8 for r in rates) / max(1, len(rates)),
         "mean_success": sum(rates) / max(1, len(rates)),
