@@ -254,10 +254,10 @@ class CheckpointStore:
         return restored, list(meta.get("history", [])), self.best_success()
 
 
-def _policy_tree(state) -> dict:
-    # device 0, member 0: a run's checkpoint holds a population of one
-    params = jax.tree.map(lambda x: np.asarray(x[0, 0]), jax.device_get(state.params))
-    normalizer = jax.tree.map(lambda x: np.asarray(x[0, 0]), jax.device_get(state.normalizer))
+def _policy_tree(state, member: int = 0) -> dict:
+    """Actor, critic and normaliser of one population member (a solo run's is member 0)."""
+    params = jax.tree.map(lambda x: np.asarray(x[0, member]), jax.device_get(state.params))
+    normalizer = jax.tree.map(lambda x: np.asarray(x[0, member]), jax.device_get(state.normalizer))
     return {
         "actor": params.actor,
         "critic": params.critic,

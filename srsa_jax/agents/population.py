@@ -10,6 +10,7 @@ folder that `checkpoint.load_agent_bundle` reads (what the library, transfer and
 import dataclasses
 import json
 import math
+import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -27,7 +28,7 @@ from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES
 from srsa_jax.agents.evaluate import wilson_interval
 from srsa_jax.agents.networks import ACTOR_OBS_KEY, PolicyParams
 from srsa_jax.agents.run_logs import plot_success_curves, tensorboard_writer
-from srsa_jax.agents.trainer import MemberInit, Trainer, member
+from srsa_jax.agents.trainer import MemberInit, Trainer
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_write_json
 from srsa_jax.progress import format_duration
@@ -113,10 +114,7 @@ class PopulationStore:
 
     def __init__(self, out_dir: Path, keep: int = 2):
         self.directory = Path(out_dir).absolute() / "population"
-        options = ocp.CheckpointManagerOptions(
-            max_to_keep=keep, create=True, enable_async_checkpointing=False
-        )
-        self._manager = ocp.CheckpointManager(self.directory, options=options)
+        self._manager = ckpt._manager(self.directory, keep)
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
@@ -133,41 +131,34 @@ class PopulationStore:
         self._manager.wait_until_finished()
 
     def restore(self, fresh):
+        """(state, history) of the latest step: a one-line SrsaError when it is corrupt or was
+        saved by another population (shapes)."""
         step = self.latest_step()
+        step_dir = self.directory / str(step)
         reference = ckpt._to_host(fresh)
         target = ckpt._placeholder_empty(reference)
-        try:
-            restored = self._manager.restore(
+        ckpt._check_saved_layout(step_dir / "state", target)
+        restored = ckpt._read(
+            step_dir,
+            lambda: self._manager.restore(
                 step,
                 args=ocp.args.Composite(
                     state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()
                 ),
-            )
-        except Exception as err:  # orbax raises many types for a partial or foreign folder
-            raise SrsaError(
-                f"population checkpoint {self.directory / str(step)} is corrupt, incomplete or "
-                f"from another population ({type(err).__name__}); delete that step folder to "
-                "resume from the one before it"
-            ) from None
+            ),
+        )
         state = ckpt._restore_empty(restored.state, reference)
         state = jax.tree.map(lambda x, ref: jax.device_put(x, ref.sharding), state, fresh)
         return state, list(restored.meta.get("history", []))
 
 
 def export_member_policy(state, index: int, folder: Path, meta: dict) -> None:
-    """Writes member `index`'s actor, critic and normaliser to folder/policy (+ meta)."""
-    params = member(state.params, index)
-    normalizer = member(state.normalizer, index)
-    tree = {
-        "actor": params.actor,
-        "critic": params.critic,
-        "normalizer": ckpt.normalizer_to_dict(normalizer),
-    }
+    """Writes member `index`'s actor, critic and normaliser to folder/policy (+ meta), whole or
+    not at all (written beside it, then renamed)."""
+    tree = ckpt._policy_tree(state, index)
     folder = Path(folder).absolute()
     tmp = folder.with_name(folder.name + ".tmp")
     if tmp.exists():
-        import shutil
-
         shutil.rmtree(tmp)
     saver = ocp.StandardCheckpointer()
     saver.save(tmp / "policy", tree)
@@ -178,8 +169,6 @@ def export_member_policy(state, index: int, folder: Path, meta: dict) -> None:
     (tmp / "meta").mkdir(parents=True, exist_ok=True)
     (tmp / "meta" / "metadata").write_text(json.dumps(ckpt._jsonable(full)))
     if folder.exists():
-        import shutil
-
         shutil.rmtree(folder)
     tmp.rename(folder)
 
