@@ -443,7 +443,7 @@ def run_jobs(
         raise SrsaError("no jobs to run")
     check_unique(jobs)
     # A command's relative paths mean what they meant where `srsa cluster run` was started:
-    # a Ray worker's own working directory is a session folder of Ray's.
+    # a Ray worker runs in a temporary folder of Ray's.
     here = Path.cwd()
     jobs = [
         dataclasses.replace(job, cwd=str(here / (job.cwd or ""))) if job.command else job
