@@ -36,6 +36,7 @@ class PopulationBuildReport:
     eval_episodes: int
     wall_time_s: float
     populations: list[dict]
+    paused: bool = False  # a population stopped at pause_at; the same call again continues it
 
 
 def population_key(task_ids: Sequence[str], seed: int) -> str:
@@ -53,10 +54,13 @@ def build_library_population(
     task_set: str | None = None,
     env_config: dict | None = None,
     print_fn=print,
+    pause_at: float | None = None,
 ) -> PopulationBuildReport:
     """Trains and adds a specialist for every task of `task_ids` not yet in `library`.
 
     env: one env over exactly `task_ids` in that order (member of task i runs env task i).
+    pause_at: a time.time() deadline at which the running population is saved and the build
+    returns with paused=True; calling it again resumes that population.
     """
     library.path.mkdir(parents=True, exist_ok=True)
     library.cleanup()
@@ -85,7 +89,20 @@ def build_library_population(
             resume=True,
             print_fn=lambda line: print_fn(f"  {line}"),
             trainer=trainer,
+            pause_at=pause_at,
         )
+        if summary.paused:
+            return PopulationBuildReport(
+                added=added,
+                already_present=already,
+                success=success,
+                epochs=summary.epochs,
+                envs_per_member=int(config.num_envs),
+                eval_episodes=int(config.eval.episodes),
+                wall_time_s=time.monotonic() - started,
+                populations=records,
+                paused=True,
+            )
         for result in summary.members:
             task_id = result["task_id"]
             evaluation = result["eval"] or {}
@@ -119,6 +136,7 @@ def build_library_population(
                 "wall_time_s": summary.wall_time_s,
                 "first_iteration_s": summary.first_iteration_s,
                 "env_steps_per_s": summary.env_steps_per_s,
+                "history": summary.history,
             }
         )
         shutil.rmtree(work, ignore_errors=True)
@@ -157,6 +175,7 @@ def build_task_set(
     seed: int = 0,
     task_set: str | None = None,
     print_fn=print,
+    pause_at: float | None = None,
 ) -> PopulationBuildReport:
     """build_library_population over the insertion env of `task_ids`, the learner config from a
     preset and `key=value` overrides; `epochs` in paper epochs (default: the preset's steps)."""
@@ -182,4 +201,5 @@ def build_task_set(
         task_set=task_set,
         env_config=env_config.to_dict(),
         print_fn=print_fn,
+        pause_at=pause_at,
     )

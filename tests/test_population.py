@@ -224,6 +224,24 @@ def test_library_build_as_population_adds_every_task_once(env, tmp_path):
     assert again.added == [] and sorted(again.already_present) == ids
 
 
+def test_library_build_pauses_and_the_next_call_continues(env, tmp_path):
+    from srsa_jax.library import SkillLibrary
+    from srsa_jax.specialists import build_library_population
+
+    config = small_config(f"total_env_steps={3 * 16 * 8}", "eval.episodes=8", "log_interval=1")
+    library = SkillLibrary(tmp_path / "lib")
+    ids = ["pm-0", "pm-1"]
+    paused = build_library_population(
+        library, ids, env, config, print_fn=lambda *_: None, pause_at=time.time()
+    )
+    assert paused.paused and paused.added == [] and library.task_ids() == []
+    assert paused.epochs == pytest.approx(16 * 8 / 8192), "paused after its first iteration"
+    done = build_library_population(library, ids, env, config, print_fn=lambda *_: None)
+    assert not done.paused and sorted(done.added) == ids
+    history = done.populations[0]["history"]
+    assert [r["iteration"] for r in history] == [1, 2, 3], "resumed, none counted twice"
+
+
 def test_adaptation_grid_is_one_population_of_its_cells(env, tmp_path):
     from srsa_jax.adapt_grid import adapt_grid, grid_cells, grid_members
     from srsa_jax.library import SkillLibrary

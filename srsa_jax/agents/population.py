@@ -184,6 +184,7 @@ class PopulationSummary:
     first_iteration_s: float | None
     env_steps_per_s: float | None  # all members, after the first iteration
     history: list = dataclasses.field(default_factory=list)
+    paused: bool = False  # stopped at pause_at: saved, not evaluated; resume to finish
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -197,9 +198,13 @@ def train_population(
     resume: bool = True,
     print_fn=print,
     trainer: Trainer | None = None,
+    pause_at: float | None = None,
 ) -> PopulationSummary:
     """Trains every member for config.total_env_steps samples each (or config.time_limit_s),
-    then evaluates and exports each; resumes from <out>/population when resume is set."""
+    then evaluates and exports each; resumes from <out>/population when resume is set.
+
+    pause_at: a time.time() deadline; once an iteration ends after it, the population is saved
+    and the summary returned with paused=True, nothing evaluated (the next call resumes)."""
     out = Path(out_dir).absolute()
     out.mkdir(parents=True, exist_ok=True)
     names = [m.name for m in members]
@@ -250,7 +255,8 @@ def train_population(
         done = iteration + 1
         is_last = done == num_iterations
         out_of_time = bool(config.time_limit_s) and time.time() - t_start >= config.time_limit_s
-        log_now = done % max(1, config.log_interval) == 0 or is_last or out_of_time
+        pausing = pause_at is not None and not is_last and time.time() >= pause_at
+        log_now = done % max(1, config.log_interval) == 0 or is_last or out_of_time or pausing
         if t_first is None:
             jax.block_until_ready(metrics)
             t_first = time.time() - t_start
@@ -299,33 +305,50 @@ def train_population(
             for name, s in zip(names, success, strict=True):
                 if np.isfinite(s):
                     writer.add_scalar(f"train_success/{name}", float(s), step)
-        if is_last or out_of_time or done % interval == 0:
+        if is_last or out_of_time or pausing or done % interval == 0:
             store.save(state, done, history)
+        if pausing:
+            writer.close()
+            epochs = record_epochs(done, samples)
+            print_fn(
+                f"paused after iteration {done}/{num_iterations} ({epochs:.0f} epochs), saved in "
+                f"{out}: the same command continues it"
+            )
+            wall = time.time() - t_start
+            return _summary(out, [], done, samples, p, wall, t_first, history, paused=True)
         if out_of_time:
             print_fn(f"time limit of {config.time_limit_s:.0f} s reached after {done} iterations")
             break
     writer.close()
     done = int(np.asarray(state.iteration)[0, 0])
     results = _evaluate_and_export(trainer, state, members, out, config, done, print_fn)
-    wall = time.time() - t_start
+    summary = _summary(out, results, done, samples, p, time.time() - t_start, t_first, history)
+    atomic_write_json(out / "summary.json", summary.to_json())
+    plot_population(history, names, out / "learning_curves.png")
+    return summary
+
+
+def record_epochs(iterations: int, samples: int) -> float:
+    return iterations * samples / PAPER_EPOCH_SAMPLES
+
+
+def _summary(out, results, done, samples, p, wall, t_first, history, paused=False):
     steady = [r["env_steps_per_s"] for r in history if "env_steps_per_s" in r]
-    summary = PopulationSummary(
+    return PopulationSummary(
         out_dir=str(out),
         members=results,
         iterations=done,
-        epochs=done * samples / PAPER_EPOCH_SAMPLES,
+        epochs=record_epochs(done, samples),
         env_steps=done * samples * p,
         wall_time_s=wall,
         first_iteration_s=t_first,
         env_steps_per_s=steady[-1] if steady else None,
         history=history,
+        paused=paused,
     )
-    atomic_write_json(out / "summary.json", summary.to_json())
-    _plot_population(history, names, out / "learning_curves.png")
-    return summary
 
 
-def _plot_population(history: list[dict], names: list[str], path: Path) -> None:
+def plot_population(history: list[dict], names: list[str], path: Path) -> None:
     """Training success over epochs: every member when they are few, else mean, min and max."""
     rows = [r for r in history if any(s is not None for s in r["train_success"])]
     epochs = [r["epochs"] for r in rows]
