@@ -131,8 +131,11 @@ class FeatureSpace(Protocol):
     def records(self, task_ids: Sequence[str]) -> dict:
         """{task id: TaskFeatures} (frozen pre-trained encoders; no srsa_samples)."""
 
-    def fit_predictor(self, matrix, train_ids: Sequence[str], seed: int) -> PredictorFit:
-        """F trained on the measured pairs among `train_ids` (sources and targets)."""
+    def fit_predictor(
+        self, matrix, train_ids: Sequence[str], seed: int, source_success: dict | None = None
+    ) -> PredictorFit:
+        """F trained on the measured pairs among `train_ids` (sources and targets); with
+        `source_success` ({id: own-task success}) F also reads each source's rate."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -517,7 +520,9 @@ class PipelineFeatures:
         self._check(task_ids)
         return {t: self._records[t] for t in task_ids}
 
-    def fit_predictor(self, matrix, train_ids: Sequence[str], seed: int) -> PredictorFit:
+    def fit_predictor(
+        self, matrix, train_ids: Sequence[str], seed: int, source_success: dict | None = None
+    ) -> PredictorFit:
         from srsa_jax.features import pipeline
         from srsa_jax.features.data import TaskSplit
         from srsa_jax.features.predictor import seed_params
@@ -533,7 +538,7 @@ class PipelineFeatures:
             test=tuple(t for t in self.task_ids if t not in train_set),
         )
         result = pipeline.train_transfer_predictor(
-            self._encoders, self._task_data, matrix, split, pcfg
+            self._encoders, self._task_data, matrix, split, pcfg, source_success=source_success
         )
         params = seed_params(result.params, 0)
         samples = pipeline.srsa_feature_samples(
@@ -545,4 +550,5 @@ class PipelineFeatures:
             table = self.records(task_ids)
             return {t: r.with_srsa_samples(samples[index[t]]) for t, r in table.items()}
 
-        return PredictorFit(TrainedPredictor(params["predictor"], pcfg.hidden), with_samples)
+        predictor = TrainedPredictor(params["predictor"], pcfg.hidden, source_success is not None)
+        return PredictorFit(predictor, with_samples)

@@ -7,7 +7,7 @@ methods (ties broken by the mean distance of the votes a source won, smaller fir
 """
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +19,7 @@ from srsa_jax.features.predictor import TrainedPredictor, predict_success
 from srsa_jax.features.record import TaskFeatures
 
 METHODS = ("srsa", "geometry", "forward", "behavior", "signature", "l1", "l2", "cosine")
+RANDOM = "random"  # evaluate_retrieval only: the expected success of a random library skill
 
 
 def _check(method: str, sources: Sequence[TaskFeatures], library: str | None) -> None:
@@ -79,6 +80,7 @@ def retrieve(
     *,
     predictor: TrainedPredictor | None = None,
     library: str | None = None,
+    source_success: Mapping[str, float] | None = None,
 ) -> list[tuple[str, float]]:
     """Ranks every source task for `target`, best first, as (source id, score).
 
@@ -88,6 +90,7 @@ def retrieve(
       target: the target task's record.
       predictor: F, needed by "srsa" (with `srsa_samples` on every record).
       library: the library's location, only for error messages.
+      source_success: {source id: own-task success}, read by an F trained with it (seed A.7).
     """
     _check(method, sources, library)
     ids = [s.task_id for s in sources]
@@ -102,11 +105,21 @@ def retrieve(
             )
         source_samples = np.stack([s.srsa_samples for s in sources], axis=1)  # (M, S, D)
         target_samples = target.srsa_samples[:, None]  # (M, 1, D)
+        rates = None
+        if predictor.source_success:
+            unknown = [i for i in ids if source_success is None or i not in source_success]
+            if unknown:
+                raise SrsaError(
+                    f"this F reads each source's own-task success; none given for {unknown[:5]}: "
+                    "pass source_success (e.g. the transfer matrix diagonal)"
+                )
+            rates = jnp.asarray([source_success[i] for i in ids], jnp.float32)
         scores = predict_success(
             predictor.params,
             jnp.asarray(source_samples),
             jnp.asarray(target_samples),
             predictor.hidden,
+            rates,
         )
         return _rank(ids, np.asarray(scores)[:, 0])
     if method in ("behavior", "signature"):
@@ -165,9 +178,11 @@ def evaluate_retrieval(
     features: dict[str, TaskFeatures],
     *,
     predictor: TrainedPredictor | None = None,
+    source_success: Mapping[str, float] | None = None,
 ) -> RetrievalEvaluation:
     """Retrieves a skill for every test target from the prior (train) tasks' sources and scores
-    it by the measured zero-shot success; test tasks are never candidate sources."""
+    it by the measured zero-shot success; test tasks are never candidate sources. Method
+    "random" scores the expected success of a uniformly random source (the column mean)."""
     test = set(split.test)
     candidates = [s for s in matrix.source_ids if s not in test and s in features]
     sources = [features[s] for s in candidates]
@@ -175,12 +190,23 @@ def evaluate_retrieval(
     for target in split.test:
         if target not in features:
             raise SrsaError(f"no features for test task {target}: encode it first")
-        ranking = retrieve(method, sources, features[target], predictor=predictor)
-        chosen = ranking[0][0]
         oracle, oracle_success = oracle_choice(matrix, target, candidates)
+        if method == RANDOM:
+            chosen = None
+            success = float(np.mean([matrix.entry(s, target) for s in candidates]))
+        else:
+            ranking = retrieve(
+                method,
+                sources,
+                features[target],
+                predictor=predictor,
+                source_success=source_success,
+            )
+            chosen = ranking[0][0]
+            success = matrix.entry(chosen, target)
         per_target[target] = {
             "retrieved": chosen,
-            "success": matrix.entry(chosen, target),
+            "success": success,
             "oracle": oracle,
             "oracle_success": oracle_success,
         }

@@ -370,9 +370,11 @@ def train_transfer_predictor(
     split,
     predictor_config: ConfigDict,
     on_chunk=None,
+    source_success: dict | None = None,
 ):
     """F trained on the measured pairs among the split's train tasks (sources that are test tasks
-    are left out, as are test targets), fine-tuning the encoders on `task_data`'s tasks."""
+    are left out, as are test targets), fine-tuning the encoders on `task_data`'s tasks;
+    `source_success` ({task id: own-task success}) makes it the SRSA + source success F."""
     from srsa_jax.features import predictor
 
     test = set(split.test)
@@ -380,4 +382,9 @@ def train_transfer_predictor(
     targets = [t for t in split.train if t in matrix.target_ids]
     pairs = predictor.make_pairs(matrix, task_data.task_ids, targets, sources=sources)
     feature_fn = training_feature_fn(task_data, encoders.config, predictor_config)
-    return predictor.train_predictor(pairs, feature_fn, encoders.encoder_params(), predictor_config)
+    rates = None
+    if source_success is not None:
+        rates = np.asarray([source_success.get(t, 0.0) for t in task_data.task_ids], np.float32)
+    return predictor.train_predictor(
+        pairs, feature_fn, encoders.encoder_params(), predictor_config, source_success=rates
+    )

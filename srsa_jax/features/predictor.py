@@ -49,10 +49,12 @@ def default_config() -> ConfigDict:
 
 @dataclasses.dataclass(frozen=True)
 class TrainedPredictor:
-    """F for retrieval: one seed's params and its hidden width."""
+    """F for retrieval: one seed's params, its hidden width, and whether it also reads each
+    source skill's success on its own task (seed A.7: that rate appended to the source feature)."""
 
     params: dict
     hidden: int = 128
+    source_success: bool = False
 
 
 class TransferPredictor(nn.Module):
@@ -131,8 +133,11 @@ def train_predictor(
     encoder_params: Any,
     config: ConfigDict,
     on_chunk=None,
+    source_success: np.ndarray | None = None,
 ) -> PredictorResult:
-    """Trains F (and fine-tunes the encoders behind `feature_fn`) on the measured pairs."""
+    """Trains F (and fine-tunes the encoders behind `feature_fn`) on the measured pairs;
+    `source_success` (K,), one rate per task of `pairs.task_ids`, is appended to every source
+    feature when given (the SRSA + source success rate variant)."""
     measured = pairs.weight > 0
     if not measured.any():
         raise SrsaError("the transfer matrix has no measured pairs among the training tasks")
@@ -141,6 +146,17 @@ def train_predictor(
     success = jnp.asarray(pairs.success[measured])
     num_pairs = int(source.shape[0])
     model = TransferPredictor(config.hidden)
+    rates = None if source_success is None else jnp.asarray(source_success, jnp.float32)
+    if rates is not None and rates.shape != (len(pairs.task_ids),):
+        raise SrsaError(
+            f"source_success has shape {rates.shape}, not one rate per task "
+            f"({len(pairs.task_ids)}): pass the own-task success of every task"
+        )
+
+    def source_inputs(features, index):
+        if rates is None:
+            return features[index]
+        return jnp.concatenate([features[index], rates[index][:, None]], axis=-1)
 
     def labels(path, _):
         return "encoders" if path[0].key == "encoders" else "predictor"
@@ -159,13 +175,16 @@ def train_predictor(
         feature_key, batch_key = jax.random.split(key)
         features = feature_fn(params["encoders"], feature_key)  # (K, D)
         batch = jax.random.randint(batch_key, (config.batch_size,), 0, num_pairs)
-        logits = model.apply(params["predictor"], features[source[batch]], features[target[batch]])
+        logits = model.apply(
+            params["predictor"], source_inputs(features, source[batch]), features[target[batch]]
+        )
         return transfer_loss(logits, success[batch], jnp.ones_like(logits))
 
     def init(seed_key):
         init_key, train_key = jax.random.split(seed_key)
         dim = feature_fn(encoder_params, init_key).shape[-1]
-        f_params = model.init(init_key, jnp.zeros((dim,)), jnp.zeros((dim,)))
+        extra = 0 if rates is None else 1
+        f_params = model.init(init_key, jnp.zeros((dim + extra,)), jnp.zeros((dim,)))
         params = {"predictor": f_params, "encoders": encoder_params}
         return training.init_train_state(params, optimizer, train_key)
 
@@ -189,7 +208,11 @@ def seed_params(params: dict, seed_index: int) -> dict:
 
 
 def predict_success(
-    predictor_params, source_samples: jax.Array, target_samples: jax.Array, hidden: int = 128
+    predictor_params,
+    source_samples: jax.Array,
+    target_samples: jax.Array,
+    hidden: int = 128,
+    source_success: jax.Array | None = None,
 ) -> jax.Array:
     """Predicted success averaged over every pair of sampled features.
 
@@ -197,10 +220,17 @@ def predict_success(
       predictor_params: F params (one seed).
       source_samples: (Ms, S, D) sampled features of S source tasks.
       target_samples: (Mt, T, D) sampled features of T target tasks.
+      source_success: (S,) own-task success of the sources, for an F trained with them.
     Returns:
       (S, T) mean over Ms x Mt of sigmoid(F(z_src, z_trg)).
     """
     model = TransferPredictor(hidden)
+    if source_success is not None:
+        rates = jnp.broadcast_to(
+            jnp.asarray(source_success, jnp.float32)[None, :, None],
+            (*source_samples.shape[:2], 1),
+        )
+        source_samples = jnp.concatenate([source_samples, rates], axis=-1)
 
     def pair(src, trg):  # (S, D), (T, D) -> (S, T)
         return jax.nn.sigmoid(model.apply(predictor_params, src[:, None], trg[None, :]))
