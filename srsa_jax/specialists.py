@@ -36,6 +36,7 @@ class PopulationBuildReport:
     eval_episodes: int
     wall_time_s: float
     populations: list[dict]
+    unfinished: list[str] = dataclasses.field(default_factory=list)  # kept to resume
 
 
 def population_key(task_ids: Sequence[str], seed: int) -> str:
@@ -52,11 +53,14 @@ def build_library_population(
     seed: int = 0,
     task_set: str | None = None,
     env_config: dict | None = None,
+    add_unfinished: bool = True,
     print_fn=print,
 ) -> PopulationBuildReport:
     """Trains and adds a specialist for every task of `task_ids` not yet in `library`.
 
     env: one env over exactly `task_ids` in that order (member of task i runs env task i).
+    add_unfinished: off, a population stopped by config.time_limit_s adds nothing and keeps its
+    work folder, so the next call resumes it (and the report lists its tasks as unfinished).
     """
     library.path.mkdir(parents=True, exist_ok=True)
     library.cleanup()
@@ -65,7 +69,7 @@ def build_library_population(
     todo = [(i, t) for i, t in enumerate(task_ids) if t not in present]
     size = max(1, members or len(todo) or 1)
     chunks = [todo[k : k + size] for k in range(0, len(todo), size)]
-    added, success, records = [], {}, []
+    added, success, records, unfinished = [], {}, [], []
     started = time.monotonic()
     trainer = None
     for number, chunk in enumerate(chunks, 1):
@@ -86,6 +90,14 @@ def build_library_population(
             print_fn=lambda line: print_fn(f"  {line}"),
             trainer=trainer,
         )
+        wanted = -(-int(config.total_env_steps) // trainer.layout.env_steps_per_iteration)
+        if not add_unfinished and summary.iterations < wanted:
+            print_fn(
+                f"[population {number}/{len(chunks)}] stopped at iteration {summary.iterations} "
+                f"of {wanted}; rerun to resume it from {work}"
+            )
+            unfinished = [t for _, t in todo if t not in added]
+            break
         for result in summary.members:
             task_id = result["task_id"]
             evaluation = result["eval"] or {}
@@ -140,6 +152,7 @@ def build_library_population(
         eval_episodes=int(config.eval.episodes),
         wall_time_s=time.monotonic() - started,
         populations=records,
+        unfinished=unfinished,
     )
 
 
@@ -156,6 +169,7 @@ def build_task_set(
     members: int | None = None,
     seed: int = 0,
     task_set: str | None = None,
+    add_unfinished: bool = True,
     print_fn=print,
 ) -> PopulationBuildReport:
     """build_library_population over the insertion env of `task_ids`, the learner config from a
@@ -181,5 +195,6 @@ def build_task_set(
         seed=seed,
         task_set=task_set,
         env_config=env_config.to_dict(),
+        add_unfinished=add_unfinished,
         print_fn=print_fn,
     )
