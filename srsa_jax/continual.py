@@ -2,7 +2,8 @@
 
 Start from a library of `initial` skills (specialists trained from scratch, as the AutoMate
 library is), then take the remaining tasks in batches of `batch`. For every task of a batch:
-retrieve a skill from the library, fine-tune it (srsa_jax.adapt), and add the result. Retrieval
+retrieve a skill from the library, fine-tune it, and add the result; the tasks of a batch train
+side by side as one population (srsa_jax.adapt_grid: one compile, one program). Retrieval
 uses geometry features alone while the library holds fewer than `geometry_until` (40) skills;
 from then on F is trained, at the start of each batch, on the library's own transfer matrix
 (every library skill zero-shot on every library task). Strategy "automate" is the baseline:
@@ -15,13 +16,13 @@ Work directory:
 
     <work>/state.json        config, task order, batches, per-task records, batches done
                              (rewritten atomically after every task)
-    <work>/runs/<task_id>/   each task's adaptation run (srsa_jax.adapt)
+    <work>/runs/b<k>/        batch k's population (srsa_jax.adapt_grid; b00: initial tasks)
     <work>/matrix/b<k>-*/    transfer-matrix pieces among library skills, measured incrementally
     <work>/library/          the growing skill library (unless another one is given)
 
 Resumable: a rerun with the same config and tasks skips finished batches and finished tasks
-(their records are kept, nothing is retrained), and an interrupted task continues from its
-learner checkpoint.
+(their records are kept, nothing is retrained), and an interrupted batch continues from its
+population checkpoint (a batch stopped by `time_limit_s` is recorded only once it finishes).
 """
 
 from __future__ import annotations
@@ -269,7 +270,7 @@ def run_continual(
     env_factory: Callable[[Sequence[str]], Any] | None = None,
     transfer_env_factory: Callable[[Sequence[str]], Any] | None = None,
     stop_after_batches: int | None = None,
-    trainer_for: Callable[[str, ConfigDict], Any] | None = None,
+    time_limit_s: float | None = None,
     print_fn=print,
 ) -> ContinualResult:
     """Algorithm 2 over `task_ids`; see the module docstring.
@@ -278,11 +279,13 @@ def run_continual(
       library: a SkillLibrary (default <work>/library); skills it already holds for initial tasks
         are used as they are.
       features: task features for geometry / srsa retrieval (needed by strategy srsa).
-      env_factory: task ids -> training env of one task (default: the insertion env).
+      env_factory: task ids -> the env over them (a batch's population and the library's
+        transfer matrix; default: the insertion env).
       transfer_env_factory: task ids -> multi-task env for the library's transfer matrix
         (default: env_factory).
       stop_after_batches: return after this many batches are done (the rest resumes later).
-      trainer_for: (task id, adapt config) -> a learner Trainer to reuse, or None.
+      time_limit_s: training seconds a population may take in this call; an unfinished batch
+        is saved and this call returns (the next one resumes it).
     """
     from srsa_jax.library import SkillLibrary
 
@@ -321,29 +324,53 @@ def run_continual(
     def save():
         atomic_write_json(state_path, state)
 
-    def run_one(task_id: str, cfg: ConfigDict, batch: int, retriever, sources):
-        trainer = trainer_for(task_id, cfg) if trainer_for is not None else None
-        result = adaptation.adapt(
-            task_id,
+    def run_batch(ids, cfg: ConfigDict, batch: int, retriever, sources) -> bool:
+        """Trains `ids` as one population; records and adds them once it finished."""
+        from srsa_jax.adapt_grid import Cell, adapt_grid
+
+        ids = [t for t in ids if t not in state["tasks"]]
+        if not ids:
+            return True
+        method = adaptation.retrieval_method(cfg)
+        retrieves = method != adaptation.NO_RETRIEVAL
+        grid_method = {
+            (True, True): "srsa",
+            (True, False): "srsa-nosil",
+            (False, True): "srsa-noretr",
+            (False, False): "automate",
+        }[(retrieves, bool(cfg.sil))]
+        cells = [Cell(t, int(cfg.seed), grid_method, str(cfg.reward_mode)) for t in ids]
+        lcfg = adaptation.learner_config(cfg)
+        if time_limit_s:
+            lcfg.time_limit_s = float(time_limit_s)
+        env = env_factory(ids)
+        env_ids = list(getattr(env, "task_ids", None) or ids)  # an env over more tasks is fine
+        results = adapt_grid(
             library,
-            cfg,
-            work / "runs" / task_id,
+            cells,
+            env,
+            lcfg,
+            work / "runs" / f"b{batch:02d}",
+            target_index={t: env_ids.index(t) for t in ids},
             retriever=retriever,
+            retrieval_method=method if retrieves else "srsa",
             source_ids=sources,
-            env_factory=env_factory,
-            trainer=trainer,
             print_fn=print_fn,
         )
-        _add_skill(library, result, config)
-        state["tasks"][task_id] = _task_record(result, batch, config, len(sources or ()))
-        trained_now.append(task_id)
+        if any(r.env_steps < lcfg.total_env_steps for r in results):
+            print_fn(f"batch {batch}: stopped at the time limit; rerun to resume it")
+            return False
+        for result in results:
+            _add_skill(library, result, config)
+            record = _task_record(result, batch, config, len(sources or ()))
+            state["tasks"][result.target_id] = record
+            trained_now.append(result.target_id)
         save()
+        return True
 
     present = set(library.task_ids())
     for task_id in plan.initial:
-        if task_id in state["tasks"]:
-            continue
-        if task_id in present:
+        if task_id in present and task_id not in state["tasks"]:
             state["tasks"][task_id] = {
                 "task_id": task_id,
                 "batch": 0,
@@ -351,9 +378,13 @@ def run_continual(
                 "epochs_to": {},
             }
             save()
-            continue
-        print_fn(f"initial library: training {task_id} from scratch")
-        run_one(task_id, initial_config(config), 0, None, None)
+    untrained = [t for t in plan.initial if t not in state["tasks"]]
+    if untrained:
+        print_fn(f"initial library: training {len(untrained)} tasks from scratch")
+        if not run_batch(untrained, initial_config(config), 0, None, None):
+            return ContinualResult(
+                str(work), plan, dict(state["tasks"]), int(state["batches_done"]), trained_now
+            )
 
     for number, batch in enumerate(plan.batches, 1):
         if number <= state["batches_done"]:
@@ -377,10 +408,8 @@ def run_continual(
                 )
                 fit = features.fit_predictor(matrix, sources, int(config.predictor_seed))
             retriever = adaptation.space_retriever(method, features, fit)
-        for task_id in batch:
-            if task_id in state["tasks"]:
-                continue
-            run_one(task_id, adapt_config_for(config, method), number, retriever, sources)
+        if not run_batch(batch, adapt_config_for(config, method), number, retriever, sources):
+            break
         state["batches_done"] = number
         save()
     return ContinualResult(

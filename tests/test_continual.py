@@ -74,7 +74,6 @@ def test_resumes_between_batches(tmp_path, test_artefacts):
             library=library,
             features=world.features(),
             env_factory=lambda ids: world.env(ids, "dense"),
-            trainer_for=world.trainer,
             print_fn=common.quiet,
             **kwargs,
         )
