@@ -12,8 +12,8 @@ from experiments import adaptation, common
 VARIANTS = ("SRSA", "SRSA-geom", "SRSA-noSIL", "SRSA-noRetr", "AutoMate")
 
 
-def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
-    art = common.artefacts(preset, cache, print_fn)
+def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
+    art = common.artefacts(preset, cache, print_fn, split=split)
     runs = adaptation.collect(art, VARIANTS, ("dense",), print_fn)
     by_variant = runs["dense"]
     metric = common.curve_metric([r for rs in by_variant.values() for r in rs])

@@ -12,6 +12,7 @@ import numpy as np
 from experiments import common
 from srsa_jax import adapt as adaptation
 
+GRID_METHODS = ("srsa", "srsa-nosil", "srsa-noretr", "automate")
 PAPER = {"dense": {"AutoMate": 69.4, "SRSA": 84.7}, "sparse": {"AutoMate": 30.1, "SRSA": 72.0}}
 VARIANTS = ("AutoMate", "SRSA")
 
@@ -25,6 +26,44 @@ def collect(art, variants, rewards, print_fn=print) -> dict:
                 runs.setdefault(reward, {}).setdefault(variant, []).extend(
                     common.run_variant(art, variant, reward, seed, print_fn=print_fn)
                 )
+    return runs
+
+
+def grid_runs(art, rewards=("dense", "sparse"), seeds=None, print_fn=print) -> dict:
+    """runs[reward][variant] from srsa_jax.adapt_grid: the test tasks of split 1 x seeds x
+    GRID_METHODS as one population a reward, resumable under <cache>/grid/<reward>; F of split 1
+    seed 0 retrieves for every seed. Unfinished at the time budget: common.Unfinished."""
+    from srsa_jax.adapt_grid import adapt_grid, grid_cells
+
+    world = art.world
+    split = art.split(0)
+    targets = list(split.test)
+    seeds = list(range(world.preset.seeds)) if seeds is None else list(seeds)
+    fit = world.fit(art.matrix, split.train, 0)
+    retriever = adaptation.space_retriever("srsa", world.features(), fit)
+    lcfg = adaptation.learner_config(world.adapt_config())
+    runs = {}
+    for reward in rewards:
+        left = common.seconds_left()
+        if left is not None:
+            lcfg.time_limit_s = max(30.0, left - 120.0)
+        results = adapt_grid(
+            art.library,
+            grid_cells(targets, seeds, GRID_METHODS, (reward,)),
+            world.env(targets, "dense"),
+            lcfg,
+            world.cache / "grid" / reward,
+            target_index={t: i for i, t in enumerate(targets)},
+            retriever=retriever,
+            source_ids=list(split.train),
+            print_fn=print_fn,
+        )
+        if any(r.env_steps < lcfg.total_env_steps for r in results):
+            raise common.Unfinished(f"adaptation grid ({reward}): saved; rerun to resume")
+        for r in results:
+            if r.source_id is not None:
+                r.zero_shot_success = art.matrix.entry(r.source_id, r.target_id)
+            runs.setdefault(reward, {}).setdefault(r.variant, []).append(r)
     return runs
 
 
@@ -59,16 +98,28 @@ def panels(runs: dict) -> dict:
     return out
 
 
-def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
-    art = common.artefacts(preset, cache, print_fn)
-    runs = collect(art, VARIANTS, ("dense", "sparse"), print_fn)
+def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
+    art = common.artefacts(preset, cache, print_fn, split=split)
+    grid = preset == "procedural"
+    if grid:
+        runs = grid_runs(art, print_fn=print_fn)
+    else:
+        runs = collect(art, VARIANTS, ("dense", "sparse"), print_fn)
     test_tasks = list(art.split(0).test)
     sections = [
         f"Success rate (%) at fixed epochs: mean (standard deviation over "
         f"{art.world.preset.seeds} seeds); test tasks of split 1; library = its "
-        f"{len(art.split(0).train)} prior tasks. Paper (1000 epochs, 5 seeds, average over 10 "
-        f"AutoMate test tasks): dense AutoMate 69.4 (12.7) vs SRSA 84.7 (3.4); sparse 30.1 "
-        f"(9.0) vs 72.0 (4.8). ![curves](adaptation.png)"
+        f"{len(art.split(0).train)} prior tasks"
+        + (
+            f"; every variant of a reward trained as one population for "
+            f"{art.world.preset.epochs} paper epochs (256 envs x 32 steps a member), SRSA "
+            "retrieving with F of split 1, seed 0"
+            if grid
+            else ""
+        )
+        + ". Paper (1000 epochs, 5 seeds, average over 10 "
+        "AutoMate test tasks): dense AutoMate 69.4 (12.7) vs SRSA 84.7 (3.4); sparse 30.1 "
+        "(9.0) vs 72.0 (4.8). ![curves](adaptation.png)"
     ]
     data = {}
     for reward in ("dense", "sparse"):

@@ -7,6 +7,9 @@ Presets:
          with the learner's cpu-smoke preset, a 4 x 4 transfer matrix of a few episodes, tiny
          feature encoders. Its numbers are NOT the paper's numbers: they only show the pipeline
          runs end to end (and CPU compiles of the MJX env dominate its wall time).
+  procedural  the 117 procedural tasks on a GPU, in stages (experiments.study): specialists as
+         one population at the paper's epoch, 100 episodes a transfer pair, 3 splits of 105/12
+         x 3 seeds, the adaptation grid and each continual batch as one population.
   test   the experiments' own logic in seconds: a point-mass world (tasks = action rotations,
          so zero-shot transfer falls with the angle between tasks), features computed from the
          task parameters, the real learner, library, transfer matrix, F and retrieval.
@@ -35,13 +38,49 @@ from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_write_json, atomic_write_text
 from srsa_jax.paths import writable_dir
 
-PRESETS = ("test", "smoke", "full")
+PRESETS = ("test", "smoke", "full", "procedural")
+PAPER_TEST_TASKS = (  # seed Tables 2 and 3
+    "01029", "01036", "01041", "01053", "01079", "01092", "01102", "01125", "01129", "01136",
+)  # fmt: skip
+PROCEDURAL_BANNER = (
+    "> **procedural preset:** the 117 procedural plug/socket tasks of this project, not the "
+    "paper's 100 AutoMate tasks; compare orderings and trends with the seed, not values."
+)
 SMOKE_BANNER = (
     "> **{preset} preset: these numbers are NOT paper numbers.** They come from a tiny CPU "
     "configuration that only shows the pipeline runs end to end (real training, transfer "
     "matrix, features, predictor and retrieval, all small). Run `--preset full` on a GPU for "
     "numbers comparable with the seed."
 )
+
+
+# ----------------------------------------------------------------------------- time budget
+
+
+class Unfinished(SrsaError):
+    """A stage stopped at its time budget; what it did is saved and a rerun resumes it."""
+
+
+_DEADLINE = [0.0]  # time.time() by which a budgeted stage stops; 0: no budget
+
+
+def set_budget(seconds: float | None) -> None:
+    import time
+
+    _DEADLINE[0] = time.time() + float(seconds) if seconds else 0.0
+
+
+def seconds_left() -> float | None:
+    """Seconds of the budget left (None without one)."""
+    import time
+
+    return None if not _DEADLINE[0] else _DEADLINE[0] - time.time()
+
+
+def check_time(what: str) -> None:
+    left = seconds_left()
+    if left is not None and left <= 0:
+        raise Unfinished(f"{what}: the time budget ran out; rerun the same command to resume")
 
 
 # ----------------------------------------------------------------------------- presets
@@ -53,32 +92,63 @@ def preset_config(preset: str) -> ConfigDict:
         raise SrsaError(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
     cfg = ConfigDict()
     cfg.preset = preset
-    cfg.world = {"test": "point_mass", "smoke": "insertion", "full": "insertion"}[preset]
-    cfg.tasks = {"test": "point_mass", "smoke": "smoke", "full": "automate"}[preset]
-    cfg.seeds = {"test": 2, "smoke": 2, "full": 5}[preset]
-    cfg.splits = {"test": 2, "smoke": 3, "full": 3}[preset]
-    cfg.split_seeds = {"test": 2, "smoke": 3, "full": 3}[preset]  # predictor seeds per split
-    cfg.test_fraction = {"test": 0.34, "smoke": 0.25, "full": 0.1}[preset]
+    cfg.world = {
+        "test": "point_mass",
+        "smoke": "insertion",
+        "full": "insertion",
+        "procedural": "insertion",
+    }[preset]
+    cfg.tasks = {
+        "test": "point_mass",
+        "smoke": "smoke",
+        "full": "automate",
+        "procedural": "procedural",
+    }[preset]
+    cfg.seeds = {"test": 2, "smoke": 2, "full": 5, "procedural": 5}[preset]
+    cfg.splits = {"test": 2, "smoke": 3, "full": 3, "procedural": 3}[preset]
+    cfg.split_seeds = {"test": 2, "smoke": 3, "full": 3, "procedural": 3}[
+        preset
+    ]  # predictor seeds per split
+    cfg.test_fraction = {"test": 0.34, "smoke": 0.25, "full": 0.1, "procedural": 12 / 117}[preset]
     # Learner preset and epochs for the library's specialists and for fine-tuning.
-    cfg.learner_preset = {"test": "cpu-smoke", "smoke": "cpu-smoke", "full": "gpu"}[preset]
-    cfg.specialist_epochs = {"test": 30, "smoke": 8, "full": 1500}[preset]
-    cfg.epochs = {"test": 12, "smoke": 8, "full": 1000}[preset]
-    cfg.report_epochs = {"test": (4, 12), "smoke": (4, 8), "full": (500, 1000)}[preset]
-    cfg.eval_interval = {"test": 4, "smoke": 4, "full": 50}[preset]
-    cfg.eval_episodes = {"test": 64, "smoke": 8, "full": 256}[preset]
-    cfg.transfer_episodes = {"test": 64, "smoke": 8, "full": 1000}[preset]
-    cfg.transfer_chunk = {"test": 4096, "smoke": 256, "full": 16384}[preset]
-    cfg.disassembly_trajectories = {"test": 0, "smoke": 8, "full": 100}[preset]
-    cfg.continual_seeds = {"test": 1, "smoke": 1, "full": 5}[preset]
-    cfg.continual_initial = {"test": 2, "smoke": 2, "full": 10}[preset]
-    cfg.continual_batch = {"test": 1, "smoke": 1, "full": 10}[preset]
-    cfg.geometry_until = {"test": 3, "smoke": 3, "full": 40}[preset]
-    cfg.library_sizes = {"test": (1, 2), "smoke": (1, 2, 3), "full": (10, 50, 90)}[preset]
+    cfg.learner_preset = {
+        "test": "cpu-smoke",
+        "smoke": "cpu-smoke",
+        "full": "gpu",
+        "procedural": "paper",
+    }[preset]
+    cfg.specialist_epochs = {"test": 30, "smoke": 8, "full": 1500, "procedural": 250}[preset]
+    cfg.epochs = {"test": 12, "smoke": 8, "full": 1000, "procedural": 100}[preset]
+    cfg.report_epochs = {
+        "test": (4, 12),
+        "smoke": (4, 8),
+        "full": (500, 1000),
+        "procedural": (50, 100),
+    }[preset]
+    cfg.eval_interval = {"test": 4, "smoke": 4, "full": 50, "procedural": 0}[preset]
+    cfg.eval_episodes = {"test": 64, "smoke": 8, "full": 256, "procedural": 128}[preset]
+    cfg.transfer_episodes = {"test": 64, "smoke": 8, "full": 1000, "procedural": 100}[preset]
+    cfg.transfer_chunk = {"test": 4096, "smoke": 256, "full": 16384, "procedural": 16384}[preset]
+    cfg.disassembly_trajectories = {"test": 0, "smoke": 8, "full": 100, "procedural": 100}[preset]
+    cfg.continual_seeds = {"test": 1, "smoke": 1, "full": 5, "procedural": 1}[preset]
+    cfg.continual_initial = {"test": 2, "smoke": 2, "full": 10, "procedural": 17}[preset]
+    cfg.continual_batch = {"test": 1, "smoke": 1, "full": 10, "procedural": 10}[preset]
+    cfg.geometry_until = {"test": 3, "smoke": 3, "full": 40, "procedural": 40}[preset]
+    cfg.library_sizes = {
+        "test": (1, 2),
+        "smoke": (1, 2, 3),
+        "full": (10, 50, 90),
+        "procedural": (10, 50, 90),
+    }[preset]
     cfg.ood_tasks = {
         "test": (),
         "smoke": (),
         "full": ("00004", "00015", "00016", "00028", "00030"),
+        "procedural": (),
     }[preset]
+    # Fixed test tasks of split 1 (--split); () keeps the random split.
+    cfg.test_tasks = ()
+    cfg.continual_orders = {"test": 1, "smoke": 1, "full": 2, "procedural": 2}[preset]
     # Learner overrides on top of the preset (the point-mass world's small networks).
     cfg.learner_overrides = {
         "test": (
@@ -97,6 +167,7 @@ def preset_config(preset: str) -> ConfigDict:
         ),
         "smoke": ("checkpoint.interval=0",),
         "full": (),
+        "procedural": (),
     }[preset]
     return cfg
 
@@ -198,7 +269,7 @@ class PointMassFeatures:
     def records(self, task_ids):
         return {t: self._records[t] for t in task_ids}
 
-    def fit_predictor(self, matrix, train_ids, seed):
+    def fit_predictor(self, matrix, train_ids, seed, source_success=None):
         import jax
         import jax.numpy as jnp
 
@@ -215,7 +286,12 @@ class PointMassFeatures:
         def feature_fn(encoder_params, key):
             return base * encoder_params["scale"] + 0.05 * jax.random.normal(key, base.shape)
 
-        result = predictor_module.train_predictor(pairs, feature_fn, {"scale": jnp.ones(())}, cfg)
+        rates = None
+        if source_success is not None:
+            rates = np.asarray([source_success.get(t, 0.0) for t in ids], np.float32)
+        result = predictor_module.train_predictor(
+            pairs, feature_fn, {"scale": jnp.ones(())}, cfg, source_success=rates
+        )
         params = predictor_module.seed_params(result.params, 0)
         keys = jax.random.split(jax.random.PRNGKey(seed + 1), 4)
         samples = np.stack([np.asarray(feature_fn(params["encoders"], k)) for k in keys], 1)
@@ -224,7 +300,7 @@ class PointMassFeatures:
             return {t: self._records[t].with_srsa_samples(samples[ids.index(t)]) for t in task_ids}
 
         return adaptation.PredictorFit(
-            TrainedPredictor(params["predictor"], cfg.hidden), with_samples
+            TrainedPredictor(params["predictor"], cfg.hidden, rates is not None), with_samples
         )
 
 
@@ -245,17 +321,30 @@ class World:
     _trainers: dict = dataclasses.field(default_factory=dict)
     _fits: dict = dataclasses.field(default_factory=dict)
 
-    def fit(self, matrix, train_ids: Sequence[str], seed: int) -> adaptation.PredictorFit:
-        """F on the measured pairs among `train_ids` of `matrix`, memoised per call arguments
-        (experiments share the artefact matrix; retraining the same F would only cost time)."""
-        key = (id(matrix), tuple(sorted(train_ids)), int(seed))
-        if key not in self._fits:
-            self._fits[key] = self.features().fit_predictor(matrix, list(train_ids), seed)
-        return self._fits[key]
+    def fit(
+        self, matrix, train_ids: Sequence[str], seed: int, source_success: bool = False
+    ) -> adaptation.PredictorFit:
+        """F on the measured pairs among `train_ids` of `matrix` (with the sources' own-task
+        success, the matrix diagonal, when `source_success`), memoised in memory and under
+        <cache>/fits (experiments and study stages share it; retraining it would only cost time)."""
+        from experiments import stored
+
+        rates = stored.own_success(matrix) if source_success else None
+        path = stored.fit_path(self.cache, matrix, train_ids, seed, source_success)
+        if path not in self._fits:
+            fit = stored.load_fit(path, self.features())
+            if fit is None:
+                fit = self.features().fit_predictor(matrix, list(train_ids), seed, rates)
+                stored.save_fit(path, fit, self.task_ids)
+                fit = stored.load_fit(path, self.features())
+            self._fits[path] = fit
+        return self._fits[path]
 
     def features(self) -> adaptation.FeatureSpace:
         if self._features is None:
-            self._features = self.features_factory()
+            from experiments import stored
+
+            self._features = stored.RecordCache(self.features_factory, self.cache / "records")
         return self._features
 
     def env(self, task_ids: Sequence[str], reward_mode: str = "dense"):
@@ -317,17 +406,21 @@ def enable_compile_cache(cache: Path) -> None:
         pass
 
 
-def make_world(preset: str, cache: Path | None = None, automate_dir=None) -> World:
+def make_world(
+    preset: str, cache: Path | None = None, automate_dir=None, split: str | None = None
+) -> World:
     cfg = preset_config(preset)
     cache = Path(cache) if cache is not None else default_cache(preset)
     cache.mkdir(parents=True, exist_ok=True)
     if cfg.world == "point_mass":
         ids = list(point_mass_angles())
+        cfg.test_tasks = fixed_test_tasks(split, ids, preset)
         return World(cfg, ids, point_mass_env, lambda: PointMassFeatures(ids), cache)
     enable_compile_cache(cache)
     from srsa_jax.tasks import task_set
 
     ids = task_set(cfg.tasks, automate_dir)
+    cfg.test_tasks = fixed_test_tasks(split, ids, preset)
 
     def env_factory(task_ids, reward_mode):
         from envs import make_env
@@ -348,6 +441,25 @@ def make_world(preset: str, cache: Path | None = None, automate_dir=None) -> Wor
     return World(cfg, ids, env_factory, features_factory, cache)
 
 
+def fixed_test_tasks(split: str | None, ids: Sequence[str], preset: str) -> tuple[str, ...]:
+    """The test tasks --split names: 'paper' (the seed's ten, full preset) or 'ID,ID,...'."""
+    if not split:
+        return ()
+    if split == "paper":
+        if preset != "full":
+            raise SrsaError("--split paper names AutoMate tasks: use it with --preset full")
+        chosen = PAPER_TEST_TASKS
+    else:
+        chosen = tuple(t.strip() for t in split.split(",") if t.strip())
+    unknown = [t for t in chosen if t not in ids]
+    if unknown or len(chosen) >= len(ids) or not chosen:
+        raise SrsaError(
+            f"--split {split!r}: {unknown[:5] or 'no prior task left'}; name test tasks of the "
+            f"preset's {len(ids)} (comma-separated), or 'paper' with --preset full"
+        )
+    return tuple(sorted(chosen))
+
+
 def _reward_config(reward_mode: str) -> ConfigDict:
     cfg = adaptation.default_config()
     cfg.reward_mode = reward_mode
@@ -359,6 +471,9 @@ def features_config(preset: str) -> ConfigDict:
 
     cfg = pipeline.default_config()
     if preset == "full":
+        return cfg
+    if preset == "procedural":  # the geometry epochs cut so the stage fits one GPU call
+        cfg.geometry.epochs = 2000
         return cfg
     cfg.geometry.update(
         num_points=128,
@@ -390,7 +505,7 @@ def predictor_config(preset: str) -> ConfigDict:
     from srsa_jax.features import predictor
 
     cfg = predictor.default_config()
-    if preset != "full":
+    if preset not in ("full", "procedural"):
         cfg.update(
             epochs=20, num_points=128, segments_per_sample=2, batch_size=16, steps_per_log=10
         )
@@ -416,6 +531,10 @@ def specialist_library(world: World, print_fn=print):
 
     library = SkillLibrary(world.cache / "library")
     present = set(library.task_ids())
+    if world.preset.preset == "procedural":
+        # Built by the study's library stage; a later machine may hold only the skills its
+        # stage reads (the retrieved ones, the continual initial ones).
+        return library
     for task_id in world.task_ids:
         if task_id in present:
             continue
@@ -464,15 +583,27 @@ class Artefacts:
     matrix: Any  # srsa_jax.features.data.TransferMatrix
 
     def split(self, index: int):
-        from srsa_jax.features.data import split_tasks
+        """Split `index`: random (seed = index), but split 0 is --split's test tasks if given."""
+        from srsa_jax.features.data import TaskSplit, split_tasks
 
+        fixed = tuple(self.world.preset.test_tasks)
+        if index == 0 and fixed:
+            train = tuple(t for t in sorted(self.world.task_ids) if t not in fixed)
+            return TaskSplit(train=train, test=fixed)
         return split_tasks(self.world.task_ids, self.world.preset.test_fraction, seed=index)
 
 
-def artefacts(preset: str, cache: Path | None = None, print_fn=print) -> Artefacts:
-    world = make_world(preset, cache)
+def artefacts(
+    preset: str, cache: Path | None = None, print_fn=print, split: str | None = None
+) -> Artefacts:
+    world = make_world(preset, cache, split=split)
     library = specialist_library(world, print_fn)
-    matrix = transfer_matrix(world, library, print_fn)
+    if preset == "procedural":
+        from experiments import stored
+
+        matrix = stored.load_matrix(world.cache)
+    else:
+        matrix = transfer_matrix(world, library, print_fn)
     return Artefacts(world, library, matrix)
 
 
@@ -507,15 +638,24 @@ def write_report(
 ) -> Path:
     """results/<name>.md (banner for non-full presets) and results/<name>.json (raw numbers)."""
     out.mkdir(parents=True, exist_ok=True)
+    from srsa_jax.provenance import stamp
+
+    provenance = stamp()
     parts = [f"# {title}", ""]
-    if preset != "full":
+    if preset == "procedural":
+        parts += [PROCEDURAL_BANNER, ""]
+    elif preset != "full":
         parts += [SMOKE_BANNER.format(preset=preset), ""]
-    parts += [f"Preset: `{preset}`. Command: `python -m experiments.{name} --preset {preset}`.", ""]
+    parts += [
+        f"Preset: `{preset}`. Command: `python -m experiments.{name} --preset {preset}`. "
+        f"Card {provenance['card']}, commit {provenance['commit']}, {provenance['date']}.",
+        "",
+    ]
     for section in sections:
         parts += [section, ""]
     path = out / f"{name}.md"
     atomic_write_text(path, "\n".join(parts))
-    atomic_write_json(out / f"{name}.json", {"preset": preset, **data})
+    atomic_write_json(out / f"{name}.json", {"preset": preset, **provenance, **data})
     return path
 
 
@@ -547,6 +687,12 @@ def parse_args(name: str, description: str, argv=None) -> argparse.Namespace:
         default=None,
         help="shared artefacts (default $SRSA_CACHE/experiments/<preset>)",
     )
+    parser.add_argument(
+        "--split",
+        default=None,
+        help="fixed test tasks of split 1: comma-separated ids, or 'paper' (the seed's ten "
+        "AutoMate test tasks, --preset full); default a random split",
+    )
     return parser.parse_args(argv)
 
 
@@ -555,7 +701,7 @@ def run_main(fn, name: str, description: str, argv=None) -> int:
     writable_dir(args.out, "--out")
     if args.cache is not None:
         writable_dir(args.cache, "--cache")
-    path = fn(args.preset, args.out, cache=args.cache)
+    path = fn(args.preset, args.out, cache=args.cache, split=args.split)
     print(f"wrote {path}")
     return 0
 

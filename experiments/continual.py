@@ -17,8 +17,9 @@ from srsa_jax.library import SkillLibrary
 STRATEGIES = {"SRSA": "srsa", "AutoMate": "automate"}
 
 
-def continual_config(art, strategy: str, seed: int) -> ConfigDict:
+def continual_config(art, strategy: str, seed: int, order: int = 0) -> ConfigDict:
     cfg = continual.default_config()
+    cfg.order_seed = order
     preset = art.world.preset
     cfg.initial, cfg.batch = int(preset.continual_initial), int(preset.continual_batch)
     cfg.geometry_until = int(preset.geometry_until)
@@ -43,29 +44,40 @@ def seeded_library(art, work: Path, initial) -> SkillLibrary:
     return library
 
 
-def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
-    art = common.artefacts(preset, cache, print_fn)
+def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
+    art = common.artefacts(preset, cache, print_fn, split=split)
     world = art.world
     levels = continual.default_config().thresholds
     results = {}
-    for name, strategy in STRATEGIES.items():
-        for seed in range(world.preset.continual_seeds):
-            cfg = continual_config(art, strategy, seed)
-            work = world.cache / "continual" / f"{strategy}-s{seed}"
-            plan = continual.plan_batches(world.task_ids, cfg)
-            library = seeded_library(art, work, plan.initial)
-            results.setdefault(name, []).append(
-                continual.run_continual(
+    # The insertion env over every task serves each batch's population: one program, whose
+    # compile the persistent cache keeps for the next batch.
+    if world.preset.world == "insertion":
+        env_factory = lambda ids: world.env(world.task_ids, "dense")  # noqa: E731
+    else:
+        env_factory = lambda ids: world.env(ids, "dense")  # noqa: E731
+    for order in range(int(world.preset.continual_orders)):
+        for name, strategy in STRATEGIES.items():
+            for seed in range(world.preset.continual_seeds):
+                cfg = continual_config(art, strategy, seed, order)
+                suffix = f"-o{order}" if order else ""
+                work = world.cache / "continual" / f"{strategy}-s{seed}{suffix}"
+                plan = continual.plan_batches(world.task_ids, cfg)
+                library = seeded_library(art, work, plan.initial)
+                left = common.seconds_left()
+                result = continual.run_continual(
                     world.task_ids,
                     work,
                     cfg,
                     library=library,
                     features=world.features(),
-                    env_factory=lambda ids: world.env(ids, "dense"),
-                    trainer_for=world.trainer,
+                    env_factory=env_factory,
+                    transfer_env_factory=lambda ids: world.env(ids, "dense"),
+                    time_limit_s=None if left is None else max(30.0, left - 240.0),
                     print_fn=print_fn,
                 )
-            )
+                if result.batches_done < len(result.plan.batches):
+                    raise common.Unfinished(f"continual {name}, order {order}: saved; rerun")
+                results.setdefault(name, []).append(result)
     batches = len(next(iter(results.values()))[0].plan.batches)
     header = ["batch", *[f"{n} to {lv:g}" for lv in levels for n in STRATEGIES]]
     rows = []
@@ -113,7 +125,9 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
         f"Epochs to reach each success level: mean (standard deviation over tasks and "
         f"{world.preset.continual_seeds} seeds); a task that never reached a level counts as "
         f"its epoch budget ({world.preset.epochs}). Initial library of "
-        f"{world.preset.continual_initial}, batches of {world.preset.continual_batch}; "
+        f"{world.preset.continual_initial}, batches of {world.preset.continual_batch} (each "
+        f"batch one population), {world.preset.continual_orders} task order(s); epochs are "
+        "paper epochs (256 envs x 32 steps a member); "
         "geometry retrieval while the library holds "
         f"fewer than {world.preset.geometry_until} skills, then F on the library's own transfer "
         "matrix. Paper (Fig. 13, 90 tasks, 5 runs): SRSA needs markedly fewer epochs than "

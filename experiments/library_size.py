@@ -20,8 +20,8 @@ PAPER = {  # seed A.8, transfer success (%) of the retrieved skill
 }
 
 
-def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
-    art = common.artefacts(preset, cache, print_fn)
+def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
+    art = common.artefacts(preset, cache, print_fn, split=split)
     cfg = art.world.preset
     features = art.world.features()
     targets = [t for t in cfg.ood_tasks if t in art.world.task_ids] or list(art.split(0).test)

@@ -1,6 +1,7 @@
-"""Skill retrieval (seed Fig. 4, 11, 12, A.10): mean zero-shot transfer success of the skill each
-method retrieves for the test tasks of random 90/10 splits, over predictor seeds, next to the
-best possible choice (oracle).
+"""Skill retrieval (seed Fig. 4, 11, 12, A.7, A.10): mean zero-shot transfer success of the skill
+each method retrieves for the test tasks of random 90/10 splits, over predictor seeds: SRSA, SRSA
++ source success rate (F also reads each source skill's own-task success, A.7), every baseline of
+srsa_jax.retrieval, a random library skill (its expected success) and the best choice (oracle).
 
     python -m experiments.retrieval --preset smoke|full [--out results/]
 """
@@ -9,31 +10,64 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import common
+from experiments import common, stored
 from srsa_jax import retrieval
 
+SRSA_SUCCESS = "srsa+success"
+ROWS = ("srsa", SRSA_SUCCESS, *retrieval.METHODS[1:], retrieval.RANDOM, "oracle")
 PAPER = {  # seed A.7 / A.10: test task sets 1-3
     "srsa": (62.7, 53.7, 44.9),
+    SRSA_SUCCESS: (66.7, 53.7, 43.7),
     "l2": (51.6, 47.1, 35.3),
     "l1": (50.8, 49.0, 35.0),
     "cosine": (52.6, 46.5, 36.1),
 }
 
 
-def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
-    art = common.artefacts(preset, cache, print_fn)
+def fit_all(art, print_fn=print) -> int:
+    """Trains (or finds under the cache) both Fs of every split and seed; returns how many."""
+    count = 0
+    for split_index in range(art.world.preset.splits):
+        split = art.split(split_index)
+        for seed in range(art.world.preset.split_seeds):
+            for with_success in (False, True):
+                print_fn(f"F: split {split_index + 1}, seed {seed}, source success {with_success}")
+                art.world.fit(art.matrix, split.train, seed, source_success=with_success)
+                count += 1
+    return count
+
+
+def evaluate(art, split_index: int, seed: int) -> dict:
+    """{row: RetrievalEvaluation} of every method on one split and predictor seed."""
+    split = art.split(split_index)
+    fit = art.world.fit(art.matrix, split.train, seed)
+    records = fit.with_samples(art.world.task_ids)
+    out = {}
+    for method in (*retrieval.METHODS, retrieval.RANDOM):
+        out[method] = retrieval.evaluate_retrieval(
+            method, art.matrix, split, records, predictor=fit.predictor
+        )
+    with_success = art.world.fit(art.matrix, split.train, seed, source_success=True)
+    out[SRSA_SUCCESS] = retrieval.evaluate_retrieval(
+        "srsa",
+        art.matrix,
+        split,
+        with_success.with_samples(art.world.task_ids),
+        predictor=with_success.predictor,
+        source_success=stored.own_success(art.matrix),
+    )
+    return out
+
+
+def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
+    art = common.artefacts(preset, cache, print_fn, split=split)
     cfg = art.world.preset
-    scores = {m: {} for m in (*retrieval.METHODS, "oracle")}  # method -> split -> [per seed]
+    scores = {m: {} for m in ROWS}  # method -> split -> [per seed]
     picks = {}
     for split_index in range(cfg.splits):
-        split = art.split(split_index)
         for seed in range(cfg.split_seeds):
-            fit = art.world.fit(art.matrix, split.train, seed)
-            records = fit.with_samples(art.world.task_ids)
-            for method in retrieval.METHODS:
-                evaluation = retrieval.evaluate_retrieval(
-                    method, art.matrix, split, records, predictor=fit.predictor
-                )
+            evaluations = evaluate(art, split_index, seed)
+            for method, evaluation in evaluations.items():
                 scores[method].setdefault(split_index, []).append(evaluation.mean_success)
                 picks[f"split{split_index}/seed{seed}/{method}"] = evaluation.per_target
             scores["oracle"].setdefault(split_index, []).append(evaluation.mean_oracle)
@@ -77,6 +111,8 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
         f"{len(art.split(0).test)} test tasks; {len(art.world.task_ids)} tasks, random splits "
         f"with test fraction {cfg.test_fraction}. Feature encoders are trained once per preset, "
         "so methods other than srsa (whose F is retrained per seed) show no spread over seeds. "
+        "srsa+success: F also reads each source skill's own-task success (the matrix "
+        "diagonal). random: the expected success of a uniformly drawn prior skill. "
         f"Transfer matrix: {cfg.transfer_episodes} episodes a pair. ![plot](retrieval.png)"
     )
     return common.write_report(
