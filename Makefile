@@ -20,6 +20,9 @@ EPISODES ?= 100
 EPOCHS ?= 1000
 MEMBERS ?=
 EXPERIMENT_PRESET ?= smoke
+STAGE ?=
+WORK ?= runs/study-$(PRESET)
+STUDY_STAGES := library matrix features fits retrieval adaptation continual library_size
 BUDGET ?= 540
 PER_TASK ?=
 NAN_TASKS ?= all
@@ -30,7 +33,7 @@ TEST_WORKERS ?= 2
 EXTRAS ?= dev
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
-	features experiments bench-env bench-train bench-population bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
+	features experiments study bench-env bench-train bench-population bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
 	pair-count diagnose
 
 install:  ## create .venv and install the package with its test tools (CPU jax) [EXTRAS=dev,cluster for Ray]
@@ -80,6 +83,11 @@ features:
 experiments:  ## every paper experiment at EXPERIMENT_PRESET=test|smoke|full
 	for e in retrieval adaptation ablations continual library_size; do \
 		$(BIN)/python -m experiments.$$e --preset $(EXPERIMENT_PRESET) --out results/ || exit 1; done
+
+study:  ## make study PRESET=procedural [STAGE=one of $(STUDY_STAGES)] [WORK= MINUTES=]: the staged SRSA study (exit 3: budget ran out, rerun)
+	@for s in $(or $(STAGE),$(STUDY_STAGES)); do \
+		$(BIN)/python -m experiments.study --preset $(PRESET) --stage $$s --work $(WORK) \
+			$(if $(MINUTES),--minutes $(MINUTES)) || exit $$?; done
 
 bench-env:
 	$(BIN)/python -m srsa_jax.tools.env_bench

@@ -105,3 +105,122 @@ def test_smoke_preset_on_the_insertion_env(tmp_path):
     """The real insertion env, procedural smoke tasks (CPU: tens of minutes, compiles)."""
     retrieval.run("smoke", tmp_path / "results", cache=tmp_path / "cache")
     _report(tmp_path / "results", "retrieval")
+
+
+def _known_answer_world(n: int = 30, seed: int = 0):
+    """Tasks on a circle: a skill transfers by the angle between tasks, while each feature
+    vector is dominated by a nuisance unrelated to transfer (as mesh scale can be)."""
+    from srsa_jax.features.data import TransferMatrix
+    from srsa_jax.features.record import TaskFeatures
+
+    rng = np.random.default_rng(seed)
+    theta = rng.uniform(0, 2 * np.pi, n)
+    gap = np.abs(np.angle(np.exp(1j * (theta[:, None] - theta[None, :]))))
+    success = np.exp(-((gap / 0.6) ** 2)).astype(np.float32)
+    ids = [f"t{k:02d}" for k in range(n)]
+    matrix = TransferMatrix(success, np.full((n, n), 100, np.float32), tuple(ids), tuple(ids))
+    signal = np.stack([np.cos(theta), np.sin(theta)], 1) @ rng.normal(size=(2, 160))
+    vectors = (signal + 4.0 * rng.normal(size=(n, 4)) @ rng.normal(size=(4, 160))).astype(
+        np.float32
+    )
+    records = {
+        t: TaskFeatures(t, v[:96], v[96:128], v[128:], v[None, :16], v[None, :8])
+        for t, v in zip(ids, vectors, strict=True)
+    }
+    return ids, matrix, vectors, records
+
+
+def _fit_known_answer(ids, matrix, vectors, records, train):
+    import jax
+    import jax.numpy as jnp
+
+    from srsa_jax.features import predictor
+    from srsa_jax.retrieval import TrainedPredictor
+
+    pairs = predictor.make_pairs(matrix, ids, list(train), sources=list(train))
+    cfg = predictor.default_config()
+    cfg.update(epochs=300, batch_size=128, steps_per_log=100, learning_rate=3e-3)
+    base = jnp.asarray(vectors / vectors.std())
+
+    def feature_fn(params, key):
+        return base * params["scale"] + 0.02 * jax.random.normal(key, base.shape)
+
+    result = predictor.train_predictor(pairs, feature_fn, {"scale": jnp.ones(())}, cfg)
+    params = predictor.seed_params(result.params, 0)
+    samples = np.asarray(base)[:, None] * float(params["encoders"]["scale"])
+    with_samples = {t: r.with_srsa_samples(samples[k]) for k, (t, r) in enumerate(records.items())}
+    return TrainedPredictor(params["predictor"], cfg.hidden), with_samples
+
+
+def test_srsa_retrieval_beats_random_and_l2_on_a_known_answer():
+    """F learns that transfer follows the angle and not the nuisance that L2 distance follows."""
+    from srsa_jax import retrieval
+    from srsa_jax.features.data import split_tasks
+
+    ids, matrix, vectors, records = _known_answer_world()
+    means = {"srsa": [], "l2": [], "random": [], "oracle": []}
+    for seed in range(3):
+        split = split_tasks(ids, 0.2, seed)
+        predictor, with_samples = _fit_known_answer(ids, matrix, vectors, records, split.train)
+        for method in ("srsa", "l2", retrieval.RANDOM):
+            evaluation = retrieval.evaluate_retrieval(
+                method, matrix, split, with_samples, predictor=predictor
+            )
+            means[method].append(evaluation.mean_success)
+        means["oracle"].append(evaluation.mean_oracle)
+    srsa, l2, rand, oracle = (float(np.mean(means[k])) for k in ("srsa", "l2", "random", "oracle"))
+    assert srsa > rand + 0.2, means
+    assert srsa > l2 + 0.15, means
+    assert srsa > 0.6 * oracle, means
+
+
+def test_srsa_adaptation_beats_scratch_at_equal_epochs(shared):
+    """The adaptation grid (one population) on the 0-degree point mass, sparse reward: the
+    retrieved 20-degree skill fine-tuned with SIL is ahead of PPO from scratch at every epoch."""
+    _, _, art = shared
+    fixed = art.world.preset.test_tasks
+    art.world.preset.test_tasks = ("pm-rot000",)
+    try:
+        runs = adaptation.grid_runs(art, rewards=("sparse",), seeds=(0,), print_fn=common.quiet)
+    finally:
+        art.world.preset.test_tasks = fixed
+    by_variant = runs["sparse"]
+    assert set(by_variant) == {"SRSA", "SRSA-noSIL", "SRSA-noRetr", "AutoMate"}
+    (srsa,), (scratch,) = by_variant["SRSA"], by_variant["AutoMate"]
+    assert srsa.source_id == "pm-rot020" and scratch.source_id is None
+    assert srsa.zero_shot_success >= 0.5
+    srsa_curve, scratch_curve = (
+        dict(zip(*common.adaptation.success_series(r.curve), strict=True)) for r in (srsa, scratch)
+    )
+    assert srsa_curve.keys() == scratch_curve.keys() and len(srsa_curve) >= 4
+    late = sorted(srsa_curve)[len(srsa_curve) // 2 :]
+    assert np.mean([srsa_curve[e] for e in late]) > np.mean([scratch_curve[e] for e in late]) + 0.3
+
+
+def test_study_stages_skip_when_done_and_splits_are_checked(shared, tmp_path):
+    from experiments import study
+    from srsa_jax.errors import SrsaError
+
+    cache, _, _ = shared
+    out = tmp_path / "results"
+    record = study.run_stage("retrieval", "test", cache, out, minutes=5, print_fn=common.quiet)
+    assert record["stage"] == "retrieval" and record["commit"]
+    data = json.loads((out / "retrieval.json").read_text())
+    assert {"card", "commit", "date"} <= set(data) and data["preset"] == "test"
+    assert {"srsa+success", "random", "oracle"} <= set(data["scores"])
+    assert study.run_stage("retrieval", "test", cache, out, print_fn=common.quiet) == {
+        "skipped": True
+    }
+    common.set_budget(-1)
+    try:
+        with pytest.raises(common.Unfinished, match="rerun"):
+            common.check_time("fits")
+    finally:
+        common.set_budget(None)
+    assert common.fixed_test_tasks("pm-rot070", ["pm-rot000", "pm-rot070"], "test") == (
+        "pm-rot070",
+    )
+    with pytest.raises(SrsaError, match="--split 'nope'"):
+        common.fixed_test_tasks("nope", ["pm-rot000", "pm-rot070"], "test")
+    with pytest.raises(SrsaError, match="--preset full"):
+        common.fixed_test_tasks("paper", ["pm-rot000"], "test")

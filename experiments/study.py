@@ -1,0 +1,188 @@
+"""The SRSA study of a preset in stages, each one command that fits one GPU call (`--minutes`),
+resumes from what the stages before it wrote under one work folder, and skips when done:
+
+    library       a specialist per task, trained as populations, into <work>/library
+    matrix        every specialist zero-shot on every task -> <work>/transfer/transfer_matrix.npz
+    features      disassembly paths, feature encoders, task records -> <work>/records
+    fits          F (and F with source success) for every split x seed -> <work>/fits
+    retrieval     results/<preset>/retrieval.*
+    adaptation    the adaptation grid (one population a reward) -> results/<preset>/adaptation.*
+    continual     each batch of new tasks as one population -> results/<preset>/continual.*
+    library_size  results/<preset>/library_size.*
+
+    python -m experiments.study --preset procedural --stage STAGE --work DIR [--minutes 9]
+
+A finished stage writes <work>/stages/<stage>.json; exit status 3 says the budget ran out first
+(its progress is saved: rerun the same command).
+"""
+
+import argparse
+import time
+from pathlib import Path
+
+from experiments import adaptation, common, continual, library_size, retrieval
+from srsa_jax.io import atomic_write_json
+from srsa_jax.paths import writable_dir
+
+STAGES = (
+    "library",
+    "matrix",
+    "features",
+    "fits",
+    "retrieval",
+    "adaptation",
+    "continual",
+    "library_size",
+)
+UNFINISHED = 3
+# Seconds a budgeted stage keeps for what follows its last unit of work (eval, export, writes).
+MARGIN_S = 150
+
+
+def stage_library(preset: str, work: Path, out: Path, split, print_fn) -> dict:
+    from srsa_jax.library import SkillLibrary
+
+    world = common.make_world(preset, work, split=split)
+    if world.preset.preset != "procedural":
+        library = common.specialist_library(world, print_fn)
+        return {"skills": len(library.task_ids())}
+    from srsa_jax.specialists import build_task_set
+
+    library = SkillLibrary(work / "library")
+    missing = [t for t in world.task_ids if t not in set(library.task_ids())]
+    if missing:
+        left = common.seconds_left()
+        report = build_task_set(
+            library,
+            world.task_ids,
+            preset=world.preset.learner_preset,
+            overrides=tuple(world.preset.learner_overrides),
+            epochs=float(world.preset.specialist_epochs),
+            time_limit_s=None if left is None else max(60.0, left - MARGIN_S - 60),
+            task_set=world.preset.tasks,
+            add_unfinished=False,
+            print_fn=print_fn,
+        )
+        if report.unfinished:
+            raise common.Unfinished(
+                f"library: {len(report.unfinished)} specialists still training; rerun to resume"
+            )
+    return {"skills": len(library.task_ids())}
+
+
+def stage_matrix(preset: str, work: Path, out: Path, split, print_fn) -> dict:
+    from srsa_jax import transfer
+    from srsa_jax.library import SkillLibrary
+
+    world = common.make_world(preset, work, split=split)
+    library = SkillLibrary(work / "library")
+
+    def on_chunk(number, partial):
+        left = common.seconds_left()
+        if left is not None and left < MARGIN_S:
+            raise common.Unfinished(
+                f"matrix: {int(partial.counts.sum())} episodes saved; rerun to resume"
+            )
+
+    result = transfer.transfer_matrix(
+        library,
+        world.task_ids,
+        int(world.preset.transfer_episodes),
+        0,
+        int(world.preset.transfer_chunk),
+        work / "transfer",
+        source_ids=world.task_ids,
+        env_factory=lambda ids: world.env(ids, "dense"),
+        on_chunk=on_chunk,
+    )
+    path = work / "transfer" / transfer.MATRIX_FILE
+    return {"pairs": int(result.counts.size), "bytes": path.stat().st_size}
+
+
+def stage_features(preset: str, work: Path, out: Path, split, print_fn) -> dict:
+    world = common.make_world(preset, work, split=split)
+    records = world.features().records(world.task_ids)
+    size = sum(p.stat().st_size for p in (work / "records").rglob("*.npz"))
+    return {"records": len(records), "bytes": size}
+
+
+def stage_fits(preset: str, work: Path, out: Path, split, print_fn) -> dict:
+    art = common.artefacts(preset, work, print_fn, split=split)
+    count = retrieval.fit_all(art, print_fn)
+    size = sum(p.stat().st_size for p in (work / "fits").glob("*.npz"))
+    return {"fits": count, "bytes": size}
+
+
+def _experiment(module):
+    def stage(preset: str, work: Path, out: Path, split, print_fn) -> dict:
+        path = module.run(preset, out, cache=work, print_fn=print_fn, split=split)
+        return {"report": str(path)}
+
+    return stage
+
+
+RUNNERS = {
+    "library": stage_library,
+    "matrix": stage_matrix,
+    "features": stage_features,
+    "fits": stage_fits,
+    "retrieval": _experiment(retrieval),
+    "adaptation": _experiment(adaptation),
+    "continual": _experiment(continual),
+    "library_size": _experiment(library_size),
+}
+
+
+def run_stage(
+    stage: str,
+    preset: str,
+    work: Path,
+    out: Path,
+    minutes: float | None = None,
+    split: str | None = None,
+    print_fn=print,
+) -> dict | None:
+    """Runs one stage (skipped when its marker exists); its record, or None when the budget ran
+    out first."""
+    from srsa_jax.provenance import stamp
+
+    marker = Path(work) / "stages" / f"{stage}.json"
+    if marker.is_file():
+        print_fn(f"{stage}: already done ({marker})")
+        return {"skipped": True}
+    common.set_budget(minutes * 60 if minutes else None)
+    started = time.time()
+    try:
+        info = RUNNERS[stage](preset, Path(work), Path(out), split, print_fn)
+    except common.Unfinished as err:
+        print_fn(str(err))
+        return None
+    finally:
+        common.set_budget(None)
+    record = {"stage": stage, "preset": preset, "seconds": round(time.time() - started, 1)}
+    record.update(info, **stamp())
+    atomic_write_json(marker, record)
+    print_fn(f"{stage}: done in {record['seconds']:.0f} s ({marker})")
+    return record
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.study", description=__doc__)
+    parser.add_argument("--preset", choices=common.PRESETS, default="procedural")
+    parser.add_argument("--stage", choices=STAGES, required=True)
+    parser.add_argument("--work", type=Path, required=True, help="the study's work folder")
+    parser.add_argument("--out", type=Path, default=None, help="default results/<preset>")
+    parser.add_argument("--minutes", type=float, default=9.0, help="budget; 0 = none")
+    parser.add_argument("--split", default=None, help="fixed test tasks of split 1 (ids)")
+    args = parser.parse_args(argv)
+    out = args.out or Path("results") / args.preset
+    writable_dir(args.work, "--work")
+    writable_dir(out, "--out")
+    record = run_stage(args.stage, args.preset, args.work, out, args.minutes, args.split)
+    return 0 if record is not None else UNFINISHED
+
+
+if __name__ == "__main__":
+    from srsa_jax.errors import run_cli
+
+    run_cli(main, "python -m experiments.study")
