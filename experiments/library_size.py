@@ -32,6 +32,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         for seed in range(cfg.seeds):
             rng = np.random.default_rng(1000 * size + seed)
             subset = sorted(rng.choice(prior, size=size, replace=False).tolist())
+            common.check_time(f"library_size (size {size}, seed {seed}; Fs so far are saved)")
             fit = art.world.fit(art.matrix, subset, seed)
             retriever = adaptation.space_retriever("srsa", features, fit)
             for target in targets:

@@ -31,6 +31,7 @@ def fit_all(art, print_fn=print) -> int:
         split = art.split(split_index)
         for seed in range(art.world.preset.split_seeds):
             for with_success in (False, True):
+                common.check_time(f"fits ({count} trained or found, each saved)")
                 print_fn(f"F: split {split_index + 1}, seed {seed}, source success {with_success}")
                 art.world.fit(art.matrix, split.train, seed, source_success=with_success)
                 count += 1
