@@ -20,8 +20,8 @@ PAPER = {  # seed A.8, transfer success (%) of the retrieved skill
 }
 
 
-def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
-    art = common.artefacts(preset, cache, print_fn)
+def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
+    art = common.artefacts(preset, cache, print_fn, split=split)
     cfg = art.world.preset
     features = art.world.features()
     targets = [t for t in cfg.ood_tasks if t in art.world.task_ids] or list(art.split(0).test)
@@ -32,6 +32,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print) -> Path:
         for seed in range(cfg.seeds):
             rng = np.random.default_rng(1000 * size + seed)
             subset = sorted(rng.choice(prior, size=size, replace=False).tolist())
+            common.check_time(f"library_size (size {size}, seed {seed}; Fs so far are saved)")
             fit = art.world.fit(art.matrix, subset, seed)
             retriever = adaptation.space_retriever("srsa", features, fit)
             for target in targets:
