@@ -25,6 +25,7 @@ from envs import controller as ctl
 from envs import panda, pose, rewards, scene, solver
 from envs.model_bank import ModelBank
 from envs.substep import physics_substep
+from srsa_jax.config import apply_overrides
 from srsa_jax.errors import SrsaError
 from srsa_jax.tasks.base import Task
 
@@ -97,6 +98,21 @@ def default_config() -> ml_collections.ConfigDict:
     )
     cfg.physics = scene.default_physics_config()
     return cfg
+
+
+# The rewards a run chooses (srsa train/adapt --reward): dense is the keypoint reward.
+REWARDS = ("dense", "sparse", "automate")
+
+
+def reward_config(reward: str, overrides=()) -> ml_collections.ConfigDict:
+    """default_config() for a reward choice of REWARDS, AutoMate's curriculum on for "automate"
+    (as AutoMate trains), then `key=value` overrides."""
+    if reward not in REWARDS:
+        raise SrsaError(f"unknown reward {reward!r}; use one of: {', '.join(REWARDS)}")
+    cfg = default_config()
+    cfg.reward_mode = reward
+    cfg.curriculum.enabled = reward == "automate"
+    return apply_overrides(cfg, list(overrides))
 
 
 # ----------------------------------------------------------------------------- per-task data
@@ -304,6 +320,13 @@ class InsertionEnv(Env):
         return len(self.tasks)
 
     @property
+    def curriculum(self) -> rewards.Curriculum | None:
+        """The start-height curriculum a trainer drives per member (config.curriculum), or
+        None when it is off."""
+        curriculum = self._config.curriculum
+        return rewards.Curriculum(curriculum) if curriculum.enabled else None
+
+    @property
     def observation_size(self) -> dict:
         return {"state": (STATE_OBS_SIZE,), "privileged_state": (PRIVILEGED_OBS_SIZE,)}
 
@@ -329,8 +352,9 @@ class InsertionEnv(Env):
         self, rng: jax.Array, task_index: jax.Array, curriculum_band: jax.Array | None = None
     ) -> State:
         """A fresh episode of task `task_index` (an int index into `task_ids`); with
-        config.curriculum.enabled the plug starts in `curriculum_band` (2,) (None: the config's
-        initial band), which info["curriculum_band"] carries on."""
+        config.curriculum.enabled the plug starts in `curriculum_band` (2,), which
+        info["curriculum_band"] carries on. Without a band it starts as with the curriculum off
+        (the full task: evaluation), info holding the config's initial band."""
         cfg = self._config.reset
         curriculum = self._config.curriculum
         band = jnp.asarray(
@@ -364,7 +388,7 @@ class InsertionEnv(Env):
         lateral = jax.random.uniform(
             lateral_rng, (2,), minval=-cfg.lateral_noise, maxval=cfg.lateral_noise
         ) * (1.0 if inserted == 0.0 else 0.0)
-        if curriculum.enabled:
+        if curriculum.enabled and curriculum_band is not None:
             rise = rewards.curriculum_start_height(
                 jax.random.fold_in(height_rng, 1), band, td.insertion_depth, curriculum.freespace
             )

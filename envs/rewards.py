@@ -15,6 +15,8 @@ interpenetration is the deepest plug-socket contact of the physics itself (the p
 collides), not a mesh query.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -387,6 +389,21 @@ def curriculum_update(
         jnp.where(success_rate < config.lower_below, -0.5 * step, 0.0),
     )
     return jnp.stack([jnp.clip(lo + delta, 0.0, hi), hi], axis=-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Curriculum:
+    """The curriculum an env offers its trainer: each member's band starts at `initial_band`
+    and moves by `update` with that member's training success."""
+
+    config: ml_collections.ConfigDict
+
+    @property
+    def initial_band(self) -> tuple[float, float]:
+        return tuple(float(x) for x in self.config.band)
+
+    def update(self, band: jax.Array, success_rate: jax.Array) -> jax.Array:
+        return curriculum_update(band, success_rate, self.config)
 
 
 def curriculum_reward_scale(band: jax.Array) -> jax.Array:

@@ -35,7 +35,11 @@ class RandomizedAutoReset(Wrapper):
     def reset(self, rng: jax.Array) -> State:
         """rng: one key -> a batch of fresh episodes."""
         keys = jax.random.split(rng, self.num_envs)
-        state = self._reset_batch(keys, self.task_indices)
+        curriculum = getattr(self.env, "curriculum", None)
+        extra = ()
+        if curriculum is not None:
+            extra = (jnp.broadcast_to(jnp.asarray(curriculum.initial_band), (self.num_envs, 2)),)
+        state = self._reset_batch(keys, self.task_indices, *extra)
         state.info["final_obs"] = state.obs
         return state
 

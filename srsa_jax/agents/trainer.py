@@ -5,6 +5,8 @@ env program, then, vmapped over members, GAE, PPO epochs over minibatches of LST
 SIL update. Members share the config and the compiled program; each has its own parameters,
 optimiser states, normaliser, episode ring, replay, RNG, env slice, task, reward mode and SIL
 switch, and nothing statistical crosses between them. A solo run is a population of one.
+An env that offers a curriculum (its `curriculum`: initial_band, update) gets each member's
+start-height band moved after every iteration by that member's own training success.
 
 Leaves of `TrainingState` are [D, P, ...] (D local devices, P members); each device holds
 envs_per_device envs of every member, and parameters are kept identical over devices by
@@ -236,6 +238,7 @@ class Trainer:
         )
         self.num_devices = num_devices or jax.local_device_count()
         self.members = int(members)
+        self.curriculum = getattr(env, "curriculum", None)
         self.layout = make_layout(config, self.episode_length, self.num_devices)
         self.env = wrappers.wrap_for_training(env, self.episode_length, config.reset_mode)
         self.sil_enabled = bool(config.sil.enabled)
@@ -275,11 +278,18 @@ class Trainer:
         p = self.members
         return jax.tree.map(lambda x: x.reshape(p, x.shape[0] // p, *x.shape[1:]), tree)
 
-    def _device_env_reset(self, env_keys, task_index):
-        """env_keys [P, E, 2], task_index [P] -> env state, carry, episode_start, all [P, E]."""
+    def _device_env_reset(self, env_keys, task_index, band=None):
+        """env_keys [P, E, 2], task_index [P], band [P, 2] (None: the curriculum's initial
+        band) -> env state, carry, episode_start, all [P, E]."""
         e = self.layout.envs_per_device
         tasks = jnp.repeat(task_index.astype(jnp.int32), e)
-        env_state = self._member_envs(self.env.reset(self._flat_envs(env_keys), tasks))
+        slot_band = None
+        if self.curriculum is not None:
+            if band is None:
+                band = jnp.tile(jnp.asarray(self.curriculum.initial_band), (self.members, 1))
+            slot_band = jnp.repeat(band.astype(jnp.float32), e, axis=0)
+        flat = self.env.reset(self._flat_envs(env_keys), tasks, slot_band)
+        env_state = self._member_envs(flat)
         carry = networks.init_policy_carry(self.members * e, self.config.network.lstm_size)
         carry = self._member_envs(carry)
         return env_state, carry, jnp.ones((self.members, e), bool)
@@ -377,8 +387,11 @@ class Trainer:
             self.env_keys(jax.random.fold_in(jax.random.PRNGKey(s), 1_000_003 + iteration))
             for s in seeds
         ]
+        band = None
+        if self.curriculum is not None:
+            band = state.env_state.info[wrappers.CURRICULUM_KEY][:, :, 0]
         env_state, carry, episode_start = self._reset_envs(
-            jnp.stack(keys, axis=1), state.settings.task_index
+            jnp.stack(keys, axis=1), state.settings.task_index, band
         )
         ring = state.ring
         if ring is not None:
@@ -617,13 +630,28 @@ class Trainer:
         key_rollout, key_learn, key_next = keys[:, 0], keys[:, 1], keys[:, 2]
         final, rollout = self._rollout(state, key_rollout)
         learned, metrics = jax.vmap(self._learn)(state, rollout, key_learn)
+        env_state = final.env_state
+        if self.curriculum is not None:
+            env_state, metrics["curriculum_low"] = self._advance_curriculum(env_state, metrics)
         new_state = learned.replace(
-            env_state=final.env_state,
+            env_state=env_state,
             carry=final.carry,
             episode_start=final.episode_start,
             rng=key_next,
         )
         return new_state, metrics
+
+    def _advance_curriculum(self, env_state: State, metrics: dict):
+        """Each member's band [P, E, 2] moved by its own training success of this iteration
+        (unchanged where none of its episodes ended); -> (env state, band lows [P])."""
+        band = env_state.info[wrappers.CURRICULUM_KEY]
+        own = band[:, 0]
+        episodes = metrics["episodes"]
+        moved = self.curriculum.update(own, metrics["successes"] / jnp.maximum(episodes, 1.0))
+        own = jnp.where((episodes > 0)[:, None], moved, own).astype(band.dtype)
+        info = dict(env_state.info)
+        info[wrappers.CURRICULUM_KEY] = jnp.broadcast_to(own[:, None], band.shape)
+        return env_state.replace(info=info), own[:, 0]
 
     # ----- host-side helpers -----
 

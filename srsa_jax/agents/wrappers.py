@@ -4,7 +4,9 @@ Training: `TaskBatch` -> `TimeLimit` -> `AutoResetFinalObs`, an auto-reset that 
 the observation reached before the reset in `info["final_obs"]`, so the learner can bootstrap
 truncated episodes from V(final obs). Evaluation: TaskBatch -> TimeLimit, without auto-reset.
 `TaskBatch` is brax's VmapWrapper that can also pin each env slot to a task (`reset_task` of
-multi-task envs such as the insertion env); auto-resets keep every slot on its task.
+multi-task envs such as the insertion env); auto-resets keep every slot on its task. An env whose
+info holds a curriculum band (`CURRICULUM_KEY`) gets each slot's band back at every auto-reset,
+so a band the trainer sets holds across episodes; a reset without one is the full task.
 
 `TimeLimit` replaces brax's EpisodeWrapper because that one marks a step as terminal whenever the
 env itself said done, which is wrong for envs that enforce their own time limit and report it as
@@ -15,7 +17,9 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
 
-# info keys owned by TimeLimit / AutoResetFinalObs: they must survive an auto-reset.
+CURRICULUM_KEY = "curriculum_band"
+# info keys owned by TimeLimit / AutoResetFinalObs (and the band, the trainer's): they must
+# survive an auto-reset.
 _EPISODE_KEYS = ("steps", "truncation", "episode_return")
 _OWN_KEYS = (
     "first_pipeline_state",
@@ -25,6 +29,7 @@ _OWN_KEYS = (
     "reset_rng",
     "slot_task",
     "nan_resets",
+    CURRICULUM_KEY,
 )
 
 
@@ -63,10 +68,11 @@ class TaskBatch(Wrapper):
     an env with `reset_task(key, index)` starts each slot's episode on its task; an env without
     one has a single task and ignores it."""
 
-    def reset(self, rng: jax.Array, task_index: jax.Array | None = None) -> State:
+    def reset(self, rng: jax.Array, task_index: jax.Array | None = None, band=None) -> State:
+        extra = () if band is None else (band,)
         if task_index is None or not hasattr(self.env, "reset_task"):
-            return jax.vmap(self.env.reset)(rng)
-        return jax.vmap(self.env.reset_task)(rng, task_index)
+            return jax.vmap(self.env.reset)(rng, *extra)
+        return jax.vmap(self.env.reset_task)(rng, task_index, *extra)
 
     def step(self, state: State, action: jax.Array) -> State:
         return jax.vmap(self.env.step)(state, action)
@@ -89,8 +95,8 @@ class TimeLimit(Wrapper):
         super().__init__(env)
         self.episode_length = episode_length
 
-    def reset(self, rng: jax.Array, task_index: jax.Array | None = None) -> State:
-        state = self.env.reset(rng, task_index)
+    def reset(self, rng: jax.Array, task_index: jax.Array | None = None, band=None) -> State:
+        state = self.env.reset(rng, task_index, band)
         zeros = jnp.zeros(rng.shape[:-1])
         state.info["steps"] = zeros
         state.info["truncation"] = zeros
@@ -136,8 +142,8 @@ class AutoResetFinalObs(Wrapper):
             raise ValueError(f"reset_mode={reset_mode!r}; use one of {RESET_MODES}")
         self.reset_mode = reset_mode
 
-    def reset(self, rng: jax.Array, task_index: jax.Array | None = None) -> State:
-        state = self.env.reset(rng, task_index)
+    def reset(self, rng: jax.Array, task_index: jax.Array | None = None, band=None) -> State:
+        state = self.env.reset(rng, task_index, band)
         if task_index is not None:
             state.info["slot_task"] = jnp.asarray(task_index, jnp.int32)
         state.info["final_obs"] = state.obs
@@ -149,9 +155,9 @@ class AutoResetFinalObs(Wrapper):
             state.info["first_info"] = _env_info(state.info)
         return state
 
-    def _fresh(self, reset_rng: jax.Array, slot_task: jax.Array | None):
+    def _fresh(self, reset_rng: jax.Array, slot_task: jax.Array | None, band=None):
         keys = jax.vmap(lambda k: jax.random.split(k, 2))(reset_rng)
-        fresh = self.env.reset(keys[:, 0], slot_task)
+        fresh = self.env.reset(keys[:, 0], slot_task, band)
         return fresh.pipeline_state, fresh.obs, _env_info(fresh.info), keys[:, 1]
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -182,7 +188,7 @@ class AutoResetFinalObs(Wrapper):
         )
         if self.reset_mode == "every_step":
             first_pipeline, first_obs, first_info, info["reset_rng"] = self._fresh(
-                info["reset_rng"], info.get("slot_task")
+                info["reset_rng"], info.get("slot_task"), info.get(CURRICULUM_KEY)
             )
         else:
             cached = (
@@ -194,7 +200,7 @@ class AutoResetFinalObs(Wrapper):
             if self.reset_mode == "batch":
                 cached = jax.lax.cond(
                     jnp.all(done.astype(bool)),
-                    lambda c: self._fresh(c[3], info.get("slot_task")),
+                    lambda c: self._fresh(c[3], info.get("slot_task"), info.get(CURRICULUM_KEY)),
                     lambda c: c,
                     cached,
                 )
