@@ -52,7 +52,7 @@ lint:
 	$(BIN)/ruff format --check .
 	$(BIN)/lint-imports
 
-train:  ## make train TASK=<id> [ENVS= STEPS= MINUTES= SEED= REWARD=dense|sparse INIT= PRESET=gpu|cpu-smoke]
+train:  ## make train TASK=<id> [ENVS= STEPS= MINUTES= SEED= REWARD=dense|sparse|automate INIT= PRESET=gpu|cpu-smoke]
 	$(SRSA) train --task $(TASK) --preset $(PRESET) --seed $(SEED) --reward $(REWARD) \
 		$(if $(ENVS),--envs $(ENVS)) $(if $(STEPS),--steps $(STEPS)) $(if $(MINUTES),--minutes $(MINUTES)) $(if $(INIT),--init $(INIT)) \
 		--out $(OUT)

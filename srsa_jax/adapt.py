@@ -48,7 +48,7 @@ def default_config() -> ConfigDict:
     cfg.from_scratch = False  # random init whatever `retrieval` says (AutoMate with sil=False)
     cfg.preset = "gpu"  # learner preset (srsa_jax.agents.config.presets)
     cfg.seed = 0
-    cfg.reward_mode = "dense"  # dense | sparse (env reward)
+    cfg.reward_mode = "dense"  # dense | sparse | automate (env reward; envs.insertion.REWARDS)
     # Epochs (learner iterations) of fine-tuning; 0 keeps the preset's total_env_steps.
     cfg.epochs = 0
     cfg.eval_interval = -1  # learner eval.interval in epochs; -1 keeps the preset's
@@ -95,15 +95,11 @@ def learner_config(config: ConfigDict) -> ConfigDict:
 
 
 def env_config(config: ConfigDict) -> ConfigDict:
-    """The insertion env config of an adaptation run (reward mode and overrides)."""
-    from envs.insertion import default_config as env_default
-    from srsa_jax.config import apply_overrides
+    """The insertion env config of an adaptation run (reward mode, with AutoMate's curriculum
+    for automate, and overrides)."""
+    from envs.insertion import reward_config
 
-    cfg = apply_overrides(env_default(), list(config.env_overrides))
-    if config.reward_mode not in ("dense", "sparse"):
-        raise SrsaError(f"reward {config.reward_mode!r}: use dense or sparse")
-    cfg.reward_mode = str(config.reward_mode)
-    return cfg
+    return reward_config(str(config.reward_mode), config.env_overrides)
 
 
 def insertion_env_factory(config: ConfigDict) -> Callable[[Sequence[str]], Any]:

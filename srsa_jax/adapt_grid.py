@@ -2,10 +2,11 @@
 
 Methods (seed Tables 2-3, Fig. 16/17): `srsa` (the retrieved skill fine-tuned with SIL),
 `srsa-nosil` (the retrieved skill, PPO alone), `srsa-noretr` (a random policy with SIL) and
-`automate` (a random policy, PPO alone). Rewards: `dense` (the env's reward) and `sparse` (1 at the
-step success latches). Every cell is a member of one population: one compile, one program, each
-cell with its own parameters, replay and seed. Results per cell are `adapt.AdaptResult`s, in
-<out>/grid.json.
+`automate` (a random policy, PPO alone). Rewards: `dense` (the env's keypoint reward), `automate`
+(AutoMate's reward and curriculum, envs.rewards) and `sparse` (1 at the step success latches, on
+either); the env reward is one for the whole population (`env_reward`). Every cell is a member
+of one population: one compile, one program, each cell with its own parameters, replay and seed.
+Results per cell are `adapt.AdaptResult`s, in <out>/grid.json.
 """
 
 import dataclasses
@@ -31,7 +32,7 @@ METHODS = {
     "srsa-noretr": (False, True, "SRSA-noRetr"),
     "automate": (False, False, "AutoMate"),
 }
-REWARDS = ("dense", "sparse")
+REWARDS = ("dense", "sparse", "automate")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +54,19 @@ def grid_cells(targets, seeds, methods, rewards) -> list[Cell]:
     for reward in rewards:
         if reward not in REWARDS:
             raise SrsaError(f"unknown reward {reward!r}; choose from {', '.join(REWARDS)}")
+    env_reward(rewards)
     return [Cell(*c) for c in itertools.product(targets, seeds, methods, rewards)]
+
+
+def env_reward(rewards: Sequence[str]) -> str:
+    """The env reward of a population over `rewards`: automate if asked, else dense (sparse
+    members replace it with their success); dense and automate need two populations."""
+    if "dense" in rewards and "automate" in rewards:
+        raise SrsaError(
+            "--rewards dense,automate: a population has one env reward; run dense and automate "
+            "as two grids (sparse goes with either)"
+        )
+    return "automate" if "automate" in rewards else "dense"
 
 
 def grid_members(

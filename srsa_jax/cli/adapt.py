@@ -24,7 +24,12 @@ def register(subparsers) -> None:
         default="srsa,automate",
         help="grid: srsa, srsa-nosil, srsa-noretr, automate (comma-separated)",
     )
-    parser.add_argument("--rewards", default="dense", help="grid: dense, sparse (comma-separated)")
+    parser.add_argument(
+        "--rewards",
+        default="dense",
+        help="grid: dense, sparse, automate (comma-separated; one population takes dense or "
+        "automate, each with sparse)",
+    )
     parser.add_argument("--library", type=Path, default=Path("library"))
     parser.add_argument(
         "--retrieval",
@@ -40,7 +45,11 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--preset", default="gpu", help="learner preset (gpu, cpu-smoke)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--reward", choices=("dense", "sparse"), default="dense")
+    parser.add_argument(
+        "--reward",
+        default="dense",
+        help="dense | sparse | automate (AutoMate's reward with its curriculum)",
+    )
     parser.add_argument(
         "--epochs",
         type=int,
@@ -138,12 +147,11 @@ def run(args: argparse.Namespace) -> int:
 
 def run_grid(args: argparse.Namespace) -> int:
     """The grid as one population at the paper's epoch (256 x 32 samples a member)."""
-    from envs import default_config as env_default_config
     from envs import make_env
+    from envs.insertion import reward_config
     from srsa_jax import adapt
-    from srsa_jax.adapt_grid import adapt_grid, grid_cells
+    from srsa_jax.adapt_grid import adapt_grid, env_reward, grid_cells
     from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES, preset_config
-    from srsa_jax.config import apply_overrides
     from srsa_jax.errors import SrsaError
     from srsa_jax.library import SkillLibrary
     from srsa_jax.tasks import task_set
@@ -153,6 +161,7 @@ def run_grid(args: argparse.Namespace) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     rewards = [r.strip() for r in args.rewards.split(",") if r.strip()]
     cells = grid_cells(targets, seeds, methods, rewards)
+    env_config = reward_config(env_reward(rewards), args.env_set)
     preset = "paper" if args.preset == "gpu" else args.preset
     config = preset_config(preset, args.set)
     if args.epochs:
@@ -169,7 +178,6 @@ def run_grid(args: argparse.Namespace) -> int:
             args.retrieval, args.features, args.predictor, args.dataset, args.automate_dir
         )
     library = SkillLibrary(args.library).require_existing()
-    env_config = apply_overrides(env_default_config(), list(args.env_set))
     print(f"building the env of {len(targets)} targets; {len(cells)} members", flush=True)
     env = make_env(targets, env_config)
     out = args.out or Path("runs") / "adapt" / "grid"

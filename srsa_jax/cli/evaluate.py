@@ -23,7 +23,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--reward", choices=("dense", "sparse"), default="dense")
+    p.add_argument("--reward", default="dense", help="dense | sparse | automate (the return's)")
     p.add_argument("--json", type=Path, help="also write the result to this JSON file")
     add_override_option(p, "--env-set", "env config")
     p.set_defaults(func=run)
@@ -31,10 +31,9 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import envs
-    from envs.insertion import default_config as env_default_config
+    from envs.insertion import reward_config
     from srsa_jax.agents.checkpoint import load_policy_params
     from srsa_jax.agents.evaluate import evaluate_policy
-    from srsa_jax.config import apply_overrides
     from srsa_jax.errors import SrsaError
 
     if args.episodes <= 0:
@@ -44,8 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from srsa_jax.progress import Heartbeat, format_duration
 
     params = load_policy_params(args.policy)
-    env_config = apply_overrides(env_default_config(), args.env_set)
-    env_config.reward_mode = args.reward
+    env_config = reward_config(args.reward, args.env_set)
     with Heartbeat(f"building the env of {args.task}") as beat:
         beat.say(f"building the env of {args.task} (an AutoMate task is decomposed the first time)")
         env = envs.make_env([args.task], env_config)

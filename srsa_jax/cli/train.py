@@ -20,7 +20,12 @@ def register(subparsers) -> None:
     p.add_argument(
         "--minutes", type=float, help="wall-clock budget, compilation included (then eval + save)"
     )
-    p.add_argument("--reward", choices=("dense", "sparse"), default="dense")
+    p.add_argument(
+        "--reward",
+        default="dense",
+        help="dense (keypoint) | sparse (success once) | automate (AutoMate's SDF + imitation "
+        "reward with its start-height curriculum)",
+    )
     p.add_argument(
         "--init", type=Path, help="start from this policy checkpoint (run or step folder)"
     )
@@ -55,14 +60,12 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     import envs
-    from envs.insertion import default_config as env_default_config
+    from envs.insertion import reward_config
     from srsa_jax.agents.train import train
-    from srsa_jax.config import apply_overrides
     from srsa_jax.progress import Heartbeat
 
     config = learner_config(args)
-    env_config = apply_overrides(env_default_config(), args.env_set)
-    env_config.reward_mode = args.reward
+    env_config = reward_config(args.reward, args.env_set)
     config.episode_length = int(env_config.episode_length)
     out = args.out or Path("runs", args.task).absolute()
     with Heartbeat(f"building the env of {args.task}") as beat:
