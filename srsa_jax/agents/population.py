@@ -184,6 +184,7 @@ class PopulationSummary:
     first_iteration_s: float | None
     env_steps_per_s: float | None  # all members, after the first iteration
     history: list = dataclasses.field(default_factory=list)
+    paused: bool = False  # stopped at pause_at: checkpointed, not evaluated; resume continues
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -197,9 +198,11 @@ def train_population(
     resume: bool = True,
     print_fn=print,
     trainer: Trainer | None = None,
+    pause_at: float | None = None,
 ) -> PopulationSummary:
     """Trains every member for config.total_env_steps samples each (or config.time_limit_s),
-    then evaluates and exports each; resumes from <out>/population when resume is set."""
+    then evaluates and exports each; resumes from <out>/population when resume is set. Past
+    `pause_at` (a time.time()) it checkpoints and returns paused, without evaluating."""
     out = Path(out_dir).absolute()
     out.mkdir(parents=True, exist_ok=True)
     names = [m.name for m in members]
@@ -299,8 +302,24 @@ def train_population(
             for name, s in zip(names, success, strict=True):
                 if np.isfinite(s):
                     writer.add_scalar(f"train_success/{name}", float(s), step)
-        if is_last or out_of_time or done % interval == 0:
+        paused = pause_at is not None and time.time() >= pause_at and not is_last
+        if is_last or out_of_time or paused or done % interval == 0:
             store.save(state, done, history)
+        if paused and not out_of_time:
+            writer.close()
+            print_fn(f"paused after iteration {done}/{num_iterations}; resume continues it")
+            return PopulationSummary(
+                out_dir=str(out),
+                members=[],
+                iterations=done,
+                epochs=done * samples / PAPER_EPOCH_SAMPLES,
+                env_steps=done * samples * p,
+                wall_time_s=time.time() - t_start,
+                first_iteration_s=t_first,
+                env_steps_per_s=None,
+                history=history,
+                paused=True,
+            )
         if out_of_time:
             print_fn(f"time limit of {config.time_limit_s:.0f} s reached after {done} iterations")
             break
