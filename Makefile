@@ -24,6 +24,8 @@ BUDGET ?= 540
 PER_TASK ?=
 NAN_TASKS ?= all
 NAN_STEPS ?=
+SCRATCH_OUT ?= runs/automate-scratch
+PAUSE_AFTER ?=
 # pytest-xdist processes; a test file stays in one process, so its module fixtures compile once
 TEST_WORKERS ?= 2
 # optional dependencies `make install` adds: dev (tests, ruff); cluster (Ray, for srsa cluster run)
@@ -31,7 +33,7 @@ EXTRAS ?= dev
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
 	features experiments bench-env bench-train bench-population bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
-	pair-count diagnose
+	pair-count diagnose automate-scratch
 
 install:  ## create .venv and install the package with its test tools (CPU jax) [EXTRAS=dev,cluster for Ray]
 	$(PYTHON) -m venv $(VENV)
@@ -67,6 +69,10 @@ render:  ## make render TASK=<id> [POLICY=scripted|<run dir>]
 library:  ## make library TASKS=<set> [EPOCHS= MEMBERS=]: the set's specialists as populations at the paper's epoch
 	$(SRSA) library build --tasks $(TASKS) --preset paper --library $(LIBRARY) \
 		$(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(MEMBERS),--members $(MEMBERS))
+
+automate-scratch:  ## AutoMate 01029, 01036, 01079 from scratch, 5 seeds, as one population [EPOCHS=1000 SCRATCH_OUT= PAUSE_AFTER=min MINUTES=]; the same command continues a paused run
+	$(BIN)/python -m srsa_jax.tools.automate_scratch --epochs $(EPOCHS) --out $(SCRATCH_OUT) \
+		$(if $(PAUSE_AFTER),--pause-after $(PAUSE_AFTER)) $(if $(MINUTES),--minutes $(MINUTES))
 
 transfer-matrix:  ## make transfer-matrix TASKS=<set> [EPISODES=]
 	$(SRSA) transfer-matrix --library $(LIBRARY) --targets $(TASKS) --episodes $(EPISODES)
