@@ -18,8 +18,7 @@ import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
 
 CURRICULUM_KEY = "curriculum_band"
-# info keys owned by TimeLimit / AutoResetFinalObs (and the band, the trainer's): they must
-# survive an auto-reset.
+# info keys owned by TimeLimit / AutoResetFinalObs: they must survive an auto-reset.
 _EPISODE_KEYS = ("steps", "truncation", "episode_return")
 _OWN_KEYS = (
     "first_pipeline_state",
@@ -29,7 +28,6 @@ _OWN_KEYS = (
     "reset_rng",
     "slot_task",
     "nan_resets",
-    CURRICULUM_KEY,
 )
 
 
@@ -212,7 +210,10 @@ class AutoResetFinalObs(Wrapper):
         pipeline_state = select(done, first_pipeline, state.pipeline_state)
         obs = select(done, first_obs, state.obs)
         own_info = _env_info(info)
+        band = info.get(CURRICULUM_KEY)
         info.update(select(done, first_info, {k: own_info[k] for k in first_info}))
+        if band is not None:  # each slot keeps its band (the trainer's), not the cached one
+            info[CURRICULUM_KEY] = band
         return state.replace(pipeline_state=pipeline_state, obs=obs, info=info)
 
 
