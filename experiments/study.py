@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 from experiments import adaptation, common, continual, library_size, retrieval
+from srsa_jax import compile_cache
 from srsa_jax.io import atomic_write_json
 from srsa_jax.paths import writable_dir
 
@@ -174,6 +175,7 @@ def main(argv=None) -> int:
     parser.add_argument("--minutes", type=float, default=9.0, help="budget; 0 = none")
     parser.add_argument("--split", default=None, help="fixed test tasks of split 1 (ids)")
     args = parser.parse_args(argv)
+    compile_cache.enable()
     out = args.out or Path("results") / args.preset
     writable_dir(args.work, "--work")
     writable_dir(out, "--out")

@@ -5,6 +5,9 @@ import os
 
 import pytest
 
+# the tests' own compilation cache (below) stays in place when they call a command's main()
+os.environ.setdefault("SRSA_XLA_CACHE", "off")
+
 
 @pytest.fixture(scope="session", autouse=True)
 def _compilation_cache(tmp_path_factory):

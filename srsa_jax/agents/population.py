@@ -381,6 +381,10 @@ def _evaluate_and_export(trainer, state, members, out, config, done, print_fn) -
         )
         evals = evaluate(policies, state.settings.task_index[0], config.seed + 7919 * done)
     samples = trainer.layout.env_steps_per_iteration
+    # one device-to-host copy of every member's policy, not one of the whole population a member
+    state = state.replace(
+        params=jax.device_get(state.params), normalizer=jax.device_get(state.normalizer)
+    )
     for i, m in enumerate(members):
         metrics = {"iteration": done, "env_steps": done * samples}
         if evals[i] is not None:

@@ -6,6 +6,7 @@ import os
 import sys
 from pathlib import Path
 
+from srsa_jax import compile_cache
 from srsa_jax.errors import SrsaError
 
 # Modules under srsa_jax/cli/ that add subcommands, in the order `srsa --help` lists them.
@@ -96,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         os.environ[MAX_HOLE_OPENING_ENV] = repr(args.max_hole_opening)
     try:
         _maybe_initialize_distributed(args)
+        compile_cache.enable()
         return int(args.func(args) or 0)
     except SrsaError as err:
         print(f"srsa: error: {err}", file=sys.stderr)

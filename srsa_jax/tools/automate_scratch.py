@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
-from srsa_jax import provenance
+from srsa_jax import compile_cache, provenance
 from srsa_jax.config import add_override_option
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_write_json, atomic_write_text
@@ -184,7 +184,9 @@ def run(args: argparse.Namespace, make_env=None) -> int:
 
 
 def main(argv=None) -> int:
-    return run(parse_args(argv))
+    args = parse_args(argv)
+    compile_cache.enable()
+    return run(args)
 
 
 if __name__ == "__main__":

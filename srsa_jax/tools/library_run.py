@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
-from srsa_jax import provenance
+from srsa_jax import compile_cache, provenance
 from srsa_jax.agents.population import plot_population
 from srsa_jax.config import add_override_option
 from srsa_jax.io import atomic_write_json, atomic_write_text, read_json
@@ -44,6 +44,7 @@ def main(argv=None) -> None:
     add_override_option(parser, "--env-set", "env config")
     parser.add_argument("--json", help="write the record here")
     args = parser.parse_args(argv)
+    compile_cache.enable()
 
     from srsa_jax.tasks.registry import task_set
 

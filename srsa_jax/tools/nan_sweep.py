@@ -8,7 +8,8 @@ distance (mjx contact `dist`, from the collision of the step's last substep) of 
 Procedural and AutoMate tasks run as separate envs (the AutoMate ones have more convex pieces,
 so sharing a scene layout would slow the procedural ones down), with the physics steps split by
 task count. Writes <out>/nan-sweep.json: card, commit, date, tasks, steps (physics steps),
-nan_count, max_penetration_mm, and per group the worst tasks.
+nan_count, max_penetration_mm, and per group the worst tasks; it is rewritten after every group,
+with complete false until the last one.
 
 AutoMate tasks not yet in the cache ($SRSA_CACHE) are decomposed first, in `--build-workers`
 processes; every AutoMate task is swept, whatever its hole opening.
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from srsa_jax import compile_cache
 from srsa_jax.config import add_override_option, apply_overrides
 from srsa_jax.errors import SrsaError
 
@@ -275,6 +277,7 @@ def main(argv=None) -> int:
                 build_missing_automate(ids, args.automate_dir, args.build_workers, say)
         say("the AutoMate tasks are in the cache; run again without --build-only to sweep")
         return 0
+    compile_cache.enable()
     import jax
 
     import srsa_jax  # noqa: F401  (XLA flags before the backend starts)
@@ -314,6 +317,9 @@ def main(argv=None) -> int:
             swept.append((name, ids))
     results = {}
     swept_tasks = sum(len(ids) for _, ids in swept)
+    if not swept:
+        raise SrsaError("no task to sweep: --tasks names none, or none is in the cache")
+    path = args.out.absolute() / RESULT_FILE
     for name, ids in swept:
         t0 = time.perf_counter()
         env = insertion_geoms(make_env([get_task(t, args.automate_dir) for t in ids], config))
@@ -323,15 +329,27 @@ def main(argv=None) -> int:
         )
         share = max(1, round(steps * len(ids) / swept_tasks))
         results[name] = sweep_group(env, share, batch, episode_length, args.seed, args.minutes, say)
-    if not results:
-        raise SrsaError("no task to sweep: --tasks names none, or none is in the cache")
-    total_tasks = sum(r["tasks"] for r in results.values())
-    result = {
+        result = sweep_record(results, args, device, steps, batch, episode_length, not_swept)
+        result["complete"] = len(results) == len(swept)
+        atomic_write_json(path, result)  # after every group: a later kill keeps the groups done
+        total_tasks = result["tasks"]
+    say(
+        f"{result['steps']:,} physics steps over {total_tasks} tasks: {result['nan_count']} NaN, "
+        f"deepest penetration {result['max_penetration_mm']:.3f} mm; {path}"
+    )
+    return 0
+
+
+def sweep_record(results, args, device, steps, batch, episode_length, not_swept) -> dict:
+    """The nan-sweep.json record of the groups swept so far."""
+    import jax
+
+    return {
         "card": device.device_kind,
         "backend": jax.default_backend(),
         "commit": args.commit or git_commit(),
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "tasks": total_tasks,
+        "tasks": sum(r["tasks"] for r in results.values()),
         "task_set": args.tasks,
         "steps": sum(r["steps"] for r in results.values()),
         "steps_requested": steps,
@@ -347,13 +365,6 @@ def main(argv=None) -> int:
         "groups": results,
         "not_swept": not_swept,
     }
-    path = args.out.absolute() / RESULT_FILE
-    atomic_write_json(path, result)
-    say(
-        f"{result['steps']:,} physics steps over {total_tasks} tasks: {result['nan_count']} NaN, "
-        f"deepest penetration {result['max_penetration_mm']:.3f} mm; {path}"
-    )
-    return 0
 
 
 if __name__ == "__main__":
