@@ -30,6 +30,9 @@ def default_config() -> ConfigDict:
     cfg.network.lstm_size = 256
     cfg.network.actor_hidden_sizes = (256, 128, 64)
     cfg.network.critic_hidden_sizes = (256, 128, 64)
+    # "float32" or "bfloat16": the dtype of the learner's matmuls and activations (rollout and
+    # updates); parameters, LSTM carry, losses and optimiser stay f32, evaluation runs f32
+    cfg.network.compute_dtype = "float32"
 
     cfg.ppo = ConfigDict()
     cfg.ppo.horizon = 32

@@ -130,13 +130,16 @@ def unroll_actor(
     initial_carry: LSTMCarry,
     obs_state: jax.Array,
     episode_start: jax.Array,
+    dtype=jnp.float32,
 ) -> tuple[jax.Array, jax.Array]:
-    """Truncated BPTT unroll. obs_state [T, b, Da], episode_start [T, b] -> mean [T, b, A],
-    log_std [A]."""
+    """Truncated BPTT unroll in compute dtype `dtype`. obs_state [T, b, Da], episode_start
+    [T, b] -> mean [T, b, A], log_std [A]."""
 
     def step(carry, inputs):
         obs, start = inputs
-        carry, mean, log_std = networks.actor_step(actor_params, normalizer, carry, obs, start)
+        carry, mean, log_std = networks.actor_step(
+            actor_params, normalizer, carry, obs, start, dtype
+        )
         return carry, (mean, log_std)
 
     _, (means, log_stds) = jax.lax.scan(step, initial_carry, (obs_state, episode_start))
@@ -155,19 +158,26 @@ def ppo_loss(
     clip_value: bool,
     normalize_advantage: bool,
     axis_name: str | None = None,
+    compute_dtype=jnp.float32,
 ) -> tuple[jax.Array, dict]:
     """Total PPO loss = policy + critic_coef * value - entropy_coef * entropy + bounds term.
 
-    `normalizer` is the dict running-statistics state over "state" / "privileged_state".
+    `normalizer` is the dict running-statistics state over "state" / "privileged_state";
+    the networks run in `compute_dtype`, the loss terms in f32.
     Returns (scalar loss, metrics dict of scalars).
     """
     actor_norm = networks.sub_normalizer(normalizer, networks.ACTOR_OBS_KEY)
     critic_norm = networks.sub_normalizer(normalizer, networks.CRITIC_OBS_KEY)
     means, log_std = unroll_actor(
-        params.actor, actor_norm, batch.initial_carry, batch.obs_state, batch.episode_start
+        params.actor,
+        actor_norm,
+        batch.initial_carry,
+        batch.obs_state,
+        batch.episode_start,
+        compute_dtype,
     )
     log_probs = gaussian_log_prob(batch.actions, means, log_std)
-    values = networks.critic_value(params.critic, critic_norm, batch.obs_priv)
+    values = networks.critic_value(params.critic, critic_norm, batch.obs_priv, compute_dtype)
     advantages = batch.advantages
     if normalize_advantage:
         advantages = normalize_advantages(advantages, axis_name)

@@ -4,6 +4,11 @@ Actor (seed Table 1): LSTM(lstm_size) -> MLP hidden_sizes with ELU -> Gaussian m
 state-independent log-std (initialised to 0). Critic: MLP hidden_sizes with ELU on the privileged
 observation (asymmetric actor-critic). Both inputs are normalised by brax running statistics.
 
+Precision: the modules take a compute dtype (`network.compute_dtype` of the learner config,
+`compute_dtype_of`). "bfloat16" runs the matmuls and activations in bf16 (XLA accumulates the
+matmuls in f32) while the parameters, the LSTM carry, the Gaussian mean, the value and every loss
+stay f32; the parameter tree, so checkpoints and the library's fingerprint, does not change.
+
 The deployable policy is the pair `PolicyParams` (actor normaliser + actor parameters) and the pure
 function `policy_step`, which rebuilds the network from the parameter shapes, so parameters of
 several policies stacked on a leading axis can be vmapped over without any other metadata.
@@ -18,6 +23,8 @@ import jax.numpy as jnp
 from brax.training.acme import running_statistics
 from flax import struct
 
+from srsa_jax.errors import SrsaError
+
 ACTOR_OBS_KEY = "state"
 CRITIC_OBS_KEY = "privileged_state"
 # rl_games clips normalised inputs to +-5; it keeps rare outliers from saturating the LSTM gates.
@@ -25,6 +32,17 @@ NORMALISED_OBS_CLIP = 5.0
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 Params = Any
+# network.compute_dtype names -> the dtype the matmuls and activations run in
+COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+def compute_dtype_of(name: str):
+    """The jnp dtype of a `network.compute_dtype` name; a one-line SrsaError for another name."""
+    if name not in COMPUTE_DTYPES:
+        raise SrsaError(
+            f"network.compute_dtype={name!r} is not one of: {', '.join(COMPUTE_DTYPES)}"
+        )
+    return COMPUTE_DTYPES[name]
 
 
 @struct.dataclass
@@ -61,39 +79,49 @@ def reset_carry(carry: LSTMCarry, episode_start: jax.Array) -> LSTMCarry:
 
 
 class ActorNetwork(nn.Module):
-    """One recurrent step: (carry [B, H], obs [B, D]) -> (carry, mean [B, A], log_std [A])."""
+    """One recurrent step: (carry [B, H], obs [B, D]) -> (carry, mean [B, A], log_std [A]).
+
+    The LSTM's four gates are one matmul over the input and one over the hidden state
+    (flax's OptimizedLSTMCell concatenates the per-gate kernels); carry and mean come out f32.
+    """
 
     action_size: int
     lstm_size: int = 256
     hidden_sizes: Sequence[int] = (256, 128, 64)
+    dtype: Any = jnp.float32  # compute dtype of the matmuls and activations
 
     @nn.compact
     def __call__(self, carry: LSTMCarry, obs: jax.Array):
-        (cell, hidden), features = nn.OptimizedLSTMCell(self.lstm_size, name="lstm")(
-            (carry.cell, carry.hidden), obs
-        )
+        (cell, hidden), features = nn.OptimizedLSTMCell(
+            self.lstm_size, dtype=self.dtype, name="lstm"
+        )((carry.cell, carry.hidden), obs)
         for i, size in enumerate(self.hidden_sizes):
-            features = nn.elu(nn.Dense(size, name=f"hidden_{i}")(features))
+            features = nn.elu(nn.Dense(size, dtype=self.dtype, name=f"hidden_{i}")(features))
         mean = nn.Dense(
             self.action_size,
+            dtype=self.dtype,
             name="mean",
             kernel_init=nn.initializers.variance_scaling(0.01, "fan_in", "uniform"),
         )(features)
         log_std = self.param("log_std", nn.initializers.zeros, (self.action_size,))
-        return LSTMCarry(cell=cell, hidden=hidden), mean, log_std
+        f32 = jnp.float32
+        new_carry = LSTMCarry(cell=cell.astype(f32), hidden=hidden.astype(f32))
+        return new_carry, mean.astype(f32), log_std
 
 
 class CriticNetwork(nn.Module):
-    """privileged obs [B, D] -> value [B]."""
+    """privileged obs [B, D] -> value [B] (f32 whatever the compute dtype)."""
 
     hidden_sizes: Sequence[int] = (256, 128, 64)
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         features = obs
         for i, size in enumerate(self.hidden_sizes):
-            features = nn.elu(nn.Dense(size, name=f"hidden_{i}")(features))
-        return nn.Dense(1, name="value")(features)[..., 0]
+            features = nn.elu(nn.Dense(size, dtype=self.dtype, name=f"hidden_{i}")(features))
+        value = nn.Dense(1, dtype=self.dtype, name="value")(features)[..., 0]
+        return value.astype(jnp.float32)
 
 
 def _hidden_sizes_of(params: Params) -> tuple[int, ...]:
@@ -104,18 +132,19 @@ def _hidden_sizes_of(params: Params) -> tuple[int, ...]:
     return tuple(sizes)
 
 
-def actor_from_params(actor_params: Params) -> ActorNetwork:
+def actor_from_params(actor_params: Params, dtype=jnp.float32) -> ActorNetwork:
     """Rebuilds the actor module from its parameter shapes (no config needed)."""
     p = actor_params["params"]
     return ActorNetwork(
         action_size=int(p["mean"]["kernel"].shape[-1]),
         lstm_size=int(p["lstm"]["hi"]["kernel"].shape[-1]),
         hidden_sizes=_hidden_sizes_of(p),
+        dtype=dtype,
     )
 
 
-def critic_from_params(critic_params: Params) -> CriticNetwork:
-    return CriticNetwork(hidden_sizes=_hidden_sizes_of(critic_params["params"]))
+def critic_from_params(critic_params: Params, dtype=jnp.float32) -> CriticNetwork:
+    return CriticNetwork(hidden_sizes=_hidden_sizes_of(critic_params["params"]), dtype=dtype)
 
 
 def lstm_size_of(actor_params: Params) -> int:
@@ -167,20 +196,24 @@ def actor_step(
     carry: LSTMCarry,
     obs_state: jax.Array,
     episode_start: jax.Array,
+    dtype=jnp.float32,
 ):
     """One actor step from raw obs. obs_state [B, Da], episode_start [B] -> (carry, mean, log_std).
 
-    The carry is zeroed where an episode starts before it enters the LSTM.
+    The carry is zeroed where an episode starts before it enters the LSTM; `dtype` is the
+    compute dtype (normalisation stays f32).
     """
     carry = reset_carry(carry, episode_start)
-    net = actor_from_params(actor_params)
+    net = actor_from_params(actor_params, dtype)
     new_carry, mean, log_std = net.apply(actor_params, carry, normalize(obs_state, normalizer))
     return new_carry, mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
-def critic_value(critic_params: Params, normalizer, obs_priv: jax.Array) -> jax.Array:
-    """Value of raw privileged obs [B, Dc] -> [B]."""
-    net = critic_from_params(critic_params)
+def critic_value(
+    critic_params: Params, normalizer, obs_priv: jax.Array, dtype=jnp.float32
+) -> jax.Array:
+    """Value of raw privileged obs [B, Dc] -> [B] (f32), computed in `dtype`."""
+    net = critic_from_params(critic_params, dtype)
     return net.apply(critic_params, normalize(obs_priv, normalizer))
 
 

@@ -142,15 +142,17 @@ def sil_loss(
     weights: jax.Array,
     *,
     value_coef: float,
+    compute_dtype=jnp.float32,
 ) -> tuple[jax.Array, dict]:
     """sil_objective on a replay batch (fields [N, ...]) through the actor (one LSTM step from
-    the stored carry) and the critic; `normalizer` is the dict running-statistics state."""
+    the stored carry) and the critic, both in `compute_dtype`; `normalizer` is the dict
+    running-statistics state."""
     actor_norm = networks.sub_normalizer(normalizer, networks.ACTOR_OBS_KEY)
     critic_norm = networks.sub_normalizer(normalizer, networks.CRITIC_OBS_KEY)
     no_reset = jnp.zeros(batch.ret.shape, bool)
     _, mean, log_std = networks.actor_step(
-        params.actor, actor_norm, batch.carry, batch.obs_state, no_reset
+        params.actor, actor_norm, batch.carry, batch.obs_state, no_reset, compute_dtype
     )
     log_probs = losses.gaussian_log_prob(batch.action, mean, log_std)
-    values = networks.critic_value(params.critic, critic_norm, batch.obs_priv)
+    values = networks.critic_value(params.critic, critic_norm, batch.obs_priv, compute_dtype)
     return sil_objective(log_probs, values, batch.ret, weights, value_coef=value_coef)

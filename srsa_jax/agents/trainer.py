@@ -239,6 +239,10 @@ class Trainer:
         self.layout = make_layout(config, self.episode_length, self.num_devices)
         self.env = wrappers.wrap_for_training(env, self.episode_length, config.reset_mode)
         self.sil_enabled = bool(config.sil.enabled)
+        # matmul precision of the rollout and the updates; parameters and losses stay f32
+        self.compute_dtype = networks.compute_dtype_of(
+            config.network.get("compute_dtype", "float32")
+        )
         ppo = config.ppo
         self.ppo_optimizer = _optimizer(
             ppo.learning_rate, ppo.max_grad_norm, ppo.critic_learning_rate
@@ -397,11 +401,13 @@ class Trainer:
         carry_in = networks.reset_carry(carry, episode_start)
         no_reset = jnp.zeros_like(episode_start)
         next_carry, mean, log_std = networks.actor_step(
-            params.actor, actor_norm, carry_in, obs[ACTOR_OBS_KEY], no_reset
+            params.actor, actor_norm, carry_in, obs[ACTOR_OBS_KEY], no_reset, self.compute_dtype
         )
         action = mean + jnp.exp(log_std) * self._slot_normal(key, mean.shape)
         log_prob = losses.gaussian_log_prob(action, mean, log_std)
-        value = networks.critic_value(params.critic, critic_norm, obs[CRITIC_OBS_KEY])
+        value = networks.critic_value(
+            params.critic, critic_norm, obs[CRITIC_OBS_KEY], self.compute_dtype
+        )
         return next_carry, carry_in, action, log_prob, value
 
     def _rollout(self, state: TrainingState, keys: jax.Array):
@@ -409,7 +415,7 @@ class Trainer:
         act = jax.vmap(self._act)
         values_of = jax.vmap(
             lambda p, n, o: networks.critic_value(
-                p.critic, networks.sub_normalizer(n, CRITIC_OBS_KEY), o
+                p.critic, networks.sub_normalizer(n, CRITIC_OBS_KEY), o, self.compute_dtype
             )
         )
         sparse = state.settings.sparse_reward[:, None]
@@ -467,6 +473,7 @@ class Trainer:
             clip_value=bool(ppo.clip_value),
             normalize_advantage=bool(ppo.normalize_advantages),
             axis_name=DEVICE_AXIS,
+            compute_dtype=self.compute_dtype,
         )
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         sequences = data.obs_state.shape[1]
@@ -512,12 +519,16 @@ class Trainer:
         buffer, added = sil.flush_completed(
             ring, state.replay, self.config.ppo.gamma, self.layout.horizon, key_flush
         )
-        loss_fn = functools.partial(sil.sil_loss, value_coef=cfg.value_coef)
+        loss_fn = functools.partial(
+            sil.sil_loss, value_coef=cfg.value_coef, compute_dtype=self.compute_dtype
+        )
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         critic_norm = networks.sub_normalizer(state.normalizer, CRITIC_OBS_KEY)
 
         # priorities from the critic entering the SIL phase, once for all of its updates
-        values = networks.critic_value(params.critic, critic_norm, buffer.data.obs_priv)
+        values = networks.critic_value(
+            params.critic, critic_norm, buffer.data.obs_priv, self.compute_dtype
+        )
         priorities = replay.sil_priorities(buffer.data.ret, values, buffer.valid, cfg.alpha)
         keys = jax.random.split(key_updates, cfg.num_updates)
         indices, any_positive = jax.vmap(
