@@ -11,15 +11,14 @@ import argparse
 import sys
 import time
 
-import jax
-
 import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
 from srsa_jax import provenance
 from srsa_jax.agents import point_mass
 from srsa_jax.agents.config import preset_config
-from srsa_jax.agents.trainer import MemberInit, Trainer
+from srsa_jax.agents.trainer import MemberInit
 from srsa_jax.config import add_override_option
 from srsa_jax.io import atomic_write_json
+from srsa_jax.tools.timing import time_trainer
 
 
 def learner_config(envs: int, overrides) -> object:
@@ -29,29 +28,16 @@ def learner_config(envs: int, overrides) -> object:
 
 
 def time_population(env, config, tasks: list[int], iterations: int) -> dict:
-    t0 = time.time()
-    trainer = Trainer(env, config, members=len(tasks))
-    state = trainer.init_population([MemberInit(seed=i, task_index=t) for i, t in enumerate(tasks)])
-    jax.block_until_ready(state)
-    init_s = time.time() - t0
-    t0 = time.time()
-    state, metrics = trainer.iteration(state)
-    jax.block_until_ready(metrics)
-    first_s = time.time() - t0
-    t0 = time.time()
-    for _ in range(iterations):
-        state, metrics = trainer.iteration(state)
-    jax.block_until_ready(metrics)
-    elapsed = time.time() - t0
-    samples = iterations * trainer.layout.env_steps_per_iteration * len(tasks)
+    inits = [MemberInit(seed=i, task_index=t) for i, t in enumerate(tasks)]
+    timed, _, _ = time_trainer(env, config, inits, iterations)
     return {
         "members": len(tasks),
         "envs_per_member": config.num_envs,
-        "init_s": round(init_s, 1),
-        "compile_s": round(first_s, 1),
-        "iteration_s": round(elapsed / iterations, 3),
-        "env_steps_per_s": round(samples / elapsed),
-        "peak_memory_gb": provenance.peak_memory_gb(),
+        "init_s": round(timed["init_s"], 1),
+        "compile_s": round(timed["first_iteration_s"], 1),
+        "iteration_s": round(timed["iteration_s"], 3),
+        "env_steps_per_s": round(timed["env_steps_per_s"]),
+        "peak_memory_gb": timed["peak_memory_gb"],
     }
 
 

@@ -8,15 +8,15 @@ A benchmark script, not a test: it prints, it asserts nothing.
 
 import argparse
 import json
-import time
 
 import jax
 
 import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
 from srsa_jax.agents import point_mass
 from srsa_jax.agents.config import preset_config
-from srsa_jax.agents.train import Trainer
+from srsa_jax.agents.trainer import MemberInit
 from srsa_jax.config import add_override_option
+from srsa_jax.tools.timing import time_trainer
 
 
 def make_env(task: str | None, use_point_mass: bool):
@@ -39,29 +39,15 @@ def bench_one(env, num_envs: int, iterations: int, sil: bool, overrides) -> dict
     config.num_envs = num_envs
     config.ppo.minibatch_size = min(config.ppo.minibatch_size, num_envs * config.ppo.horizon)
     config.sil.enabled = sil
-    trainer = Trainer(env, config)
-    t0 = time.time()
-    state = trainer.init_state(0)
-    jax.block_until_ready(state)
-    t_init = time.time() - t0
-    t0 = time.time()
-    state, metrics = trainer.iteration(state)
-    jax.block_until_ready(metrics)
-    t_first = time.time() - t0
-    t0 = time.time()
-    for _ in range(iterations):
-        state, metrics = trainer.iteration(state)
-    jax.block_until_ready(metrics)
-    elapsed = time.time() - t0
-    steps = iterations * trainer.layout.env_steps_per_iteration
+    timed, _, _ = time_trainer(env, config, [MemberInit(seed=0)], iterations)
     return {
         "num_envs": num_envs,
-        "devices": trainer.num_devices,
+        "devices": timed["devices"],
         "sil": sil,
-        "init_s": round(t_init, 2),
-        "first_iteration_s (compile)": round(t_first, 2),
-        "iteration_s": round(elapsed / iterations, 4),
-        "env_steps_per_s": round(steps / elapsed, 1),
+        "init_s": timed["init_s"],
+        "first_iteration_s (compile)": timed["first_iteration_s"],
+        "iteration_s": timed["iteration_s"],
+        "env_steps_per_s": timed["env_steps_per_s"],
     }
 
 
