@@ -24,13 +24,15 @@ BUDGET ?= 540
 PER_TASK ?=
 NAN_TASKS ?= all
 NAN_STEPS ?=
+LEARNER_MINUTES ?= 8.5
+LEARNER_ONLY ?=
 # pytest-xdist processes; a test file stays in one process, so its module fixtures compile once
 TEST_WORKERS ?= 2
 # optional dependencies `make install` adds: dev (tests, ruff); cluster (Ray, for srsa cluster run)
 EXTRAS ?= dev
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
-	features experiments bench-env bench-train bench-population bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
+	features experiments bench-env bench-train bench-learner bench-population bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
 	pair-count diagnose
 
 install:  ## create .venv and install the package with its test tools (CPU jax) [EXTRAS=dev,cluster for Ray]
@@ -86,6 +88,10 @@ bench-env:
 
 bench-train:
 	$(BIN)/python -m srsa_jax.tools.train_bench
+
+bench-learner:  ## learner samples/s (point mass: solo 4096/16384, 64 x 256 population, f32 and bf16) and procedural training env steps/s within LEARNER_MINUTES, to results/bench/learner.{json,md} [LEARNER_ONLY=point-mass,procedural,easy-task]
+	$(BIN)/python -m srsa_jax.tools.learner_bench --out results/bench --minutes $(LEARNER_MINUTES) \
+		$(if $(LEARNER_ONLY),--only $(LEARNER_ONLY))
 
 bench-population:  ## 117 procedural members x 256 envs against one 4096-env run: env steps/s, compile, memory
 	$(BIN)/python -m srsa_jax.tools.population_bench --tasks procedural --envs-per-member 256 \
