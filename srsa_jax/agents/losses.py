@@ -133,17 +133,10 @@ def unroll_actor(
     dtype=jnp.float32,
 ) -> tuple[jax.Array, jax.Array]:
     """Truncated BPTT unroll in compute dtype `dtype`. obs_state [T, b, Da], episode_start
-    [T, b] -> mean [T, b, A], log_std [A]."""
-
-    def step(carry, inputs):
-        obs, start = inputs
-        carry, mean, log_std = networks.actor_step(
-            actor_params, normalizer, carry, obs, start, dtype
-        )
-        return carry, (mean, log_std)
-
-    _, (means, log_stds) = jax.lax.scan(step, initial_carry, (obs_state, episode_start))
-    return means, log_stds[0]
+    [T, b] -> mean [T, b, A], log_std [A] (networks.unroll_actor_sequence)."""
+    return networks.unroll_actor_sequence(
+        actor_params, normalizer, initial_carry, obs_state, episode_start, dtype
+    )
 
 
 def ppo_loss(

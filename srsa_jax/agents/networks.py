@@ -83,6 +83,8 @@ class ActorNetwork(nn.Module):
 
     The LSTM's four gates are one matmul over the input and one over the hidden state
     (flax's OptimizedLSTMCell concatenates the per-gate kernels); carry and mean come out f32.
+    `recur` and `head` are the two halves, so an unroll runs only the LSTM step by step and the
+    MLP head once over all steps (`unroll_actor_sequence`).
     """
 
     action_size: int
@@ -90,23 +92,32 @@ class ActorNetwork(nn.Module):
     hidden_sizes: Sequence[int] = (256, 128, 64)
     dtype: Any = jnp.float32  # compute dtype of the matmuls and activations
 
-    @nn.compact
-    def __call__(self, carry: LSTMCarry, obs: jax.Array):
-        (cell, hidden), features = nn.OptimizedLSTMCell(
-            self.lstm_size, dtype=self.dtype, name="lstm"
-        )((carry.cell, carry.hidden), obs)
-        for i, size in enumerate(self.hidden_sizes):
-            features = nn.elu(nn.Dense(size, dtype=self.dtype, name=f"hidden_{i}")(features))
-        mean = nn.Dense(
+    def setup(self):
+        self.lstm = nn.OptimizedLSTMCell(self.lstm_size, dtype=self.dtype)
+        self.hidden = [nn.Dense(size, dtype=self.dtype) for size in self.hidden_sizes]
+        self.mean = nn.Dense(
             self.action_size,
             dtype=self.dtype,
-            name="mean",
             kernel_init=nn.initializers.variance_scaling(0.01, "fan_in", "uniform"),
-        )(features)
-        log_std = self.param("log_std", nn.initializers.zeros, (self.action_size,))
-        f32 = jnp.float32
-        new_carry = LSTMCarry(cell=cell.astype(f32), hidden=hidden.astype(f32))
-        return new_carry, mean.astype(f32), log_std
+        )
+        self.log_std = self.param("log_std", nn.initializers.zeros, (self.action_size,))
+
+    def recur(self, carry: LSTMCarry, obs: jax.Array) -> LSTMCarry:
+        """The LSTM step alone: (carry [B, H], obs [B, D]) -> carry (f32)."""
+        (cell, hidden), _ = self.lstm((carry.cell, carry.hidden), obs)
+        return LSTMCarry(cell=cell.astype(jnp.float32), hidden=hidden.astype(jnp.float32))
+
+    def head(self, hidden: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """LSTM output [..., H] -> (mean [..., A] f32, log_std [A])."""
+        features = hidden
+        for layer in self.hidden:
+            features = nn.elu(layer(features))
+        return self.mean(features).astype(jnp.float32), self.log_std
+
+    def __call__(self, carry: LSTMCarry, obs: jax.Array):
+        new_carry = self.recur(carry, obs)
+        mean, log_std = self.head(new_carry.hidden)
+        return new_carry, mean, log_std
 
 
 class CriticNetwork(nn.Module):
@@ -207,6 +218,29 @@ def actor_step(
     net = actor_from_params(actor_params, dtype)
     new_carry, mean, log_std = net.apply(actor_params, carry, normalize(obs_state, normalizer))
     return new_carry, mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+def unroll_actor_sequence(
+    actor_params: Params,
+    normalizer: running_statistics.NestedMeanStd,
+    initial_carry: LSTMCarry,
+    obs_state: jax.Array,
+    episode_start: jax.Array,
+    dtype=jnp.float32,
+) -> tuple[jax.Array, jax.Array]:
+    """actor_step over a sequence: obs_state [T, b, Da], episode_start [T, b] -> (mean
+    [T, b, A], log_std [A]); only the LSTM runs step by step, the head once over [T, b]."""
+    net = actor_from_params(actor_params, dtype)
+    normalised = normalize(obs_state, normalizer)
+
+    def step(carry, inputs):
+        obs, start = inputs
+        carry = net.apply(actor_params, reset_carry(carry, start), obs, method=net.recur)
+        return carry, carry.hidden
+
+    _, hiddens = jax.lax.scan(step, initial_carry, (normalised, episode_start))
+    mean, log_std = net.apply(actor_params, hiddens, method=net.head)
+    return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
 def critic_value(

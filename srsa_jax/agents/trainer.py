@@ -394,10 +394,8 @@ class Trainer:
     # ----- one iteration (per device, inside pmap) -----
 
     def _act(self, params, normalizer, carry, episode_start, obs, key):
-        """One member's policy step on its E envs -> (next carry, carry in, action, log prob,
-        value)."""
+        """One member's policy step on its E envs -> (next carry, carry in, action, log prob)."""
         actor_norm = networks.sub_normalizer(normalizer, ACTOR_OBS_KEY)
-        critic_norm = networks.sub_normalizer(normalizer, CRITIC_OBS_KEY)
         carry_in = networks.reset_carry(carry, episode_start)
         no_reset = jnp.zeros_like(episode_start)
         next_carry, mean, log_std = networks.actor_step(
@@ -405,12 +403,11 @@ class Trainer:
         )
         action = mean + jnp.exp(log_std) * self._slot_normal(key, mean.shape)
         log_prob = losses.gaussian_log_prob(action, mean, log_std)
-        value = networks.critic_value(
-            params.critic, critic_norm, obs[CRITIC_OBS_KEY], self.compute_dtype
-        )
-        return next_carry, carry_in, action, log_prob, value
+        return next_carry, carry_in, action, log_prob
 
     def _rollout(self, state: TrainingState, keys: jax.Array):
+        """The horizon's env and actor steps in a scan; the critic runs after it, once over all
+        steps of the observations and of the ones reached (before auto-reset)."""
         success_key = self.config.success_key
         act = jax.vmap(self._act)
         values_of = jax.vmap(
@@ -424,7 +421,7 @@ class Trainer:
             split = jax.vmap(jax.random.split)(c.key)
             key, key_noise = split[:, 0], split[:, 1]
             obs = c.env_state.obs
-            next_carry, carry_in, action, log_prob, value = act(
+            next_carry, carry_in, action, log_prob = act(
                 state.params, state.normalizer, c.carry, c.episode_start, obs, key_noise
             )
             before = c.env_state.metrics[success_key] * (1.0 - c.episode_start)
@@ -432,8 +429,6 @@ class Trainer:
                 self._flat_envs(c.env_state), self._flat_envs(jnp.clip(action, -1.0, 1.0))
             )
             next_env = self._member_envs(flat)
-            final_obs = next_env.info["final_obs"]
-            next_value = values_of(state.params, state.normalizer, final_obs[CRITIC_OBS_KEY])
             done = next_env.done.astype(jnp.float32)
             truncation = next_env.info["truncation"].astype(jnp.float32)
             success = next_env.metrics[success_key].astype(jnp.float32)
@@ -446,20 +441,26 @@ class Trainer:
                 carry=carry_in,
                 actions=action,
                 log_probs=log_prob,
-                values=value,
-                next_values=next_value,
+                values=None,  # filled after the scan
+                next_values=None,
                 rewards=reward,
                 terminations=done * (1.0 - truncation),
                 dones=done,
                 success=success,
                 episode_return=next_env.info["episode_return"],
             )
-            return _RolloutCarry(next_env, next_carry, done.astype(bool), key), record
+            final_priv = next_env.info["final_obs"][CRITIC_OBS_KEY]
+            return _RolloutCarry(next_env, next_carry, done.astype(bool), key), (record, final_priv)
 
         init = _RolloutCarry(state.env_state, state.carry, state.episode_start, keys)
-        final, rollout = jax.lax.scan(step, init, None, length=self.layout.horizon)
+        final, outputs = jax.lax.scan(step, init, None, length=self.layout.horizon)
         # [T, P, E, ...] -> [P, T, E, ...]: the learning half is vmapped over members
-        return final, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), rollout)
+        rollout, final_priv = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), outputs)
+        rollout = rollout.replace(
+            values=values_of(state.params, state.normalizer, rollout.obs_priv),
+            next_values=values_of(state.params, state.normalizer, final_priv),
+        )
+        return final, rollout
 
     def _ppo_update(self, params, opt_state, normalizer, data: losses.SequenceBatch, key):
         ppo = self.config.ppo
