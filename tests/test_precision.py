@@ -1,5 +1,6 @@
-"""network.compute_dtype: bf16 matmuls keep f32 parameters, carries and outputs, and the learner
-still learns the point mass as in f32 (test_learning's threshold at its step budget)."""
+"""network.compute_dtype and lstm_unroll: bf16 matmuls keep f32 parameters, carries and outputs,
+the unrolled scan gives the same numbers, and a bf16 learner still learns the point mass as in
+f32 (test_learning's threshold at its step budget)."""
 
 import jax
 import jax.numpy as jnp
@@ -52,3 +53,16 @@ def test_bf16_learner_crosses_the_f32_success_threshold():
     result = evaluate.make_evaluator(point_mass.PointMass(), 256, 32)(policy, seed=123)
     print(f"bf16: deterministic success {result.success_rate:.3f} after {ITERATIONS} iterations")
     assert result.success_rate >= THRESHOLD
+
+
+def test_unrolled_lstm_scan_gives_the_same_means():
+    params = networks.init_agent_params(jax.random.PRNGKey(0), 6, 10, 2, lstm_size=16)
+    norm = networks.sub_normalizer(networks.init_normalizer(6, 10), networks.ACTOR_OBS_KEY)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (8, 3, 6))
+    start = jnp.zeros((8, 3)).at[5, 1].set(1.0)
+    carry = networks.init_policy_carry(3, 16)
+    means = [
+        networks.unroll_actor_sequence(params.actor, norm, carry, obs, start, unroll=u)[0]
+        for u in (1, 4)
+    ]
+    np.testing.assert_allclose(np.asarray(means[1]), np.asarray(means[0]), rtol=1e-5, atol=1e-6)

@@ -33,6 +33,9 @@ def default_config() -> ConfigDict:
     # "float32" or "bfloat16": the dtype of the learner's matmuls and activations (rollout and
     # updates); parameters, LSTM carry, losses and optimiser stay f32, evaluation runs f32
     cfg.network.compute_dtype = "float32"
+    # LSTM steps a PPO unroll's scan runs per loop trip (jax.lax.scan unroll): fewer trips of a
+    # latency-bound loop; the same numbers
+    cfg.network.lstm_unroll = 1
 
     cfg.ppo = ConfigDict()
     cfg.ppo.horizon = 32

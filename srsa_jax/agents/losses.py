@@ -131,11 +131,12 @@ def unroll_actor(
     obs_state: jax.Array,
     episode_start: jax.Array,
     dtype=jnp.float32,
+    unroll: int = 1,
 ) -> tuple[jax.Array, jax.Array]:
     """Truncated BPTT unroll in compute dtype `dtype`. obs_state [T, b, Da], episode_start
     [T, b] -> mean [T, b, A], log_std [A] (networks.unroll_actor_sequence)."""
     return networks.unroll_actor_sequence(
-        actor_params, normalizer, initial_carry, obs_state, episode_start, dtype
+        actor_params, normalizer, initial_carry, obs_state, episode_start, dtype, unroll
     )
 
 
@@ -152,6 +153,7 @@ def ppo_loss(
     normalize_advantage: bool,
     axis_name: str | None = None,
     compute_dtype=jnp.float32,
+    lstm_unroll: int = 1,
 ) -> tuple[jax.Array, dict]:
     """Total PPO loss = policy + critic_coef * value - entropy_coef * entropy + bounds term.
 
@@ -168,6 +170,7 @@ def ppo_loss(
         batch.obs_state,
         batch.episode_start,
         compute_dtype,
+        lstm_unroll,
     )
     log_probs = gaussian_log_prob(batch.actions, means, log_std)
     values = networks.critic_value(params.critic, critic_norm, batch.obs_priv, compute_dtype)

@@ -227,9 +227,11 @@ def unroll_actor_sequence(
     obs_state: jax.Array,
     episode_start: jax.Array,
     dtype=jnp.float32,
+    unroll: int = 1,
 ) -> tuple[jax.Array, jax.Array]:
     """actor_step over a sequence: obs_state [T, b, Da], episode_start [T, b] -> (mean
-    [T, b, A], log_std [A]); only the LSTM runs step by step, the head once over [T, b]."""
+    [T, b, A], log_std [A]); only the LSTM runs step by step (`unroll` steps a loop trip),
+    the head once over [T, b]."""
     net = actor_from_params(actor_params, dtype)
     normalised = normalize(obs_state, normalizer)
 
@@ -238,7 +240,9 @@ def unroll_actor_sequence(
         carry = net.apply(actor_params, reset_carry(carry, start), obs, method=net.recur)
         return carry, carry.hidden
 
-    _, hiddens = jax.lax.scan(step, initial_carry, (normalised, episode_start))
+    _, hiddens = jax.lax.scan(
+        step, initial_carry, (normalised, episode_start), unroll=max(1, int(unroll))
+    )
     mean, log_std = net.apply(actor_params, hiddens, method=net.head)
     return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 

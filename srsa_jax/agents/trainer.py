@@ -475,6 +475,7 @@ class Trainer:
             normalize_advantage=bool(ppo.normalize_advantages),
             axis_name=DEVICE_AXIS,
             compute_dtype=self.compute_dtype,
+            lstm_unroll=int(self.config.network.get("lstm_unroll", 1)),
         )
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         sequences = data.obs_state.shape[1]

@@ -96,7 +96,8 @@ class Bench:
         return False
 
     def add(self, name: str, stage: str, dtype: str, timed: dict, **extra) -> None:
-        run = {"name": name, "stage": stage, "dtype": dtype, **extra, **timed}
+        name = f"{name}-{self.args.tag}" if self.args.tag else name
+        run = {"name": name, "tag": self.args.tag, "stage": stage, "dtype": dtype, **extra, **timed}
         self.runs[name] = run
         print(
             f"[learner-bench] {name}: {run['env_steps_per_s']:,.0f} samples/s, first "
@@ -111,7 +112,7 @@ class Bench:
         learner = {}
         for r in runs:
             if r["stage"] == "point-mass":
-                key = r["name"].rsplit("-", 1)[0]
+                key = "-".join(x for x in (r["label"], r.get("tag")) if x)
                 learner.setdefault(key, {})[r["dtype"]] = r["env_steps_per_s"]
         record["learner_samples_per_s"] = learner
         procedural = [r for r in runs if r["stage"] == "procedural"]
@@ -146,7 +147,7 @@ def point_mass_stage(bench: Bench, sizes: dict, dtypes: list[str]) -> None:
             config = _config(preset, envs, dtype, args.set)
             inits = [MemberInit(seed=i, task_index=i % 4) for i in range(members)]
             timed, _, _ = time_trainer(env, config, inits, sizes["iterations"])
-            bench.add(name, "point-mass", dtype, timed, preset=preset)
+            bench.add(name, "point-mass", dtype, timed, preset=preset, label=label)
 
 
 def procedural_stage(bench: Bench, sizes: dict, dtypes: list[str]) -> None:
@@ -278,6 +279,7 @@ def main(argv=None) -> None:
     parser.add_argument("--eval-every", type=int, default=10, help="easy-task iterations")
     parser.add_argument("--target", type=float, default=0.9, help="easy-task success to reach")
     parser.add_argument("--step-cap", type=float, help="easy-task env steps a seed (40e6)")
+    parser.add_argument("--tag", default="", help="suffix of run names (a --set variant)")
     parser.add_argument("--cpu-smoke", action="store_true", help="tiny sizes (default on CPU)")
     add_override_option(parser, "--set", "learner config")
     args = parser.parse_args(argv)
