@@ -24,7 +24,7 @@ BUDGET ?= 540
 PER_TASK ?=
 NAN_TASKS ?= all
 NAN_STEPS ?=
-LEARNER_MINUTES ?= 8.5
+LEARNER_MINUTES ?= 8
 LEARNER_ONLY ?=
 # pytest-xdist processes; a test file stays in one process, so its module fixtures compile once
 TEST_WORKERS ?= 2

@@ -11,7 +11,7 @@ Writes <out>/learner.json and learner.md (provenance stamp and command) after ev
 a learner.json of the same commit and card that this call does not repeat are kept. A run whose
 estimate no longer fits --minutes is skipped and said so. On a CPU the sizes are tiny.
 
-    python -m srsa_jax.tools.learner_bench --out results/bench [--only point-mass] [--minutes 8.5]
+    python -m srsa_jax.tools.learner_bench --out results/bench [--only point-mass] [--minutes 8]
 """
 
 import argparse
@@ -35,7 +35,7 @@ from srsa_jax.tools.timing import time_trainer
 STAGES = ("point-mass", "procedural", "easy-task")
 EASY_TASK = "round8-w12-d15-c0.50-f0.5"
 # Seconds a run needs on one H100 (compile included), to skip what cannot fit the budget.
-NEED_S = {"point-mass": 75.0, "procedural": 150.0, "env-build": 70.0, "easy-task": 240.0}
+NEED_S = {"point-mass": 90.0, "procedural": 150.0, "env-build": 70.0, "easy-task": 240.0}
 # The sizes an option left out takes: on a GPU, and with --cpu-smoke (the default on a CPU).
 GPU_SIZES = {
     "solo_envs": "4096,16384",
@@ -134,11 +134,12 @@ def point_mass_stage(bench: Bench, sizes: dict, dtypes: list[str]) -> None:
     cfg = point_mass.default_config()
     cfg.num_tasks = 4
     env = point_mass.PointMass(cfg)
-    plan = [("gpu", n, 1, f"solo-{n}") for n in _ints(sizes["solo_envs"])]
+    solo = [("gpu", n, 1, f"solo-{n}") for n in _ints(sizes["solo_envs"])]
     per_member = sizes["envs_per_member"]
-    plan += [
+    population = [
         ("paper", per_member, m, f"population-{m}x{per_member}") for m in _ints(sizes["members"])
     ]
+    plan = solo[:1] + population + solo[1:]  # what a short budget should get first
     for preset, envs, members, label in plan:
         for dtype in dtypes:
             name = f"{label}-{dtype}"
@@ -266,7 +267,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default="results/bench", help="folder of learner.json/.md")
     parser.add_argument("--only", help=f"comma-separated stages of: {', '.join(STAGES)}")
     parser.add_argument("--easy-task", action="store_true", help="add the easy-task stage")
-    parser.add_argument("--minutes", type=float, default=8.5, help="budget of the whole call")
+    parser.add_argument("--minutes", type=float, default=8.0, help="budget of the whole call")
     parser.add_argument("--dtypes", default="float32,bfloat16", help="compute dtypes to time")
     parser.add_argument("--solo-envs", help="solo point-mass batches (4096,16384)")
     parser.add_argument("--members", help="point-mass population sizes (64)")
