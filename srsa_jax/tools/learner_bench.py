@@ -98,6 +98,7 @@ class Bench:
     def add(self, name: str, stage: str, dtype: str, timed: dict, **extra) -> None:
         name = f"{name}-{self.args.tag}" if self.args.tag else name
         run = {"name": name, "tag": self.args.tag, "stage": stage, "dtype": dtype, **extra, **timed}
+        run["command"] = self.record["command"]  # runs of earlier calls keep their own
         self.runs[name] = run
         print(
             f"[learner-bench] {name}: {run['env_steps_per_s']:,.0f} samples/s, first "
@@ -207,7 +208,10 @@ def easy_task_stage(bench: Bench, sizes: dict, dtype: str) -> None:
         "eval_episodes": int(config.eval.episodes),
     }
     for it in range(1, cap + 1):
-        state, _ = trainer.iteration(state)
+        state, metrics = trainer.iteration(state)
+        if it == 1:
+            jax.block_until_ready(metrics)
+            result["first_iteration_s"] = round(time.monotonic() - t0, 2)
         if it % args.eval_every and it != cap:
             continue
         policies = jax.vmap(networks.policy_params_from)(
@@ -231,6 +235,7 @@ def easy_task_stage(bench: Bench, sizes: dict, dtype: str) -> None:
         if all(r is not None for r in reached) or out_of_time:
             break
     result.update(env_steps_to_target=reached, history=history, wall_s=round(wall, 1))
+    result["command"] = bench.record["command"]
     bench.record["easy_task"] = result
     bench.write()
 
