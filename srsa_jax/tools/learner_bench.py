@@ -6,7 +6,8 @@ Stages (--only, comma-separated; default point-mass,procedural, plus easy-task w
               x --envs-per-member), each in every --dtypes compute dtype (network.compute_dtype)
   procedural  training env steps/s of a population over the procedural set (member i on task i)
   easy-task   --seeds members on the easy task at the gpu preset's envs, evaluated every
-              --eval-every iterations: env steps to --target deterministic success per seed
+              --eval-every iterations: env steps to --target deterministic success per seed,
+              under easy_task.<--easy-dtype> of the record
 Writes <out>/learner.json and learner.md (provenance stamp and command) after every run; runs of
 a learner.json of the same commit and card that this call does not repeat are kept. A run whose
 estimate no longer fits --minutes is skipped and said so. On a CPU the sizes are tiny.
@@ -86,7 +87,7 @@ class Bench:
             previous = read_json(old)
             if all(previous.get(k) == self.record[k] for k in ("card", "commit")):
                 self.runs = {r["name"]: r for r in previous.get("runs", [])}
-                self.record["easy_task"] = previous.get("easy_task")
+                self.record["easy_task"] = previous.get("easy_task") or {}
 
     def fits(self, name: str, need_s: float) -> bool:
         left = self.deadline - time.monotonic()
@@ -236,7 +237,7 @@ def easy_task_stage(bench: Bench, sizes: dict, dtype: str) -> None:
             break
     result.update(env_steps_to_target=reached, history=history, wall_s=round(wall, 1))
     result["command"] = bench.record["command"]
-    bench.record["easy_task"] = result
+    bench.record.setdefault("easy_task", {})[dtype] = result  # by compute dtype
     bench.write()
 
 
@@ -255,8 +256,7 @@ def markdown(record: dict) -> str:
             f"{r['env_steps_per_s']:,.0f} | {r['first_iteration_s']:.1f} | "
             f"{r.get('peak_memory_gb')} |"
         )
-    easy = record.get("easy_task")
-    if easy:
+    for easy in (record.get("easy_task") or {}).values():
         lines += [
             "",
             f"Easy task {easy['task']} ({easy['dtype']}, {easy['envs']} envs a seed): "
