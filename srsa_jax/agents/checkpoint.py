@@ -26,6 +26,7 @@ import dataclasses
 import json
 import logging
 import math
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -355,6 +356,25 @@ def resolve_policy_dir(path: str | Path) -> Path:
         f"no policy checkpoint at {path}: pass a run folder (with best/ or checkpoints/), "
         "a checkpoints folder, or one checkpoint step folder"
     )
+
+
+def write_policy(folder: str | Path, tree: dict, meta: dict) -> None:
+    """Writes a policy tree {actor, critic, normalizer} to folder/policy and its meta, whole or
+    not at all (written beside it, then renamed): the folder load_agent_bundle reads."""
+    folder = Path(folder).absolute()
+    tmp = folder.with_name(folder.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    saver = ocp.StandardCheckpointer()
+    saver.save(tmp / "policy", tree)
+    saver.wait_until_finished()
+    saver.close()
+    full = {**meta, "format": POLICY_FORMAT, "lstm_size": networks.lstm_size_of(tree["actor"])}
+    (tmp / "meta").mkdir(parents=True, exist_ok=True)
+    (tmp / "meta" / "metadata").write_text(json.dumps(_jsonable(full)))
+    if folder.exists():
+        shutil.rmtree(folder)
+    tmp.rename(folder)
 
 
 def load_agent_bundle(path: str | Path) -> AgentBundle:

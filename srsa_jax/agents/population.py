@@ -8,9 +8,7 @@ folder that `checkpoint.load_agent_bundle` reads (what the library, transfer and
 """
 
 import dataclasses
-import json
 import math
-import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -155,22 +153,7 @@ class PopulationStore:
 def export_member_policy(state, index: int, folder: Path, meta: dict) -> None:
     """Writes member `index`'s actor, critic and normaliser to folder/policy (+ meta), whole or
     not at all (written beside it, then renamed)."""
-    tree = ckpt._policy_tree(state, index)
-    folder = Path(folder).absolute()
-    tmp = folder.with_name(folder.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    saver = ocp.StandardCheckpointer()
-    saver.save(tmp / "policy", tree)
-    saver.wait_until_finished()
-    saver.close()
-    lstm_size = networks.lstm_size_of(tree["actor"])
-    full = {**meta, "format": ckpt.POLICY_FORMAT, "lstm_size": lstm_size}
-    (tmp / "meta").mkdir(parents=True, exist_ok=True)
-    (tmp / "meta" / "metadata").write_text(json.dumps(ckpt._jsonable(full)))
-    if folder.exists():
-        shutil.rmtree(folder)
-    tmp.rename(folder)
+    ckpt.write_policy(folder, ckpt._policy_tree(state, index), meta)
 
 
 @dataclasses.dataclass

@@ -64,6 +64,21 @@ def register(subparsers) -> None:
     index = with_library(commands.add_parser("index", help="rebuild index.json from the entries"))
     index.set_defaults(func=run_index)
 
+    pack = with_library(
+        commands.add_parser(
+            "pack", help="some skills in one file that travels (float16: half size)"
+        )
+    )
+    pack.add_argument("--tasks", default="all", help="comma-separated task ids, or all")
+    pack.add_argument("--out", required=True, type=Path, help="the pack file to write (.npz)")
+    pack.add_argument("--dtype", default="float16", help="float16 (default) or float32")
+    pack.set_defaults(func=run_pack)
+
+    unpack = with_library(commands.add_parser("unpack", help="add a pack's skills to a library"))
+    unpack.add_argument("pack", type=Path, help="a file written by `srsa library pack`")
+    unpack.add_argument("--force", action="store_true", help="replace entries already present")
+    unpack.set_defaults(func=run_unpack)
+
     build = with_library(
         commands.add_parser(
             "build", help="train, evaluate and add a specialist for every task of a set not present"
@@ -248,6 +263,27 @@ def run_index(args: argparse.Namespace) -> int:
         f"index of {len(index['entries'])} entries, {len(index['problems'])} problem(s) written "
         f"to {args.library / 'index.json'}"
     )
+    return 0
+
+
+def run_pack(args: argparse.Namespace) -> int:
+    from srsa_jax.library_pack import pack_skills
+
+    library = _open(args)
+    ids = library.task_ids() if args.tasks == "all" else [t for t in args.tasks.split(",") if t]
+    info = pack_skills(library, ids, args.out, args.dtype)
+    print(
+        f"packed {info['skills']} skills ({info['dtype']}) into {args.out}: "
+        f"{info['bytes'] / 2**20:.1f} MiB, {info['bytes_per_skill'] / 2**20:.2f} MiB a skill"
+    )
+    return 0
+
+
+def run_unpack(args: argparse.Namespace) -> int:
+    from srsa_jax.library_pack import unpack_skills
+
+    added = unpack_skills(args.pack, _open(args, create=True), overwrite=args.force)
+    print(f"added {len(added)} skills from {args.pack} to {args.library}")
     return 0
 
 

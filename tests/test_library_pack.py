@@ -1,0 +1,84 @@
+"""Skill packs: float16 halves a skill, unpacking gives back the same network (fingerprint,
+normaliser, records) with parameters within float16 rounding, and clashes or bad files are
+one-line errors."""
+
+import jax
+import numpy as np
+import pytest
+
+import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
+from srsa_jax import cli
+from srsa_jax.agents import checkpoint, point_mass, population
+from srsa_jax.agents.config import default_config
+from srsa_jax.agents.trainer import MemberInit, Trainer
+from srsa_jax.config import apply_overrides
+from srsa_jax.errors import SrsaError
+from srsa_jax.library import SkillLibrary
+from srsa_jax.library_pack import pack_skills, unpack_skills
+
+SMALL = [
+    "num_envs=4",
+    "network.lstm_size=16",
+    "network.actor_hidden_sizes=(32,)",
+    "network.critic_hidden_sizes=(32,)",
+]
+IDS = ["pm-0", "pm-1", "pm-2"]
+
+
+@pytest.fixture(scope="module")
+def library(tmp_path_factory):
+    env = point_mass.PointMass(point_mass.default_config())
+    config = apply_overrides(default_config(), SMALL)
+    trainer = Trainer(env, config, members=len(IDS))
+    state = trainer.init_population([MemberInit(seed=i, task_index=0) for i in range(len(IDS))])
+    root = tmp_path_factory.mktemp("pack")
+    library = SkillLibrary(root / "lib")
+    for i, task_id in enumerate(IDS):
+        population.export_member_policy(state, i, root / task_id, {"name": task_id})
+        library.add(task_id, root / task_id, {"success": {"rate": 0.25 * i}, "task_set": "pm"})
+    return library
+
+
+def test_pack_halves_a_skill_and_unpack_gives_the_same_network(library, tmp_path):
+    half = pack_skills(library, IDS, tmp_path / "half.npz")
+    full = pack_skills(library, IDS, tmp_path / "full.npz", dtype="float32")
+    assert half["skills"] == 3 and half["bytes"] < full["bytes"]
+    arrays = np.load(tmp_path / "half.npz")
+    weights = [k for k in arrays.files if "'actor'" in k or "'critic'" in k]
+    assert weights and all(arrays[k].dtype == np.float16 for k in weights)
+    assert all(arrays[k].dtype != np.float16 for k in arrays.files if "'normalizer'" in k)
+
+    other = SkillLibrary(tmp_path / "other")
+    assert sorted(unpack_skills(tmp_path / "half.npz", other)) == IDS
+    for i, task_id in enumerate(IDS):
+        before, after = library.get(task_id), other.get(task_id)
+        assert after.network_fingerprint == before.network_fingerprint
+        assert after.success == pytest.approx(0.25 * i)
+        assert after.meta["packed"] == {"uid": before.uid, "dtype": "float16"}
+        a = checkpoint.load_agent_bundle(before.checkpoint_path)
+        b = checkpoint.load_agent_bundle(after.checkpoint_path)
+        for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
+            np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=2e-3, atol=1e-4)
+            assert np.asarray(y).dtype == np.float32
+        for x, y in zip(jax.tree.leaves(a.normalizer), jax.tree.leaves(b.normalizer), strict=True):
+            np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
+    with pytest.raises(SrsaError, match="already in"):
+        unpack_skills(tmp_path / "half.npz", other)
+    assert sorted(unpack_skills(tmp_path / "half.npz", other, overwrite=True)) == IDS
+
+
+def test_pack_and_unpack_from_the_command_line(library, tmp_path, capsys):
+    pack = tmp_path / "two.npz"
+    argv = ["library", "pack", "--library", str(library.path), "--tasks", "pm-0,pm-2"]
+    assert cli.main(argv + ["--out", str(pack)]) == 0
+    assert "packed 2 skills (float16)" in capsys.readouterr().out
+    assert cli.main(["library", "unpack", str(pack), "--library", str(tmp_path / "new")]) == 0
+    assert sorted(SkillLibrary(tmp_path / "new").task_ids()) == ["pm-0", "pm-2"]
+    assert cli.main(["library", "pack", "--library", str(library.path), "--tasks", "nope",
+                     "--out", str(pack)]) == 2  # fmt: skip
+    assert "nope" in capsys.readouterr().err
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    assert cli.main(["library", "unpack", str(tmp_path / "bad.npz"), "--library",
+                     str(tmp_path / "new")]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert "bad.npz" in err and len(err.strip().splitlines()) == 1
