@@ -8,33 +8,29 @@ import pytest
 
 import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
 from srsa_jax import cli
-from srsa_jax.agents import checkpoint, point_mass, population
-from srsa_jax.agents.config import default_config
-from srsa_jax.agents.trainer import MemberInit, Trainer
-from srsa_jax.config import apply_overrides
+from srsa_jax.agents import checkpoint, networks
 from srsa_jax.errors import SrsaError
 from srsa_jax.library import SkillLibrary
 from srsa_jax.library_pack import pack_skills, unpack_skills
 
-SMALL = [
-    "num_envs=4",
-    "network.lstm_size=16",
-    "network.actor_hidden_sizes=(32,)",
-    "network.critic_hidden_sizes=(32,)",
-]
 IDS = ["pm-0", "pm-1", "pm-2"]
 
 
 @pytest.fixture(scope="module")
 def library(tmp_path_factory):
-    env = point_mass.PointMass(point_mass.default_config())
-    config = apply_overrides(default_config(), SMALL)
-    trainer = Trainer(env, config, members=len(IDS))
-    state = trainer.init_population([MemberInit(seed=i, task_index=0) for i in range(len(IDS))])
     root = tmp_path_factory.mktemp("pack")
     library = SkillLibrary(root / "lib")
     for i, task_id in enumerate(IDS):
-        population.export_member_policy(state, i, root / task_id, {"name": task_id})
+        agent = networks.init_agent_params(
+            jax.random.PRNGKey(i), 4, 3, 2, lstm_size=16, actor_hidden_sizes=(32,),
+            critic_hidden_sizes=(32,),
+        )  # fmt: skip
+        tree = {
+            "actor": agent.actor,
+            "critic": agent.critic,
+            "normalizer": checkpoint.normalizer_to_dict(networks.init_normalizer(4, 3)),
+        }
+        checkpoint.write_policy(root / task_id, jax.tree.map(np.asarray, tree), {"name": task_id})
         library.add(task_id, root / task_id, {"success": {"rate": 0.25 * i}, "task_set": "pm"})
     return library
 
