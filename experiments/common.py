@@ -34,6 +34,7 @@ from ml_collections import ConfigDict
 
 import srsa_jax  # noqa: F401  (XLA flags before jax starts)
 from srsa_jax import adapt as adaptation
+from srsa_jax import compile_cache
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_write_json, atomic_write_text
 from srsa_jax.paths import writable_dir
@@ -394,18 +395,6 @@ def default_cache(preset: str) -> Path:
     return cache_dir() / "experiments" / preset
 
 
-def enable_compile_cache(cache: Path) -> None:
-    """jax's persistent compilation cache under the experiment cache: reruns skip the (on CPU,
-    minutes long) compiles of the MJX env."""
-    import jax
-
-    try:
-        jax.config.update("jax_compilation_cache_dir", str(cache / "jax-compile"))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-    except (AttributeError, ValueError):  # an older or newer jax without these options
-        pass
-
-
 def make_world(
     preset: str, cache: Path | None = None, automate_dir=None, split: str | None = None
 ) -> World:
@@ -416,7 +405,7 @@ def make_world(
         ids = list(point_mass_angles())
         cfg.test_tasks = fixed_test_tasks(split, ids, preset)
         return World(cfg, ids, point_mass_env, lambda: PointMassFeatures(ids), cache)
-    enable_compile_cache(cache)
+    compile_cache.enable()  # reruns skip the minutes-long compiles of the MJX env
     from srsa_jax.tasks import task_set
 
     ids = task_set(cfg.tasks, automate_dir)

@@ -124,7 +124,10 @@ def build_missing_automate(ids: list[str], automate_dir, workers: int | None, pr
     root = None if automate_dir is None else str(automate_dir)
     start = time.perf_counter()
     context = multiprocessing.get_context("spawn")  # no fork of a process that may run jax
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+    # the lowest CPU priority: a build beside a training run must not slow its XLA compiles
+    with concurrent.futures.ProcessPoolExecutor(
+        workers, mp_context=context, initializer=os.nice, initargs=(19,)
+    ) as pool:
         jobs = [pool.submit(_build_one, (asset_id, root)) for asset_id in missing]
         for done, job in enumerate(concurrent.futures.as_completed(jobs), 1):
             asset_id, seconds = job.result()
