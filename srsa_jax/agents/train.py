@@ -22,15 +22,13 @@ from ml_collections import ConfigDict
 from srsa_jax.agents import networks
 from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES, default_config
 from srsa_jax.agents.run_logs import plot_success_curves, tensorboard_writer
-from srsa_jax.agents.trainer import (
-    DEVICE_AXIS,
+from srsa_jax.agents.trainer import DEVICE_AXIS, Trainer, member
+from srsa_jax.agents.trainer_state import (
     Layout,
     MemberInit,
-    Trainer,
     TrainingState,
     env_spec_of,
     make_layout,
-    member,
 )
 from srsa_jax.progress import format_duration
 
