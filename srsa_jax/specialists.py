@@ -55,12 +55,14 @@ def build_library_population(
     env_config: dict | None = None,
     print_fn=print,
     pause_at: float | None = None,
+    finish_at: float | None = None,
 ) -> PopulationBuildReport:
     """Trains and adds a specialist for every task of `task_ids` not yet in `library`.
 
     env: one env over exactly `task_ids` in that order (member of task i runs env task i).
     pause_at: a time.time() deadline at which the running population is saved and the build
-    returns with paused=True; calling it again resumes that population.
+    returns with paused=True; calling it again resumes that population. finish_at: a time.time()
+    at which the running population stops training and its members enter the library as they are.
     """
     library.path.mkdir(parents=True, exist_ok=True)
     library.cleanup()
@@ -90,6 +92,7 @@ def build_library_population(
             print_fn=lambda line: print_fn(f"  {line}"),
             trainer=trainer,
             pause_at=pause_at,
+            finish_at=finish_at,
         )
         if summary.paused:
             return PopulationBuildReport(
@@ -176,6 +179,7 @@ def build_task_set(
     task_set: str | None = None,
     print_fn=print,
     pause_at: float | None = None,
+    finish_at: float | None = None,
 ) -> PopulationBuildReport:
     """build_library_population over the insertion env of `task_ids`, the learner config from a
     preset and `key=value` overrides; `epochs` in paper epochs (default: the preset's steps)."""
@@ -202,4 +206,5 @@ def build_task_set(
         env_config=env_config.to_dict(),
         print_fn=print_fn,
         pause_at=pause_at,
+        finish_at=finish_at,
     )

@@ -241,6 +241,17 @@ def test_library_build_pauses_and_the_next_call_continues(env, tmp_path):
     history = done.populations[0]["history"]
     assert [r["iteration"] for r in history] == [1, 2, 3], "resumed, none counted twice"
 
+    early = build_library_population(
+        SkillLibrary(tmp_path / "early"),
+        ids,
+        env,
+        config,
+        print_fn=lambda *_: None,
+        finish_at=time.time(),
+    )
+    assert not early.paused and sorted(early.added) == ids, "finished early, evaluated"
+    assert early.epochs == pytest.approx(16 * 8 / 8192)
+
 
 def test_adaptation_grid_is_one_population_of_its_cells(env, tmp_path):
     from srsa_jax.adapt_grid import adapt_grid, grid_cells, grid_members

@@ -182,12 +182,15 @@ def train_population(
     print_fn=print,
     trainer: Trainer | None = None,
     pause_at: float | None = None,
+    finish_at: float | None = None,
 ) -> PopulationSummary:
     """Trains every member for config.total_env_steps samples each (or config.time_limit_s),
     then evaluates and exports each; resumes from <out>/population when resume is set.
 
     pause_at: a time.time() deadline; once an iteration ends after it, the population is saved
-    and the summary returned with paused=True, nothing evaluated (the next call resumes)."""
+    and the summary returned with paused=True, nothing evaluated (the next call resumes).
+    finish_at: a time.time() at which training stops early and the members are evaluated and
+    exported as they are (config.time_limit_s is the same, counted from the first iteration)."""
     out = Path(out_dir).absolute()
     out.mkdir(parents=True, exist_ok=True)
     names = [m.name for m in members]
@@ -237,7 +240,10 @@ def train_population(
         state, metrics = trainer.iteration(state)
         done = iteration + 1
         is_last = done == num_iterations
-        out_of_time = bool(config.time_limit_s) and time.time() - t_start >= config.time_limit_s
+        now = time.time()
+        out_of_time = (bool(config.time_limit_s) and now - t_start >= config.time_limit_s) or (
+            finish_at is not None and now >= finish_at
+        )
         pausing = pause_at is not None and not is_last and time.time() >= pause_at
         log_now = done % max(1, config.log_interval) == 0 or is_last or out_of_time or pausing
         if t_first is None:
@@ -300,7 +306,7 @@ def train_population(
             wall = time.time() - t_start
             return _summary(out, [], done, samples, p, wall, t_first, history, paused=True)
         if out_of_time:
-            print_fn(f"time limit of {config.time_limit_s:.0f} s reached after {done} iterations")
+            print_fn(f"time limit reached after {done} iterations: evaluating what there is")
             break
     writer.close()
     done = int(np.asarray(state.iteration)[0, 0])

@@ -1,13 +1,13 @@
-"""`make library-population`: a task set's specialists trained as populations into a library,
-and results/<set>/library.json (card, commit, date, GPU minutes, epochs, per task its
-deterministic success).
+"""A task set's specialists trained as populations into a library, and results/<set>/library.json
+(card, commit, date, GPU minutes, epochs, per task its deterministic success).
 
     python -m srsa_jax.tools.library_run --tasks procedural --epochs 200 --library library \
         --json results/procedural/library.json
 
 In stages: `--pause-after M` saves the population M minutes after the command started and exits
 without a record; the same command continues it, and the stage that finishes writes the record,
-its GPU minutes summed over the stages (<library>/.work/stages.json).
+its GPU minutes summed over the stages (<library>/.work/stages.json). `--minutes M` instead stops
+training M minutes after the start and evaluates what there is.
 """
 
 import argparse
@@ -33,7 +33,11 @@ def main(argv=None) -> None:
     parser.add_argument("--members", type=int, help="tasks per population (default: all)")
     parser.add_argument("--preset", default="paper")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--minutes", type=float, help="wall-clock budget of each population")
+    parser.add_argument(
+        "--minutes",
+        type=float,
+        help="stop training this long after the start, then evaluate and write the record",
+    )
     parser.add_argument(
         "--pause-after",
         type=float,
@@ -58,12 +62,12 @@ def main(argv=None) -> None:
         overrides=args.set,
         env_overrides=args.env_set,
         epochs=args.epochs,
-        time_limit_s=(args.minutes or 0) * 60,
         members=args.members,
         seed=args.seed,
         task_set=args.tasks,
         print_fn=lambda line: print(line, flush=True),
         pause_at=started + args.pause_after * 60 if args.pause_after else None,
+        finish_at=started + args.minutes * 60 if args.minutes else None,
     )
     stages.append({"wall_s": round(time.time() - started, 1), "epochs": report.epochs})
     if report.paused:
