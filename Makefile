@@ -21,7 +21,9 @@ EPOCHS ?= 1000
 MEMBERS ?=
 EXPERIMENT_PRESET ?= smoke
 STAGE ?=
-WORK ?= runs/study-$(PRESET)
+# the study takes an experiment preset; PRESET=gpu (make train's default) means procedural here
+STUDY_PRESET = $(or $(filter test smoke full procedural,$(PRESET)),procedural)
+WORK ?= runs/study-$(STUDY_PRESET)
 STUDY_STAGES := library matrix features fits retrieval adaptation continual library_size
 BUDGET ?= 540
 PER_TASK ?=
@@ -94,7 +96,7 @@ experiments:  ## every paper experiment at EXPERIMENT_PRESET=test|smoke|full
 
 study:  ## make study PRESET=procedural [STAGE=one of $(STUDY_STAGES)] [WORK= MINUTES=]: the staged SRSA study (exit 3: budget ran out, rerun)
 	@for s in $(or $(STAGE),$(STUDY_STAGES)); do \
-		$(BIN)/python -m experiments.study --preset $(PRESET) --stage $$s --work $(WORK) \
+		$(BIN)/python -m experiments.study --preset $(STUDY_PRESET) --stage $$s --work $(WORK) \
 			$(if $(MINUTES),--minutes $(MINUTES)) || exit $$?; done
 
 bench-env:
