@@ -7,7 +7,7 @@ the test tasks with dense reward: learning curves and success at fixed epochs.
 
 from pathlib import Path
 
-from experiments import adaptation, common
+from experiments import adaptation, common, reports
 
 VARIANTS = ("SRSA", "SRSA-geom", "SRSA-noSIL", "SRSA-noRetr", "AutoMate")
 
@@ -16,15 +16,15 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
     art = common.artefacts(preset, cache, print_fn, split=split)
     runs = adaptation.collect(art, VARIANTS, ("dense",), print_fn)
     by_variant = runs["dense"]
-    metric = common.curve_metric([r for rs in by_variant.values() for r in rs])
+    metric = reports.curve_metric([r for rs in by_variant.values() for r in rs])
     test_tasks = list(art.split(0).test)
     table = adaptation.success_table(by_variant, test_tasks, art.world.preset.report_epochs, metric)
     out.mkdir(parents=True, exist_ok=True)
-    common.plot(
-        common.curves_figure,
+    reports.plot(
+        reports.curves_figure,
         {
             f"dense reward ({metric})": {
-                v: common.curve_band(rs, metric) for v, rs in by_variant.items()
+                v: reports.curve_band(rs, metric) for v, rs in by_variant.items()
             }
         },
         out / "ablations.png",
@@ -35,7 +35,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         "epoch 500 73.6 vs 82.8, epoch 1000 81.0 vs 84.3; set 2 67.7 vs 76.2, 71.4 vs 77.6. "
         "![curves](ablations.png)"
     )
-    return common.write_report(
+    return reports.write_report(
         out,
         "ablations",
         "Ablations: retrieval and self-imitation",

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import common
+from experiments import common, reports
 from srsa_jax import adapt as adaptation
 
 GRID_METHODS = ("srsa", "srsa-nosil", "srsa-noretr", "automate")
@@ -80,20 +80,20 @@ def success_table(runs_by_variant: dict, test_tasks, epochs, metric) -> str:
                     for r in results
                     if r.target_id == task
                 ]
-                cells.append(common.mean_std(values))
+                cells.append(reports.mean_std(values))
                 for r, v in zip([r for r in results if r.target_id == task], values, strict=True):
                     per_seed_average.setdefault(r.seed, []).append(v)
             averages = [float(np.mean(v)) for v in per_seed_average.values()]
-            rows.append([variant, epoch, *cells, common.mean_std(averages)])
-    return common.markdown_table(header, rows)
+            rows.append([variant, epoch, *cells, reports.mean_std(averages)])
+    return reports.markdown_table(header, rows)
 
 
 def panels(runs: dict) -> dict:
     out = {}
     for reward, by_variant in runs.items():
-        metric = common.curve_metric([r for rs in by_variant.values() for r in rs])
+        metric = reports.curve_metric([r for rs in by_variant.values() for r in rs])
         out[f"{reward} reward ({metric})"] = {
-            v: common.curve_band(rs, metric) for v, rs in by_variant.items()
+            v: reports.curve_band(rs, metric) for v, rs in by_variant.items()
         }
     return out
 
@@ -123,15 +123,15 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
     ]
     data = {}
     for reward in ("dense", "sparse"):
-        metric = common.curve_metric([r for rs in runs[reward].values() for r in rs])
+        metric = reports.curve_metric([r for rs in runs[reward].values() for r in rs])
         sections.append(f"## {reward} reward (success = {metric})")
         sections.append(
             success_table(runs[reward], test_tasks, art.world.preset.report_epochs, metric)
         )
         data[reward] = {v: [r.to_json() for r in rs] for v, rs in runs[reward].items()}
     out.mkdir(parents=True, exist_ok=True)
-    common.plot(common.curves_figure, panels(runs), out / "adaptation.png")
-    return common.write_report(
+    reports.plot(reports.curves_figure, panels(runs), out / "adaptation.png")
+    return reports.write_report(
         out, "adaptation", "Skill adaptation: SRSA vs AutoMate", preset, sections, {"runs": data}
     )
 

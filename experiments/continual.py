@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from ml_collections import ConfigDict
 
-from experiments import common
+from experiments import common, reports
 from srsa_jax import continual
 from srsa_jax.library import SkillLibrary
 
@@ -103,11 +103,11 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
                 *[cell(epochs(n, batch, lv)) for lv in levels for n in STRATEGIES],
             ]
         )
-    table = common.markdown_table(header, rows)
+    table = reports.markdown_table(header, rows)
     from srsa_jax.plots import bar_chart
 
     out.mkdir(parents=True, exist_ok=True)
-    common.plot(
+    reports.plot(
         bar_chart,
         {
             f"batch {b}": {n: float(np.mean(epochs(n, b, 0.8))) for n in STRATEGIES}
@@ -137,7 +137,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         n: [{"tasks": r.tasks, "batches_done": r.batches_done} for r in rs]
         for n, rs in results.items()
     }
-    return common.write_report(
+    return reports.write_report(
         out,
         "continual",
         "Continual learning: epochs to success levels",

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import common
+from experiments import common, reports
 from srsa_jax import adapt as adaptation
 
 PAPER = {  # seed A.8, transfer success (%) of the retrieved skill
@@ -47,7 +47,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         rows.append(
             [
                 size,
-                *[common.mean_std(by_target[t]) for t in targets],
+                *[reports.mean_std(by_target[t]) for t in targets],
                 " / ".join(f"{v:.1f}" for v in paper.values()) if paper else "-",
             ]
         )
@@ -55,7 +55,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
     from srsa_jax.plots import line_plot
 
     sizes = list(values)
-    common.plot(
+    reports.plot(
         line_plot,
         {t: (sizes, [float(np.mean(values[s][t])) for s in sizes]) for t in targets},
         out / "library_size.png",
@@ -78,12 +78,12 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         + ("" if cfg.ood_tasks else " (procedural stand-ins for the seed's OOD tasks)")
         + ". ![plot](library_size.png)"
     )
-    return common.write_report(
+    return reports.write_report(
         out,
         "library_size",
         "Library size vs out-of-distribution transfer",
         preset,
-        [notes, common.markdown_table(header, rows)],
+        [notes, reports.markdown_table(header, rows)],
         {"values": {str(s): v for s, v in values.items()}},
     )
 

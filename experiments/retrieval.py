@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import common, stored
+from experiments import common, reports, stored
 from srsa_jax import retrieval
 
 SRSA_SUCCESS = "srsa+success"
@@ -85,17 +85,17 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         rows.append(
             [
                 method,
-                *[common.mean_std(by_split[k]) for k in splits],
-                common.mean_std([np.mean(v) for v in by_split.values()]),
+                *[reports.mean_std(by_split[k]) for k in splits],
+                reports.mean_std([np.mean(v) for v in by_split.values()]),
                 " / ".join(f"{p:.1f}" for p in paper) if paper else "-",
             ]
         )
-    table = common.markdown_table(header, rows)
+    table = reports.markdown_table(header, rows)
     png = out / "retrieval.png"
     out.mkdir(parents=True, exist_ok=True)
     from srsa_jax.plots import bar_chart
 
-    common.plot(
+    reports.plot(
         bar_chart,
         {f"set {k + 1}": {m: float(np.mean(v[k])) for m, v in scores.items()} for k in splits},
         png,
@@ -116,7 +116,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         "diagonal). random: the expected success of a uniformly drawn prior skill. "
         f"Transfer matrix: {cfg.transfer_episodes} episodes a pair. ![plot](retrieval.png)"
     )
-    return common.write_report(
+    return reports.write_report(
         out,
         "retrieval",
         "Skill retrieval: transfer success of retrieved skills",

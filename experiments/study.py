@@ -20,7 +20,7 @@ import argparse
 import time
 from pathlib import Path
 
-from experiments import adaptation, common, continual, library_size, retrieval
+from experiments import adaptation, common, continual, library_size, presets, retrieval
 from srsa_jax import compile_cache
 from srsa_jax.io import atomic_write_json
 from srsa_jax.paths import writable_dir
@@ -168,7 +168,7 @@ def run_stage(
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.study", description=__doc__)
-    parser.add_argument("--preset", choices=common.PRESETS, default="procedural")
+    parser.add_argument("--preset", choices=presets.PRESETS, default="procedural")
     parser.add_argument("--stage", choices=STAGES, required=True)
     parser.add_argument("--work", type=Path, required=True, help="the study's work folder")
     parser.add_argument("--out", type=Path, default=None, help="default results/<preset>")

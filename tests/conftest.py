@@ -29,7 +29,7 @@ def test_artefacts(tmp_path_factory):
     """(cache dir, experiments.common.Artefacts) of the "test" world: the point-mass specialists
     and their transfer matrix. Under pytest-xdist the workers share one cache: the first builds
     it under a lock while the others wait, then they load it (a build is minutes on 2 cores)."""
-    from experiments import common
+    from experiments import common, reports
 
     root = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
@@ -38,6 +38,6 @@ def test_artefacts(tmp_path_factory):
     with open(root / "test-artefacts.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
-            return cache, common.artefacts("test", cache, print_fn=common.quiet)
+            return cache, common.artefacts("test", cache, print_fn=reports.quiet)
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)

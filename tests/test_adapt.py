@@ -12,12 +12,12 @@ import pytest
 import srsa_jax  # noqa: F401  (XLA flags before jax)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/ is not installed
-from experiments import common
+from experiments import point_mass_world, presets, reports
 from srsa_jax import adapt
 from srsa_jax.errors import SrsaError
 from srsa_jax.library import SkillLibrary
 
-TEST = common.preset_config("test")
+TEST = presets.preset_config("test")
 
 
 def _config(**changes):
@@ -40,9 +40,9 @@ def skill(tmp_path_factory, test_artefacts):
 def test_fine_tuning_starts_at_the_retrieved_skill(skill):
     root, library, matrix = skill
     assert matrix.entry("pm-rot000", "pm-rot000") >= 0.8, "the source skill must solve its task"
-    target_env = common.point_mass_env(["pm-rot020"])
+    target_env = point_mass_world.point_mass_env(["pm-rot020"])
     cfg = _config(retrieval="geometry", epochs=1, eval_interval=1, zero_shot_episodes=128)
-    features = common.PointMassFeatures(list(common.point_mass_angles()))
+    features = point_mass_world.PointMassFeatures(list(point_mass_world.point_mass_angles()))
     retriever = adapt.space_retriever("geometry", features)
     tuned = adapt.adapt(
         "pm-rot020",
@@ -51,11 +51,11 @@ def test_fine_tuning_starts_at_the_retrieved_skill(skill):
         root / "tuned",
         retriever=retriever,
         env=target_env,
-        print_fn=common.quiet,
+        print_fn=reports.quiet,
     )
     scratch_cfg = _config(retrieval="none", epochs=1, eval_interval=1)
     scratch = adapt.adapt(
-        "pm-rot020", library, scratch_cfg, root / "scratch", env=target_env, print_fn=common.quiet
+        "pm-rot020", library, scratch_cfg, root / "scratch", env=target_env, print_fn=reports.quiet
     )
     assert tuned.source_id == "pm-rot000" and tuned.variant == "SRSA-geom"
     assert scratch.source_id is None and scratch.variant == "SRSA-noRetr"
@@ -83,7 +83,7 @@ def test_fine_tuning_starts_at_the_retrieved_skill(skill):
         root / "tuned",
         retriever=retriever,
         env=target_env,
-        print_fn=common.quiet,
+        print_fn=reports.quiet,
     )
     assert again.wall_time_s == tuned.wall_time_s
 

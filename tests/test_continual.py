@@ -12,7 +12,7 @@ import pytest
 import srsa_jax  # noqa: F401  (XLA flags before jax)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/ is not installed
-from experiments import common
+from experiments import reports
 from srsa_jax import continual
 from srsa_jax.errors import SrsaError
 from srsa_jax.library import SkillLibrary
@@ -74,7 +74,7 @@ def test_resumes_between_batches(tmp_path, test_artefacts):
             library=library,
             features=world.features(),
             env_factory=lambda ids: world.env(ids, "dense"),
-            print_fn=common.quiet,
+            print_fn=reports.quiet,
             **kwargs,
         )
 

@@ -14,7 +14,18 @@ import pytest
 import srsa_jax  # noqa: F401  (XLA flags before jax)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/ is not installed
-from experiments import ablations, adaptation, common, continual, library_size, retrieval
+from experiments import (
+    ablations,
+    adaptation,
+    common,
+    continual,
+    library_size,
+    point_mass_world,
+    presets,
+    reports,
+    retrieval,
+)
+from srsa_jax.adapt import success_series
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +44,7 @@ def _report(out, name):
 
 def test_artefacts_are_real(shared):
     _, _, art = shared
-    assert art.library.task_ids() == sorted(common.point_mass_angles())
+    assert art.library.task_ids() == sorted(point_mass_world.point_mass_angles())
     success = art.matrix.success
     assert success.shape == (4, 4)
     # Specialists solve their own task; a policy for a 160 degree rotation fails at 0 degrees.
@@ -46,7 +57,7 @@ def test_artefacts_are_real(shared):
 
 def test_retrieval(shared):
     cache, out, _ = shared
-    retrieval.run("test", out, cache=cache, print_fn=common.quiet)
+    retrieval.run("test", out, cache=cache, print_fn=reports.quiet)
     text, data = _report(out, "retrieval")
     for method in ("srsa", "geometry", "l2", "oracle"):
         assert f"| {method} |" in text
@@ -59,7 +70,7 @@ def test_retrieval(shared):
 @pytest.mark.slow  # ~10 adaptation runs: about 2 minutes of CPU
 def test_adaptation_and_ablations(shared):
     cache, out, art = shared
-    adaptation.run("test", out, cache=cache, print_fn=common.quiet)
+    adaptation.run("test", out, cache=cache, print_fn=reports.quiet)
     text, data = _report(out, "adaptation")
     assert "## dense reward" in text and "## sparse reward" in text
     runs = data["runs"]["dense"]
@@ -68,7 +79,7 @@ def test_adaptation_and_ablations(shared):
     assert len(runs["SRSA"]) == len(runs["AutoMate"]) == seeds * tests
     assert all(r["retrieval"]["source_id"] for r in runs["SRSA"])
     assert all(r["retrieval"]["source_id"] is None for r in runs["AutoMate"])
-    ablations.run("test", out, cache=cache, print_fn=common.quiet)
+    ablations.run("test", out, cache=cache, print_fn=reports.quiet)
     text, data = _report(out, "ablations")
     for variant in ablations.VARIANTS:
         assert f"| {variant} |" in text
@@ -81,7 +92,7 @@ def test_adaptation_and_ablations(shared):
 @pytest.mark.slow  # two continual runs with a library transfer matrix: about 1 minute of CPU
 def test_continual(shared):
     cache, out, _ = shared
-    continual.run("test", out, cache=cache, print_fn=common.quiet)
+    continual.run("test", out, cache=cache, print_fn=reports.quiet)
     text, data = _report(out, "continual")
     assert "SRSA to 0.8" in text and "AutoMate to 0.8" in text
     methods = {r["method"] for res in data["results"]["SRSA"] for r in res["tasks"].values()}
@@ -181,7 +192,7 @@ def test_srsa_adaptation_beats_scratch_at_equal_epochs(shared):
     fixed = art.world.preset.test_tasks
     art.world.preset.test_tasks = ("pm-rot000",)
     try:
-        runs = adaptation.grid_runs(art, rewards=("sparse",), seeds=(0,), print_fn=common.quiet)
+        runs = adaptation.grid_runs(art, rewards=("sparse",), seeds=(0,), print_fn=reports.quiet)
     finally:
         art.world.preset.test_tasks = fixed
     by_variant = runs["sparse"]
@@ -190,7 +201,7 @@ def test_srsa_adaptation_beats_scratch_at_equal_epochs(shared):
     assert srsa.source_id == "pm-rot020" and scratch.source_id is None
     assert srsa.zero_shot_success >= 0.5
     srsa_curve, scratch_curve = (
-        dict(zip(*common.adaptation.success_series(r.curve), strict=True)) for r in (srsa, scratch)
+        dict(zip(*success_series(r.curve), strict=True)) for r in (srsa, scratch)
     )
     assert srsa_curve.keys() == scratch_curve.keys() and len(srsa_curve) >= 4
     late = sorted(srsa_curve)[len(srsa_curve) // 2 :]
@@ -203,12 +214,12 @@ def test_study_stages_skip_when_done_and_splits_are_checked(shared, tmp_path):
 
     cache, _, _ = shared
     out = tmp_path / "results"
-    record = study.run_stage("retrieval", "test", cache, out, minutes=5, print_fn=common.quiet)
+    record = study.run_stage("retrieval", "test", cache, out, minutes=5, print_fn=reports.quiet)
     assert record["stage"] == "retrieval" and record["commit"]
     data = json.loads((out / "retrieval.json").read_text())
     assert {"card", "commit", "date"} <= set(data) and data["preset"] == "test"
     assert {"srsa+success", "random", "oracle"} <= set(data["scores"])
-    assert study.run_stage("retrieval", "test", cache, out, print_fn=common.quiet) == {
+    assert study.run_stage("retrieval", "test", cache, out, print_fn=reports.quiet) == {
         "skipped": True
     }
     common.set_budget(-1)
@@ -217,10 +228,10 @@ def test_study_stages_skip_when_done_and_splits_are_checked(shared, tmp_path):
             common.check_time("fits")
     finally:
         common.set_budget(None)
-    assert common.fixed_test_tasks("pm-rot070", ["pm-rot000", "pm-rot070"], "test") == (
+    assert presets.fixed_test_tasks("pm-rot070", ["pm-rot000", "pm-rot070"], "test") == (
         "pm-rot070",
     )
     with pytest.raises(SrsaError, match="--split 'nope'"):
-        common.fixed_test_tasks("nope", ["pm-rot000", "pm-rot070"], "test")
+        presets.fixed_test_tasks("nope", ["pm-rot000", "pm-rot070"], "test")
     with pytest.raises(SrsaError, match="--preset full"):
-        common.fixed_test_tasks("paper", ["pm-rot000"], "test")
+        presets.fixed_test_tasks("paper", ["pm-rot000"], "test")

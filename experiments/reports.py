@@ -1,0 +1,115 @@
+"""What an experiment writes: mean (std) cells, markdown tables, results/<name>.md and .json
+stamped with card, commit and date (a banner on non-full presets), learning-curve bands and their
+figures (skipped without matplotlib)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from experiments.presets import PROCEDURAL_BANNER, SMOKE_BANNER
+from srsa_jax import adapt as adaptation
+from srsa_jax.io import atomic_write_json, atomic_write_text
+
+
+def mean_std(values: Sequence[float], scale: float = 100.0, digits: int = 1) -> str:
+    """'62.7 (5.7)': mean and standard deviation (over seeds) in percent; '-' if empty."""
+    values = [v for v in values if v is not None and math.isfinite(v)]
+    if not values:
+        return "-"
+    return f"{np.mean(values) * scale:.{digits}f} ({np.std(values) * scale:.{digits}f})"
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    lines = [
+        "| " + " | ".join(str(h) for h in header) + " |",
+        "|" + "|".join("---" for _ in header) + "|",
+    ]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def write_report(
+    out: Path, name: str, title: str, preset: str, sections: Sequence[str], data: dict
+) -> Path:
+    """results/<name>.md (banner for non-full presets) and results/<name>.json (raw numbers)."""
+    out.mkdir(parents=True, exist_ok=True)
+    from srsa_jax.provenance import stamp
+
+    provenance = stamp()
+    parts = [f"# {title}", ""]
+    if preset == "procedural":
+        parts += [PROCEDURAL_BANNER, ""]
+    elif preset != "full":
+        parts += [SMOKE_BANNER.format(preset=preset), ""]
+    parts += [
+        f"Preset: `{preset}`. Command: `python -m experiments.{name} --preset {preset}`. "
+        f"Card {provenance['card']}, commit {provenance['commit']}, {provenance['date']}.",
+        "",
+    ]
+    for section in sections:
+        parts += [section, ""]
+    path = out / f"{name}.md"
+    atomic_write_text(path, "\n".join(parts))
+    atomic_write_json(out / f"{name}.json", {"preset": preset, **provenance, **data})
+    return path
+
+
+def curve_band(results: Sequence[adaptation.AdaptResult], metric: str = "train_success"):
+    """(epochs, mean, low, high) over runs, on the epochs every run measured."""
+    series = [dict(zip(*adaptation.success_series(r.curve, metric), strict=True)) for r in results]
+    series = [s for s in series if s]
+    if not series:
+        return [], [], [], []
+    epochs = sorted(set.intersection(*(set(s) for s in series)))
+    values = np.array([[s[e] for e in epochs] for s in series])
+    mean, std = values.mean(0), values.std(0)
+    return epochs, mean.tolist(), (mean - std).tolist(), (mean + std).tolist()
+
+
+def curve_metric(results: Sequence[adaptation.AdaptResult]) -> str:
+    """eval_success when runs measured it more than once, else train_success."""
+    counts = [sum("eval_success" in p for p in r.curve) for r in results]
+    return "eval_success" if counts and min(counts) >= 2 else "train_success"
+
+
+def quiet(*_args, **_kwargs) -> None:
+    pass
+
+
+def plot(fn, *args, **kwargs):
+    """Calls a plotting function; without matplotlib (e.g. a bare GPU machine) says so instead."""
+    try:
+        return fn(*args, **kwargs)
+    except ImportError as err:
+        print(f"plot skipped ({err}); install matplotlib for the PNG")
+        return None
+
+
+def curves_figure(
+    panels: dict, path: Path, xlabel: str = "epoch", ylabel: str = "success rate"
+) -> Path:
+    """One axes per panel; `panels[title][name] = (epochs, mean, low, high)` (mean +- std)."""
+    from srsa_jax.plots import _pyplot, _save
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(
+        1, max(1, len(panels)), figsize=(5.5 * max(1, len(panels)), 4), squeeze=False
+    )
+    for ax, (title, curves) in zip(axes[0], panels.items(), strict=False):
+        for name, (xs, mean, low, high) in curves.items():
+            if not xs:
+                continue
+            (line,) = ax.plot(xs, mean, marker="o" if len(xs) < 20 else None, label=name)
+            ax.fill_between(xs, low, high, color=line.get_color(), alpha=0.2)
+        ax.set_title(title)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(fig, path)
