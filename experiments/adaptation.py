@@ -5,6 +5,7 @@ over seeds: success at fixed epochs and learning curves.
     python -m experiments.adaptation --preset smoke|full [--out results/]
 """
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -45,8 +46,6 @@ def grid_runs(art, rewards=("dense", "sparse"), seeds=None, print_fn=print) -> d
     runs = {}
     for reward in rewards:
         left = common.seconds_left()
-        if left is not None:
-            lcfg.time_limit_s = max(30.0, left - 120.0)
         results = adapt_grid(
             art.library,
             grid_cells(targets, seeds, GRID_METHODS, (reward,)),
@@ -57,8 +56,9 @@ def grid_runs(art, rewards=("dense", "sparse"), seeds=None, print_fn=print) -> d
             retriever=retriever,
             source_ids=list(split.train),
             print_fn=print_fn,
+            pause_at=None if left is None else time.time() + max(30.0, left - 120.0),
         )
-        if any(r.env_steps < lcfg.total_env_steps for r in results):
+        if results is None:
             raise common.Unfinished(f"adaptation grid ({reward}): saved; rerun to resume")
         for r in results:
             if r.source_id is not None:

@@ -121,12 +121,18 @@ def adapt_grid(
     retrieval_method: str = "srsa",
     source_ids: Sequence[str] | None = None,
     print_fn=print,
-) -> list[AdaptResult]:
+    pause_at: float | None = None,
+) -> list[AdaptResult] | None:
     """Trains every cell of the grid for config.total_env_steps samples as one population
-    (resumable in out_dir) and returns one AdaptResult per cell (also in <out>/grid.json)."""
+    (resumable in out_dir) and returns one AdaptResult per cell (also in <out>/grid.json), or
+    None when it paused at `pause_at` (a time.time(); saved, not evaluated: call again)."""
     started = time.time()
     members = grid_members(cells, library, target_index, retriever, retrieval_method, source_ids)
-    summary = train_population(env, config, members, out_dir, resume=True, print_fn=print_fn)
+    summary = train_population(
+        env, config, members, out_dir, resume=True, print_fn=print_fn, pause_at=pause_at
+    )
+    if summary.paused:
+        return None
     samples = config.num_envs * config.ppo.horizon  # a member's samples an iteration
     results = []
     for i, (cell, spec, member) in enumerate(zip(cells, members, summary.members, strict=True)):

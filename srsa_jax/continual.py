@@ -22,13 +22,14 @@ Work directory:
 
 Resumable: a rerun with the same config and tasks skips finished batches and finished tasks
 (their records are kept, nothing is retrained), and an interrupted batch continues from its
-population checkpoint (a batch stopped by `time_limit_s` is recorded only once it finishes).
+population checkpoint (a batch paused at `time_limit_s` is recorded only once it finishes).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -341,8 +342,7 @@ def run_continual(
         }[(retrieves, bool(cfg.sil))]
         cells = [Cell(t, int(cfg.seed), grid_method, str(cfg.reward_mode)) for t in ids]
         lcfg = adaptation.learner_config(cfg)
-        if time_limit_s:
-            lcfg.time_limit_s = float(time_limit_s)
+        pause_at = time.time() + float(time_limit_s) if time_limit_s else None
         env = env_factory(ids)
         env_ids = list(getattr(env, "task_ids", None) or ids)  # an env over more tasks is fine
         results = adapt_grid(
@@ -356,9 +356,10 @@ def run_continual(
             retrieval_method=method if retrieves else "srsa",
             source_ids=sources,
             print_fn=print_fn,
+            pause_at=pause_at,
         )
-        if any(r.env_steps < lcfg.total_env_steps for r in results):
-            print_fn(f"batch {batch}: stopped at the time limit; rerun to resume it")
+        if results is None:
+            print_fn(f"batch {batch}: paused at the time limit; rerun to resume it")
             return False
         for result in results:
             _add_skill(library, result, config)

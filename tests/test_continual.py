@@ -78,6 +78,8 @@ def test_resumes_between_batches(tmp_path, test_artefacts):
             **kwargs,
         )
 
+    paused = run(stop_after_batches=1, time_limit_s=1e-6)  # saved after an iteration
+    assert paused.batches_done == 0 and "pm-rot070" not in paused.tasks
     first = run(stop_after_batches=1)
     assert first.batches_done == 1
     assert first.trained_now == ["pm-rot070"]
