@@ -290,7 +290,9 @@ def train_population(
             )
             print_fn("  ".join(parts))
             step = done * samples
-            writer.add_scalar("population/train_success_mean", float(np.nanmean(success)), step)
+            writer.add_scalar("population/reward_mean", float(np.mean(record["reward_mean"])), step)
+            if np.isfinite(success).any():  # no episode ended yet: no success to write
+                writer.add_scalar("population/train_success_mean", float(np.nanmean(success)), step)
             for name, s in zip(names, success, strict=True):
                 if np.isfinite(s):
                     writer.add_scalar(f"train_success/{name}", float(s), step)
