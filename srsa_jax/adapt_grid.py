@@ -35,6 +35,11 @@ METHODS = {
 REWARDS = ("dense", "sparse", "automate")
 
 
+def method_of(retrieve: bool, sil: bool) -> str:
+    """The grid method that retrieves a skill or not, with SIL or not (METHODS inverted)."""
+    return next(m for m, (r, s, _) in METHODS.items() if (r, s) == (bool(retrieve), bool(sil)))
+
+
 @dataclasses.dataclass(frozen=True)
 class Cell:
     target_id: str

@@ -327,19 +327,14 @@ def run_continual(
 
     def run_batch(ids, cfg: ConfigDict, batch: int, retriever, sources) -> bool:
         """Trains `ids` as one population; records and adds them once it finished."""
-        from srsa_jax.adapt_grid import Cell, adapt_grid
+        from srsa_jax.adapt_grid import Cell, adapt_grid, method_of
 
         ids = [t for t in ids if t not in state["tasks"]]
         if not ids:
             return True
         method = adaptation.retrieval_method(cfg)
         retrieves = method != adaptation.NO_RETRIEVAL
-        grid_method = {
-            (True, True): "srsa",
-            (True, False): "srsa-nosil",
-            (False, True): "srsa-noretr",
-            (False, False): "automate",
-        }[(retrieves, bool(cfg.sil))]
+        grid_method = method_of(retrieves, cfg.sil)
         cells = [Cell(t, int(cfg.seed), grid_method, str(cfg.reward_mode)) for t in ids]
         lcfg = adaptation.learner_config(cfg)
         pause_at = time.time() + float(time_limit_s) if time_limit_s else None

@@ -73,7 +73,7 @@ def build_library_population(
     chunks = [todo[k : k + size] for k in range(0, len(todo), size)]
     added, success, records = [], {}, []
     started = time.monotonic()
-    trainer = None
+    trainer, paused_at_epochs = None, None
     for number, chunk in enumerate(chunks, 1):
         ids = [t for _, t in chunk]
         work = library.path / ".work" / f"population-{population_key(ids, seed)}"
@@ -95,17 +95,8 @@ def build_library_population(
             finish_at=finish_at,
         )
         if summary.paused:
-            return PopulationBuildReport(
-                added=added,
-                already_present=already,
-                success=success,
-                epochs=summary.epochs,
-                envs_per_member=int(config.num_envs),
-                eval_episodes=int(config.eval.episodes),
-                wall_time_s=time.monotonic() - started,
-                populations=records,
-                paused=True,
-            )
+            paused_at_epochs = summary.epochs
+            break
         for result in summary.members:
             task_id = result["task_id"]
             evaluation = result["eval"] or {}
@@ -151,7 +142,10 @@ def build_library_population(
             f"[population {number}/{len(chunks)}] added {len(ids)} skills, mean own-task "
             f"success {mean:.3f}; elapsed {format_duration(elapsed)}, left {format_duration(left)}"
         )
-    epochs = records[-1]["epochs"] if records else 0.0
+    if paused_at_epochs is not None:
+        epochs = paused_at_epochs
+    else:
+        epochs = records[-1]["epochs"] if records else 0.0
     return PopulationBuildReport(
         added=added,
         already_present=already,
@@ -161,6 +155,7 @@ def build_library_population(
         eval_episodes=int(config.eval.episodes),
         wall_time_s=time.monotonic() - started,
         populations=records,
+        paused=paused_at_epochs is not None,
     )
 
 

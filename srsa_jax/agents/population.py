@@ -244,7 +244,7 @@ def train_population(
         out_of_time = (bool(config.time_limit_s) and now - t_start >= config.time_limit_s) or (
             finish_at is not None and now >= finish_at
         )
-        pausing = pause_at is not None and not is_last and time.time() >= pause_at
+        pausing = pause_at is not None and not is_last and now >= pause_at
         log_now = done % max(1, config.log_interval) == 0 or is_last or out_of_time or pausing
         if t_first is None:
             jax.block_until_ready(metrics)
@@ -263,7 +263,7 @@ def train_population(
             rate = done_window * samples * p / max(now - t_window, 1e-9) if done_window else None
             record = {
                 "iteration": done,
-                "epochs": done * samples / PAPER_EPOCH_SAMPLES,
+                "epochs": _epochs(done, samples),
                 "train_success": [None if np.isnan(s) else float(s) for s in success],
                 "reward_mean": [float(x) for x in np.asarray(host["reward_mean"])[0]],
             }
@@ -300,7 +300,7 @@ def train_population(
             store.save(state, done, history)
         if pausing:
             writer.close()
-            epochs = record_epochs(done, samples)
+            epochs = _epochs(done, samples)
             print_fn(
                 f"paused after iteration {done}/{num_iterations} ({epochs:.0f} epochs), saved in "
                 f"{out}: the same command continues it"
@@ -319,7 +319,8 @@ def train_population(
     return summary
 
 
-def record_epochs(iterations: int, samples: int) -> float:
+def _epochs(iterations: int, samples: int) -> float:
+    """Paper epochs (PAPER_EPOCH_SAMPLES samples) of `iterations` iterations of `samples`."""
     return iterations * samples / PAPER_EPOCH_SAMPLES
 
 
@@ -329,7 +330,7 @@ def _summary(out, results, done, samples, p, wall, t_first, history, paused=Fals
         out_dir=str(out),
         members=results,
         iterations=done,
-        epochs=record_epochs(done, samples),
+        epochs=_epochs(done, samples),
         env_steps=done * samples * p,
         wall_time_s=wall,
         first_iteration_s=t_first,

@@ -335,10 +335,10 @@ def main(argv=None) -> int:
         result = sweep_record(results, args, device, steps, batch, episode_length, not_swept)
         result["complete"] = len(results) == len(swept)
         atomic_write_json(path, result)  # after every group: a later kill keeps the groups done
-        total_tasks = result["tasks"]
     say(
-        f"{result['steps']:,} physics steps over {total_tasks} tasks: {result['nan_count']} NaN, "
-        f"deepest penetration {result['max_penetration_mm']:.3f} mm; {path}"
+        f"{result['steps']:,} physics steps over {result['tasks']} tasks: "
+        f"{result['nan_count']} NaN, deepest penetration {result['max_penetration_mm']:.3f} mm; "
+        f"{path}"
     )
     return 0
 
