@@ -88,12 +88,12 @@ def test_lstm_unroll_resets_carry_at_episode_start():
     start = jnp.zeros((5, 2)).at[3].set(1.0)
     carry = networks.init_policy_carry(2, 8)
     carry = networks.LSTMCarry(cell=carry.cell + 0.3, hidden=carry.hidden - 0.2)
-    means, _ = losses.unroll_actor(params.actor, norm, carry, obs, start)
-    fresh, _ = losses.unroll_actor(
+    means, _ = networks.unroll_actor_sequence(params.actor, norm, carry, obs, start)
+    fresh, _ = networks.unroll_actor_sequence(
         params.actor, norm, networks.init_policy_carry(2, 8), obs[3:], jnp.zeros((2, 2))
     )
     np.testing.assert_allclose(means[3:], fresh, atol=1e-6)
-    uncut, _ = losses.unroll_actor(params.actor, norm, carry, obs, jnp.zeros((5, 2)))
+    uncut, _ = networks.unroll_actor_sequence(params.actor, norm, carry, obs, jnp.zeros((5, 2)))
     assert not np.allclose(uncut[3:], fresh, atol=1e-4)  # the reset mattered
 
 
@@ -108,7 +108,9 @@ def test_ppo_loss_composes_its_terms():
     start = jnp.zeros((T, b)).at[0].set(1.0)
     carry0 = networks.init_policy_carry(b, 8)
     actor_norm = networks.sub_normalizer(normalizer, networks.ACTOR_OBS_KEY)
-    means, log_std = losses.unroll_actor(params.actor, actor_norm, carry0, obs_state, start)
+    means, log_std = networks.unroll_actor_sequence(
+        params.actor, actor_norm, carry0, obs_state, start
+    )
     log_probs = losses.gaussian_log_prob(actions, means, log_std)
     critic_norm = networks.sub_normalizer(normalizer, networks.CRITIC_OBS_KEY)
     values = networks.critic_value(params.critic, critic_norm, obs_priv)

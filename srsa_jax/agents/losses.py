@@ -124,22 +124,6 @@ class SequenceBatch:
     returns: jax.Array  # [T, b]
 
 
-def unroll_actor(
-    actor_params,
-    normalizer,
-    initial_carry: LSTMCarry,
-    obs_state: jax.Array,
-    episode_start: jax.Array,
-    dtype=jnp.float32,
-    unroll: int = 1,
-) -> tuple[jax.Array, jax.Array]:
-    """Truncated BPTT unroll in compute dtype `dtype`. obs_state [T, b, Da], episode_start
-    [T, b] -> mean [T, b, A], log_std [A] (networks.unroll_actor_sequence)."""
-    return networks.unroll_actor_sequence(
-        actor_params, normalizer, initial_carry, obs_state, episode_start, dtype, unroll
-    )
-
-
 def ppo_loss(
     params: AgentParams,
     normalizer,
@@ -163,7 +147,7 @@ def ppo_loss(
     """
     actor_norm = networks.sub_normalizer(normalizer, networks.ACTOR_OBS_KEY)
     critic_norm = networks.sub_normalizer(normalizer, networks.CRITIC_OBS_KEY)
-    means, log_std = unroll_actor(
+    means, log_std = networks.unroll_actor_sequence(
         params.actor,
         actor_norm,
         batch.initial_carry,
