@@ -436,14 +436,10 @@ class Trainer:
         )
         return ring, buffer, params, opt_state, metrics
 
-    def _learn(self, state: TrainingState, rollout: Rollout, key: jax.Array):
-        """One member's update from its rollout (inside vmap over members): normaliser, GAE,
-        PPO epochs, SIL. Returns (state with new learning parts, metrics)."""
+    def _ppo_data(self, state: TrainingState, rollout: Rollout):
+        """One member's normaliser updated by its rollout, and the rollout's PPO sequences with
+        GAE advantages and returns -> (normaliser, SequenceBatch)."""
         ppo = self.config.ppo
-        key_ppo, key_sil = jax.random.split(key)
-        # minibatch shuffles and SIL samples are per device shard: distinct keys per device
-        device = jax.lax.axis_index(DEVICE_AXIS)
-        key_ppo, key_sil = jax.random.fold_in(key_ppo, device), jax.random.fold_in(key_sil, device)
         normalizer = running_statistics.update(
             state.normalizer,
             {ACTOR_OBS_KEY: rollout.obs_state, CRITIC_OBS_KEY: rollout.obs_priv},
@@ -469,7 +465,20 @@ class Trainer:
             advantages=advantages,
             returns=returns,
         )
-        data = to_sequences(data, rollout.carry, self.layout.sequence_length)
+        return normalizer, to_sequences(data, rollout.carry, self.layout.sequence_length)
+
+    def learn_keys(self, key: jax.Array):
+        """(PPO key, SIL key) of one member's learning half; distinct on every device, since
+        minibatch shuffles and SIL samples are per device shard."""
+        key_ppo, key_sil = jax.random.split(key)
+        device = jax.lax.axis_index(DEVICE_AXIS)
+        return jax.random.fold_in(key_ppo, device), jax.random.fold_in(key_sil, device)
+
+    def _learn(self, state: TrainingState, rollout: Rollout, key: jax.Array):
+        """One member's update from its rollout (inside vmap over members): normaliser, GAE,
+        PPO epochs, SIL. Returns (state with new learning parts, metrics)."""
+        key_ppo, key_sil = self.learn_keys(key)
+        normalizer, data = self._ppo_data(state, rollout)
         params, ppo_opt, metrics = self._ppo_update(
             state.params, state.ppo_opt_state, normalizer, data, key_ppo
         )
