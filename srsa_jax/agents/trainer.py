@@ -355,18 +355,8 @@ class Trainer:
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         sequences = data.obs_state.shape[1]
 
-        def minibatch(carry, indices):
+        def minibatch(carry, batch):
             params, opt_state = carry
-            batch = losses.SequenceBatch(
-                **{
-                    f.name: (
-                        jax.tree.map(lambda x: x[indices], data.initial_carry)
-                        if f.name == "initial_carry"
-                        else getattr(data, f.name)[:, indices]
-                    )
-                    for f in dataclasses.fields(data)
-                }
-            )
             (_, metrics), grads = grad_fn(params, normalizer, batch)
             grads = jax.lax.pmean(grads, DEVICE_AXIS)
             updates, opt_state = self.ppo_optimizer.update(grads, opt_state, params)
@@ -374,9 +364,26 @@ class Trainer:
             return (optax.apply_updates(params, updates), opt_state), metrics
 
         def epoch(carry, key_epoch):
+            # one shuffle of the whole rollout an epoch, then the minibatches as slices of it:
+            # a gather per minibatch inside the loop re-copies every field at each update
             perm = jax.random.permutation(key_epoch, sequences)
-            perm = perm.reshape(layout.num_minibatches, layout.sequences_per_minibatch)
-            return jax.lax.scan(minibatch, carry, perm)
+            count, size = layout.num_minibatches, layout.sequences_per_minibatch
+
+            def split_time_major(x):  # [length, N, ...] -> [count, length, size, ...]
+                x = x[:, perm].reshape(x.shape[0], count, size, *x.shape[2:])
+                return jnp.swapaxes(x, 0, 1)
+
+            fields = {
+                f.name: (
+                    jax.tree.map(
+                        lambda x: x[perm].reshape(count, size, *x.shape[1:]), data.initial_carry
+                    )
+                    if f.name == "initial_carry"
+                    else split_time_major(getattr(data, f.name))
+                )
+                for f in dataclasses.fields(data)
+            }
+            return jax.lax.scan(minibatch, carry, losses.SequenceBatch(**fields))
 
         keys = jax.random.split(key, ppo.num_epochs)
         (params, opt_state), metrics = jax.lax.scan(epoch, (params, opt_state), keys)
@@ -414,9 +421,8 @@ class Trainer:
         any_positive = jax.lax.pmin(any_positive[0].astype(jnp.int32), DEVICE_AXIS) > 0
         active = any_positive & state.settings.sil
 
-        def update(carry, batch_indices):
+        def update(carry, batch):
             params, opt_state = carry
-            batch = replay.gather(buffer, batch_indices)
             weights = jnp.ones_like(batch.ret)
             (_, metrics), grads = grad_fn(params, state.normalizer, batch, weights)
             grads = jax.tree.map(lambda g: g * cfg.loss_weight, grads)
@@ -428,7 +434,10 @@ class Trainer:
             metrics["sil_active"] = active.astype(jnp.float32)
             return (params, opt_state), metrics
 
-        (params, opt_state), metrics = jax.lax.scan(update, (params, state.sil_opt_state), indices)
+        # all updates' batches gathered at once ([updates, batch, ...]): a gather inside the
+        # loop re-copies the whole replay at every update
+        batches = replay.gather(buffer, indices)
+        (params, opt_state), metrics = jax.lax.scan(update, (params, state.sil_opt_state), batches)
         metrics = jax.tree.map(jnp.mean, metrics)
         metrics["sil_added"] = jax.lax.psum(added, DEVICE_AXIS).astype(jnp.float32)
         metrics["sil_replay_size"] = jax.lax.psum(jnp.sum(buffer.valid), DEVICE_AXIS).astype(

@@ -100,10 +100,16 @@ def profile(trainer, state, repeats: int = 3, eval_episodes: int = 0, print_fn=p
     note("ppo_data", first, steady)
     first, steady, _ = _timed(fns["ppo"], state, normalizer, data, repeats=repeats)
     note("ppo", first, steady)
+    del data
     if trainer.sil_enabled:
-        first, steady, _ = _timed(fns["sil"], state, normalizer, rollout, repeats=repeats)
-        note("sil", first, steady)
-    del rollout, normalizer, data
+        try:
+            first, steady, _ = _timed(fns["sil"], state, normalizer, rollout, repeats=repeats)
+            note("sil", first, steady)
+        except jax.errors.JaxRuntimeError as err:  # alone it holds a second replay and ring
+            if "RESOURCE_EXHAUSTED" not in str(err):
+                raise
+            print_fn("[profile] sil: out of memory beside the state; derived from the iteration")
+    del rollout, normalizer
     t0 = time.perf_counter()
     state, metrics = trainer.iteration(state)
     jax.block_until_ready(metrics)
@@ -115,6 +121,9 @@ def profile(trainer, state, repeats: int = 3, eval_episodes: int = 0, print_fn=p
         jax.block_until_ready(metrics)
         steps.append(time.perf_counter() - t0)
     note("iteration", first, statistics.median(steps))
+    if trainer.sil_enabled and "sil" not in times:
+        rest = times["iteration"]["s"] - sum(times[p]["s"] for p in PHASES if p in times)
+        times["sil"] = {"first_s": float("nan"), "s": round(max(rest, 0.0), 4), "derived": True}
     if eval_episodes:
         evaluate = make_population_evaluator(
             trainer.raw_env, eval_episodes, trainer.episode_length, trainer.config.success_key
@@ -192,7 +201,9 @@ def markdown(record: dict) -> str:
     ]
     for name, t in phases.items():
         share = f"{t['s'] / parts:.0%}" if name in PHASES else ""
-        lines.append(f"| {name} | {t['s'] * 1e3:,.1f} | {share} | {t['first_s']:.1f} |")
+        first = "-" if t.get("derived") else f"{t['first_s']:.1f}"
+        label = f"{name} (iteration minus the others)" if t.get("derived") else name
+        lines.append(f"| {label} | {t['s'] * 1e3:,.1f} | {share} | {first} |")
     lines += ["", f"Phases timed alone add up to {parts * 1e3:,.1f} ms; the fused iteration "
               f"takes {total * 1e3:,.1f} ms."]  # fmt: skip
     return "\n".join(lines) + "\n"
