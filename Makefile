@@ -39,7 +39,7 @@ TEST_WORKERS ?= 2
 EXTRAS ?= dev
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
-	features experiments study bench-env bench-train bench-learner bench-population bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
+	features experiments study bench-env bench-train bench-learner bench-iteration bench-population bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
 	pair-count diagnose automate-scratch
 
 install:  ## create .venv and install the package with its test tools (CPU jax) [EXTRAS=dev,cluster for Ray]
@@ -108,6 +108,10 @@ bench-train:
 bench-learner:  ## learner samples/s (point mass: solo 4096/16384, 64 x 256 population, f32 and bf16) and procedural training env steps/s within LEARNER_MINUTES, to results/bench/learner.{json,md} [LEARNER_ONLY=point-mass,procedural,easy-task]
 	$(BIN)/python -m srsa_jax.tools.learner_bench --out results/bench --minutes $(LEARNER_MINUTES) \
 		$(if $(LEARNER_ONLY),--only $(LEARNER_ONLY))
+
+bench-iteration:  ## one training iteration of the 117 x 256 procedural population phase by phase (rollout, GAE, PPO, SIL, whole, evaluation) to results/bench/iteration-profile.{json,md}
+	$(BIN)/python -m srsa_jax.tools.iteration_profile --tasks procedural --members 117 \
+		--envs-per-member 256 --json results/bench/iteration-profile.json
 
 bench-population:  ## 117 procedural members x 256 envs against one 4096-env run: env steps/s, compile, memory
 	$(BIN)/python -m srsa_jax.tools.population_bench --tasks procedural --envs-per-member 256 \

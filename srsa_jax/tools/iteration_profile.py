@@ -9,14 +9,12 @@ sequences, the PPO mini-epochs, and the SIL phase (episode ring, replay flush, p
 updates); then the whole compiled iteration (donated state, as training runs it) and the
 deterministic evaluation of every member. Times are medians of --repeats calls after a first
 (compiling) call. `--trace DIR` also writes a jax.profiler trace of one whole iteration
-(with `XLA_FLAGS=--xla_gpu_enable_command_buffer=` set by the caller, so the kernels show);
-`--summarise FILE` prints the device time per kernel name of a perfetto trace it wrote.
+and the compiled iteration's text beside it, so `python -m srsa_jax.tools.profile DIR` charges
+the device time to Python functions (set `XLA_FLAGS=--xla_gpu_enable_command_buffer=` for the
+call, so the kernels show).
 """
 
 import argparse
-import collections
-import gzip
-import json
 import statistics
 import sys
 import time
@@ -139,29 +137,6 @@ def profile(trainer, state, repeats: int = 3, eval_episodes: int = 0, print_fn=p
     return times, state
 
 
-def summarise_trace(path: Path, top: int = 25) -> list[tuple[str, float, int]]:
-    """[(kernel or op name, total device ms, count)] of a perfetto trace, largest first: the
-    complete events of the device's tracks (processes whose name says /device:GPU)."""
-    with gzip.open(path, "rt") as handle:
-        trace = json.load(handle)
-    events = trace["traceEvents"] if isinstance(trace, dict) else trace
-    device_pids = {
-        e["pid"]
-        for e in events
-        if e.get("ph") == "M"
-        and e.get("name") == "process_name"
-        and "/device:" in str(e.get("args", {}).get("name", ""))
-    }
-    total: dict[str, float] = collections.defaultdict(float)
-    count: dict[str, int] = collections.Counter()
-    for e in events:
-        if e.get("ph") == "X" and e.get("pid") in device_pids:
-            total[e["name"]] += float(e.get("dur", 0.0)) / 1e3
-            count[e["name"]] += 1
-    ranked = sorted(total.items(), key=lambda kv: -kv[1])[:top]
-    return [(name, round(ms, 3), count[name]) for name, ms in ranked]
-
-
 def _env_and_inits(args):
     from srsa_jax.agents.trainer import MemberInit
 
@@ -220,13 +195,8 @@ def main(argv=None) -> int:
     p.add_argument("--eval-episodes", type=int, default=128, help="0: no evaluation timing")
     p.add_argument("--json", type=Path, help="write the record (and .md beside it)")
     p.add_argument("--trace", type=Path, help="also trace one whole iteration into this folder")
-    p.add_argument("--summarise", type=Path, help="print a perfetto trace's kernels and stop")
     add_override_option(p, "--set", "learner config")
     args = p.parse_args(argv)
-    if args.summarise:
-        for name, ms, n in summarise_trace(args.summarise):
-            print(f"{ms:12.3f} ms {n:7d}x  {name[:120]}")
-        return 0
     compile_cache.enable()
     from srsa_jax.agents.config import preset_config
     from srsa_jax.agents.trainer import Trainer
@@ -241,10 +211,15 @@ def main(argv=None) -> int:
     phases, state = profile(trainer, state, args.repeats, args.eval_episodes)
     samples = phases.pop("samples")
     if args.trace:
-        with jax.profiler.trace(str(args.trace), create_perfetto_trace=True):
+        from srsa_jax.tools.profile import HLO_FILE
+
+        args.trace.mkdir(parents=True, exist_ok=True)
+        text = trainer.iteration.lower(state).compile().as_text()
+        atomic_write_text(args.trace / HLO_FILE, text)
+        with jax.profiler.trace(str(args.trace)):
             state, metrics = trainer.iteration(state)
             jax.block_until_ready(metrics)
-        print(f"[profile] trace of one iteration in {args.trace}")
+        print(f"[profile] trace of one iteration in {args.trace}: python -m srsa_jax.tools.profile")
     record = {
         **provenance.stamp(),
         "command": "python -m srsa_jax.tools.iteration_profile "
