@@ -7,7 +7,8 @@ side by side as one population (srsa_jax.adapt_grid: one compile, one program). 
 uses geometry features alone while the library holds fewer than `geometry_until` (40) skills;
 from then on F is trained, at the start of each batch, on the library's own transfer matrix
 (every library skill zero-shot on every library task). Strategy "automate" is the baseline:
-every task is learned from scratch with PPO (no retrieval, no SIL).
+every task is learned from scratch with PPO (no retrieval, no SIL); since none of its batches
+depends on the library, all of them train as one population (records keep their batch).
 
 Retrieval candidates are the library as it stands at the start of the batch, so the tasks of a
 batch are independent of one another (they could run in parallel) and of their order.
@@ -16,7 +17,8 @@ Work directory:
 
     <work>/state.json        config, task order, batches, per-task records, batches done
                              (rewritten atomically after every task)
-    <work>/runs/b<k>/        batch k's population (srsa_jax.adapt_grid; b00: initial tasks)
+    <work>/runs/b<k>/        batch k's population (srsa_jax.adapt_grid; b00: initial tasks;
+                             b01-10: the automate strategy's batches, trained together)
     <work>/matrix/b<k>-*/    transfer-matrix pieces among library skills, measured incrementally
     <work>/library/          the growing skill library (unless another one is given)
 
@@ -261,6 +263,20 @@ def _add_skill(library, result: adaptation.AdaptResult, config: ConfigDict) -> N
     )
 
 
+def _run_name(batch: int, batch_of: dict) -> str:
+    """The population folder of a batch, or of batches trained together (b01-10)."""
+    numbers = sorted(set(batch_of.values())) or [batch]
+    if numbers[0] == numbers[-1]:
+        return f"b{numbers[0]:02d}"
+    return f"b{numbers[0]:02d}-{numbers[-1]:02d}"
+
+
+def _library_size(plan: Plan, batch: int) -> int:
+    """Skills in the library when batch `batch` (1-based) starts: the initial ones and the
+    earlier batches' (the sources a sequential run would retrieve from)."""
+    return len(plan.initial) + sum(len(b) for b in plan.batches[: batch - 1])
+
+
 def run_continual(
     task_ids: Sequence[str],
     work_dir: str | Path,
@@ -325,10 +341,12 @@ def run_continual(
     def save():
         atomic_write_json(state_path, state)
 
-    def run_batch(ids, cfg: ConfigDict, batch: int, retriever, sources) -> bool:
-        """Trains `ids` as one population; records and adds them once it finished."""
+    def run_batch(ids, cfg: ConfigDict, batch: int, retriever, sources, batch_of=None) -> bool:
+        """Trains `ids` as one population; records and adds them once it finished. `batch_of`
+        (task -> batch) records tasks of several batches trained together."""
         from srsa_jax.adapt_grid import Cell, adapt_grid, method_of
 
+        batch_of = batch_of or {}
         ids = [t for t in ids if t not in state["tasks"]]
         if not ids:
             return True
@@ -345,7 +363,7 @@ def run_continual(
             cells,
             env,
             lcfg,
-            work / "runs" / f"b{batch:02d}",
+            work / "runs" / _run_name(batch, batch_of),
             target_index={t: env_ids.index(t) for t in ids},
             retriever=retriever,
             retrieval_method=method if retrieves else "srsa",
@@ -358,7 +376,9 @@ def run_continual(
             return False
         for result in results:
             _add_skill(library, result, config)
-            record = _task_record(result, batch, config, len(sources or ()))
+            number = batch_of.get(result.target_id, batch)
+            size = _library_size(plan, number) if batch_of else len(sources or ())
+            record = _task_record(result, number, config, size)
             state["tasks"][result.target_id] = record
             trained_now.append(result.target_id)
         save()
@@ -381,6 +401,30 @@ def run_continual(
             return ContinualResult(
                 str(work), plan, dict(state["tasks"]), int(state["batches_done"]), trained_now
             )
+
+    if config.strategy == "automate":
+        # every task from scratch: no batch depends on the library, so all train as one population
+        last = len(plan.batches)
+        if stop_after_batches is not None:
+            last = min(last, max(stop_after_batches, int(state["batches_done"])))
+        pending = {
+            task_id: number
+            for number, batch in enumerate(plan.batches[:last], 1)
+            if number > state["batches_done"]
+            for task_id in batch
+        }
+        if pending:
+            first = min(pending.values())
+            print_fn(
+                f"batches {first}-{last}: {len(pending)} tasks from scratch, as one population"
+            )
+            cfg = adapt_config_for(config, adaptation.NO_RETRIEVAL)
+            if run_batch(list(pending), cfg, first, None, None, batch_of=pending):
+                state["batches_done"] = last
+                save()
+        return ContinualResult(
+            str(work), plan, dict(state["tasks"]), int(state["batches_done"]), trained_now
+        )
 
     for number, batch in enumerate(plan.batches, 1):
         if number <= state["batches_done"]:

@@ -111,6 +111,36 @@ def test_resumes_between_batches(tmp_path, test_artefacts):
         run()
 
 
+def test_automate_strategy_trains_every_batch_as_one_population(tmp_path, test_artefacts):
+    _, art = test_artefacts
+    world = art.world
+    cfg = continual.default_config()
+    cfg.initial, cfg.batch, cfg.order_seed, cfg.strategy = 2, 1, -1, "automate"
+    cfg.adapt = world.adapt_config(epochs=4)
+    work = tmp_path / "automate"
+    library = SkillLibrary(work / "library")
+    for task_id in IDS[:2]:
+        entry = art.library.get(task_id)
+        library.add(task_id, entry.checkpoint_path, dict(entry.meta))
+    result = continual.run_continual(
+        IDS,
+        work,
+        cfg,
+        library=library,
+        env_factory=lambda ids: world.env(ids, "dense"),
+        print_fn=reports.quiet,
+    )
+    assert result.batches_done == 2 and sorted(result.trained_now) == ["pm-rot070", "pm-rot160"]
+    assert [p.name for p in (work / "runs").iterdir()] == ["b01-02"]
+    records = [result.tasks[t] for t in ("pm-rot070", "pm-rot160")]
+    assert [(r["batch"], r["library_size"], r["method"]) for r in records] == [
+        (1, 2, "none"),
+        (2, 3, "none"),
+    ]
+    assert {"pm-rot070", "pm-rot160"} <= set(library.task_ids())
+    assert set(continual.summarize(result, cfg.thresholds)) == {1, 2}
+
+
 def test_cli_needs_disassembly_paths_for_srsa(tmp_path):
     from srsa_jax.cli import build_parser
 
