@@ -65,6 +65,13 @@ def test_sweep_counts_each_blown_episode_once_and_the_deepest_contact():
     assert result["max_plug_socket_penetration_mm"] == 0.5
     assert next(iter(result["deepest_tasks_mm"])) == "t2"
     assert result["episodes_over_1mm"] == 4
+    record = {"card": "cpu", "commit": "abc", "date": "d", "command": "nan_sweep", "tasks": 3}
+    record.update(steps=steps, batch=6, episode_length=5, nan_count=4, episodes_over_1mm=4)
+    record.update(max_penetration_mm=2.0, max_plug_socket_penetration_mm=0.5)
+    record["groups"] = {"procedural": {**result, "env_build_s": 1.5}}
+    table = nan_sweep.markdown(record)
+    assert "**4 NaN, deepest penetration 2.000 mm**" in table
+    assert f"| procedural | 3 | {steps:,} | 4 | 2.000 | t2 2.000" in table
 
 
 def test_task_groups_split_procedural_and_automate():

@@ -63,7 +63,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         action="store_true",
         help="sweep only the AutoMate tasks in the cache (the rest are listed as not swept)",
     )
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    return args
 
 
 def task_groups(name: str, automate_dir) -> list[tuple[str, list[str]]]:
@@ -285,7 +287,7 @@ def main(argv=None) -> int:
 
     import srsa_jax  # noqa: F401  (XLA flags before the backend starts)
     from envs.insertion import default_config, make_env
-    from srsa_jax.io import atomic_write_json
+    from srsa_jax.io import atomic_write_json, atomic_write_text
     from srsa_jax.tasks import get_task
 
     on_cpu = jax.default_backend() == "cpu"
@@ -330,17 +332,51 @@ def main(argv=None) -> int:
             f"{name}: {len(ids)} tasks, env built in {time.perf_counter() - t0:.0f} s; "
             "compiling reset and step (minutes on a CPU, about a minute on a GPU)"
         )
+        build_s = round(time.perf_counter() - t0, 1)
         share = max(1, round(steps * len(ids) / swept_tasks))
         results[name] = sweep_group(env, share, batch, episode_length, args.seed, args.minutes, say)
+        results[name]["env_build_s"] = build_s
         result = sweep_record(results, args, device, steps, batch, episode_length, not_swept)
         result["complete"] = len(results) == len(swept)
         atomic_write_json(path, result)  # after every group: a later kill keeps the groups done
+        atomic_write_text(path.with_suffix(".md"), markdown(result))
     say(
         f"{result['steps']:,} physics steps over {result['tasks']} tasks: "
         f"{result['nan_count']} NaN, deepest penetration {result['max_penetration_mm']:.3f} mm; "
         f"{path}"
     )
     return 0
+
+
+def markdown(record: dict) -> str:
+    """The record as a table, one row a group."""
+    lines = [
+        f"# NaN and penetration sweep ({record['tasks']} tasks)",
+        "",
+        f"{record['card']}, commit {record['commit']}, {record['date']}: `{record['command']}`"
+        + ("" if record.get("complete", True) else " (not complete: groups still to come)"),
+        "",
+        f"{record['steps']:,} physics steps of uniform random actions, batch {record['batch']}, "
+        f"{record['episode_length']}-step episodes: **{record['nan_count']} NaN, deepest "
+        f"penetration {record['max_penetration_mm']:.3f} mm** (plug into socket "
+        f"{record['max_plug_socket_penetration_mm']:.3f} mm); {record['episodes_over_1mm']} "
+        f"env-episodes deeper than {PENETRATION_LIMIT_MM:g} mm.",
+        "",
+        "| group | tasks | physics steps | NaN | deepest (mm) | deepest tasks (mm) | physics "
+        "steps/s | env build s | compile s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, g in record["groups"].items():
+        deepest = ", ".join(f"{t} {mm:.3f}" for t, mm in list(g["deepest_tasks_mm"].items())[:3])
+        rate = g["steps"] / max(g["run_s"], 1e-9)
+        lines.append(
+            f"| {name} | {g['tasks']} | {g['steps']:,} | {g['nan_count']} | "
+            f"{g['max_penetration_mm']:.3f} | {deepest} | {rate:,.0f} | "
+            f"{g.get('env_build_s', '-')} | {g['compile_s']} |"
+        )
+    if record.get("not_swept"):
+        lines += ["", f"Not swept (not in the cache): {', '.join(record['not_swept'])}."]
+    return "\n".join(lines) + "\n"
 
 
 def sweep_record(results, args, device, steps, batch, episode_length, not_swept) -> dict:
@@ -354,6 +390,7 @@ def sweep_record(results, args, device, steps, batch, episode_length, not_swept)
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "tasks": sum(r["tasks"] for r in results.values()),
         "task_set": args.tasks,
+        "command": "python -m srsa_jax.tools.nan_sweep " + " ".join(args.argv),
         "steps": sum(r["steps"] for r in results.values()),
         "steps_requested": steps,
         "batch": batch,
