@@ -11,7 +11,7 @@ import numpy as np
 from ml_collections import ConfigDict
 
 from experiments import common, reports
-from srsa_jax import continual
+from srsa_jax import continual, continual_run
 from srsa_jax.library import SkillLibrary
 
 STRATEGIES = {"SRSA": "srsa", "AutoMate": "automate"}
@@ -48,13 +48,13 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
     art = common.artefacts(preset, cache, print_fn, split=split)
     world = art.world
     levels = continual.default_config().thresholds
-    results = {}
-    # The insertion env over every task serves each batch's population: one program, whose
-    # compile the persistent cache keeps for the next batch.
+    # The insertion env over every task serves each population: one program, whose compile the
+    # persistent cache keeps for the next one.
     if world.preset.world == "insertion":
         env_factory = lambda ids: world.env(world.task_ids, "dense")  # noqa: E731
     else:
         env_factory = lambda ids: world.env(ids, "dense")  # noqa: E731
+    runs, names = [], []
     for order in range(int(world.preset.continual_orders)):
         for name, strategy in STRATEGIES.items():
             for seed in range(world.preset.continual_seeds):
@@ -62,22 +62,32 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
                 suffix = f"-o{order}" if order else ""
                 work = world.cache / "continual" / f"{strategy}-s{seed}{suffix}"
                 plan = continual.plan_batches(world.task_ids, cfg)
-                library = seeded_library(art, work, plan.initial)
-                left = common.seconds_left()
-                result = continual.run_continual(
-                    world.task_ids,
-                    work,
-                    cfg,
-                    library=library,
-                    features=world.features(),
-                    env_factory=env_factory,
-                    transfer_env_factory=lambda ids: world.env(ids, "dense"),
-                    time_limit_s=None if left is None else max(30.0, left - 240.0),
-                    print_fn=print_fn,
+                runs.append(
+                    continual_run.ContinualRun(
+                        world.task_ids,
+                        work,
+                        cfg,
+                        library=seeded_library(art, work, plan.initial),
+                        features=world.features(),
+                        env_factory=env_factory,
+                        transfer_env_factory=lambda ids: world.env(ids, "dense"),
+                        print_fn=print_fn,
+                    )
                 )
-                if result.batches_done < len(result.plan.batches):
-                    raise common.Unfinished(f"continual {name}, order {order}: saved; rerun")
-                results.setdefault(name, []).append(result)
+                names.append(name)
+    # every run's next batches train as one population (the orders, seeds and strategies are
+    # independent runs of one learner setup)
+    left = common.seconds_left()
+    outcomes = continual_run.run_together(
+        runs,
+        together_dir=world.cache / "continual" / "together",
+        time_limit_s=None if left is None else max(30.0, left - 240.0),
+    )
+    results = {}
+    for name, result in zip(names, outcomes, strict=True):
+        if result.batches_done < len(result.plan.batches):
+            raise common.Unfinished(f"continual {name}: saved; rerun")
+        results.setdefault(name, []).append(result)
     batches = len(next(iter(results.values()))[0].plan.batches)
     header = ["batch", *[f"{n} to {lv:g}" for lv in levels for n in STRATEGIES]]
     rows = []
@@ -125,8 +135,9 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         f"Epochs to reach each success level: mean (standard deviation over tasks and "
         f"{world.preset.continual_seeds} seeds); a task that never reached a level counts as "
         f"its epoch budget ({world.preset.epochs}). Initial library of "
-        f"{world.preset.continual_initial}, batches of {world.preset.continual_batch} (each "
-        f"batch one population), {world.preset.continual_orders} task order(s); epochs are "
+        f"{world.preset.continual_initial}, batches of {world.preset.continual_batch} (the "
+        f"runs' next batches train as one population), {world.preset.continual_orders} task "
+        "order(s); epochs are "
         "paper epochs (256 envs x 32 steps a member); "
         "geometry retrieval while the library holds "
         f"fewer than {world.preset.geometry_until} skills, then F on the library's own transfer "

@@ -138,6 +138,15 @@ def adapt_grid(
     )
     if summary.paused:
         return None
+    results = grid_results(cells, members, summary, config, out_dir, started)
+    atomic_write_json(Path(out_dir) / "grid.json", [r.to_json() for r in results])
+    return results
+
+
+def grid_results(
+    cells: Sequence[Cell], members: Sequence[MemberSpec], summary, config, out_dir, started: float
+) -> list[AdaptResult]:
+    """One AdaptResult per cell of a finished population (members in the order of `cells`)."""
     samples = config.num_envs * config.ppo.horizon  # a member's samples an iteration
     results = []
     for i, (cell, spec, member) in enumerate(zip(cells, members, summary.members, strict=True)):
@@ -173,5 +182,4 @@ def adapt_grid(
                 config={"cell": dataclasses.asdict(cell), "samples_per_epoch": PAPER_EPOCH_SAMPLES},
             )
         )
-    atomic_write_json(Path(out_dir) / "grid.json", [r.to_json() for r in results])
     return results

@@ -25,23 +25,22 @@ Work directory:
 Resumable: a rerun with the same config and tasks skips finished batches and finished tasks
 (their records are kept, nothing is retrained), and an interrupted batch continues from its
 population checkpoint (a batch paused at `time_limit_s` is recorded only once it finishes).
+This module plans and records; srsa_jax.continual_run trains (one run, or several runs'
+batches as one population in a shared folder), srsa_jax.library_matrix measures the matrix.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from ml_collections import ConfigDict
 
 from srsa_jax import adapt as adaptation
 from srsa_jax.errors import SrsaError
-from srsa_jax.io import atomic_write_json, corrupt_file_error, read_json
 
 STATE_FILE = "state.json"
 STRATEGIES = ("srsa", "automate")
@@ -116,94 +115,7 @@ def method_for(config: ConfigDict, library_size: int) -> str:
     return "geometry" if library_size < config.geometry_until else "srsa"
 
 
-# ----------------------------------------------------------------------------- the library matrix
-
-
-def _measured(pieces: list[dict], ids: Sequence[str]):
-    """(success_sum, counts) [len(ids)]^2 from transfer-result pieces (source, target keyed)."""
-    index = {t: i for i, t in enumerate(ids)}
-    success_sum = np.zeros((len(ids), len(ids)))
-    counts = np.zeros((len(ids), len(ids)))
-    for piece in pieces:
-        for s, source in enumerate(piece["source_ids"]):
-            for t, target in enumerate(piece["target_ids"]):
-                if source in index and target in index:
-                    success_sum[index[source], index[target]] = piece["success_sum"][s][t]
-                    counts[index[source], index[target]] = piece["counts"][s][t]
-    return success_sum, counts
-
-
-def library_matrix(
-    library,
-    ids: Sequence[str],
-    work: Path,
-    config: ConfigDict,
-    env_factory: Callable[[Sequence[str]], Any],
-    print_fn=print,
-):
-    """The transfer matrix among the library skills `ids`, measuring only missing pairs.
-
-    Pieces already measured (earlier batches) are read back from <work>/matrix; the new pairs
-    (new sources on every task, old sources on the new tasks) are measured with
-    srsa_jax.transfer (resumable per piece).
-    """
-    from srsa_jax import transfer
-    from srsa_jax.features.data import TransferMatrix
-
-    folder = work / "matrix"
-    folder.mkdir(parents=True, exist_ok=True)
-    pieces = []
-    for path in sorted(folder.glob("*/" + transfer.MATRIX_FILE)):
-        saved = transfer.load_partial(path)
-        if saved is not None and bool(saved["complete"]):
-            pieces.append(
-                {
-                    "source_ids": [str(s) for s in saved["source_ids"]],
-                    "target_ids": [str(t) for t in saved["target_ids"]],
-                    "success_sum": saved["success_sum"],
-                    "counts": saved["counts"],
-                }
-            )
-    _, counts = _measured(pieces, ids)
-    known = [t for i, t in enumerate(ids) if counts[i, i] > 0]
-    new = [t for t in ids if t not in known]
-    runs = []
-    if new:
-        runs.append((f"n{len(ids):04d}-rows", new, list(ids)))
-        if known:
-            runs.append((f"n{len(ids):04d}-cols", known, new))
-    tcfg = config.transfer
-    for name, sources, targets in runs:
-        print_fn(f"transfer matrix: {len(sources)} skills x {len(targets)} tasks ({name})")
-        result = transfer.transfer_matrix(
-            library,
-            targets,
-            int(tcfg.episodes),
-            int(tcfg.seed),
-            int(tcfg.chunk_size),
-            folder / name,
-            source_ids=sources,
-            env_factory=env_factory,
-        )
-        if result.problems:
-            raise SrsaError(f"library skills could not be evaluated: {result.problems[:3]}")
-        pieces.append(
-            {
-                "source_ids": result.source_ids,
-                "target_ids": result.target_ids,
-                "success_sum": result.success_sum,
-                "counts": result.counts,
-            }
-        )
-    success_sum, counts = _measured(pieces, ids)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        success = np.where(counts > 0, success_sum / np.maximum(counts, 1), 0.0)
-    return TransferMatrix(
-        success.astype(np.float32), counts.astype(np.float32), tuple(ids), tuple(ids)
-    )
-
-
-# ----------------------------------------------------------------------------- the loop
+# ----------------------------------------------------------------------------- records
 
 
 @dataclasses.dataclass
@@ -218,13 +130,13 @@ class ContinualResult:
         return [r for r in self.tasks.values() if r["batch"] == batch]
 
 
-def _identity(task_ids: Sequence[str], config: ConfigDict) -> dict:
+def identity_of(task_ids: Sequence[str], config: ConfigDict) -> dict:
     return json.loads(
         json.dumps({"tasks": list(task_ids), "config": config.to_dict()}, default=list)
     )
 
 
-def _task_record(
+def task_record(
     result: adaptation.AdaptResult, batch: int, config: ConfigDict, library_size: int
 ) -> dict:
     return {
@@ -246,7 +158,7 @@ def _task_record(
     }
 
 
-def _add_skill(library, result: adaptation.AdaptResult, config: ConfigDict) -> None:
+def add_skill(library, result: adaptation.AdaptResult, config: ConfigDict) -> None:
     checkpoint = result.best_checkpoint or str(Path(result.out_dir) / adaptation.RUN_DIR)
     rate = result.final_eval_success if result.final_eval_success is not None else 0.0
     library.add(
@@ -263,7 +175,7 @@ def _add_skill(library, result: adaptation.AdaptResult, config: ConfigDict) -> N
     )
 
 
-def _run_name(batch: int, batch_of: dict) -> str:
+def run_name(batch: int, batch_of: dict) -> str:
     """The population folder of a batch, or of batches trained together (b01-10)."""
     numbers = sorted(set(batch_of.values())) or [batch]
     if numbers[0] == numbers[-1]:
@@ -271,190 +183,10 @@ def _run_name(batch: int, batch_of: dict) -> str:
     return f"b{numbers[0]:02d}-{numbers[-1]:02d}"
 
 
-def _library_size(plan: Plan, batch: int) -> int:
+def library_size_at(plan: Plan, batch: int) -> int:
     """Skills in the library when batch `batch` (1-based) starts: the initial ones and the
     earlier batches' (the sources a sequential run would retrieve from)."""
     return len(plan.initial) + sum(len(b) for b in plan.batches[: batch - 1])
-
-
-def run_continual(
-    task_ids: Sequence[str],
-    work_dir: str | Path,
-    config: ConfigDict,
-    *,
-    library=None,
-    features: adaptation.FeatureSpace | None = None,
-    env_factory: Callable[[Sequence[str]], Any] | None = None,
-    transfer_env_factory: Callable[[Sequence[str]], Any] | None = None,
-    stop_after_batches: int | None = None,
-    time_limit_s: float | None = None,
-    print_fn=print,
-) -> ContinualResult:
-    """Algorithm 2 over `task_ids`; see the module docstring.
-
-    Args:
-      library: a SkillLibrary (default <work>/library); skills it already holds for initial tasks
-        are used as they are.
-      features: task features for geometry / srsa retrieval (needed by strategy srsa).
-      env_factory: task ids -> the env over them (a batch's population and the library's
-        transfer matrix; default: the insertion env).
-      transfer_env_factory: task ids -> multi-task env for the library's transfer matrix
-        (default: env_factory).
-      stop_after_batches: return after this many batches are done (the rest resumes later).
-      time_limit_s: training seconds a population may take in this call; an unfinished batch
-        is saved and this call returns (the next one resumes it).
-    """
-    from srsa_jax.library import SkillLibrary
-
-    if config.strategy not in STRATEGIES:
-        raise SrsaError(f"strategy {config.strategy!r}: use one of {', '.join(STRATEGIES)}")
-    work = Path(work_dir)
-    work.mkdir(parents=True, exist_ok=True)
-    library = library if library is not None else SkillLibrary(work / "library")
-    env_factory = env_factory or adaptation.insertion_env_factory(config.adapt)
-    transfer_env_factory = transfer_env_factory or env_factory
-    plan = plan_batches(task_ids, config)
-    identity = _identity(task_ids, config)
-    state_path = work / STATE_FILE
-    if state_path.is_file():
-        fix = "delete it to start the run over"
-        state = read_json(state_path, "continual-learning state", fix)
-        if not isinstance(state, dict) or not {"identity", "tasks", "batches_done"} <= set(state):
-            raise corrupt_file_error(
-                state_path, "continual-learning state", "no identity, tasks or batches_done", fix
-            )
-        if state["identity"] != identity:
-            raise SrsaError(
-                f"{state_path} belongs to a run with other tasks or settings: choose another "
-                "--out or delete it to start over"
-            )
-    else:
-        state = {
-            "identity": identity,
-            "plan": dataclasses.asdict(plan),
-            "tasks": {},
-            "batches_done": 0,
-        }
-        atomic_write_json(state_path, state)
-    trained_now: list[str] = []
-
-    def save():
-        atomic_write_json(state_path, state)
-
-    def run_batch(ids, cfg: ConfigDict, batch: int, retriever, sources, batch_of=None) -> bool:
-        """Trains `ids` as one population; records and adds them once it finished. `batch_of`
-        (task -> batch) records tasks of several batches trained together."""
-        from srsa_jax.adapt_grid import Cell, adapt_grid, method_of
-
-        batch_of = batch_of or {}
-        ids = [t for t in ids if t not in state["tasks"]]
-        if not ids:
-            return True
-        method = adaptation.retrieval_method(cfg)
-        retrieves = method != adaptation.NO_RETRIEVAL
-        grid_method = method_of(retrieves, cfg.sil)
-        cells = [Cell(t, int(cfg.seed), grid_method, str(cfg.reward_mode)) for t in ids]
-        lcfg = adaptation.learner_config(cfg)
-        pause_at = time.time() + float(time_limit_s) if time_limit_s else None
-        env = env_factory(ids)
-        env_ids = list(getattr(env, "task_ids", None) or ids)  # an env over more tasks is fine
-        results = adapt_grid(
-            library,
-            cells,
-            env,
-            lcfg,
-            work / "runs" / _run_name(batch, batch_of),
-            target_index={t: env_ids.index(t) for t in ids},
-            retriever=retriever,
-            retrieval_method=method if retrieves else "srsa",
-            source_ids=sources,
-            print_fn=print_fn,
-            pause_at=pause_at,
-        )
-        if results is None:
-            print_fn(f"batch {batch}: paused at the time limit; rerun to resume it")
-            return False
-        for result in results:
-            _add_skill(library, result, config)
-            number = batch_of.get(result.target_id, batch)
-            size = _library_size(plan, number) if batch_of else len(sources or ())
-            record = _task_record(result, number, config, size)
-            state["tasks"][result.target_id] = record
-            trained_now.append(result.target_id)
-        save()
-        return True
-
-    present = set(library.task_ids())
-    for task_id in plan.initial:
-        if task_id in present and task_id not in state["tasks"]:
-            state["tasks"][task_id] = {
-                "task_id": task_id,
-                "batch": 0,
-                "method": "given",
-                "epochs_to": {},
-            }
-            save()
-    untrained = [t for t in plan.initial if t not in state["tasks"]]
-    if untrained:
-        print_fn(f"initial library: training {len(untrained)} tasks from scratch")
-        if not run_batch(untrained, initial_config(config), 0, None, None):
-            return ContinualResult(
-                str(work), plan, dict(state["tasks"]), int(state["batches_done"]), trained_now
-            )
-
-    if config.strategy == "automate":
-        # every task from scratch: no batch depends on the library, so all train as one population
-        last = len(plan.batches)
-        if stop_after_batches is not None:
-            last = min(last, max(stop_after_batches, int(state["batches_done"])))
-        pending = {
-            task_id: number
-            for number, batch in enumerate(plan.batches[:last], 1)
-            if number > state["batches_done"]
-            for task_id in batch
-        }
-        if pending:
-            first = min(pending.values())
-            print_fn(
-                f"batches {first}-{last}: {len(pending)} tasks from scratch, as one population"
-            )
-            cfg = adapt_config_for(config, adaptation.NO_RETRIEVAL)
-            if run_batch(list(pending), cfg, first, None, None, batch_of=pending):
-                state["batches_done"] = last
-                save()
-        return ContinualResult(
-            str(work), plan, dict(state["tasks"]), int(state["batches_done"]), trained_now
-        )
-
-    for number, batch in enumerate(plan.batches, 1):
-        if number <= state["batches_done"]:
-            continue
-        if stop_after_batches is not None and state["batches_done"] >= stop_after_batches:
-            break
-        sources = [t for t in library.task_ids() if t not in batch]
-        method = method_for(config, len(sources))
-        print_fn(
-            f"batch {number}/{len(plan.batches)}: {len(batch)} tasks, library of "
-            f"{len(sources)} skills, retrieval {method}"
-        )
-        retriever = None
-        if method != adaptation.NO_RETRIEVAL:
-            if features is None:
-                raise SrsaError(f"retrieval {method} needs task features (a FeatureSpace)")
-            fit = None
-            if method == "srsa":
-                matrix = library_matrix(
-                    library, sources, work, config, transfer_env_factory, print_fn
-                )
-                fit = features.fit_predictor(matrix, sources, int(config.predictor_seed))
-            retriever = adaptation.space_retriever(method, features, fit)
-        if not run_batch(batch, adapt_config_for(config, method), number, retriever, sources):
-            break
-        state["batches_done"] = number
-        save()
-    return ContinualResult(
-        str(work), plan, dict(state["tasks"]), int(state["batches_done"]), trained_now
-    )
 
 
 def summarize(result: ContinualResult, thresholds: Sequence[float]) -> dict:

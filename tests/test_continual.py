@@ -13,7 +13,7 @@ import srsa_jax  # noqa: F401  (XLA flags before jax)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/ is not installed
 from experiments import reports
-from srsa_jax import continual
+from srsa_jax import continual, continual_run
 from srsa_jax.errors import SrsaError
 from srsa_jax.library import SkillLibrary
 
@@ -67,7 +67,7 @@ def test_resumes_between_batches(tmp_path, test_artefacts):
         library.add(task_id, entry.checkpoint_path, dict(entry.meta))
 
     def run(**kwargs):
-        return continual.run_continual(
+        return continual_run.run_continual(
             IDS,
             work,
             cfg,
@@ -122,7 +122,7 @@ def test_automate_strategy_trains_every_batch_as_one_population(tmp_path, test_a
     for task_id in IDS[:2]:
         entry = art.library.get(task_id)
         library.add(task_id, entry.checkpoint_path, dict(entry.meta))
-    result = continual.run_continual(
+    result = continual_run.run_continual(
         IDS,
         work,
         cfg,
@@ -139,6 +139,54 @@ def test_automate_strategy_trains_every_batch_as_one_population(tmp_path, test_a
     ]
     assert {"pm-rot070", "pm-rot160"} <= set(library.task_ids())
     assert set(continual.summarize(result, cfg.thresholds)) == {1, 2}
+
+
+def test_runs_train_together_and_share_their_scratch_cells(tmp_path, test_artefacts):
+    _, art = test_artefacts
+    world = art.world
+
+    def make(name, strategy):
+        cfg = continual.default_config()
+        cfg.initial, cfg.batch, cfg.order_seed, cfg.strategy = 2, 1, -1, strategy
+        cfg.geometry_until = 10  # geometry retrieval throughout: no F to fit
+        cfg.adapt = world.adapt_config(epochs=4)
+        library = SkillLibrary(tmp_path / name / "library")
+        for task_id in set(IDS[:2]) - set(library.task_ids()):
+            entry = art.library.get(task_id)
+            library.add(task_id, entry.checkpoint_path, dict(entry.meta))
+        return continual_run.ContinualRun(
+            IDS,
+            tmp_path / name,
+            cfg,
+            library=library,
+            features=world.features(),
+            env_factory=lambda ids: world.env(world.task_ids, "dense"),
+            name=name,
+            print_fn=reports.quiet,
+        )
+
+    runs = [make("srsa", "srsa"), make("automate-a", "automate"), make("automate-b", "automate")]
+    together = tmp_path / "together"
+    srsa, auto_a, auto_b = continual_run.run_together(runs, together_dir=together)
+    assert srsa.batches_done == auto_a.batches_done == auto_b.batches_done == 2
+    # step 1: srsa's batch 1 beside both automate runs' batches 1-2, which are the same
+    # from-scratch cells and train once: 1 + 2 members
+    (first,) = together.iterdir()
+    members = sorted(p.name for p in (first / "members").iterdir())
+    assert len(members) == 3 and sum(".automate." in m for m in members) == 2
+    assert auto_a.tasks["pm-rot160"]["final_eval_success"] == (
+        auto_b.tasks["pm-rot160"]["final_eval_success"]
+    )
+    # step 2: srsa's batch 2 alone, in its own work folder
+    assert [p.name for p in (tmp_path / "srsa" / "runs").iterdir()] == ["b02"]
+    assert [srsa.tasks[t]["method"] for t in ("pm-rot070", "pm-rot160")] == ["geometry"] * 2
+    assert auto_a.tasks["pm-rot160"]["batch"] == 2
+    # a rerun finds everything done
+    again = [make(n, s) for n, s in (("srsa", "srsa"), ("automate-a", "automate"))]
+    assert [r.trained_now for r in continual_run.run_together(again, together_dir=together)] == [
+        [],
+        [],
+    ]
 
 
 def test_cli_needs_disassembly_paths_for_srsa(tmp_path):

@@ -64,7 +64,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from srsa_jax import adapt, continual
+    from srsa_jax import adapt, continual, continual_run
     from srsa_jax.errors import SrsaError
     from srsa_jax.library import SkillLibrary
     from srsa_jax.tasks import task_set
@@ -101,7 +101,9 @@ def run(args: argparse.Namespace) -> int:
             automate_dir=args.automate_dir,
         )
     library = SkillLibrary(args.library) if args.library is not None else None
-    result = continual.run_continual(task_ids, args.out, cfg, library=library, features=features)
+    result = continual_run.run_continual(
+        task_ids, args.out, cfg, library=library, features=features
+    )
     summary = continual.summarize(result, cfg.thresholds)
     print(f"{result.batches_done}/{len(result.plan.batches)} batches done in {args.out}")
     for batch, row in summary.items():
