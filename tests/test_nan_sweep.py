@@ -77,3 +77,20 @@ def test_sweep_counts_each_blown_episode_once_and_the_deepest_contact():
 def test_task_groups_split_procedural_and_automate():
     groups = nan_sweep.task_groups("procedural", None)
     assert [name for name, _ in groups] == ["procedural"] and len(groups[0][1]) == 117
+
+
+def test_a_sweep_keeps_the_groups_of_an_earlier_record_with_the_same_settings(tmp_path):
+    import argparse
+    import json
+
+    device = argparse.Namespace(device_kind="cpu")
+    args = argparse.Namespace(tasks="all", set=[], seed=0)
+    record = {"card": "cpu", "task_set": "all", "steps_requested": 100, "batch": 4}
+    record.update(episode_length=8, env_overrides=[], seed=0)
+    record["groups"] = {"procedural": {"tasks": 117, "commit": "abc"}}
+    path = tmp_path / nan_sweep.RESULT_FILE
+    path.write_text(json.dumps(record))
+    kept = nan_sweep.earlier_groups(path, args, device, 100, 4, 8)
+    assert kept == {"procedural": {"tasks": 117, "commit": "abc"}}
+    assert nan_sweep.earlier_groups(path, args, device, 200, 4, 8) == {}  # other steps
+    assert nan_sweep.earlier_groups(tmp_path / "none.json", args, device, 100, 4, 8) == {}

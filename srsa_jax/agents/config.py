@@ -93,6 +93,8 @@ def presets() -> dict[str, dict]:
             "num_envs": 256,
             "ppo.minibatch_size": 512,
             "ppo.sequence_length": 4,
+            # the whole 4-step sequence in one loop trip: no per-step buffers in the PPO update
+            "network.lstm_unroll": 4,
             "sil.batch_size": 512,
             "sil.num_updates": 16,
             "sil.capacity": 32768,

@@ -50,6 +50,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("results/bench"), help="writes nan-sweep.json")
     p.add_argument("--commit", default=None, help="recorded commit (default: git rev-parse)")
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="sweep every group again (default: keep the groups "
+        "an earlier record in --out has with the same card and settings)",
+    )
     p.add_argument("--automate-dir", default=None)
     p.add_argument("--build-workers", type=int, default=None, help="AutoMate builds in parallel")
     p.add_argument("--cache", type=Path, default=None, help="sets $SRSA_CACHE")
@@ -325,7 +331,12 @@ def main(argv=None) -> int:
     if not swept:
         raise SrsaError("no task to sweep: --tasks names none, or none is in the cache")
     path = args.out.absolute() / RESULT_FILE
+    kept = {} if args.fresh else earlier_groups(path, args, device, steps, batch, episode_length)
     for name, ids in swept:
+        if name in kept and kept[name]["tasks"] == len(ids):
+            results[name] = kept[name]
+            say(f"{name}: kept from {path} (commit {kept[name].get('commit')}); --fresh redoes it")
+            continue
         t0 = time.perf_counter()
         env = insertion_geoms(make_env([get_task(t, args.automate_dir) for t in ids], config))
         say(
@@ -335,7 +346,8 @@ def main(argv=None) -> int:
         build_s = round(time.perf_counter() - t0, 1)
         share = max(1, round(steps * len(ids) / swept_tasks))
         results[name] = sweep_group(env, share, batch, episode_length, args.seed, args.minutes, say)
-        results[name]["env_build_s"] = build_s
+        results[name].update(env_build_s=build_s, commit=args.commit or git_commit())
+        results[name]["date"] = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d")
         result = sweep_record(results, args, device, steps, batch, episode_length, not_swept)
         result["complete"] = len(results) == len(swept)
         atomic_write_json(path, result)  # after every group: a later kill keeps the groups done
@@ -346,6 +358,29 @@ def main(argv=None) -> int:
         f"{path}"
     )
     return 0
+
+
+def earlier_groups(path: Path, args, device, steps, batch, episode_length) -> dict:
+    """Groups of an earlier record at `path` swept with the same card and settings (a sweep
+    continues over calls: the groups done are kept, the rest run)."""
+    from srsa_jax.io import read_json
+
+    if not path.is_file():
+        return {}
+    record = read_json(path, "NaN sweep record", "delete it or pass --fresh")
+    same = {
+        "card": device.device_kind,
+        "task_set": args.tasks,
+        "steps_requested": steps,
+        "batch": batch,
+        "episode_length": episode_length,
+        "env_overrides": list(args.set),
+        "seed": args.seed,
+    }
+    # a record from before the seed was written was swept with the default seed, 0
+    if any(record.get(k, 0 if k == "seed" else None) != v for k, v in same.items()):
+        return {}
+    return dict(record.get("groups", {}))
 
 
 def markdown(record: dict) -> str:
@@ -363,16 +398,18 @@ def markdown(record: dict) -> str:
         f"env-episodes deeper than {PENETRATION_LIMIT_MM:g} mm.",
         "",
         "| group | tasks | physics steps | NaN | deepest (mm) | deepest tasks (mm) | physics "
-        "steps/s | env build s | compile s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "steps/s | env build s | compile s | commit, date |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, g in record["groups"].items():
-        deepest = ", ".join(f"{t} {mm:.3f}" for t, mm in list(g["deepest_tasks_mm"].items())[:3])
+        worst = sorted(g["deepest_tasks_mm"].items(), key=lambda kv: -kv[1])[:3]
+        deepest = ", ".join(f"{t} {mm:.3f}" for t, mm in worst)
         rate = g["steps"] / max(g["run_s"], 1e-9)
         lines.append(
             f"| {name} | {g['tasks']} | {g['steps']:,} | {g['nan_count']} | "
             f"{g['max_penetration_mm']:.3f} | {deepest} | {rate:,.0f} | "
-            f"{g.get('env_build_s', '-')} | {g['compile_s']} |"
+            f"{g.get('env_build_s', '-')} | {g['compile_s']} | "
+            f"{g.get('commit', record['commit'])}, {g.get('date', record['date'][:10])} |"
         )
     if record.get("not_swept"):
         lines += ["", f"Not swept (not in the cache): {', '.join(record['not_swept'])}."]
@@ -396,6 +433,7 @@ def sweep_record(results, args, device, steps, batch, episode_length, not_swept)
         "batch": batch,
         "episode_length": episode_length,
         "env_overrides": list(args.set),
+        "seed": args.seed,
         "nan_count": sum(r["nan_count"] for r in results.values()),
         "max_penetration_mm": max(r["max_penetration_mm"] for r in results.values()),
         "max_plug_socket_penetration_mm": max(
