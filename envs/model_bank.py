@@ -125,10 +125,10 @@ def without_degenerate_faces(model: mjx.Model) -> mjx.Model:
             edges = np.where(sound_edge, edges, np.argmax(sound_edge))
         convex.append(
             mesh.replace(
-                face=jnp.asarray(mesh.face)[faces],
-                face_normal=jnp.asarray(mesh.face_normal)[faces],
-                edge=jnp.asarray(mesh.edge)[edges],
-                edge_face_normal=jnp.asarray(mesh.edge_face_normal)[edges],
+                face=jnp.asarray(np.asarray(mesh.face)[faces]),
+                face_normal=jnp.asarray(np.asarray(mesh.face_normal)[faces]),
+                edge=jnp.asarray(np.asarray(mesh.edge)[edges]),
+                edge_face_normal=jnp.asarray(efn[edges]),
             )
         )
         changed = True
@@ -138,11 +138,11 @@ def without_degenerate_faces(model: mjx.Model) -> mjx.Model:
 
 
 def _repeat_last(x, size, axis):
-    x = jnp.asarray(x)
+    """x padded to `size` along `axis` by repeating its last entry; numpy on the host, then one
+    device array (eager jnp ops here would compile a program per distinct shape)."""
+    x = np.asarray(x)
     n = x.shape[axis]
-    if n == size:
-        return x
-    last = jnp.take(x, jnp.array([n - 1]), axis=axis)
-    reps = [1] * x.ndim
-    reps[axis] = size - n
-    return jnp.concatenate([x, jnp.tile(last, reps)], axis=axis)
+    if n != size:
+        last = np.take(x, [n - 1], axis=axis)
+        x = np.concatenate([x, np.repeat(last, size - n, axis=axis)], axis=axis)
+    return jnp.asarray(x)

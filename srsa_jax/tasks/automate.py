@@ -7,6 +7,7 @@ version.
 """
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -175,12 +176,20 @@ def read_grasps(root: Path) -> dict[str, np.ndarray]:
 
 
 def read_asset_info(root: Path) -> dict[str, dict[str, float]]:
-    """asset_info.yaml: asset id -> {plug_density, plug_friction, socket_friction}."""
+    """asset_info.yaml: asset id -> {plug_density, plug_friction, socket_friction} (parsed once
+    per version of the file: a task set reads it for every task)."""
     path = root / "asset_info.yaml"
     if not path.exists():
         return {}
+    stat = path.stat()
+    return _asset_info(str(path), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _asset_info(path_name: str, mtime_ns: int, size: int) -> dict[str, dict[str, float]]:
     import yaml
 
+    path = Path(path_name)
     try:
         raw = yaml.safe_load(path.read_text()) or {}
     except (OSError, yaml.YAMLError) as err:
