@@ -174,8 +174,9 @@ def test_runs_train_together_and_share_their_scratch_cells(tmp_path, test_artefa
     (first,) = together.iterdir()
     members = sorted(p.name for p in (first / "members").iterdir())
     assert len(members) == 3 and sum(".automate." in m for m in members) == 2
-    assert auto_a.tasks["pm-rot160"]["final_eval_success"] == (
-        auto_b.tasks["pm-rot160"]["final_eval_success"]
+    assert (
+        auto_a.tasks["pm-rot160"]["final_eval_success"]
+        == (auto_b.tasks["pm-rot160"]["final_eval_success"])
     )
     # step 2: srsa's batch 2 alone, in its own work folder
     assert [p.name for p in (tmp_path / "srsa" / "runs").iterdir()] == ["b02"]
