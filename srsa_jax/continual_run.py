@@ -37,7 +37,18 @@ class BatchRequest:
 
 class ContinualRun:
     """One run of Algorithm 2 in its work folder; `steps()` yields the batches it needs trained
-    and takes their results back (`run_continual` and `run_together` train them)."""
+    and takes their results back (`run_continual` and `run_together` train them).
+
+    Args:
+      library: a SkillLibrary (default <work>/library); skills it already holds for initial tasks
+        are used as they are.
+      features: task features for geometry / srsa retrieval (needed by strategy srsa).
+      env_factory: task ids -> the env over them (a batch's population and the library's
+        transfer matrix; default: the insertion env).
+      transfer_env_factory: task ids -> multi-task env for the library's transfer matrix
+        (default: env_factory).
+      name: the run's name among runs trained together (default: the work folder's).
+    """
 
     def __init__(
         self,
@@ -140,6 +151,14 @@ class ContinualRun:
             self.trained_now.append(result.target_id)
         self.save()
 
+    def _train(self, request: BatchRequest):
+        """Yields `request`; True once its results are recorded, False when it paused."""
+        results = yield request
+        if results is None:
+            return False
+        self._record(request, results)
+        return True
+
     def steps(self, stop_after_batches: int | None = None):
         """Yields BatchRequests and receives each one's results (None: paused; the generator
         then ends and a later call resumes the batch)."""
@@ -157,10 +176,8 @@ class ContinualRun:
         request = self._request(plan.initial, continual.initial_config(config), 0)
         if request is not None:
             self.print_fn(f"{self.name}: initial library, {len(request.cells)} tasks from scratch")
-            results = yield request
-            if results is None:
+            if not (yield from self._train(request)):
                 return
-            self._record(request, results)
 
         if config.strategy == "automate":
             # every task from scratch: no batch depends on the library, so all train together
@@ -178,10 +195,8 @@ class ContinualRun:
             request = self._request(list(pending), cfg, first, batch_of=pending)
             if request is not None:
                 self.print_fn(f"{self.name}: batches {first}-{last}, {len(pending)} from scratch")
-                results = yield request
-                if results is None:
+                if not (yield from self._train(request)):
                     return
-                self._record(request, results)
             if last > state["batches_done"]:
                 state["batches_done"] = last
                 self.save()
@@ -216,11 +231,8 @@ class ContinualRun:
                 retriever = adaptation.space_retriever(method, self.features, fit)
             cfg = continual.adapt_config_for(config, method)
             request = self._request(batch, cfg, number, retriever, sources)
-            if request is not None:
-                results = yield request
-                if results is None:
-                    return
-                self._record(request, results)
+            if request is not None and not (yield from self._train(request)):
+                return
             state["batches_done"] = number
             self.save()
 
@@ -230,38 +242,19 @@ def run_continual(
     work_dir: str | Path,
     config: ConfigDict,
     *,
-    library=None,
-    features: adaptation.FeatureSpace | None = None,
-    env_factory: Callable[[Sequence[str]], Any] | None = None,
-    transfer_env_factory: Callable[[Sequence[str]], Any] | None = None,
     stop_after_batches: int | None = None,
     time_limit_s: float | None = None,
-    print_fn=print,
+    **options,
 ) -> ContinualResult:
-    """Algorithm 2 over `task_ids`; see the module docstring.
+    """Algorithm 2 over `task_ids` as one run alone (srsa_jax.continual's docstring); `options`
+    are ContinualRun's.
 
     Args:
-      library: a SkillLibrary (default <work>/library); skills it already holds for initial tasks
-        are used as they are.
-      features: task features for geometry / srsa retrieval (needed by strategy srsa).
-      env_factory: task ids -> the env over them (a batch's population and the library's
-        transfer matrix; default: the insertion env).
-      transfer_env_factory: task ids -> multi-task env for the library's transfer matrix
-        (default: env_factory).
       stop_after_batches: return after this many batches are done (the rest resumes later).
       time_limit_s: training seconds a population may take in this call; an unfinished batch
         is saved and this call returns (the next one resumes it).
     """
-    run = ContinualRun(
-        task_ids,
-        work_dir,
-        config,
-        library=library,
-        features=features,
-        env_factory=env_factory,
-        transfer_env_factory=transfer_env_factory,
-        print_fn=print_fn,
-    )
+    run = ContinualRun(task_ids, work_dir, config, **options)
     return run_together([run], stop_after_batches=stop_after_batches, time_limit_s=time_limit_s)[0]
 
 
