@@ -332,22 +332,24 @@ def main(argv=None) -> int:
         raise SrsaError("no task to sweep: --tasks names none, or none is in the cache")
     path = args.out.absolute() / RESULT_FILE
     kept = {} if args.fresh else earlier_groups(path, args, device, steps, batch, episode_length)
+    args.commit = args.commit or git_commit()
     for name, ids in swept:
         if name in kept and kept[name]["tasks"] == len(ids):
             results[name] = kept[name]
             say(f"{name}: kept from {path} (commit {kept[name].get('commit')}); --fresh redoes it")
-            continue
-        t0 = time.perf_counter()
-        env = insertion_geoms(make_env([get_task(t, args.automate_dir) for t in ids], config))
-        say(
-            f"{name}: {len(ids)} tasks, env built in {time.perf_counter() - t0:.0f} s; "
-            "compiling reset and step (minutes on a CPU, about a minute on a GPU)"
-        )
-        build_s = round(time.perf_counter() - t0, 1)
-        share = max(1, round(steps * len(ids) / swept_tasks))
-        results[name] = sweep_group(env, share, batch, episode_length, args.seed, args.minutes, say)
-        results[name].update(env_build_s=build_s, commit=args.commit or git_commit())
-        results[name]["date"] = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d")
+        else:
+            t0 = time.perf_counter()
+            env = insertion_geoms(make_env([get_task(t, args.automate_dir) for t in ids], config))
+            say(
+                f"{name}: {len(ids)} tasks, env built in {time.perf_counter() - t0:.0f} s; "
+                "compiling reset and step (minutes on a CPU, about a minute on a GPU)"
+            )
+            build_s = round(time.perf_counter() - t0, 1)
+            share = max(1, round(steps * len(ids) / swept_tasks))
+            group = sweep_group(env, share, batch, episode_length, args.seed, args.minutes, say)
+            group.update(env_build_s=build_s, commit=args.commit)
+            group["date"] = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d")
+            results[name] = group
         result = sweep_record(results, args, device, steps, batch, episode_length, not_swept)
         result["complete"] = len(results) == len(swept)
         atomic_write_json(path, result)  # after every group: a later kill keeps the groups done
@@ -368,7 +370,16 @@ def earlier_groups(path: Path, args, device, steps, batch, episode_length) -> di
     if not path.is_file():
         return {}
     record = read_json(path, "NaN sweep record", "delete it or pass --fresh")
-    same = {
+    record.setdefault("seed", 0)  # a record from before the seed was written: the default seed
+    same = sweep_settings(args, device, steps, batch, episode_length)
+    if any(record.get(k) != v for k, v in same.items()):
+        return {}
+    return dict(record.get("groups", {}))
+
+
+def sweep_settings(args, device, steps, batch, episode_length) -> dict:
+    """What a sweep's groups depend on: a record's groups serve a later sweep that has these."""
+    return {
         "card": device.device_kind,
         "task_set": args.tasks,
         "steps_requested": steps,
@@ -377,10 +388,6 @@ def earlier_groups(path: Path, args, device, steps, batch, episode_length) -> di
         "env_overrides": list(args.set),
         "seed": args.seed,
     }
-    # a record from before the seed was written was swept with the default seed, 0
-    if any(record.get(k, 0 if k == "seed" else None) != v for k, v in same.items()):
-        return {}
-    return dict(record.get("groups", {}))
 
 
 def markdown(record: dict) -> str:
@@ -421,19 +428,13 @@ def sweep_record(results, args, device, steps, batch, episode_length, not_swept)
     import jax
 
     return {
-        "card": device.device_kind,
+        **sweep_settings(args, device, steps, batch, episode_length),
         "backend": jax.default_backend(),
-        "commit": args.commit or git_commit(),
+        "commit": args.commit,
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "tasks": sum(r["tasks"] for r in results.values()),
-        "task_set": args.tasks,
         "command": "python -m srsa_jax.tools.nan_sweep " + " ".join(args.argv),
         "steps": sum(r["steps"] for r in results.values()),
-        "steps_requested": steps,
-        "batch": batch,
-        "episode_length": episode_length,
-        "env_overrides": list(args.set),
-        "seed": args.seed,
         "nan_count": sum(r["nan_count"] for r in results.values()),
         "max_penetration_mm": max(r["max_penetration_mm"] for r in results.values()),
         "max_plug_socket_penetration_mm": max(
