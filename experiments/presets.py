@@ -103,21 +103,10 @@ def preset_config(preset: str) -> ConfigDict:
     cfg.test_tasks = ()
     cfg.continual_orders = {"test": 1, "smoke": 1, "full": 2, "procedural": 2}[preset]
     # Learner overrides on top of the preset (the point-mass world's small networks).
+    from srsa_jax.agents import point_mass
+
     cfg.learner_overrides = {
-        "test": (
-            "num_envs=64",
-            "ppo.horizon=16",
-            "ppo.minibatch_size=256",
-            "ppo.num_epochs=4",
-            "ppo.learning_rate=1e-3",
-            "sil.learning_rate=1e-3",
-            "sil.batch_size=256",
-            "sil.capacity=4096",
-            "network.lstm_size=32",
-            "network.actor_hidden_sizes=(64, 64)",
-            "network.critic_hidden_sizes=(64, 64)",
-            "checkpoint.interval=0",
-        ),
+        "test": (*point_mass.SMALL_LEARNER, "checkpoint.interval=0"),
         "smoke": ("checkpoint.interval=0",),
         "full": (),
         "procedural": (),

@@ -14,17 +14,7 @@ from srsa_jax.config import apply_overrides
 from srsa_jax.errors import SrsaError
 
 SMALL = [
-    "num_envs=64",
-    "ppo.horizon=16",
-    "ppo.minibatch_size=256",
-    "ppo.num_epochs=4",
-    "ppo.learning_rate=1e-3",
-    "sil.learning_rate=1e-3",
-    "sil.batch_size=256",
-    "sil.capacity=4096",
-    "network.lstm_size=32",
-    "network.actor_hidden_sizes=(64, 64)",
-    "network.critic_hidden_sizes=(64, 64)",
+    *point_mass.SMALL_LEARNER,
     "eval.interval=0",
     "eval.episodes=128",
     "checkpoint.interval=0",

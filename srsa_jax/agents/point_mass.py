@@ -11,6 +11,22 @@ from brax.envs.base import Env, State
 from flax import struct
 from ml_collections import ConfigDict
 
+# Learner overrides sized for this env: small networks and batches with which the learner takes
+# it past 0.8 success on a CPU (the learning tests and the experiments' test world).
+SMALL_LEARNER = (
+    "num_envs=64",
+    "ppo.horizon=16",
+    "ppo.minibatch_size=256",
+    "ppo.num_epochs=4",
+    "ppo.learning_rate=1e-3",
+    "sil.learning_rate=1e-3",
+    "sil.batch_size=256",
+    "sil.capacity=4096",
+    "network.lstm_size=32",
+    "network.actor_hidden_sizes=(64, 64)",
+    "network.critic_hidden_sizes=(64, 64)",
+)
+
 
 def default_config() -> ConfigDict:
     cfg = ConfigDict()

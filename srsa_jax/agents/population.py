@@ -67,6 +67,15 @@ def population_outcomes(
     return final.metrics[success_key].reshape(p, n) > 0.5, ret
 
 
+def population_policies(state):
+    """Every member's policy parameters [P, ...] (device 0) of a [D, P, ...] TrainingState, as
+    the population evaluator takes them."""
+    return jax.vmap(networks.policy_params_from)(
+        jax.tree.map(lambda x: x[0], state.params),
+        jax.tree.map(lambda x: x[0], state.normalizer),
+    )
+
+
 def make_population_evaluator(env: Env, episodes: int, episode_length: int, success_key: str):
     """Compiles once; evaluate(policies [P], task_index [P], seed) -> list of dicts per member."""
 
@@ -367,10 +376,7 @@ def _evaluate_and_export(trainer, state, members, out, config, done, print_fn) -
         evaluate = make_population_evaluator(
             trainer.raw_env, episodes, trainer.episode_length, config.success_key
         )
-        policies = jax.vmap(networks.policy_params_from)(
-            jax.tree.map(lambda x: x[0], state.params),
-            jax.tree.map(lambda x: x[0], state.normalizer),
-        )
+        policies = population_policies(state)
         evals = evaluate(policies, state.settings.task_index[0], config.seed + 7919 * done)
     samples = trainer.layout.env_steps_per_iteration
     # one device-to-host copy of every member's policy, not one of the whole population a member

@@ -364,8 +364,7 @@ class Trainer:
             return (optax.apply_updates(params, updates), opt_state), metrics
 
         def epoch(carry, key_epoch):
-            # one shuffle of the whole rollout an epoch, then the minibatches as slices of it:
-            # a gather per minibatch inside the loop re-copies every field at each update
+            # one shuffle of the whole rollout an epoch; the scan takes the minibatches as slices
             perm = jax.random.permutation(key_epoch, sequences)
             count, size = layout.num_minibatches, layout.sequences_per_minibatch
 
@@ -434,8 +433,7 @@ class Trainer:
             metrics["sil_active"] = active.astype(jnp.float32)
             return (params, opt_state), metrics
 
-        # all updates' batches gathered at once ([updates, batch, ...]): a gather inside the
-        # loop re-copies the whole replay at every update
+        # all updates' batches gathered at once ([updates, batch, ...]); the scan slices them
         batches = replay.gather(buffer, indices)
         (params, opt_state), metrics = jax.lax.scan(update, (params, state.sil_opt_state), batches)
         metrics = jax.tree.map(jnp.mean, metrics)
@@ -518,9 +516,14 @@ class Trainer:
         )
         return learned, metrics
 
+    @staticmethod
+    def iteration_keys(rng: jax.Array):
+        """Each member's (rollout, learning, next iteration) keys from its rng [P, 2]."""
+        keys = jax.vmap(lambda k: jax.random.split(k, 3))(rng)
+        return keys[:, 0], keys[:, 1], keys[:, 2]
+
     def _iteration(self, state: TrainingState) -> tuple[TrainingState, dict]:
-        keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.rng)
-        key_rollout, key_learn, key_next = keys[:, 0], keys[:, 1], keys[:, 2]
+        key_rollout, key_learn, key_next = self.iteration_keys(state.rng)
         final, rollout = self._rollout(state, key_rollout)
         learned, metrics = jax.vmap(self._learn)(state, rollout, key_learn)
         env_state = final.env_state

@@ -33,9 +33,8 @@ def phase_functions(trainer) -> dict:
     """The pieces of one iteration as separate pmapped functions of (state, ...)."""
     from srsa_jax.agents.trainer import DEVICE_AXIS
 
-    def keys(state):
-        split = jax.vmap(lambda k: jax.random.split(k, 3))(state.rng)
-        return split[:, 0], split[:, 1]
+    def keys(state):  # the iteration's own rollout and learning keys
+        return trainer.iteration_keys(state.rng)[:2]
 
     def rollout(state):
         return trainer._rollout(state, keys(state)[0])[1]
@@ -79,11 +78,10 @@ def _timed(fn, *args, repeats: int) -> tuple[float, float, object]:
     return first, statistics.median(times), out
 
 
-def profile(trainer, state, repeats: int = 3, eval_episodes: int = 0, print_fn=print) -> dict:
+def profile(trainer, state, repeats: int = 3, eval_episodes: int = 0, print_fn=print):
     """Seconds of each phase, of the whole iteration and (eval_episodes > 0) of evaluating every
-    member; {phase: {"first_s", "s"}} plus "samples" (env steps of one iteration, all members)."""
-    from srsa_jax.agents import networks
-    from srsa_jax.agents.population import make_population_evaluator
+    member -> ({phase: {"first_s", "s"}}, the state after the timed iterations)."""
+    from srsa_jax.agents.population import make_population_evaluator, population_policies
 
     fns = phase_functions(trainer)
     times = {}
@@ -126,14 +124,10 @@ def profile(trainer, state, repeats: int = 3, eval_episodes: int = 0, print_fn=p
         evaluate = make_population_evaluator(
             trainer.raw_env, eval_episodes, trainer.episode_length, trainer.config.success_key
         )
-        policies = jax.vmap(networks.policy_params_from)(
-            jax.tree.map(lambda x: x[0], state.params),
-            jax.tree.map(lambda x: x[0], state.normalizer),
-        )
+        policies = population_policies(state)
         tasks = state.settings.task_index[0]
         first, steady, _ = _timed(evaluate, policies, tasks, 0, repeats=1)
         note(f"evaluation_{eval_episodes}_episodes", first, steady)
-    times["samples"] = trainer.layout.env_steps_per_iteration * trainer.members
     return times, state
 
 
@@ -209,7 +203,7 @@ def main(argv=None) -> int:
     trainer = Trainer(env, config, members=len(inits))
     state = trainer.init_population(inits)
     phases, state = profile(trainer, state, args.repeats, args.eval_episodes)
-    samples = phases.pop("samples")
+    samples = trainer.layout.env_steps_per_iteration * trainer.members
     if args.trace:
         from srsa_jax.tools.profile import HLO_FILE
 

@@ -179,7 +179,7 @@ def easy_task_stage(bench: Bench, sizes: dict, dtype: str) -> None:
     """Seeds 0..n-1 of the easy task as one population; evaluation every --eval-every."""
     import envs
     from envs.insertion import default_config as env_default_config
-    from srsa_jax.agents.population import make_population_evaluator
+    from srsa_jax.agents.population import make_population_evaluator, population_policies
     from srsa_jax.agents.trainer import Trainer
 
     args = bench.args
@@ -215,10 +215,7 @@ def easy_task_stage(bench: Bench, sizes: dict, dtype: str) -> None:
             result["first_iteration_s"] = round(time.monotonic() - t0, 2)
         if it % args.eval_every and it != cap:
             continue
-        policies = jax.vmap(networks.policy_params_from)(
-            jax.tree.map(lambda x: x[0], state.params),
-            jax.tree.map(lambda x: x[0], state.normalizer),
-        )
+        policies = population_policies(state)
         rates = [e["success_rate"] for e in evaluate(policies, state.settings.task_index[0], it)]
         wall = time.monotonic() - t0
         history.append(
