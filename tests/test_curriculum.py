@@ -1,5 +1,6 @@
 """AutoMate's start-height curriculum driven per population member: a member's band moves with its
-own training success only, its envs reset in it, and a reset without a band is the full task."""
+own training success only, its envs reset in it, a reset without a band is the full task, and a
+population checkpoint without the env states keeps every member's band."""
 
 import jax
 import jax.numpy as jnp
@@ -101,3 +102,48 @@ def test_insertion_config_offers_the_curriculum_only_when_enabled(enabled):
     assert (curriculum is not None) == enabled
     if enabled:
         assert curriculum.initial_band == (0.0, 1.0)
+
+
+def test_compact_population_checkpoint_keeps_each_members_band(tmp_path):
+    """A population saved without its env states (checkpoint.save_env_state=False) comes back
+    re-seeded with each member's own curriculum band, not the initial one."""
+    from srsa_jax.agents.population import PopulationStore
+
+    env = _CurriculumPointMass()
+    trainer = Trainer(env, apply_overrides(default_config(), SMALL), members=2)
+    state = trainer.init_population([MemberInit(0, 0), MemberInit(1, 1)])
+    for _ in range(2):
+        state, _ = trainer.iteration(state)
+    store = PopulationStore(tmp_path, keep=1, save_env_state=False)
+    store.save(state, 2, history=[])
+    assert not (tmp_path / "population" / "2" / "state" / "env_state").exists()
+    fresh = trainer.init_population([MemberInit(0, 0), MemberInit(1, 1)])
+    restored, _ = store.restore(fresh, trainer, seeds=[0, 1])
+    band = jax.device_get(restored.env_state.info["curriculum_band"])[0]
+    np.testing.assert_allclose(band[0, :, 0], 0.5, atol=1e-6)
+    np.testing.assert_allclose(band[1, :, 0], 0.2, atol=1e-6)
+    start = jax.device_get(restored.env_state.info["start_band"])[0]
+    np.testing.assert_allclose(start[..., 0], band[..., 0], atol=1e-6)  # envs reset in it
+    assert int(np.asarray(restored.iteration)[0, 0]) == 2
+    for got, want in zip(
+        jax.tree.leaves(restored.params), jax.tree.leaves(state.params), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
+def test_checkpoint_that_cannot_fit_the_disk_is_one_line_and_writes_nothing(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    from srsa_jax.agents.population import PopulationStore
+    from srsa_jax.errors import SrsaError
+
+    env = _CurriculumPointMass()
+    trainer = Trainer(env, apply_overrides(default_config(), SMALL), members=2)
+    state = trainer.init_population([MemberInit(0, 0), MemberInit(1, 1)])
+    store = PopulationStore(tmp_path, keep=1)
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda _: usage(1 << 30, 1 << 30, 1 << 20))
+    with pytest.raises(SrsaError, match=r"population checkpoint .* GB free"):
+        store.save(state, 1, history=[])
+    assert store.latest_step() is None and not list((tmp_path / "population").iterdir())

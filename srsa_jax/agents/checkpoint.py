@@ -13,8 +13,9 @@ Resume (`--resume`) restores the whole `TrainingState` of the latest checkpoint:
 optimiser states, normaliser, RNG keys, iteration count, and, by default, the env states, LSTM
 carries, episode rings and SIL replay, so the next iteration is the one an uninterrupted run would
 have done. With checkpoint.save_env_state=False the env is re-seeded instead (a fresh reset from
-a key derived from the seed and the iteration, zero carries, an emptied episode ring): smaller
-checkpoints, the same learning state, but not the same random stream. With
+a key derived from the seed and the iteration, zero carries, an emptied episode ring, each
+member's curriculum band kept): smaller checkpoints, the same learning state, but not the same
+random stream. With
 checkpoint.save_replay=False the replay restarts empty. A resume needs the same device count.
 
 Paths are made absolute here (orbax refuses relative ones). A checkpoint that cannot be read back
@@ -38,7 +39,7 @@ import orbax.checkpoint as ocp
 from brax.training import types as brax_types
 from brax.training.acme import running_statistics
 
-from srsa_jax.agents import networks
+from srsa_jax.agents import networks, wrappers
 from srsa_jax.agents.networks import AgentParams, PolicyParams
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import corrupt_file_error, read_json
@@ -178,16 +179,13 @@ class CheckpointStore:
         return read_meta(Path(path)).get("metrics", {}).get("success_rate")
 
     def _saved_part(self, state):
-        if not self.save_env_state:
-            state = state.replace(env_state=None, carry=None, episode_start=None, ring=None)
-        if not self.save_replay:
-            state = state.replace(replay=None)
-        return state
+        return saved_part(state, self.save_env_state, self.save_replay)
 
     def save(self, state, step: int, meta: dict, history: list) -> bool:
         """Saves the state at `step`; also as the best policy if meta["metrics"]["success_rate"]
         is the best so far. Returns whether it was the best."""
         saved = self._saved_part(state)
+        check_disk_space(self.directory, saved, "checkpoint")
         policy = _policy_tree(state)
         lstm_size = networks.lstm_size_of(policy["actor"])
         meta = {**meta, "format": POLICY_FORMAT, "lstm_size": lstm_size}
@@ -198,6 +196,7 @@ class CheckpointStore:
                 state=ocp.args.StandardSave(_placeholder_empty(_to_host(saved))),
                 policy=ocp.args.StandardSave(policy),
                 meta=ocp.args.JsonSave(_jsonable(full_meta)),
+                **band_item(state, self.save_env_state),
             ),
             force=True,
         )
@@ -238,21 +237,80 @@ class CheckpointStore:
             ),
         )
         restored = _restore_empty(restored, _to_host(self._saved_part(fresh)))
-        iteration = int(np.asarray(restored.iteration)[0, 0])
-        if not self.save_env_state:
-            restored = restored.replace(
-                env_state=fresh.env_state,
-                carry=fresh.carry,
-                episode_start=fresh.episode_start,
-                ring=fresh.ring,
-            )
-            restored = trainer.reseed_envs(restored, [seed], iteration)
-        if not self.save_replay:
-            restored = restored.replace(replay=fresh.replay)
+        band = _read(step_dir, lambda: read_band(self._manager, step, fresh))
+        restored = refill_unsaved(
+            trainer, restored, fresh, [seed], band, self.save_env_state, self.save_replay
+        )
         # the same device placement as a fresh state, so the compiled iteration is reused
         restored = jax.tree.map(lambda x, ref: jax.device_put(x, ref.sharding), restored, fresh)
         meta = read_meta(step_dir)
         return restored, list(meta.get("history", [])), self.best_success()
+
+
+def saved_part(state, save_env_state: bool = True, save_replay: bool = True):
+    """What a checkpoint stores of a TrainingState: all of it, or without the env states, LSTM
+    carries and episode ring (most of a member's state at 256 envs; `refill_unsaved` re-seeds
+    them) and/or without the SIL replay."""
+    if not save_env_state:
+        state = state.replace(env_state=None, carry=None, episode_start=None, ring=None)
+    if not save_replay:
+        state = state.replace(replay=None)
+    return state
+
+
+def band_item(state, save_env_state: bool) -> dict:
+    """The checkpoint item that keeps each member's curriculum band [D, P, 2] when the env state
+    it lives in is not saved; {} when there is nothing to keep."""
+    info = getattr(state.env_state, "info", {})
+    if save_env_state or wrappers.CURRICULUM_KEY not in info:
+        return {}
+    band = np.asarray(jax.device_get(info[wrappers.CURRICULUM_KEY][:, :, 0]))
+    return {"curriculum": ocp.args.StandardSave({"band": band})}
+
+
+def read_band(manager: ocp.CheckpointManager, step: int, fresh):
+    """The curriculum band `band_item` saved at `step`, or None (none saved: the initial one)."""
+    if not (Path(manager.directory) / str(step) / "curriculum").exists():
+        return None
+    info = fresh.env_state.info
+    target = {"band": np.zeros(np.shape(info[wrappers.CURRICULUM_KEY][:, :, 0]), np.float32)}
+    restored = manager.restore(
+        step, args=ocp.args.Composite(curriculum=ocp.args.StandardRestore(target))
+    )
+    return jnp.asarray(restored.curriculum["band"])
+
+
+def refill_unsaved(trainer, restored, fresh, seeds, band, save_env_state, save_replay):
+    """A restored `saved_part` made whole again: the parts left out come from `fresh`, the envs
+    re-seeded from `seeds` and the iteration (with each member's curriculum `band`)."""
+    if not save_env_state:
+        iteration = int(np.asarray(restored.iteration)[0, 0])
+        restored = restored.replace(
+            env_state=fresh.env_state,
+            carry=fresh.carry,
+            episode_start=fresh.episode_start,
+            ring=fresh.ring,
+        )
+        restored = trainer.reseed_envs(restored, seeds, iteration, band=band)
+    if not save_replay:
+        restored = restored.replace(replay=fresh.replay)
+    return restored
+
+
+def check_disk_space(directory: Path, tree, what: str) -> None:
+    """SrsaError before a save that cannot fit: `tree`'s bytes against the free space where
+    `directory` is (a full disk mid-save leaves a half-written step and a wall of tracebacks)."""
+    need = sum(int(getattr(x, "nbytes", 0)) for x in jax.tree.leaves(tree))
+    where = Path(directory)
+    while not where.exists():
+        where = where.parent
+    free = shutil.disk_usage(where).free
+    if free < need + (256 << 20):
+        raise SrsaError(
+            f"{what} in {directory} needs about {need / 1e9:.1f} GB and the disk has "
+            f"{free / 1e9:.1f} GB free: free space, or save less (checkpoint.keep=1, "
+            "checkpoint.save_env_state=False)"
+        )
 
 
 def _policy_tree(state, member: int = 0) -> dict:

@@ -99,6 +99,10 @@ def presets() -> dict[str, dict]:
             "sil.num_updates": 16,
             "sil.capacity": 32768,
             "eval.episodes": 128,
+            # at 256 envs the env states and episode rings are over half a member's state (117
+            # members: 23 GB a checkpoint with them, 10.5 GB without); a resume re-seeds them
+            "checkpoint.save_env_state": False,
+            "checkpoint.keep": 2,
         },
         "cpu-smoke": {
             "num_envs": 8,

@@ -116,33 +116,42 @@ class MemberSpec:
 
 
 class PopulationStore:
-    """The population's full training states under <out>/population/<iteration>/ (orbax:
-    a step folder exists only once complete), the last `keep` of them."""
+    """The population's training states under <out>/population/<iteration>/ (orbax: a step
+    folder exists only once complete), the last `keep` of them; without the env states and
+    episode rings when save_env_state is off (re-seeded on restore), without the SIL replay when
+    save_replay is off, as checkpoint.CheckpointStore."""
 
-    def __init__(self, out_dir: Path, keep: int = 2):
+    def __init__(
+        self, out_dir: Path, keep: int = 2, save_env_state: bool = True, save_replay: bool = True
+    ):
         self.directory = Path(out_dir).absolute() / "population"
+        self.save_env_state, self.save_replay = save_env_state, save_replay
         self._manager = ckpt._manager(self.directory, keep)
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
     def save(self, state, step: int, history: list) -> None:
+        saved = ckpt.saved_part(state, self.save_env_state, self.save_replay)
+        ckpt.check_disk_space(self.directory, saved, "the population checkpoint")
         self._manager.save(
             step,
             args=ocp.args.Composite(
-                state=ocp.args.StandardSave(ckpt._placeholder_empty(ckpt._to_host(state))),
+                state=ocp.args.StandardSave(ckpt._placeholder_empty(ckpt._to_host(saved))),
                 meta=ocp.args.JsonSave({"iteration": step, "history": history}),
+                **ckpt.band_item(state, self.save_env_state),
             ),
             force=True,
         )
         self._manager.wait_until_finished()
 
-    def restore(self, fresh):
+    def restore(self, fresh, trainer: Trainer, seeds: Sequence[int]):
         """(state, history) of the latest step: a one-line SrsaError when it is corrupt or was
-        saved by another population (shapes)."""
+        saved by another population (shapes). What was not saved comes from `fresh`, the envs
+        re-seeded from each member's seed and the iteration."""
         step = self.latest_step()
         step_dir = self.directory / str(step)
-        reference = ckpt._to_host(fresh)
+        reference = ckpt._to_host(ckpt.saved_part(fresh, self.save_env_state, self.save_replay))
         target = ckpt._placeholder_empty(reference)
         ckpt._check_saved_layout(step_dir / "state", target)
         restored = ckpt._read(
@@ -155,6 +164,10 @@ class PopulationStore:
             ),
         )
         state = ckpt._restore_empty(restored.state, reference)
+        band = ckpt._read(step_dir, lambda: ckpt.read_band(self._manager, step, fresh))
+        state = ckpt.refill_unsaved(
+            trainer, state, fresh, seeds, band, self.save_env_state, self.save_replay
+        )
         state = jax.tree.map(lambda x, ref: jax.device_put(x, ref.sharding), state, fresh)
         return state, list(restored.meta.get("history", []))
 
@@ -209,12 +222,17 @@ def train_population(
     layout = trainer.layout
     samples = layout.env_steps_per_iteration  # per member and iteration
     num_iterations = max(1, math.ceil(config.total_env_steps / samples))
-    store = PopulationStore(out, keep=max(1, int(config.checkpoint.keep)))
+    store = PopulationStore(
+        out,
+        keep=max(1, int(config.checkpoint.keep)),
+        save_env_state=bool(config.checkpoint.save_env_state),
+        save_replay=bool(config.checkpoint.save_replay),
+    )
     interval = int(config.checkpoint.interval) or num_iterations
     fresh = trainer.init_population([m.init for m in members])
     history: list[dict] = []
     if resume and store.latest_step() is not None:
-        state, history = store.restore(fresh)
+        state, history = store.restore(fresh, trainer, [m.init.seed for m in members])
         print_fn(f"resumed the population at iteration {int(np.asarray(state.iteration)[0, 0])}")
     else:
         state = fresh

@@ -246,15 +246,17 @@ class Trainer:
         """A one-member state from one seed; params/normalizer override the init (fine-tuning)."""
         return self.init_population([MemberInit(seed, 0, params, normalizer)])
 
-    def reseed_envs(self, state: TrainingState, seeds: Sequence[int], iteration: int):
+    def reseed_envs(self, state: TrainingState, seeds: Sequence[int], iteration: int, band=None):
         """Fresh env reset and LSTM carries (resume without a saved env state); the episode ring
-        is emptied because its unfinished episodes can no longer end."""
+        is emptied because its unfinished episodes can no longer end. band [D, P, 2]: each
+        member's curriculum band (None: the one in state.env_state)."""
         keys = [
             self.env_keys(jax.random.fold_in(jax.random.PRNGKey(s), 1_000_003 + iteration))
             for s in seeds
         ]
-        band = None
-        if self.curriculum is not None:
+        if self.curriculum is None:
+            band = None
+        elif band is None:
             band = state.env_state.info[wrappers.CURRICULUM_KEY][:, :, 0]
         env_state, carry, episode_start = self._reset_envs(
             jnp.stack(keys, axis=1), state.settings.task_index, band
