@@ -78,3 +78,19 @@ def test_pack_and_unpack_from_the_command_line(library, tmp_path, capsys):
                      str(tmp_path / "new")]) == 2  # fmt: skip
     err = capsys.readouterr().err
     assert "bad.npz" in err and len(err.strip().splitlines()) == 1
+
+
+def test_pack_per_file_splits_the_skills_and_every_part_unpacks(library, tmp_path, capsys):
+    out = tmp_path / "parts" / "skills.npz"
+    out.parent.mkdir()
+    argv = ["library", "pack", "--library", str(library.path), "--out", str(out)]
+    assert cli.main(argv + ["--per-file", "2"]) == 0
+    parts = sorted(out.parent.glob("skills-*.npz"))
+    assert [p.name for p in parts] == ["skills-1.npz", "skills-2.npz"]
+    target = tmp_path / "joined"
+    for part in parts:
+        assert cli.main(["library", "unpack", str(part), "--library", str(target)]) == 0
+    assert sorted(SkillLibrary(target).task_ids()) == sorted(library.task_ids())
+    capsys.readouterr()
+    assert cli.main(argv + ["--per-file", "0"]) == 2
+    assert "--per-file" in capsys.readouterr().err

@@ -72,6 +72,13 @@ def register(subparsers) -> None:
     pack.add_argument("--tasks", default="all", help="comma-separated task ids, or all")
     pack.add_argument("--out", required=True, type=Path, help="the pack file to write (.npz)")
     pack.add_argument("--dtype", default="float16", help="float16 (default) or float32")
+    pack.add_argument(
+        "--per-file",
+        type=int,
+        default=None,
+        help="at most this many skills a file: OUT-1.npz, OUT-2.npz, ... (files a transfer "
+        "limit can take; a float16 skill of the paper network is ~0.85 MB)",
+    )
     pack.set_defaults(func=run_pack)
 
     unpack = with_library(commands.add_parser("unpack", help="add a pack's skills to a library"))
@@ -271,11 +278,19 @@ def run_pack(args: argparse.Namespace) -> int:
 
     library = _open(args)
     ids = library.task_ids() if args.tasks == "all" else [t for t in args.tasks.split(",") if t]
-    info = pack_skills(library, ids, args.out, args.dtype)
-    print(
-        f"packed {info['skills']} skills ({info['dtype']}) into {args.out}: "
-        f"{info['bytes'] / 2**20:.1f} MiB, {info['bytes_per_skill'] / 2**20:.2f} MiB a skill"
-    )
+    if args.per_file is not None and args.per_file < 1:
+        raise SrsaError(f"--per-file must be at least 1, got {args.per_file}")
+    per_file = args.per_file or max(1, len(ids))
+    groups = [ids[i : i + per_file] for i in range(0, len(ids), per_file)] or [ids]
+    for number, group in enumerate(groups, 1):
+        out = args.out
+        if args.per_file is not None:
+            out = args.out.with_name(f"{args.out.stem}-{number}{args.out.suffix or '.npz'}")
+        info = pack_skills(library, group, out, args.dtype)
+        print(
+            f"packed {info['skills']} skills ({info['dtype']}) into {out}: "
+            f"{info['bytes'] / 2**20:.1f} MiB, {info['bytes_per_skill'] / 2**20:.2f} MiB a skill"
+        )
     return 0
 
 

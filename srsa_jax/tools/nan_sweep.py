@@ -4,11 +4,14 @@ Envs of one batch take the tasks in turn (env slot i runs task i mod T), each ep
 a fresh randomised reset and runs `episode_length` policy steps of uniform random actions in
 [-1, 1]. After every policy step each env is checked: a state whose qpos or qvel is not finite
 counts once per episode in `nan_count`; the deepest penetration is the most negative contact
-distance (mjx contact `dist`, from the collision of the step's last substep) of a finite state.
+distance (mjx contact `dist`, from the collision of the step's last substep) of a finite state,
+also per pair kind (PAIR_KINDS: plug-socket, plug-finger, finger-socket, table for a contact of
+the table with anything, other).
 Procedural and AutoMate tasks run as separate envs (the AutoMate ones have more convex pieces,
 so sharing a scene layout would slow the procedural ones down), with the physics steps split by
 task count. Writes <out>/nan-sweep.json: card, commit, date, tasks, steps (physics steps),
-nan_count, max_penetration_mm, and per group the worst tasks; it is rewritten after every group,
+nan_count, max_penetration_mm, and per group the deepest per pair kind and the worst tasks; it is
+rewritten after every group,
 with complete false until the last one.
 
 AutoMate tasks not yet in the cache ($SRSA_CACHE) are decomposed first, in `--build-workers`
@@ -34,6 +37,8 @@ DEFAULT_GPU_STEPS = 100_000_000  # physics steps
 DEFAULT_CPU_STEPS = 512
 PENETRATION_LIMIT_MM = 1.0  # env-episodes deeper than this are counted apart
 RESULT_FILE = "nan-sweep.json"
+# Which geoms a contact joins: the table with anything, else the two sides' roles (finger: a pad)
+PAIR_KINDS = ("plug-socket", "plug-finger", "finger-socket", "table", "other")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -145,31 +150,44 @@ def build_missing_automate(ids: list[str], automate_dir, workers: int | None, pr
             )
 
 
+def pair_kinds(env) -> np.ndarray:
+    """[num_geoms, num_geoms] index into PAIR_KINDS of a contact between two geoms."""
+    role = np.zeros(env.num_geoms, np.int32)  # 0 other, 1 plug, 2 socket, 3 finger, 4 table
+    for r, geoms in enumerate((env.plug_geoms, env.socket_geoms, env.finger_geoms), 1):
+        role[list(geoms)] = r
+    role[list(env.table_geoms)] = 4
+    by_roles = np.full((5, 5), PAIR_KINDS.index("other"), np.int32)
+    for name in PAIR_KINDS[:3]:
+        a, b = ("plug", "socket", "finger").index(name.split("-")[0]) + 1, 0
+        b = ("plug", "socket", "finger").index(name.split("-")[1]) + 1
+        by_roles[a, b] = by_roles[b, a] = PAIR_KINDS.index(name)
+    by_roles[4, :] = by_roles[:, 4] = PAIR_KINDS.index("table")
+    return by_roles[role[:, None], role[None, :]]
+
+
 def make_episode(env, batch: int, episode_length: int):
-    """jitted fn(key) -> (nan [B] bool, penetration [B] m, plug-socket penetration [B] m, task
-    index [B]): one episode of random actions on `batch` envs, env slot i on task i mod T.
-    `env` has num_geoms, plug_geoms and socket_geoms (see insertion_geoms)."""
+    """jitted fn(key) -> (nan [B] bool, penetration [B] m, penetration by pair kind [B, K] m
+    (PAIR_KINDS), task index [B]): one episode of random actions on `batch` envs, env slot i on
+    task i mod T. `env` has num_geoms and plug, socket, finger and table geoms (insertion_geoms)."""
     import jax
     import jax.numpy as jnp
 
     task_index = jnp.arange(batch) % env.num_tasks
     reset = jax.vmap(env.reset_task)
     step = jax.vmap(env.step)
-    kind = np.zeros(env.num_geoms, np.int32)  # 1 plug piece, 2 socket piece, 0 anything else
-    kind[list(env.plug_geoms)], kind[list(env.socket_geoms)] = 1, 2
-    kind = jnp.asarray(kind)
+    kinds = jnp.asarray(pair_kinds(env))
 
     def check(state):
-        """(non-finite [B], deepest penetration [B] m, deepest plug-socket penetration [B] m)."""
+        """(non-finite [B], deepest penetration [B] m, deepest by pair kind [B, K] m)."""
         d = state.pipeline_state
         finite = jnp.isfinite(d.qpos).all(-1) & jnp.isfinite(d.qvel).all(-1)
         contact = d._impl.contact
         depth = jnp.maximum(0.0, -contact.dist.reshape(batch, -1))
-        pair = kind[contact.geom.reshape(batch, -1, 2)]
-        plug_socket = pair[..., 0] + pair[..., 1] == 3
+        geom = contact.geom.reshape(batch, -1, 2)
+        of_kind = kinds[geom[..., 0], geom[..., 1]][..., None] == jnp.arange(len(PAIR_KINDS))
         deepest = jnp.max(depth, axis=-1, initial=0.0)
-        deepest_ps = jnp.max(jnp.where(plug_socket, depth, 0.0), axis=-1, initial=0.0)
-        return ~finite, jnp.where(finite, deepest, 0.0), jnp.where(finite, deepest_ps, 0.0)
+        by_kind = jnp.max(jnp.where(of_kind, depth[..., None], 0.0), axis=1, initial=0.0)
+        return ~finite, jnp.where(finite, deepest, 0.0), jnp.where(finite[:, None], by_kind, 0.0)
 
     @jax.jit
     def episode(key):
@@ -177,20 +195,20 @@ def make_episode(env, batch: int, episode_length: int):
         state = reset(jax.random.split(key_reset, batch), task_index)
 
         def body(carry, key):
-            state, nan, pen, pen_ps = carry
+            state, nan, pen, by_kind = carry
             action = jax.random.uniform(key, (batch, env.action_size), minval=-1.0, maxval=1.0)
             state = step(state, action)
-            nan_now, pen_now, ps_now = check(state)
+            nan_now, pen_now, by_kind_now = check(state)
             return (
                 state,
                 nan | nan_now,
                 jnp.maximum(pen, pen_now),
-                jnp.maximum(pen_ps, ps_now),
+                jnp.maximum(by_kind, by_kind_now),
             ), None
 
         keys = jax.random.split(key_actions, episode_length)
-        (_, nan, pen, pen_ps), _ = jax.lax.scan(body, (state, *check(state)), keys)
-        return nan, pen, pen_ps, task_index
+        (_, nan, pen, by_kind), _ = jax.lax.scan(body, (state, *check(state)), keys)
+        return nan, pen, by_kind, task_index
 
     return episode
 
@@ -211,15 +229,15 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
     )
     nan_by_task = np.zeros(env.num_tasks, np.int64)
     pen_by_task = np.zeros(env.num_tasks)
-    plug_socket_by_task = np.zeros(env.num_tasks)
+    by_kind = np.zeros(len(PAIR_KINDS))
     deep_episodes = 0
     done = 0
     start = time.perf_counter()
     for k in range(episodes):
-        nan, pen, pen_ps, tasks = jax.device_get(compiled(jax.random.fold_in(key, k)))
+        nan, pen, pen_kinds, tasks = jax.device_get(compiled(jax.random.fold_in(key, k)))
         np.add.at(nan_by_task, tasks, nan.astype(np.int64))
         np.maximum.at(pen_by_task, tasks, pen)
-        np.maximum.at(plug_socket_by_task, tasks, pen_ps)
+        by_kind = np.maximum(by_kind, pen_kinds.max(axis=0))
         deep_episodes += int(np.sum(pen * 1e3 > PENETRATION_LIMIT_MM))
         done += 1
         elapsed = time.perf_counter() - start
@@ -238,7 +256,10 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
         "episodes": done * batch,
         "nan_count": int(nan_by_task.sum()),
         "max_penetration_mm": round(float(pen_by_task.max()) * 1e3, 4),
-        "max_plug_socket_penetration_mm": round(float(plug_socket_by_task.max()) * 1e3, 4),
+        "max_plug_socket_penetration_mm": round(float(by_kind[0]) * 1e3, 4),
+        "max_penetration_by_pair_mm": {
+            name: round(float(m) * 1e3, 4) for name, m in zip(PAIR_KINDS, by_kind, strict=True)
+        },
         "episodes_over_1mm": deep_episodes,
         "compile_s": round(compile_s, 1),
         "run_s": round(time.perf_counter() - start, 1),
@@ -252,8 +273,12 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
 
 def insertion_geoms(env):
     """`env` (an InsertionEnv) with the geom facts make_episode reads."""
+    from envs import panda, scene
+
     env.num_geoms = int(env.mj_model.ngeom)
     env.plug_geoms, env.socket_geoms = env.index.plug_geoms, env.index.socket_geoms
+    env.finger_geoms = tuple(env.mj_model.geom(name).id for name in panda.PAD_GEOMS)
+    env.table_geoms = (env.mj_model.geom(scene.TABLE_GEOM).id,)
     return env
 
 
@@ -404,17 +429,19 @@ def markdown(record: dict) -> str:
         f"{record['max_plug_socket_penetration_mm']:.3f} mm); {record['episodes_over_1mm']} "
         f"env-episodes deeper than {PENETRATION_LIMIT_MM:g} mm.",
         "",
-        "| group | tasks | physics steps | NaN | deepest (mm) | deepest tasks (mm) | physics "
-        "steps/s | env build s | compile s | commit, date |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| group | tasks | physics steps | NaN | deepest (mm) | deepest by pair (mm) | deepest "
+        "tasks (mm) | physics steps/s | env build s | compile s | commit, date |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, g in record["groups"].items():
         worst = sorted(g["deepest_tasks_mm"].items(), key=lambda kv: -kv[1])[:3]
         deepest = ", ".join(f"{t} {mm:.3f}" for t, mm in worst)
+        pairs = g.get("max_penetration_by_pair_mm", {})  # absent from records before it
+        by_pair = ", ".join(f"{k} {mm:.3f}" for k, mm in pairs.items() if mm > 0) or "-"
         rate = g["steps"] / max(g["run_s"], 1e-9)
         lines.append(
             f"| {name} | {g['tasks']} | {g['steps']:,} | {g['nan_count']} | "
-            f"{g['max_penetration_mm']:.3f} | {deepest} | {rate:,.0f} | "
+            f"{g['max_penetration_mm']:.3f} | {by_pair} | {deepest} | {rate:,.0f} | "
             f"{g.get('env_build_s', '-')} | {g['compile_s']} | "
             f"{g.get('commit', record['commit'])}, {g.get('date', record['date'][:10])} |"
         )
