@@ -3,6 +3,7 @@ resumes from what the stages before it wrote under one work folder, and skips wh
 
     library       a specialist per task, trained as populations, into <work>/library
     matrix        every specialist zero-shot on every task -> <work>/transfer/transfer_matrix.npz
+                  (in shards of the skills a machine holds when it holds only some)
     features      disassembly paths, feature encoders, task records -> <work>/records
     fits          F (and F with source success) for every split x seed -> <work>/fits
     retrieval     results/<preset>/retrieval.*
@@ -22,6 +23,7 @@ from pathlib import Path
 
 from experiments import adaptation, common, continual, library_size, presets, retrieval
 from srsa_jax import compile_cache
+from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_write_json
 from srsa_jax.paths import writable_dir
 
@@ -71,11 +73,28 @@ def stage_library(preset: str, work: Path, out: Path, split, print_fn) -> dict:
 
 
 def stage_matrix(preset: str, work: Path, out: Path, split, print_fn) -> dict:
+    """The whole matrix when <work>/library holds every task's skill; else the rows of the
+    skills it holds, as a shard under <work>/transfer/shards (a machine that holds only some
+    skills, unpacked from packs), merged into the matrix once the shards cover every task."""
     from srsa_jax import transfer
     from srsa_jax.library import SkillLibrary
 
     world = common.make_world(preset, work, split=split)
     library = SkillLibrary(work / "library")
+    present = set(library.task_ids()) if library.path.exists() else set()
+    shards = work / "transfer" / "shards"
+    if set(world.task_ids) <= present and not shards.exists():
+        _matrix_rows(world, library, world.task_ids, work / "transfer")
+    else:
+        _matrix_by_shards(world, library, present, shards, print_fn)
+    path = work / "transfer" / transfer.MATRIX_FILE
+    saved = transfer.load_partial(path)
+    return {"pairs": int(saved["counts"].size), "bytes": path.stat().st_size}
+
+
+def _matrix_rows(world, library, source_ids, folder: Path) -> None:
+    """Rows `source_ids` of the matrix on every task into folder (resumable per chunk)."""
+    from srsa_jax import transfer
 
     def on_chunk(number, partial):
         left = common.seconds_left()
@@ -84,19 +103,51 @@ def stage_matrix(preset: str, work: Path, out: Path, split, print_fn) -> dict:
                 f"matrix: {int(partial.counts.sum())} episodes saved; rerun to resume"
             )
 
-    result = transfer.transfer_matrix(
+    transfer.transfer_matrix(
         library,
         world.task_ids,
         int(world.preset.transfer_episodes),
         0,
         int(world.preset.transfer_chunk),
-        work / "transfer",
-        source_ids=world.task_ids,
+        folder,
+        source_ids=list(source_ids),
         env_factory=lambda ids: world.env(ids, "dense"),
         on_chunk=on_chunk,
     )
-    path = work / "transfer" / transfer.MATRIX_FILE
-    return {"pairs": int(result.counts.size), "bytes": path.stat().st_size}
+
+
+def _matrix_by_shards(world, library, present: set, shards: Path, print_fn) -> None:
+    from srsa_jax import cluster, transfer
+
+    done: dict[str, Path] = {}  # source -> its finished shard
+    for folder in sorted(p for p in shards.glob("*") if p.is_dir()):
+        saved = transfer.load_partial(folder / transfer.MATRIX_FILE)
+        if saved is None:
+            continue
+        sources = [str(s) for s in saved["identity"]["source_ids"]]
+        if not bool(saved["complete"]):  # an interrupted shard resumes with its own rows
+            missing = [s for s in sources if s not in present]
+            if missing:
+                raise SrsaError(
+                    f"the unfinished matrix shard {folder} needs skills this library lacks "
+                    f"({missing[0]}, ...): unpack them, or delete the shard to redo its rows"
+                )
+            _matrix_rows(world, library, sources, folder)
+        done.update(dict.fromkeys(sources, folder))
+    todo = [t for t in world.task_ids if t in present and t not in done]
+    if todo:
+        folder = shards / f"{world.task_ids.index(todo[0]):04d}"
+        print_fn(f"matrix: rows of {len(todo)} skills into {folder}")
+        _matrix_rows(world, library, todo, folder)
+        done.update(dict.fromkeys(todo, folder))
+    left = [t for t in world.task_ids if t not in done]
+    if left:
+        raise common.Unfinished(
+            f"matrix: {len(done)} of {len(world.task_ids)} rows in {shards}; unpack the next "
+            f"skills ({left[0]}, ...) into {library.path} and rerun"
+        )
+    cluster.merge_transfer_shards(sorted(set(done.values())), shards.parent)
+    print_fn(f"matrix: {len(set(done.values()))} shards merged into {shards.parent}")
 
 
 def stage_features(preset: str, work: Path, out: Path, split, print_fn) -> dict:

@@ -235,3 +235,38 @@ def test_study_stages_skip_when_done_and_splits_are_checked(shared, tmp_path):
         presets.fixed_test_tasks("nope", ["pm-rot000", "pm-rot070"], "test")
     with pytest.raises(SrsaError, match="--preset full"):
         presets.fixed_test_tasks("paper", ["pm-rot000"], "test")
+
+
+def test_study_matrix_in_shards_of_the_skills_at_hand_equals_the_whole_matrix(shared, tmp_path):
+    """A work folder holding half the library gets those rows as a shard and an Unfinished run;
+    once the other half is unpacked the shards merge into the matrix the whole library gives."""
+    from experiments import study
+    from srsa_jax.features.data import load_transfer_matrix
+    from srsa_jax.library import SkillLibrary
+
+    _, _, art = shared
+    ids = sorted(art.library.task_ids())
+    work, library = tmp_path / "work", SkillLibrary(tmp_path / "work" / "library")
+
+    def add(task_ids):
+        for task_id in task_ids:
+            entry = art.library.get(task_id)
+            library.add(task_id, entry.checkpoint_path, dict(entry.meta), overwrite=True)
+
+    add(ids[:2])
+    assert study.run_stage("matrix", "test", work, tmp_path / "r", print_fn=reports.quiet) is None
+    assert not (work / "stages" / "matrix.json").exists()
+    add(ids[2:])
+    record = study.run_stage("matrix", "test", work, tmp_path / "r", print_fn=reports.quiet)
+    assert record["pairs"] == len(ids) ** 2
+    merged = load_transfer_matrix(work / "transfer" / "transfer_matrix.npz")
+    assert (
+        sorted(merged.source_ids) == ids
+        and len(list((work / "transfer" / "shards").iterdir())) == 2
+    )
+    for source in ids:
+        for target in ids:
+            assert merged.entry(source, target) == art.matrix.entry(source, target), (
+                source,
+                target,
+            )
