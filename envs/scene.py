@@ -28,6 +28,9 @@ TABLE_GEOM = "table"
 PARK_DISTANCE = 10.0  # m, where spare piece slots wait
 INTERFERENCE_FLOOR = 1e-6  # m; path interference below it is round-off (procedural: <= 1e-9)
 _SPARE_HALF = 0.002  # m, half side of the spare cube
+# raised when the scene's physics changes, so that measurements keyed on it are redone
+# (2: the table has the plug contacts' solref and solimp)
+SCENE_VERSION = "2"
 SIM_DT = 1.0 / 240.0  # s, the physics timestep: 4 substeps of a 60 Hz policy step
 
 
@@ -265,6 +268,8 @@ def build_spec(
         g.friction = [float(phys.pad_friction), 0.005, 0.0001]
 
     world = spec.worldbody
+    solref = [float(v) for v in phys.contact_solref]
+    solimp = [float(v) for v in phys.contact_solimp]
     spec.add_texture(
         name="grid",
         type=mujoco.mjtTexture.mjTEXTURE_2D,
@@ -283,13 +288,15 @@ def build_spec(
         contype=0,
         conaffinity=1,
         friction=[float(phys.table_friction), 0.005, 0.0001],
+        # the plug contacts' stiffness: MuJoCo averages a contact's two solref and solimp, so
+        # the defaults here (0.02 s; 0.9, 0.95) made plug-table contacts ~25x softer
+        solref=solref,
+        solimp=solimp,
         material="grid",
     )
     world.add_camera(name="overview", pos=[1.1, -0.6, 0.5], xyaxes=[0.5, 0.87, 0, -0.3, 0.17, 0.94])
 
     friction = [float(task.friction), 0.005, 0.0001]
-    solref = [float(v) for v in phys.contact_solref]
-    solimp = [float(v) for v in phys.contact_solimp]
 
     socket = world.add_body(name=SOCKET_BODY, mocap=True, pos=[0.5, 0.0, 0.0])
     # plug pieces collide with socket pieces (contype 1 -> conaffinity 1), never among themselves

@@ -1,5 +1,6 @@
 """The NaN/penetration sweep counts non-finite states once per env-episode and reads the
-deepest contact distance, on a fake env whose task 1 blows up and task 2 penetrates 2 mm."""
+deepest contact distance, overall and per pair kind, on a fake env whose task 1 blows up and task
+2 penetrates 2 mm."""
 
 import jax
 import jax.numpy as jnp
@@ -34,14 +35,22 @@ class FakeEnv:
     num_tasks = 3
     action_size = 2
     n_substeps = 4
-    num_geoms, plug_geoms, socket_geoms = 3, (1,), (2,)
+    num_geoms, plug_geoms, socket_geoms, finger_geoms, table_geoms = 5, (1,), (2,), (3,), (4,)
 
     def _state(self, t, task):
         blown = (task == 1) & (t >= 3)
         qvel = jnp.where(blown, jnp.nan, 0.0) * jnp.ones(2)
-        # contact 0: plug-socket, 0.5 mm deep on task 0; contact 1: plug-other, 2 mm on task 2
-        dist = jnp.array([jnp.where(task == 0, -0.0005, 0.01), jnp.where(task == 2, -0.002, 0.003)])
-        geom = jnp.array([[1, 2], [1, 0]])
+        # plug-socket 0.5 mm deep on task 0; plug-other 2 mm on task 2; table-plug 0.8 mm on
+        # task 1 (5 mm once blown, not counted); socket-finger 0.3 mm on task 0
+        dist = jnp.array(
+            [
+                jnp.where(task == 0, -0.0005, 0.01),
+                jnp.where(task == 2, -0.002, 0.003),
+                jnp.where(task == 1, jnp.where(blown, -0.005, -0.0008), 0.004),
+                jnp.where(task == 0, -0.0003, 0.002),
+            ]
+        )
+        geom = jnp.array([[1, 2], [1, 0], [4, 1], [2, 3]])
         data = Data(jnp.zeros(3), qvel, Impl(Contact(dist, geom)), t, task)
         zero = jnp.zeros(())
         return State(data, {"state": jnp.zeros(1)}, zero, zero, {})
@@ -63,6 +72,13 @@ def test_sweep_counts_each_blown_episode_once_and_the_deepest_contact():
     assert result["nan_by_task"] == {"t1": 4}
     assert result["max_penetration_mm"] == 2.0
     assert result["max_plug_socket_penetration_mm"] == 0.5
+    assert result["max_penetration_by_pair_mm"] == {
+        "plug-socket": 0.5,
+        "plug-finger": 0.0,
+        "finger-socket": 0.3,
+        "table": 0.8,
+        "other": 2.0,
+    }
     assert next(iter(result["deepest_tasks_mm"])) == "t2"
     assert result["episodes_over_1mm"] == 4
     record = {"card": "cpu", "commit": "abc", "date": "d", "command": "nan_sweep", "tasks": 3}
@@ -71,7 +87,8 @@ def test_sweep_counts_each_blown_episode_once_and_the_deepest_contact():
     record["groups"] = {"procedural": {**result, "env_build_s": 1.5}}
     table = nan_sweep.markdown(record)
     assert "**4 NaN, deepest penetration 2.000 mm**" in table
-    assert f"| procedural | 3 | {steps:,} | 4 | 2.000 | t2 2.000" in table
+    by_pair = "plug-socket 0.500, finger-socket 0.300, table 0.800, other 2.000"
+    assert f"| procedural | 3 | {steps:,} | 4 | 2.000 | {by_pair} | t2 2.000" in table
 
 
 def test_task_groups_split_procedural_and_automate():
@@ -83,14 +100,36 @@ def test_a_sweep_keeps_the_groups_of_an_earlier_record_with_the_same_settings(tm
     import argparse
     import json
 
+    from envs import scene
+
     device = argparse.Namespace(device_kind="cpu")
     args = argparse.Namespace(tasks="all", set=[], seed=0)
     record = {"card": "cpu", "task_set": "all", "steps_requested": 100, "batch": 4}
-    record.update(episode_length=8, env_overrides=[], seed=0)
+    record.update(episode_length=8, env_overrides=[], seed=0, scene=scene.SCENE_VERSION)
     record["groups"] = {"procedural": {"tasks": 117, "commit": "abc"}}
     path = tmp_path / nan_sweep.RESULT_FILE
     path.write_text(json.dumps(record))
     kept = nan_sweep.earlier_groups(path, args, device, 100, 4, 8)
     assert kept == {"procedural": {"tasks": 117, "commit": "abc"}}
     assert nan_sweep.earlier_groups(path, args, device, 200, 4, 8) == {}  # other steps
+    path.write_text(json.dumps({**record, "scene": "1"}))  # swept on another scene's physics
+    assert nan_sweep.earlier_groups(path, args, device, 100, 4, 8) == {}
     assert nan_sweep.earlier_groups(tmp_path / "none.json", args, device, 100, 4, 8) == {}
+
+
+def test_pair_kinds_of_the_insertion_scene():
+    from envs.insertion import make_env
+
+    env = nan_sweep.insertion_geoms(make_env("round10-w6-d5-c0.10-f10"))
+    kinds = nan_sweep.pair_kinds(env)
+    m = env.mj_model
+    plug, socket, pad = env.plug_geoms[0], env.socket_geoms[3], m.geom("left_pad").id
+    table, link = m.geom("table").id, m.geom("link7_c").id
+
+    def kind(a, b):
+        return nan_sweep.PAIR_KINDS[kinds[a, b]]
+
+    assert kind(socket, plug) == kind(plug, socket) == "plug-socket"
+    assert kind(plug, pad) == "plug-finger" and kind(pad, socket) == "finger-socket"
+    assert kind(table, plug) == kind(pad, table) == kind(table, link) == "table"
+    assert kind(link, plug) == kind(plug, plug) == "other"

@@ -152,27 +152,29 @@ def build_missing_automate(ids: list[str], automate_dir, workers: int | None, pr
 
 def pair_kinds(env) -> np.ndarray:
     """[num_geoms, num_geoms] index into PAIR_KINDS of a contact between two geoms."""
-    role = np.zeros(env.num_geoms, np.int32)  # 0 other, 1 plug, 2 socket, 3 finger, 4 table
-    for r, geoms in enumerate((env.plug_geoms, env.socket_geoms, env.finger_geoms), 1):
+    roles = ("other", "plug", "socket", "finger", "table")
+    role = np.zeros(env.num_geoms, np.int32)
+    sides = (env.plug_geoms, env.socket_geoms, env.finger_geoms, env.table_geoms)
+    for r, geoms in enumerate(sides, 1):
         role[list(geoms)] = r
-    role[list(env.table_geoms)] = 4
-    by_roles = np.full((5, 5), PAIR_KINDS.index("other"), np.int32)
-    for name in PAIR_KINDS[:3]:
-        a, b = ("plug", "socket", "finger").index(name.split("-")[0]) + 1, 0
-        b = ("plug", "socket", "finger").index(name.split("-")[1]) + 1
-        by_roles[a, b] = by_roles[b, a] = PAIR_KINDS.index(name)
+    by_roles = np.full((len(roles),) * 2, PAIR_KINDS.index("other"), np.int32)
+    for k, name in enumerate(PAIR_KINDS[:3]):
+        a, b = (roles.index(side) for side in name.split("-"))
+        by_roles[a, b] = by_roles[b, a] = k
     by_roles[4, :] = by_roles[:, 4] = PAIR_KINDS.index("table")
     return by_roles[role[:, None], role[None, :]]
 
 
 def make_episode(env, batch: int, episode_length: int):
-    """jitted fn(key) -> (nan [B] bool, penetration [B] m, penetration by pair kind [B, K] m
-    (PAIR_KINDS), task index [B]): one episode of random actions on `batch` envs, env slot i on
-    task i mod T. `env` has num_geoms and plug, socket, finger and table geoms (insertion_geoms)."""
+    """jitted fn(key, task_index [B]) -> (nan [B] bool, penetration [B] m, penetration by pair
+    kind [B, K] m (PAIR_KINDS), task index [B]): one episode of random actions on `batch` envs
+    on their tasks (`slot_tasks`). `env` has num_geoms and plug, socket, finger and table geoms
+    (insertion_geoms). The task index is an argument, not a constant of the program: XLA would
+    fold the per-task tables gathered by a constant index into [B, ...] constants (minutes of
+    compile for the 100 AutoMate tasks)."""
     import jax
     import jax.numpy as jnp
 
-    task_index = jnp.arange(batch) % env.num_tasks
     reset = jax.vmap(env.reset_task)
     step = jax.vmap(env.step)
     kinds = jnp.asarray(pair_kinds(env))
@@ -190,7 +192,7 @@ def make_episode(env, batch: int, episode_length: int):
         return ~finite, jnp.where(finite, deepest, 0.0), jnp.where(finite[:, None], by_kind, 0.0)
 
     @jax.jit
-    def episode(key):
+    def episode(key, task_index):
         key_reset, key_actions = jax.random.split(key)
         state = reset(jax.random.split(key_reset, batch), task_index)
 
@@ -213,6 +215,11 @@ def make_episode(env, batch: int, episode_length: int):
     return episode
 
 
+def slot_tasks(env, batch: int):
+    """[B] int32: env slot i runs task i mod T."""
+    return np.arange(batch, dtype=np.int32) % env.num_tasks
+
+
 def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, minutes, print_fn):
     """Runs episodes until `steps` physics steps (or `minutes`) are done; per-task results."""
     import jax
@@ -222,7 +229,8 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
     episode = make_episode(env, batch, episode_length)
     t0 = time.perf_counter()
     key = jax.random.PRNGKey(seed)
-    compiled = episode.lower(key).compile()
+    tasks_in = slot_tasks(env, batch)
+    compiled = episode.lower(key, tasks_in).compile()
     compile_s = time.perf_counter() - t0
     print_fn(
         f"  compiled in {compile_s:.0f} s; {episodes} episodes of {physics_per_episode:,} steps"
@@ -234,7 +242,7 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
     done = 0
     start = time.perf_counter()
     for k in range(episodes):
-        nan, pen, pen_kinds, tasks = jax.device_get(compiled(jax.random.fold_in(key, k)))
+        nan, pen, pen_kinds, tasks = jax.device_get(compiled(jax.random.fold_in(key, k), tasks_in))
         np.add.at(nan_by_task, tasks, nan.astype(np.int64))
         np.maximum.at(pen_by_task, tasks, pen)
         by_kind = np.maximum(by_kind, pen_kinds.max(axis=0))
@@ -404,6 +412,8 @@ def earlier_groups(path: Path, args, device, steps, batch, episode_length) -> di
 
 def sweep_settings(args, device, steps, batch, episode_length) -> dict:
     """What a sweep's groups depend on: a record's groups serve a later sweep that has these."""
+    from envs import scene
+
     return {
         "card": device.device_kind,
         "task_set": args.tasks,
@@ -412,6 +422,7 @@ def sweep_settings(args, device, steps, batch, episode_length) -> dict:
         "episode_length": episode_length,
         "env_overrides": list(args.set),
         "seed": args.seed,
+        "scene": scene.SCENE_VERSION,
     }
 
 
