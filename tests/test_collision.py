@@ -151,3 +151,32 @@ def test_exact_mesh_pairs_per_plug_piece_explicit_and_all():
     phys.max_mesh_pairs = 4
     with pytest.raises(srsa_jax.errors.SrsaError, match="max_contact_points <= 4 \\* max_mesh"):
         scene.exact_mesh_pairs(phys, procedural)
+
+
+def test_a_batch_of_16_finds_the_plug_inside_the_socket_wall():
+    """A recorded state whose plug overlaps a socket piece by ~4.6 mm, vmapped at a batch of 16
+    (the other envs' plugs lifted clear): the collision reports the overlap. XLA CPU's YNNPACK
+    fusions (jaxlib 0.10) dropped it at 16 envs and more (srsa_jax._xla_flags turns them off)."""
+    from mujoco import mjx
+
+    from envs.insertion import default_config, make_env
+    from envs.substep import fwd_position
+    from srsa_jax.tasks import get_task
+
+    env = make_env([get_task("round10-w6-d5-c0.10-f10")], default_config())
+    qpos = np.array(
+        [0.049763218, 0.42747632, 0.029350417, -2.4839442, -0.076729074, 2.9044902, 0.92669666,
+         0.0030007516, 0.0029992489, 0.45794484, 0.041469768, -0.0054271161, 0.99998009,
+         -0.0030701733, 0.0025049048, 0.0049317698],
+        np.float32,
+    )  # fmt: skip
+    mocap = np.array([[0.45263687, 0.043460347, 0.0]], np.float32)
+
+    def contacts(q):
+        data = mjx.make_data(env.bank.base).replace(qpos=q, mocap_pos=jnp.asarray(mocap))
+        return fwd_position(env.bank.model(0), data)._impl.contact.dist
+
+    batch = np.tile(qpos, (16, 1))
+    batch[1:, env.index.plug_qpos + 2] += 0.2
+    dist = np.asarray(jax.jit(jax.vmap(contacts))(jnp.asarray(batch)))
+    assert dist[0].min() < -0.004, f"deepest contact {dist[0].min() * 1e3:.2f} mm"

@@ -20,13 +20,18 @@ def _flags_after_import(env_flags: str | None) -> str:
 def test_flag_added_only_where_jaxlib_has_it():
     flags = _flags_after_import(None)
     if _xla_flags.jaxlib_needs_fusion_flag():
-        assert flags == "--xla_cpu_use_fusion_emitters=false"
+        assert (
+            flags == "--xla_cpu_use_fusion_emitters=false --xla_cpu_experimental_ynn_fusion_type="
+        )
     else:
-        assert "--xla_cpu_use_fusion_emitters" not in flags
+        assert "--xla_cpu_use_fusion_emitters" not in flags and "ynn" not in flags
 
 
 def test_user_flags_are_kept_and_not_overridden():
-    user = "--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=true"
+    user = (
+        "--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=true "
+        "--xla_cpu_experimental_ynn_fusion_type=default"
+    )
     assert _flags_after_import(user) == user
     other = "--xla_force_host_platform_device_count=2"
     flags = _flags_after_import(other)
