@@ -138,6 +138,8 @@ def test_train_population_exports_loadable_members(env, tmp_path):
 KILL_SCRIPT = """
 import sys, time
 import srsa_jax
+from srsa_jax import compile_cache
+compile_cache.enable()  # the three runs compile one program: the later two read it back
 from srsa_jax.agents import point_mass, population
 from srsa_jax.agents.config import default_config
 from srsa_jax.agents.trainer import MemberInit
@@ -162,7 +164,8 @@ def test_killed_population_resumes_with_nothing_lost(tmp_path):
     steps = 5 * 16 * 8
     script = tmp_path / "run.py"
     script.write_text(KILL_SCRIPT.format(small=SMALL, steps=steps))
-    env_vars = {**os.environ, "PYTHONPATH": os.getcwd()}
+    env_vars = {**os.environ, "PYTHONPATH": os.getcwd(), "SRSA_XLA_CACHE": str(tmp_path / "xla")}
+    env_vars.pop("JAX_COMPILATION_CACHE_DIR", None)
     killed, whole = tmp_path / "killed", tmp_path / "whole"
     proc = subprocess.Popen(
         [sys.executable, str(script), str(killed), "1.5"],
