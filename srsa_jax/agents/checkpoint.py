@@ -178,14 +178,14 @@ class CheckpointStore:
             return None
         return read_meta(Path(path)).get("metrics", {}).get("success_rate")
 
-    def _saved_part(self, state):
-        return saved_part(state, self.save_env_state, self.save_replay)
+    @property
+    def _saving(self) -> tuple[bool, bool]:
+        return self.save_env_state, self.save_replay
 
     def save(self, state, step: int, meta: dict, history: list) -> bool:
         """Saves the state at `step`; also as the best policy if meta["metrics"]["success_rate"]
         is the best so far. Returns whether it was the best."""
-        saved = self._saved_part(state)
-        check_disk_space(self.directory, saved, "checkpoint")
+        items = state_items(state, self.directory, "checkpoint", *self._saving)
         policy = _policy_tree(state)
         lstm_size = networks.lstm_size_of(policy["actor"])
         meta = {**meta, "format": POLICY_FORMAT, "lstm_size": lstm_size}
@@ -193,10 +193,9 @@ class CheckpointStore:
         self._manager.save(
             step,
             args=ocp.args.Composite(
-                state=ocp.args.StandardSave(_placeholder_empty(_to_host(saved))),
                 policy=ocp.args.StandardSave(policy),
                 meta=ocp.args.JsonSave(_jsonable(full_meta)),
-                **band_item(state, self.save_env_state),
+                **items,
             ),
             force=True,
         )
@@ -226,30 +225,14 @@ class CheckpointStore:
         step = self.latest_step()
         step_dir = self.directory / str(step)
         fresh = trainer.init_state(seed)
-        target = _placeholder_empty(_to_host(self._saved_part(fresh)))
-        _check_saved_layout(step_dir / "state", target)
-        restored = _read(
-            step_dir,
-            lambda: (
-                self._manager.restore(
-                    step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target))
-                ).state
-            ),
-        )
-        restored = _restore_empty(restored, _to_host(self._saved_part(fresh)))
-        band = _read(step_dir, lambda: read_band(self._manager, step, fresh))
-        restored = refill_unsaved(
-            trainer, restored, fresh, [seed], band, self.save_env_state, self.save_replay
-        )
-        # the same device placement as a fresh state, so the compiled iteration is reused
-        restored = jax.tree.map(lambda x, ref: jax.device_put(x, ref.sharding), restored, fresh)
+        restored = restore_state(self._manager, step, fresh, trainer, [seed], *self._saving)
         meta = read_meta(step_dir)
         return restored, list(meta.get("history", [])), self.best_success()
 
 
 def saved_part(state, save_env_state: bool = True, save_replay: bool = True):
     """What a checkpoint stores of a TrainingState: all of it, or without the env states, LSTM
-    carries and episode ring (most of a member's state at 256 envs; `refill_unsaved` re-seeds
+    carries and episode ring (most of a member's state at 256 envs; `restore_state` re-seeds
     them) and/or without the SIL replay."""
     if not save_env_state:
         state = state.replace(env_state=None, carry=None, episode_start=None, ring=None)
@@ -258,32 +241,48 @@ def saved_part(state, save_env_state: bool = True, save_replay: bool = True):
     return state
 
 
-def band_item(state, save_env_state: bool) -> dict:
-    """The checkpoint item that keeps each member's curriculum band [D, P, 2] when the env state
-    it lives in is not saved; {} when there is nothing to keep."""
-    info = getattr(state.env_state, "info", {})
-    if save_env_state or wrappers.CURRICULUM_KEY not in info:
-        return {}
-    band = np.asarray(jax.device_get(info[wrappers.CURRICULUM_KEY][:, :, 0]))
-    return {"curriculum": ocp.args.StandardSave({"band": band})}
+def state_items(state, directory: Path, what: str, save_env_state: bool, save_replay: bool):
+    """The checkpoint items of a TrainingState: its `saved_part` and, when the env state is left
+    out, each member's curriculum band [D, P, 2] that lives in it. One-line SrsaError first when
+    they cannot fit the disk at `directory`."""
+    saved = saved_part(state, save_env_state, save_replay)
+    check_disk_space(directory, saved, what)
+    items = {"state": ocp.args.StandardSave(_placeholder_empty(_to_host(saved)))}
+    if not save_env_state and wrappers.CURRICULUM_KEY in state.env_state.info:
+        band = np.asarray(jax.device_get(wrappers.member_bands(state.env_state)))
+        items["curriculum"] = ocp.args.StandardSave({"band": band})
+    return items
 
 
-def read_band(manager: ocp.CheckpointManager, step: int, fresh):
-    """The curriculum band `band_item` saved at `step`, or None (none saved: the initial one)."""
-    if not (Path(manager.directory) / str(step) / "curriculum").exists():
-        return None
-    info = fresh.env_state.info
-    target = {"band": np.zeros(np.shape(info[wrappers.CURRICULUM_KEY][:, :, 0]), np.float32)}
-    restored = manager.restore(
-        step, args=ocp.args.Composite(curriculum=ocp.args.StandardRestore(target))
+def restore_state(manager, step: int, fresh, trainer, seeds, save_env_state, save_replay):
+    """The TrainingState that `state_items` saved at `step`, made whole: the parts left out come
+    from `fresh`, the envs re-seeded from `seeds` and the iteration in each member's saved
+    curriculum band; placed as `fresh` is, so the compiled iteration is reused. A checkpoint
+    that is corrupt or does not fit `fresh` (shapes) is one SrsaError."""
+    step_dir = Path(manager.directory) / str(step)
+    reference = _to_host(saved_part(fresh, save_env_state, save_replay))
+    target = _placeholder_empty(reference)
+    _check_saved_layout(step_dir / "state", target)
+    restored = _read(
+        step_dir,
+        lambda: (
+            manager.restore(
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target))
+            ).state
+        ),
     )
-    return jnp.asarray(restored.curriculum["band"])
-
-
-def refill_unsaved(trainer, restored, fresh, seeds, band, save_env_state, save_replay):
-    """A restored `saved_part` made whole again: the parts left out come from `fresh`, the envs
-    re-seeded from `seeds` and the iteration (with each member's curriculum `band`)."""
+    restored = _restore_empty(restored, reference)
     if not save_env_state:
+        band = None
+        if (step_dir / "curriculum").exists():
+            shape = np.shape(wrappers.member_bands(fresh.env_state))
+            item = {"band": np.zeros(shape, np.float32)}
+            band = _read(
+                step_dir,
+                lambda: manager.restore(
+                    step, args=ocp.args.Composite(curriculum=ocp.args.StandardRestore(item))
+                ).curriculum["band"],
+            )
         iteration = int(np.asarray(restored.iteration)[0, 0])
         restored = restored.replace(
             env_state=fresh.env_state,
@@ -291,10 +290,11 @@ def refill_unsaved(trainer, restored, fresh, seeds, band, save_env_state, save_r
             episode_start=fresh.episode_start,
             ring=fresh.ring,
         )
+        band = None if band is None else jnp.asarray(band)
         restored = trainer.reseed_envs(restored, seeds, iteration, band=band)
     if not save_replay:
         restored = restored.replace(replay=fresh.replay)
-    return restored
+    return jax.tree.map(lambda x, ref: jax.device_put(x, ref.sharding), restored, fresh)
 
 
 def check_disk_space(directory: Path, tree, what: str) -> None:

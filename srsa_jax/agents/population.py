@@ -132,17 +132,15 @@ class PopulationStore:
         return self._manager.latest_step()
 
     def save(self, state, step: int, history: list) -> None:
-        saved = ckpt.saved_part(state, self.save_env_state, self.save_replay)
-        ckpt.check_disk_space(self.directory, saved, "the population checkpoint")
-        self._manager.save(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(ckpt._placeholder_empty(ckpt._to_host(saved))),
-                meta=ocp.args.JsonSave({"iteration": step, "history": history}),
-                **ckpt.band_item(state, self.save_env_state),
-            ),
-            force=True,
+        items = ckpt.state_items(
+            state,
+            self.directory,
+            "the population checkpoint",
+            self.save_env_state,
+            self.save_replay,
         )
+        meta = ocp.args.JsonSave({"iteration": step, "history": history})
+        self._manager.save(step, args=ocp.args.Composite(meta=meta, **items), force=True)
         self._manager.wait_until_finished()
 
     def restore(self, fresh, trainer: Trainer, seeds: Sequence[int]):
@@ -150,26 +148,18 @@ class PopulationStore:
         saved by another population (shapes). What was not saved comes from `fresh`, the envs
         re-seeded from each member's seed and the iteration."""
         step = self.latest_step()
-        step_dir = self.directory / str(step)
-        reference = ckpt._to_host(ckpt.saved_part(fresh, self.save_env_state, self.save_replay))
-        target = ckpt._placeholder_empty(reference)
-        ckpt._check_saved_layout(step_dir / "state", target)
-        restored = ckpt._read(
-            step_dir,
-            lambda: self._manager.restore(
-                step,
-                args=ocp.args.Composite(
-                    state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()
-                ),
+        state = ckpt.restore_state(
+            self._manager, step, fresh, trainer, seeds, self.save_env_state, self.save_replay
+        )
+        meta = ckpt._read(
+            self.directory / str(step),
+            lambda: (
+                self._manager.restore(
+                    step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
+                ).meta
             ),
         )
-        state = ckpt._restore_empty(restored.state, reference)
-        band = ckpt._read(step_dir, lambda: ckpt.read_band(self._manager, step, fresh))
-        state = ckpt.refill_unsaved(
-            trainer, state, fresh, seeds, band, self.save_env_state, self.save_replay
-        )
-        state = jax.tree.map(lambda x, ref: jax.device_put(x, ref.sharding), state, fresh)
-        return state, list(restored.meta.get("history", []))
+        return state, list(meta.get("history", []))
 
 
 def export_member_policy(state, index: int, folder: Path, meta: dict) -> None:

@@ -257,7 +257,7 @@ class Trainer:
         if self.curriculum is None:
             band = None
         elif band is None:
-            band = state.env_state.info[wrappers.CURRICULUM_KEY][:, :, 0]
+            band = wrappers.member_bands(state.env_state)
         env_state, carry, episode_start = self._reset_envs(
             jnp.stack(keys, axis=1), state.settings.task_index, band
         )

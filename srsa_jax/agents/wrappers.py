@@ -47,6 +47,12 @@ def episode_length_of(env: Env, default: int | None = None) -> int:
     return default
 
 
+def member_bands(env_state: State) -> jax.Array:
+    """[D, P, 2] each population member's curriculum band, from a [D, P, E, ...] env state (a
+    member's envs share one band: its first env's)."""
+    return env_state.info[CURRICULUM_KEY][:, :, 0]
+
+
 def _env_info(info: dict) -> dict:
     return {k: v for k, v in info.items() if k not in _EPISODE_KEYS + _OWN_KEYS}
 
