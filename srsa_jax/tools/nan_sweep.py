@@ -11,8 +11,7 @@ Procedural and AutoMate tasks run as separate envs (the AutoMate ones have more 
 so sharing a scene layout would slow the procedural ones down), with the physics steps split by
 task count. Writes <out>/nan-sweep.json: card, commit, date, tasks, steps (physics steps),
 nan_count, max_penetration_mm, and per group the deepest per pair kind and the worst tasks; it is
-rewritten after every group,
-with complete false until the last one.
+rewritten after every group, with complete false until the last one.
 
 AutoMate tasks not yet in the cache ($SRSA_CACHE) are decomposed first, in `--build-workers`
 processes; every AutoMate task is swept, whatever its hole opening.
@@ -161,13 +160,14 @@ def pair_kinds(env) -> np.ndarray:
     for k, name in enumerate(PAIR_KINDS[:3]):
         a, b = (roles.index(side) for side in name.split("-"))
         by_roles[a, b] = by_roles[b, a] = k
-    by_roles[4, :] = by_roles[:, 4] = PAIR_KINDS.index("table")
+    table = roles.index("table")
+    by_roles[table, :] = by_roles[:, table] = PAIR_KINDS.index("table")
     return by_roles[role[:, None], role[None, :]]
 
 
 def make_episode(env, batch: int, episode_length: int):
     """jitted fn(key, task_index [B]) -> (nan [B] bool, penetration [B] m, penetration by pair
-    kind [B, K] m (PAIR_KINDS), task index [B]): one episode of random actions on `batch` envs
+    kind [B, K] m (PAIR_KINDS)): one episode of random actions on `batch` envs
     on their tasks (`slot_tasks`). `env` has num_geoms and plug, socket, finger and table geoms
     (insertion_geoms). The task index is an argument, not a constant of the program: XLA would
     fold the per-task tables gathered by a constant index into [B, ...] constants (minutes of
@@ -210,7 +210,7 @@ def make_episode(env, batch: int, episode_length: int):
 
         keys = jax.random.split(key_actions, episode_length)
         (_, nan, pen, by_kind), _ = jax.lax.scan(body, (state, *check(state)), keys)
-        return nan, pen, by_kind, task_index
+        return nan, pen, by_kind
 
     return episode
 
@@ -242,9 +242,9 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
     done = 0
     start = time.perf_counter()
     for k in range(episodes):
-        nan, pen, pen_kinds, tasks = jax.device_get(compiled(jax.random.fold_in(key, k), tasks_in))
-        np.add.at(nan_by_task, tasks, nan.astype(np.int64))
-        np.maximum.at(pen_by_task, tasks, pen)
+        nan, pen, pen_kinds = jax.device_get(compiled(jax.random.fold_in(key, k), tasks_in))
+        np.add.at(nan_by_task, tasks_in, nan.astype(np.int64))
+        np.maximum.at(pen_by_task, tasks_in, pen)
         by_kind = np.maximum(by_kind, pen_kinds.max(axis=0))
         deep_episodes += int(np.sum(pen * 1e3 > PENETRATION_LIMIT_MM))
         done += 1
@@ -258,16 +258,15 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
         if minutes is not None and time.perf_counter() - t0 >= 60.0 * minutes:
             print_fn(f"  stopped after {done} episodes: --minutes {minutes:g} reached")
             break
+    by_pair = {n: round(float(m) * 1e3, 4) for n, m in zip(PAIR_KINDS, by_kind, strict=True)}
     return {
         "tasks": env.num_tasks,
         "steps": done * physics_per_episode,
         "episodes": done * batch,
         "nan_count": int(nan_by_task.sum()),
         "max_penetration_mm": round(float(pen_by_task.max()) * 1e3, 4),
-        "max_plug_socket_penetration_mm": round(float(by_kind[0]) * 1e3, 4),
-        "max_penetration_by_pair_mm": {
-            name: round(float(m) * 1e3, 4) for name, m in zip(PAIR_KINDS, by_kind, strict=True)
-        },
+        "max_plug_socket_penetration_mm": by_pair["plug-socket"],
+        "max_penetration_by_pair_mm": by_pair,
         "episodes_over_1mm": deep_episodes,
         "compile_s": round(compile_s, 1),
         "run_s": round(time.perf_counter() - start, 1),
