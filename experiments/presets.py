@@ -70,7 +70,7 @@ def preset_config(preset: str) -> ConfigDict:
         "full": "gpu",
         "procedural": "paper",
     }[preset]
-    cfg.specialist_epochs = {"test": 30, "smoke": 8, "full": 1500, "procedural": 250}[preset]
+    cfg.specialist_epochs = {"test": 30, "smoke": 8, "full": 1500, "procedural": 140}[preset]
     cfg.epochs = {"test": 12, "smoke": 8, "full": 1000, "procedural": 100}[preset]
     cfg.report_epochs = {
         "test": (4, 12),
