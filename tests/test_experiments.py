@@ -237,9 +237,12 @@ def test_study_stages_skip_when_done_and_splits_are_checked(shared, tmp_path):
         presets.fixed_test_tasks("paper", ["pm-rot000"], "test")
 
 
-def test_study_matrix_in_shards_of_the_skills_at_hand_equals_the_whole_matrix(shared, tmp_path):
-    """A work folder holding half the library gets those rows as a shard and an Unfinished run;
-    once the other half is unpacked the shards merge into the matrix the whole library gives."""
+def test_study_matrix_in_shards_of_the_skills_at_hand_equals_the_whole_matrix(
+    shared, tmp_path, capsys
+):
+    """A work folder holding half the library gets those rows as a shard and an Unfinished run
+    (saying what it builds and compiles, then its progress a chunk); once the other half is
+    unpacked the shards merge into the matrix the whole library gives."""
     from experiments import study
     from srsa_jax.features.data import load_transfer_matrix
     from srsa_jax.library import SkillLibrary
@@ -256,6 +259,8 @@ def test_study_matrix_in_shards_of_the_skills_at_hand_equals_the_whole_matrix(sh
     add(ids[:2])
     assert study.run_stage("matrix", "test", work, tmp_path / "r", print_fn=reports.quiet) is None
     assert not (work / "stages" / "matrix.json").exists()
+    said = capsys.readouterr().out
+    assert "first chunk compiles" in said and f"pairs {2 * len(ids)}/{2 * len(ids)}" in said
     add(ids[2:])
     record = study.run_stage("matrix", "test", work, tmp_path / "r", print_fn=reports.quiet)
     assert record["pairs"] == len(ids) ** 2

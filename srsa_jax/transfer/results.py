@@ -16,6 +16,7 @@ import numpy as np
 
 from srsa_jax.io import atomic_save_npz, atomic_write_text, corrupt_file_error, load_npz
 from srsa_jax.plots import heatmap
+from srsa_jax.progress import format_duration
 from srsa_jax.transfer.plan import ChunkLayout
 
 MATRIX_FILE = "transfer_matrix.npz"
@@ -113,6 +114,14 @@ class ProgressInfo:
     episodes_per_s: float  # this call's rate, compile time excluded after the first chunk
     eta_s: float
     elapsed_s: float
+
+    def line(self) -> str:
+        """The progress as one line: pairs, episodes, rate, elapsed and left."""
+        return (
+            f"pairs {self.pairs_done}/{self.pairs_total}  episodes {self.episodes_done:,}/"
+            f"{self.episodes_total:,}  {self.episodes_per_s:,.0f} episodes/s  "
+            f"elapsed {format_duration(self.elapsed_s)}  left {format_duration(self.eta_s)}"
+        )
 
 
 def run_identity(
