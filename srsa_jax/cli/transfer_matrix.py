@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     env_config = apply_overrides(env_default_config(), args.env_set)
     sources = [s.strip() for s in args.sources.split(",") if s.strip()] if args.sources else None
     with Heartbeat(f"transfer matrix of {len(target_ids)} targets") as beat:
-        beat.say("building the env, then the first chunk compiles (1-2 min on a GPU, more on a CPU)")
+        beat.say("building the env, then the first chunk compiles (1-2 min on a GPU)")
         result = transfer_matrix(
             library,
             target_ids,
