@@ -14,7 +14,8 @@ resumes from what the stages before it wrote under one work folder, and skips wh
     python -m experiments.study --preset procedural --stage STAGE --work DIR [--minutes 9]
 
 A finished stage writes <work>/stages/<stage>.json; exit status 3 says the budget ran out first
-(its progress is saved: rerun the same command).
+(its progress is saved: rerun the same command). `--stage library,matrix` (or `all`) runs
+several in order within one budget (`--minutes 0`: none), stopping at the first unfinished.
 """
 
 import argparse
@@ -49,12 +50,12 @@ def stage_library(preset: str, work: Path, out: Path, split, print_fn) -> dict:
     if world.preset.preset != "procedural":
         library = common.specialist_library(world, print_fn)
         return {"skills": len(library.task_ids())}
-    from srsa_jax.specialists import build_task_set
+    from srsa_jax.specialists import build_task_set, record_stage
 
     library = SkillLibrary(work / "library")
     missing = [t for t in world.task_ids if t not in set(library.task_ids())]
     if missing:
-        left = common.seconds_left()
+        started, left = time.time(), common.seconds_left()
         report = build_task_set(
             library,
             world.task_ids,
@@ -64,6 +65,16 @@ def stage_library(preset: str, work: Path, out: Path, split, print_fn) -> dict:
             task_set=world.preset.tasks,
             print_fn=print_fn,
             pause_at=None if left is None else time.time() + max(60.0, left - MARGIN_S - 60),
+        )
+        record_stage(
+            library,
+            report,
+            started=started,
+            record_path=out / "library.json",
+            command=f"python -m experiments.study --preset {preset} --stage library",
+            tasks=world.preset.tasks,
+            preset=world.preset.learner_preset,
+            print_fn=print_fn,
         )
         if report.paused:
             raise common.Unfinished(
@@ -226,7 +237,11 @@ def run_stage(
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.study", description=__doc__)
     parser.add_argument("--preset", choices=presets.PRESETS, default="procedural")
-    parser.add_argument("--stage", choices=STAGES, required=True)
+    parser.add_argument(
+        "--stage",
+        required=True,
+        help=f"one of {', '.join(STAGES)}; several comma-separated run in order, 'all' every one",
+    )
     parser.add_argument("--work", type=Path, required=True, help="the study's work folder")
     parser.add_argument("--out", type=Path, default=None, help="default results/<preset>")
     parser.add_argument("--minutes", type=float, default=9.0, help="budget; 0 = none")
@@ -236,8 +251,28 @@ def main(argv=None) -> int:
     out = args.out or Path("results") / args.preset
     writable_dir(args.work, "--work")
     writable_dir(out, "--out")
-    record = run_stage(args.stage, args.preset, args.work, out, args.minutes, args.split)
-    return 0 if record is not None else UNFINISHED
+    stages = parse_stages(args.stage)
+    deadline = time.time() + args.minutes * 60 if args.minutes else None
+    for stage in stages:
+        minutes = None if deadline is None else (deadline - time.time()) / 60
+        if minutes is not None and minutes <= 0:
+            print(f"{stage}: the budget ran out before it started; rerun the same command")
+            return UNFINISHED
+        if run_stage(stage, args.preset, args.work, out, minutes, args.split) is None:
+            return UNFINISHED
+    return 0
+
+
+def parse_stages(text: str) -> list[str]:
+    """`all`, one stage, or comma-separated stages, in the study's order."""
+    names = list(STAGES) if text.strip() == "all" else [t.strip() for t in text.split(",") if t]
+    unknown = [name for name in names if name not in STAGES]
+    if unknown or not names:
+        raise SrsaError(
+            f"--stage {text!r}: unknown stage {unknown[0] if unknown else '(none)'}; choose "
+            f"from {', '.join(STAGES)}, several comma-separated, or all"
+        )
+    return sorted(names, key=STAGES.index)
 
 
 if __name__ == "__main__":

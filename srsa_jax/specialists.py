@@ -13,15 +13,18 @@ import hashlib
 import shutil
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from ml_collections import ConfigDict
 
 from envs import default_config as env_default_config
 from envs import make_env
+from srsa_jax import provenance
 from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES, preset_config
-from srsa_jax.agents.population import MemberSpec, train_population
+from srsa_jax.agents.population import MemberSpec, plot_population, train_population
 from srsa_jax.agents.trainer import MemberInit, Trainer
 from srsa_jax.config import apply_overrides
+from srsa_jax.io import atomic_write_json, atomic_write_text, read_json
 from srsa_jax.library import SkillLibrary
 from srsa_jax.progress import format_duration
 
@@ -203,3 +206,87 @@ def build_task_set(
         pause_at=pause_at,
         finish_at=finish_at,
     )
+
+
+def record_stage(
+    library: SkillLibrary,
+    report: PopulationBuildReport,
+    *,
+    started: float,
+    record_path: str | Path | None,
+    command: str,
+    tasks: str,
+    preset: str,
+    print_fn=print,
+) -> None:
+    """Keeps each call of a library build (a stage: its wall time since `started`, the epochs it
+    reached) in <library>/.work/stages.json; the call that finished writes the record
+    (library_record) as JSON, Markdown and curves at `record_path` (None: no record)."""
+    ledger = library.path / ".work" / "stages.json"
+    stages = read_json(ledger)["stages"] if ledger.exists() else []
+    stages.append({"wall_s": round(time.time() - started, 1), "epochs": report.epochs})
+    if report.paused:
+        atomic_write_json(ledger, {"stages": stages})
+        return
+    if record_path is not None and report.added:
+        record = library_record(report, stages, command, tasks, preset)
+        print_fn(str({k: v for k, v in record.items() if k not in ("success", "populations")}))
+        write_library_record(Path(record_path).absolute(), record)
+    ledger.unlink(missing_ok=True)
+
+
+def library_record(
+    report: PopulationBuildReport, stages: list[dict], command: str, tasks: str, preset: str
+) -> dict:
+    """Card, commit, date, the command, GPU minutes summed over its stages, epochs, and per task
+    the new skill's deterministic success (with the fraction at >= 0.8 and the mean)."""
+    rates = [r for r in report.success.values() if r is not None]
+    return {
+        **provenance.stamp(),
+        "command": command,
+        "tasks": tasks,
+        "preset": preset,
+        "envs_per_member": report.envs_per_member,
+        "gpu_minutes": round(sum(stage["wall_s"] for stage in stages) / 60, 2),
+        "epochs": report.epochs,
+        "eval_episodes": report.eval_episodes,
+        "stages": stages,
+        "populations": report.populations,
+        "fraction_at_0.8": sum(r >= 0.8 for r in rates) / max(1, len(rates)),
+        "mean_success": sum(rates) / max(1, len(rates)),
+        "success": report.success,
+    }
+
+
+def write_library_record(path: Path, record: dict) -> None:
+    """The record at path (.json), its table beside it (.md) and each population's curves."""
+    atomic_write_json(path, record)
+    atomic_write_text(path.with_suffix(".md"), library_markdown(record))
+    populations = record["populations"]
+    for number, population in enumerate(populations):
+        suffix = "" if len(populations) == 1 else f"-{number}"
+        plot_population(
+            population["history"],
+            population["tasks"],
+            path.with_name(f"{path.stem}-curves{suffix}.png"),
+        )
+
+
+def library_markdown(record: dict) -> str:
+    """The record as a summary line and a table of every task's success, worst first."""
+    rows = sorted(record["success"].items(), key=lambda kv: (kv[1] is None, kv[1] or 0.0))
+    lines = [
+        f"# Library of {len(rows)} specialists ({record['tasks']})",
+        "",
+        f"{record['card']}, commit {record['commit']}, {record['date']}: `{record['command']}`",
+        "",
+        f"{record['epochs']:.0f} paper epochs a specialist ({record['envs_per_member']} envs x 32"
+        f" steps), {record['gpu_minutes']} GPU minutes; deterministic success over "
+        f"{record['eval_episodes']} episodes: mean {record['mean_success']:.3f}, "
+        f"{record['fraction_at_0.8']:.0%} of tasks at >= 0.8.",
+        "",
+        "| task | success |",
+        "|---|---|",
+    ]
+    lines += [f"| {task} | {'-' if rate is None else f'{rate:.3f}'} |" for task, rate in rows]
+    return "\n".join(lines) + "\n"

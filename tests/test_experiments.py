@@ -275,3 +275,13 @@ def test_study_matrix_in_shards_of_the_skills_at_hand_equals_the_whole_matrix(
                 source,
                 target,
             )
+
+
+def test_study_stages_parse_in_the_study_order():
+    from experiments import study
+    from srsa_jax.errors import SrsaError
+
+    assert study.parse_stages("all") == list(study.STAGES)
+    assert study.parse_stages("matrix, library") == ["library", "matrix"]
+    with pytest.raises(SrsaError, match="unknown stage matrx"):
+        study.parse_stages("library,matrx")

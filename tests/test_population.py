@@ -256,6 +256,46 @@ def test_library_build_pauses_and_the_next_call_continues(env, tmp_path):
     assert early.epochs == pytest.approx(16 * 8 / 8192)
 
 
+def test_a_library_build_in_two_calls_writes_one_record_of_both(env, tmp_path):
+    """The paused call keeps its stage in the ledger and writes no record; the call that
+    finishes writes the record (both stages, per task the library's own success) and its table."""
+    from srsa_jax.library import SkillLibrary
+    from srsa_jax.specialists import build_library_population, record_stage
+
+    config = small_config(f"total_env_steps={3 * 16 * 8}", "eval.episodes=8", "log_interval=1")
+    library, ids, path = SkillLibrary(tmp_path / "lib"), ["pm-0", "pm-1"], tmp_path / "r.json"
+
+    def call(**kwargs):
+        started = time.time()
+        report = build_library_population(
+            library, ids, env, config, print_fn=lambda *_: 0, **kwargs
+        )
+        record_stage(
+            library,
+            report,
+            started=started - 60.0,
+            record_path=path,
+            command="build",
+            tasks="pm",
+            preset="test",
+            print_fn=lambda *_: 0,
+        )
+        return report
+
+    assert call(pause_at=time.time()).paused and not path.exists()
+    assert len(json.loads((library.path / ".work" / "stages.json").read_text())["stages"]) == 1
+    call()
+    record = json.loads(path.read_text())
+    assert [round(s["epochs"] * 8192) for s in record["stages"]] == [16 * 8, 3 * 16 * 8]
+    assert record["gpu_minutes"] >= 2.0, "both calls' wall time, from their start"
+    assert record["success"] == {t: library.get(t).success for t in ids}
+    assert record["mean_success"] == pytest.approx(sum(record["success"].values()) / 2)
+    table = path.with_suffix(".md").read_text()
+    assert all(f"| {t} | {library.get(t).success:.3f} |" in table for t in ids)
+    assert path.with_name("r-curves.png").stat().st_size > 0
+    assert not (library.path / ".work" / "stages.json").exists()
+
+
 def test_adaptation_grid_is_one_population_of_its_cells(env, tmp_path):
     from srsa_jax.adapt_grid import adapt_grid, grid_cells, grid_members
     from srsa_jax.library import SkillLibrary
