@@ -25,6 +25,11 @@ STAGE ?=
 STUDY_PRESET = $(or $(filter test smoke full procedural,$(PRESET)),procedural)
 WORK ?= runs/study-$(STUDY_PRESET)
 STUDY_STAGES := library matrix features fits retrieval adaptation continual library_size
+comma := ,
+STUDY_STAGE_ARG = $(subst $(eval) ,$(comma),$(strip $(or $(STAGE),all)))
+STUDY_PY ?= $(BIN)/python
+WAIT ?= 540
+EXPORT ?=
 BUDGET ?= 540
 PER_TASK ?=
 NAN_TASKS ?= all
@@ -94,10 +99,28 @@ experiments:  ## every paper experiment at EXPERIMENT_PRESET=test|smoke|full
 	for e in retrieval adaptation ablations continual library_size; do \
 		$(BIN)/python -m experiments.$$e --preset $(EXPERIMENT_PRESET) --out results/ || exit 1; done
 
-study:  ## make study PRESET=procedural [STAGE=one of $(STUDY_STAGES)] [WORK= MINUTES=]: the staged SRSA study (exit 3: budget ran out, rerun)
-	@for s in $(or $(STAGE),$(STUDY_STAGES)); do \
-		$(BIN)/python -m experiments.study --preset $(STUDY_PRESET) --stage $$s --work $(WORK) \
-			$(if $(MINUTES),--minutes $(MINUTES)) || exit $$?; done
+study:  ## make study PRESET=procedural [STAGE=one or several of $(STUDY_STAGES), default all] [WORK= MINUTES=]: the staged SRSA study (exit 3: budget ran out, rerun)
+	$(STUDY_PY) -m experiments.study --preset $(STUDY_PRESET) --stage $(STUDY_STAGE_ARG) \
+		--work $(WORK) $(if $(MINUTES),--minutes $(MINUTES))
+
+study-start:  ## make study ... with no budget, as a process in its own session that outlives the command starting it (a GPU call): log WORK/study.log, pid WORK/study.pid [STUDY_PY=python where there is no .venv]
+	@mkdir -p $(WORK)
+	@if [ -f $(WORK)/study.pid ] && kill -0 $$(cat $(WORK)/study.pid) 2>/dev/null; then \
+		echo "the study already runs (pid $$(cat $(WORK)/study.pid), log $(WORK)/study.log)"; else \
+		setsid nohup $(STUDY_PY) -m experiments.study --preset $(STUDY_PRESET) --stage $(STUDY_STAGE_ARG) \
+			--work $(WORK) --minutes 0 >> $(WORK)/study.log 2>&1 < /dev/null & echo $$! > $(WORK)/study.pid; \
+		echo "the study runs in the background (pid $$(cat $(WORK)/study.pid), log $(WORK)/study.log)"; fi
+
+study-wait:  ## waits up to WAIT seconds (default 540) for the background study, then prints its log's last lines and whether it still runs
+	@pid=$$(cat $(WORK)/study.pid); end=$$(( $$(date +%s) + $(WAIT) )); \
+	while kill -0 $$pid 2>/dev/null && [ $$(date +%s) -lt $$end ]; do sleep 5; done; \
+	tail -n 30 $(WORK)/study.log; ls $(WORK)/stages 2>/dev/null; \
+	if kill -0 $$pid 2>/dev/null; then echo "the study still runs (pid $$pid)"; else echo "the study has ended"; fi
+
+study-export:  ## the study's small hand-off as one file, EXPORT= (default WORK/handoff.tar.xz): stage markers, the matrix, task records, fits, encoders, results; not the library, paths or checkpoints
+	tar -cJf $(or $(EXPORT),$(WORK)/handoff.tar.xz) --ignore-failed-read -C $(WORK) \
+		$$(cd $(WORK) && ls -d stages transfer/transfer_matrix.* records fits features 2>/dev/null) \
+		-C $(CURDIR) $$(ls -d results/$(STUDY_PRESET) 2>/dev/null)
 
 bench-env:
 	$(BIN)/python -m srsa_jax.tools.env_bench
