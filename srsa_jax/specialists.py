@@ -100,6 +100,7 @@ def build_library_population(
         if summary.paused:
             paused_at_epochs = summary.epochs
             break
+        t_add = time.monotonic()
         for result in summary.members:
             task_id = result["task_id"]
             evaluation = result["eval"] or {}
@@ -142,8 +143,9 @@ def build_library_population(
         mean = sum(rates) / len(rates) if rates else float("nan")
         left = elapsed / number * (len(chunks) - number)
         print_fn(
-            f"[population {number}/{len(chunks)}] added {len(ids)} skills, mean own-task "
-            f"success {mean:.3f}; elapsed {format_duration(elapsed)}, left {format_duration(left)}"
+            f"[population {number}/{len(chunks)}] added {len(ids)} skills "
+            f"({time.monotonic() - t_add:.0f} s), mean own-task success {mean:.3f}; "
+            f"elapsed {format_duration(elapsed)}, left {format_duration(left)}"
         )
     if paused_at_epochs is not None:
         epochs = paused_at_epochs

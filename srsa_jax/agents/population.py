@@ -222,8 +222,12 @@ def train_population(
     fresh = trainer.init_population([m.init for m in members])
     history: list[dict] = []
     if resume and store.latest_step() is not None:
+        t_restore = time.time()
         state, history = store.restore(fresh, trainer, [m.init.seed for m in members])
-        print_fn(f"resumed the population at iteration {int(np.asarray(state.iteration)[0, 0])}")
+        print_fn(
+            f"resumed the population at iteration {int(np.asarray(state.iteration)[0, 0])} "
+            f"(restored in {time.time() - t_restore:.0f} s)"
+        )
     else:
         state = fresh
     atomic_write_json(
@@ -314,7 +318,10 @@ def train_population(
                 if np.isfinite(s):
                     writer.add_scalar(f"train_success/{name}", float(s), step)
         if is_last or out_of_time or pausing or done % interval == 0:
+            t_save = time.time()
             store.save(state, done, history)
+            if time.time() - t_save > 5.0:  # a large population: say where the minute went
+                print_fn(f"checkpoint of iteration {done} saved in {time.time() - t_save:.0f} s")
         if pausing:
             writer.close()
             epochs = _epochs(done, samples)
@@ -385,7 +392,10 @@ def _evaluate_and_export(trainer, state, members, out, config, done, print_fn) -
             trainer.raw_env, episodes, trainer.episode_length, config.success_key
         )
         policies = population_policies(state)
+        t_eval = time.time()
         evals = evaluate(policies, state.settings.task_index[0], config.seed + 7919 * done)
+        print_fn(f"evaluated in {time.time() - t_eval:.0f} s (with its compile)")
+    t_export = time.time()
     samples = trainer.layout.env_steps_per_iteration
     # one device-to-host copy of every member's policy, not one of the whole population a member
     state = state.replace(
@@ -408,4 +418,5 @@ def _evaluate_and_export(trainer, state, members, out, config, done, print_fn) -
                 **m.meta,
             }
         )
+    print_fn(f"exported {len(members)} policies in {time.time() - t_export:.0f} s")
     return results
