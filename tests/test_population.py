@@ -256,42 +256,42 @@ def test_library_build_pauses_and_the_next_call_continues(env, tmp_path):
     assert early.epochs == pytest.approx(16 * 8 / 8192)
 
 
-def test_a_library_build_in_two_calls_writes_one_record_of_both(env, tmp_path):
+def test_a_library_build_in_two_calls_writes_one_record_of_both(tmp_path):
     """The paused call keeps its stage in the ledger and writes no record; the call that
-    finishes writes the record (both stages, per task the library's own success) and its table."""
+    finishes writes the record (both stages, per task its success) and its table."""
     from srsa_jax.library import SkillLibrary
-    from srsa_jax.specialists import build_library_population, record_stage
+    from srsa_jax.specialists import PopulationBuildReport, record_stage
 
-    config = small_config(f"total_env_steps={3 * 16 * 8}", "eval.episodes=8", "log_interval=1")
-    library, ids, path = SkillLibrary(tmp_path / "lib"), ["pm-0", "pm-1"], tmp_path / "r.json"
+    library, path = SkillLibrary(tmp_path / "lib"), tmp_path / "r.json"
+    success = {"pm-0": 0.25, "pm-1": 0.875}
+    history = [{"epochs": 2.0, "train_success": [0.1, 0.5]}]
 
-    def call(**kwargs):
-        started = time.time()
-        report = build_library_population(
-            library, ids, env, config, print_fn=lambda *_: 0, **kwargs
+    def call(epochs, paused, minutes):
+        report = PopulationBuildReport(
+            added=[] if paused else list(success),
+            already_present=[],
+            success={} if paused else success,
+            epochs=epochs,
+            envs_per_member=16,
+            eval_episodes=8,
+            wall_time_s=1.0,
+            populations=[] if paused else [{"tasks": list(success), "history": history}],
+            paused=paused,
         )
-        record_stage(
-            library,
-            report,
-            started=started - 60.0,
-            record_path=path,
-            command="build",
-            tasks="pm",
-            preset="test",
-            print_fn=lambda *_: 0,
-        )
-        return report
+        kwargs = dict(record_path=path, command="build", tasks="pm", preset="test")
+        record_stage(library, report, started=time.time() - 60 * minutes, **kwargs)
 
-    assert call(pause_at=time.time()).paused and not path.exists()
+    call(1.0, True, 3.0)
+    assert not path.exists()
     assert len(json.loads((library.path / ".work" / "stages.json").read_text())["stages"]) == 1
-    call()
+    call(2.0, False, 1.0)
     record = json.loads(path.read_text())
-    assert [round(s["epochs"] * 8192) for s in record["stages"]] == [16 * 8, 3 * 16 * 8]
-    assert record["gpu_minutes"] >= 2.0, "both calls' wall time, from their start"
-    assert record["success"] == {t: library.get(t).success for t in ids}
-    assert record["mean_success"] == pytest.approx(sum(record["success"].values()) / 2)
+    assert [s["epochs"] for s in record["stages"]] == [1.0, 2.0]
+    assert record["gpu_minutes"] == pytest.approx(4.0, abs=0.05), "both calls' wall time"
+    assert record["success"] == success and record["fraction_at_0.8"] == 0.5
+    assert record["mean_success"] == pytest.approx(0.5625) and record["card"]
     table = path.with_suffix(".md").read_text()
-    assert all(f"| {t} | {library.get(t).success:.3f} |" in table for t in ids)
+    assert "| pm-0 | 0.250 |\n| pm-1 | 0.875 |" in table, "worst first"
     assert path.with_name("r-curves.png").stat().st_size > 0
     assert not (library.path / ".work" / "stages.json").exists()
 
