@@ -39,6 +39,7 @@ from envs.disassembly_plan import (  # noqa: F401  (re-exported: the plan is par
 )
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_save_npz, atomic_write_json
+from srsa_jax.progress import format_duration
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -209,6 +210,14 @@ class TaskProgress:
     seconds: float
     eta_seconds: float | None
     skipped: bool
+
+    def line(self) -> str:
+        """`[done/total] task: kept K of N (R%) in M:SS; ~H:MM:SS left`."""
+        left = "" if self.eta_seconds is None else f"; ~{format_duration(self.eta_seconds)} left"
+        return (
+            f"[{self.done}/{self.total}] {self.task_id}: kept {self.kept} of {self.attempted} "
+            f"({self.kept / max(1, self.attempted):.0%}) in {format_duration(self.seconds)}{left}"
+        )
 
 
 def _task_key(seed: int, task_id: str) -> jax.Array:

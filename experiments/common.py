@@ -194,9 +194,21 @@ def _reward_config(reward_mode: str) -> ConfigDict:
 def disassembly_dataset(task_ids: Sequence[str], cache: Path, cfg: ConfigDict) -> Path:
     """Scripted disassembly paths of every task (envs.disassembly), collected once."""
     from envs.disassembly import collect_disassembly
+    from srsa_jax.progress import Heartbeat
 
     out = cache / "disassembly"
-    collect_disassembly(list(task_ids), out, num_trajectories=int(cfg.disassembly_trajectories))
+    pending = [t for t in task_ids if not (out / f"{t}.npz").is_file()]
+    if not pending:
+        return out
+    what = f"disassembly paths of {len(pending)} tasks"
+    with Heartbeat(what) as beat:
+        beat.say(f"{what} into {out}: the env builds, then compiles on the first task")
+        collect_disassembly(
+            list(task_ids),
+            out,
+            num_trajectories=int(cfg.disassembly_trajectories),
+            progress=lambda p: None if p.skipped else beat.say(p.line()),
+        )
     return out
 
 

@@ -102,6 +102,12 @@ def test_random_goals_stay_in_their_ranges():
     assert np.abs(turn).max() > math.radians(8.0)
 
 
+def test_a_task_progress_line_names_the_task_its_yield_and_time_left():
+    report = dis.TaskProgress("t", 3, 117, 100, 160, 21.4, 2403.0, False)
+    assert report.line() == "[3/117] t: kept 100 of 160 (62%) in 0:00:21; ~0:40:03 left"
+    assert "left" not in dis.TaskProgress("t", 1, 1, 0, 0, 0.0, None, False).line()
+
+
 # ----------------------------------------------------------------------------- one collection
 
 

@@ -55,13 +55,7 @@ def run(args: argparse.Namespace) -> int:
     def report(p: disassembly.TaskProgress) -> None:
         if p.skipped:
             return
-        left = "" if p.eta_seconds is None else f"; ~{format_duration(p.eta_seconds)} left"
-        rate = p.kept / max(1, p.attempted)
-        print(
-            f"[{p.done}/{p.total}] {p.task_id}: kept {p.kept} of {p.attempted} "
-            f"({rate:.0%}) in {format_duration(p.seconds)}{left}",
-            flush=True,
-        )
+        print(p.line(), flush=True)
 
     paths = disassembly.collect_disassembly(
         task_ids, args.out, num_trajectories=args.trajectories, steps=args.steps, seed=args.seed,
