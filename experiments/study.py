@@ -104,8 +104,7 @@ def stage_matrix(preset: str, work: Path, out: Path, split, print_fn) -> dict:
 
 
 def _matrix_rows(world, library, source_ids, folder: Path) -> None:
-    """Rows `source_ids` of the matrix on every task into folder (resumable per chunk)."""
-    from srsa_jax import transfer
+    """Rows `source_ids` of the matrix into folder, stopping (saved) inside the budget."""
 
     def on_chunk(number, partial):
         left = common.seconds_left()
@@ -114,23 +113,7 @@ def _matrix_rows(world, library, source_ids, folder: Path) -> None:
                 f"matrix: {int(partial.counts.sum())} episodes saved; rerun to resume"
             )
 
-    from srsa_jax.progress import Heartbeat
-
-    what = f"matrix: {len(source_ids)} skills on {len(world.task_ids)} tasks"
-    with Heartbeat(what) as beat:
-        beat.say(f"{what}: building the env, then the first chunk compiles (1-2 min on a GPU)")
-        transfer.transfer_matrix(
-            library,
-            world.task_ids,
-            int(world.preset.transfer_episodes),
-            0,
-            int(world.preset.transfer_chunk),
-            folder,
-            source_ids=list(source_ids),
-            env_factory=lambda ids: world.env(ids, "dense"),
-            on_chunk=on_chunk,
-            progress=lambda info: beat.say(info.line()),
-        )
+    common.matrix_rows(world, library, source_ids, folder, on_chunk)
 
 
 def _matrix_by_shards(world, library, present: set, shards: Path, print_fn) -> None:
