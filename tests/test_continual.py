@@ -111,6 +111,7 @@ def test_resumes_between_batches(tmp_path, test_artefacts):
         run()
 
 
+@pytest.mark.slow  # the runs-together test trains AutoMate's batches 1-2 as one population too
 def test_automate_strategy_trains_every_batch_as_one_population(tmp_path, test_artefacts):
     _, art = test_artefacts
     world = art.world

@@ -19,6 +19,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 import srsa_jax  # noqa: F401  (XLA flags before jax)
 
@@ -160,6 +161,7 @@ def test_four_devices_match_one_device():
     assert abs(r["reward_mean"][0] - r["reward_mean"][1]) < 1e-5
 
 
+@pytest.mark.slow  # ~60 s on 2 cores; test_four_devices_match_one_device covers the sharding
 def test_four_devices_with_sil_stay_replicated_and_sample_their_own_shards():
     """SIL on: each device samples its own replay shard, so the result differs from 1 device,
     but the replicas stay bitwise identical and env slots start identically."""
