@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from srsa_jax.tools import iteration_profile
 
 TINY = [
@@ -12,6 +14,7 @@ TINY = [
 ]
 
 
+@pytest.mark.slow  # ~38 s on 2 cores: a benchmark tool's own run (make bench-iteration)
 def test_every_phase_is_timed_and_the_record_written(tmp_path):
     out = tmp_path / "profile.json"
     argv = ["--tasks", "point-mass", "--members", "2", "--envs-per-member", "8"]

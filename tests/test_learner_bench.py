@@ -15,6 +15,7 @@ TINY = [
 ]
 
 
+@pytest.mark.slow  # ~22 s on 2 cores: a benchmark tool's own run (make bench-learner)
 def test_one_tiny_point_mass_run_writes_the_record(tmp_path):
     argv = ["--out", str(tmp_path), "--only", "point-mass", "--cpu-smoke", "--solo-envs", "8"]
     argv += ["--members", "", "--dtypes", "bfloat16"] + [a for t in TINY for a in ("--set", t)]
