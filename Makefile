@@ -103,7 +103,7 @@ study:  ## make study PRESET=procedural [STAGE=one or several of $(STUDY_STAGES)
 	$(STUDY_PY) -m experiments.study --preset $(STUDY_PRESET) --stage $(STUDY_STAGE_ARG) \
 		--work $(WORK) $(if $(MINUTES),--minutes $(MINUTES))
 
-study-start:  ## make study ... with no budget, as a process in its own session that outlives the command starting it (a GPU call): log WORK/study.log, pid WORK/study.pid [STUDY_PY=python where there is no .venv]
+study-start:  ## make study ... with no budget, detached (setsid) so that it outlives the command starting it: log WORK/study.log, pid WORK/study.pid [STUDY_PY=python where there is no .venv]
 	@mkdir -p $(WORK)
 	@if [ -f $(WORK)/study.pid ] && kill -0 $$(cat $(WORK)/study.pid) 2>/dev/null; then \
 		echo "the study already runs (pid $$(cat $(WORK)/study.pid), log $(WORK)/study.log)"; else \
