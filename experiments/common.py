@@ -263,23 +263,19 @@ def matrix_rows(world: World, library, source_ids, folder: Path, on_chunk=None) 
     what builds and compiles first and then its progress a chunk; `on_chunk(number, partial)`
     after each saved chunk (raising there stops the run, which the next call resumes)."""
     from srsa_jax import transfer
-    from srsa_jax.progress import Heartbeat
 
-    what = f"matrix: {len(source_ids)} skills on {len(world.task_ids)} tasks"
-    with Heartbeat(what) as beat:
-        beat.say(f"{what}: building the env, then the first chunk compiles (1-2 min on a GPU)")
-        transfer.transfer_matrix(
-            library,
-            world.task_ids,
-            int(world.preset.transfer_episodes),
-            0,
-            int(world.preset.transfer_chunk),
-            folder,
-            source_ids=list(source_ids),
-            env_factory=lambda ids: world.env(ids, "dense"),
-            on_chunk=on_chunk,
-            progress=lambda info: beat.say(info.line()),
-        )
+    transfer.transfer_matrix(
+        library,
+        world.task_ids,
+        int(world.preset.transfer_episodes),
+        0,
+        int(world.preset.transfer_chunk),
+        folder,
+        source_ids=list(source_ids),
+        env_factory=lambda ids: world.env(ids, "dense"),
+        on_chunk=on_chunk,
+        announce=f"matrix: {len(source_ids)} skills on {len(world.task_ids)} tasks",
+    )
 
 
 @dataclasses.dataclass

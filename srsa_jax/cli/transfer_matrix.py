@@ -5,7 +5,7 @@ import sys
 from pathlib import Path
 
 from srsa_jax.config import add_override_option
-from srsa_jax.progress import Heartbeat, format_duration
+from srsa_jax.progress import format_duration
 
 
 def register(subparsers) -> None:
@@ -59,21 +59,19 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / "transfer" / args.targets.replace(",", "_")[:80]
     env_config = apply_overrides(env_default_config(), args.env_set)
     sources = [s.strip() for s in args.sources.split(",") if s.strip()] if args.sources else None
-    with Heartbeat(f"transfer matrix of {len(target_ids)} targets") as beat:
-        beat.say("building the env, then the first chunk compiles (1-2 min on a GPU)")
-        result = transfer_matrix(
-            library,
-            target_ids,
-            args.episodes,
-            args.seed,
-            args.chunk,
-            out,
-            source_ids=sources,
-            env_factory=lambda ids: make_env(list(ids), env_config),
-            progress=lambda info: beat.say(info.line()),
-            fresh=args.fresh,
-            stop_at_success=not args.full_episodes,
-        )
+    result = transfer_matrix(
+        library,
+        target_ids,
+        args.episodes,
+        args.seed,
+        args.chunk,
+        out,
+        source_ids=sources,
+        env_factory=lambda ids: make_env(list(ids), env_config),
+        announce=f"transfer matrix of {len(target_ids)} targets",
+        fresh=args.fresh,
+        stop_at_success=not args.full_episodes,
+    )
     for problem in result.problems:
         print(f"skipped source {problem.task_id}: {problem.reason}", file=sys.stderr)
     print(

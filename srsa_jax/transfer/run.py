@@ -6,6 +6,7 @@ saving the counts after every chunk (srsa_jax.transfer.results); `transfer_matri
 the skills of a library, `evaluate_single` for one policy on one task.
 """
 
+import contextlib
 import dataclasses
 import itertools
 import math
@@ -25,6 +26,7 @@ from envs import make_env
 from srsa_jax.errors import SrsaError
 from srsa_jax.library import Problem, network_fingerprint
 from srsa_jax.plots import order_by_reference
+from srsa_jax.progress import Heartbeat
 from srsa_jax.transfer.plan import QUEUE_PER_SLOT, ChunkLayout, ChunkPlan, plan_chunks, plan_layout
 from srsa_jax.transfer.results import (
     CSV_FILE,
@@ -345,27 +347,36 @@ def transfer_matrix(
     devices: Sequence | None = None,
     on_chunk: Callable[[int, TransferResult], None] | None = None,
     progress: Callable[[ProgressInfo], None] | None = None,
+    announce: str | None = None,
     **config_fields,
 ) -> TransferResult:
     """Every usable library skill (or `source_ids`) zero-shot on every target task.
 
     `out_path` is the output directory (transfer_matrix.npz, .csv, .png); None keeps it in
-    memory. Bad library entries are reported in `result.problems` and skipped. Other keyword
-    arguments are TransferConfig fields (fresh, episode_length, stop_at_success).
+    memory. Bad library entries are reported in `result.problems` and skipped. `announce`
+    names the run on stdout: what builds and compiles first, a heartbeat, and (when `progress`
+    is None) a progress line a chunk. Other keyword arguments are TransferConfig fields
+    (fresh, episode_length, stop_at_success).
     """
-    sources, problems = load_sources(library, source_ids, target_ids)
-    env = (env_factory or default_env_factory)(list(target_ids))
-    config = TransferConfig(episodes, seed, chunk_size, out_path, **config_fields)
-    result = evaluate_transfer(
-        sources,
-        target_ids,
-        env,
-        config,
-        policy=policy,
-        devices=devices,
-        on_chunk=on_chunk,
-        progress=progress,
-    )
+    with Heartbeat(announce) if announce is not None else contextlib.nullcontext() as beat:
+        if beat is not None:
+            beat.say(
+                f"{announce}: building the env, then the first chunk compiles (1-2 min on a GPU)"
+            )
+            progress = progress or (lambda info: beat.say(info.line()))
+        sources, problems = load_sources(library, source_ids, target_ids)
+        env = (env_factory or default_env_factory)(list(target_ids))
+        config = TransferConfig(episodes, seed, chunk_size, out_path, **config_fields)
+        result = evaluate_transfer(
+            sources,
+            target_ids,
+            env,
+            config,
+            policy=policy,
+            devices=devices,
+            on_chunk=on_chunk,
+            progress=progress,
+        )
     return dataclasses.replace(result, problems=problems)
 
 
