@@ -34,9 +34,16 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
 
 
 def write_report(
-    out: Path, name: str, title: str, preset: str, sections: Sequence[str], data: dict
+    out: Path,
+    name: str,
+    title: str,
+    preset: str,
+    sections: Sequence[str],
+    data: dict,
+    command: str | None = None,
 ) -> Path:
-    """results/<name>.md (banner for non-full presets) and results/<name>.json (raw numbers)."""
+    """results/<name>.md (banner for non-full presets) and results/<name>.json (raw numbers);
+    `command` is what made it (default `python -m experiments.<name> --preset <preset>`)."""
     out.mkdir(parents=True, exist_ok=True)
     from srsa_jax.provenance import stamp
 
@@ -47,7 +54,8 @@ def write_report(
     elif preset != "full":
         parts += [SMOKE_BANNER.format(preset=preset), ""]
     parts += [
-        f"Preset: `{preset}`. Command: `python -m experiments.{name} --preset {preset}`. "
+        f"Preset: `{preset}`. Command: "
+        f"`{command or f'python -m experiments.{name} --preset {preset}'}`. "
         f"Card {provenance['card']}, commit {provenance['commit']}, {provenance['date']}.",
         "",
     ]

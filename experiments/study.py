@@ -22,7 +22,15 @@ import argparse
 import time
 from pathlib import Path
 
-from experiments import adaptation, common, continual, library_size, presets, retrieval
+from experiments import (
+    adaptation,
+    common,
+    continual,
+    library_size,
+    matrix_report,
+    presets,
+    retrieval,
+)
 from srsa_jax import compile_cache
 from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_write_json
@@ -86,20 +94,26 @@ def stage_library(preset: str, work: Path, out: Path, split, print_fn) -> dict:
 def stage_matrix(preset: str, work: Path, out: Path, split, print_fn) -> dict:
     """The whole matrix when <work>/library holds every task's skill; else the rows of the
     skills it holds, as a shard under <work>/transfer/shards (a machine that holds only some
-    skills, unpacked from packs), merged into the matrix once the shards cover every task."""
+    skills, unpacked from packs), merged into the matrix once the shards cover every task.
+    A finished matrix (copied in from another machine) is only recorded: results/<preset>/
+    transfer_matrix.*."""
     from srsa_jax import transfer
     from srsa_jax.library import SkillLibrary
 
     world = common.make_world(preset, work, split=split)
-    library = SkillLibrary(work / "library")
-    present = set(library.task_ids()) if library.path.exists() else set()
-    shards = work / "transfer" / "shards"
-    if set(world.task_ids) <= present and not shards.exists():
-        _matrix_rows(world, library, world.task_ids, work / "transfer")
-    else:
-        _matrix_by_shards(world, library, present, shards, print_fn)
     path = work / "transfer" / transfer.MATRIX_FILE
     saved = transfer.load_partial(path)
+    if saved is None or not bool(saved["complete"]):
+        library = SkillLibrary(work / "library")
+        present = set(library.task_ids()) if library.path.exists() else set()
+        shards = work / "transfer" / "shards"
+        if set(world.task_ids) <= present and not shards.exists():
+            _matrix_rows(world, library, world.task_ids, work / "transfer")
+        else:
+            _matrix_by_shards(world, library, present, shards, print_fn)
+        saved = transfer.load_partial(path)
+    report = matrix_report.write(path, out, preset)
+    print_fn(f"matrix: record {report}")
     return {"pairs": int(saved["counts"].size), "bytes": path.stat().st_size}
 
 

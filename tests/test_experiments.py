@@ -5,6 +5,7 @@ library size run by default; adaptation + ablations, continual and the insertion
 are marked slow."""
 
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -275,6 +276,31 @@ def test_study_matrix_in_shards_of_the_skills_at_hand_equals_the_whole_matrix(
                 source,
                 target,
             )
+    # A finished matrix copied to a machine without the library is recorded, not recomputed.
+    elsewhere = tmp_path / "elsewhere"
+    shutil.copytree(work / "transfer", elsewhere / "transfer", ignore=shutil.ignore_patterns("sh*"))
+    record = study.run_stage("matrix", "test", elsewhere, tmp_path / "r2", print_fn=reports.quiet)
+    assert record["pairs"] == len(ids) ** 2
+    saved = json.loads((tmp_path / "r2" / "transfer_matrix.json").read_text())
+    assert saved["sources"] == len(ids) and saved["preset"] == "test"
+    assert (tmp_path / "r2" / "transfer_matrix.npz").is_file()
+
+
+def test_matrix_report_summarises_own_off_diagonal_and_friction_blocks():
+    from experiments import matrix_report
+    from srsa_jax.features.data import TransferMatrix
+
+    ids = ("a-c0.50-f0.5", "b-c0.50-f0.5", "c-c0.10-f10")
+    success = np.array([[0.9, 0.6, 0.0], [0.2, 1.0, 0.1], [0.0, 0.4, 0.3]])
+    matrix = TransferMatrix(success, np.full((3, 3), 100.0), ids, ids)
+    info = matrix_report.summary(matrix)
+    assert info["own_success_mean"] == pytest.approx((0.9 + 1.0 + 0.3) / 3)
+    assert info["off_diagonal_mean"] == pytest.approx((0.6 + 0.0 + 0.2 + 0.1 + 0.0 + 0.4) / 6)
+    assert info["best_other_source"]["c-c0.10-f10"] == ["b-c0.50-f0.5", 0.1]
+    assert info["best_other_source"]["b-c0.50-f0.5"] == ["a-c0.50-f0.5", 0.6]
+    blocks = matrix_report.friction_blocks(matrix)
+    assert blocks["0.5"]["0.5"] == pytest.approx(0.4) and blocks["10"]["0.5"] == pytest.approx(0.2)
+    assert blocks["0.5"]["10"] == pytest.approx(0.05)
 
 
 def test_study_stages_parse_in_the_study_order():
