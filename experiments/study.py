@@ -19,6 +19,7 @@ several in order within one budget (`--minutes 0`: none), stopping at the first 
 """
 
 import argparse
+import shutil
 import time
 from pathlib import Path
 
@@ -96,13 +97,19 @@ def stage_matrix(preset: str, work: Path, out: Path, split, print_fn) -> dict:
     skills it holds, as a shard under <work>/transfer/shards (a machine that holds only some
     skills, unpacked from packs), merged into the matrix once the shards cover every task.
     A finished matrix (copied in from another machine) is only recorded: results/<preset>/
-    transfer_matrix.*."""
+    transfer_matrix.*; without one, the recorded copy there (from git) is taken as it is."""
     from srsa_jax import transfer
     from srsa_jax.library import SkillLibrary
 
     world = common.make_world(preset, work, split=split)
     path = work / "transfer" / transfer.MATRIX_FILE
     saved = transfer.load_partial(path)
+    recorded = out / matrix_report.MATRIX_COPY
+    if saved is None and _finished_matrix(recorded, world.task_ids):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(recorded, path)
+        print_fn(f"matrix: the recorded matrix {recorded} (no library needed)")
+        return {"pairs": len(world.task_ids) ** 2, "from": str(recorded)}
     if saved is None or not bool(saved["complete"]):
         library = SkillLibrary(work / "library")
         present = set(library.task_ids()) if library.path.exists() else set()
@@ -115,6 +122,18 @@ def stage_matrix(preset: str, work: Path, out: Path, split, print_fn) -> dict:
     report = matrix_report.write(path, out, preset)
     print_fn(f"matrix: record {report}")
     return {"pairs": int(saved["counts"].size), "bytes": path.stat().st_size}
+
+
+def _finished_matrix(path: Path, task_ids) -> bool:
+    from srsa_jax import transfer
+
+    saved = transfer.load_partial(path)
+    return (
+        saved is not None
+        and bool(saved["complete"])
+        and sorted(map(str, saved["identity"]["source_ids"])) == sorted(task_ids)
+        and sorted(map(str, saved["identity"]["target_ids"])) == sorted(task_ids)
+    )
 
 
 def _matrix_rows(world, library, source_ids, folder: Path) -> None:

@@ -284,6 +284,13 @@ def test_study_matrix_in_shards_of_the_skills_at_hand_equals_the_whole_matrix(
     saved = json.loads((tmp_path / "r2" / "transfer_matrix.json").read_text())
     assert saved["sources"] == len(ids) and saved["preset"] == "test"
     assert (tmp_path / "r2" / "transfer_matrix.npz").is_file()
+    # An empty work folder takes the recorded copy (from git) as it is, the record unchanged.
+    written = (tmp_path / "r2" / "transfer_matrix.md").read_text()
+    record = study.run_stage("matrix", "test", tmp_path / "w3", tmp_path / "r2", print_fn=print)
+    assert record["from"] == str(tmp_path / "r2" / "transfer_matrix.npz")
+    taken = load_transfer_matrix(tmp_path / "w3" / "transfer" / "transfer_matrix.npz")
+    assert np.array_equal(taken.success, merged.success)
+    assert (tmp_path / "r2" / "transfer_matrix.md").read_text() == written
 
 
 def test_matrix_report_summarises_own_off_diagonal_and_friction_blocks():
