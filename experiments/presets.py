@@ -109,7 +109,9 @@ def preset_config(preset: str) -> ConfigDict:
         "test": (*point_mass.SMALL_LEARNER, "checkpoint.interval=0"),
         "smoke": ("checkpoint.interval=0",),
         "full": (),
-        "procedural": (),
+        # A population checkpoint of 117 members is ~10.5 GB: save on a pause and at the end
+        # (a budgeted stage pauses before its call ends), not every 50 iterations.
+        "procedural": ("checkpoint.interval=0",),
     }[preset]
     return cfg
 

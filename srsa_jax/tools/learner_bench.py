@@ -5,9 +5,10 @@ Stages (--only, comma-separated; default point-mass,procedural, plus easy-task w
               runs at the gpu preset (--solo-envs) and populations at the paper preset (--members
               x --envs-per-member), each in every --dtypes compute dtype (network.compute_dtype)
   procedural  training env steps/s of a population over the procedural set (member i on task i)
-  easy-task   --seeds members on the easy task at the gpu preset's envs, evaluated every
-              --eval-every iterations: env steps to --target deterministic success per seed,
-              under easy_task.<--easy-dtype> of the record
+  easy-task   --seeds members on the easy task at --easy-preset (gpu: 4096 envs a seed; paper:
+              256, the paper's epoch), evaluated every --eval-every iterations: env steps to
+              --target deterministic success per seed, under easy_task.<--easy-dtype> of the
+              record (easy_task.paper-<dtype> for the paper preset)
 Writes <out>/learner.json and learner.md (provenance stamp and command) after every run; runs of
 a learner.json of the same commit and card that this call does not repeat are kept. A run whose
 estimate no longer fits --minutes is skipped and said so. On a CPU the sizes are tiny.
@@ -44,7 +45,7 @@ GPU_SIZES = {
     "envs_per_member": 256,
     "procedural_members": 117,
     "iterations": 5,
-    "easy_envs": 4096,  # the gpu preset's num_envs
+    "easy_envs": None,  # the --easy-preset's num_envs (gpu 4096, paper 256)
     "step_cap": 40e6,
 }
 CPU_SIZES = {
@@ -188,7 +189,9 @@ def easy_task_stage(bench: Bench, sizes: dict, dtype: str) -> None:
     env_config = env_default_config()
     env_config.reward_mode = "dense"
     env = envs.make_env([EASY_TASK], env_config)
-    config = _config("gpu", sizes["easy_envs"], dtype, args.set)
+    preset = args.easy_preset
+    envs_per_seed = sizes["easy_envs"] or int(preset_config(preset).num_envs)
+    config = _config(preset, envs_per_seed, dtype, args.set)
     config.episode_length = int(env_config.episode_length)
     seeds = list(range(args.seeds))
     trainer = Trainer(env, config, members=len(seeds))
@@ -202,6 +205,7 @@ def easy_task_stage(bench: Bench, sizes: dict, dtype: str) -> None:
     history, t0 = [], time.monotonic()
     result = {
         "task": EASY_TASK,
+        "preset": preset,
         "dtype": dtype,
         "seeds": seeds,
         "envs": config.num_envs,
@@ -234,7 +238,8 @@ def easy_task_stage(bench: Bench, sizes: dict, dtype: str) -> None:
             break
     result.update(env_steps_to_target=reached, history=history, wall_s=round(wall, 1))
     result["command"] = bench.record["command"]
-    bench.record.setdefault("easy_task", {})[dtype] = result  # by compute dtype
+    key = dtype if preset == "gpu" else f"{preset}-{dtype}"  # by preset and compute dtype
+    bench.record.setdefault("easy_task", {})[key] = result
     bench.write()
 
 
@@ -256,7 +261,8 @@ def markdown(record: dict) -> str:
     for easy in (record.get("easy_task") or {}).values():
         lines += [
             "",
-            f"Easy task {easy['task']} ({easy['dtype']}, {easy['envs']} envs a seed): "
+            f"Easy task {easy['task']} ({easy.get('preset', 'gpu')} preset, {easy['dtype']}, "
+            f"{easy['envs']} envs a seed): "
             f"env steps to {easy['target']} deterministic success per seed "
             f"{easy['env_steps_to_target']} (None: not reached)",
         ]
@@ -278,7 +284,10 @@ def main(argv=None) -> None:
     parser.add_argument("--iterations", type=int, help="timed after the first (5)")
     parser.add_argument("--seeds", type=int, default=3, help="easy-task members")
     parser.add_argument("--easy-dtype", default="bfloat16", help="easy-task compute dtype")
-    parser.add_argument("--easy-envs", type=int, help="easy-task envs a seed (4096)")
+    parser.add_argument("--easy-envs", type=int, help="easy-task envs a seed (4096; paper 256)")
+    parser.add_argument(
+        "--easy-preset", choices=("gpu", "paper"), default="gpu", help="easy-task learner preset"
+    )
     parser.add_argument("--eval-every", type=int, default=10, help="easy-task iterations")
     parser.add_argument("--target", type=float, default=0.9, help="easy-task success to reach")
     parser.add_argument("--step-cap", type=float, help="easy-task env steps a seed (40e6)")
