@@ -21,14 +21,13 @@ import argparse
 import datetime
 import math
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from srsa_jax import compile_cache
+from srsa_jax import compile_cache, provenance
 from srsa_jax.config import add_override_option, apply_overrides
 from srsa_jax.errors import SrsaError
 
@@ -53,7 +52,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--minutes", type=float, default=None, help="stop a group's episodes then")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("results/bench"), help="writes nan-sweep.json")
-    p.add_argument("--commit", default=None, help="recorded commit (default: git rev-parse)")
+    p.add_argument("--commit", default=None, help="recorded commit ($SRSA_COMMIT, else git's HEAD)")
     p.add_argument(
         "--fresh",
         action="store_true",
@@ -289,20 +288,6 @@ def insertion_geoms(env):
     return env
 
 
-def git_commit() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            cwd=Path(__file__).resolve().parent,
-            timeout=10,
-        )
-    except (OSError, subprocess.TimeoutExpired):
-        return "unknown"
-    return out.stdout.strip() if out.returncode == 0 else "unknown"
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.cache is not None:
@@ -364,7 +349,7 @@ def main(argv=None) -> int:
         raise SrsaError("no task to sweep: --tasks names none, or none is in the cache")
     path = args.out.absolute() / RESULT_FILE
     kept = {} if args.fresh else earlier_groups(path, args, device, steps, batch, episode_length)
-    args.commit = args.commit or git_commit()
+    args.commit = args.commit or provenance.commit()
     for name, ids in swept:
         if name in kept and kept[name]["tasks"] == len(ids):
             results[name] = kept[name]
