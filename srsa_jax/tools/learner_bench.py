@@ -248,10 +248,13 @@ def markdown(record: dict) -> str:
         "# Learner benchmark",
         "",
         f"{record['card']}, commit {record['commit']}, {record['date']}: `{record['command']}`",
-        "",
-        "| run | dtype | members x envs | samples/s | first iteration (s) | peak GB |",
-        "|---|---|---|---:|---:|---:|",
     ]
+    if record.get("runs"):
+        lines += [
+            "",
+            "| run | dtype | members x envs | samples/s | first iteration (s) | peak GB |",
+            "|---|---|---|---:|---:|---:|",
+        ]
     for r in record.get("runs", []):
         lines.append(
             f"| {r['name']} | {r['dtype']} | {r['members']} x {r['envs_per_member']} | "
@@ -264,7 +267,8 @@ def markdown(record: dict) -> str:
             f"Easy task {easy['task']} ({easy.get('preset', 'gpu')} preset, {easy['dtype']}, "
             f"{easy['envs']} envs a seed): "
             f"env steps to {easy['target']} deterministic success per seed "
-            f"{easy['env_steps_to_target']} (None: not reached)",
+            f"{easy['env_steps_to_target']} (None: not reached); first iteration "
+            f"{easy.get('first_iteration_s')} s, {easy.get('wall_s')} s in all",
         ]
     return "\n".join(lines) + "\n"
 
