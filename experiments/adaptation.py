@@ -33,7 +33,8 @@ def collect(art, variants, rewards, print_fn=print) -> dict:
 def grid_runs(art, rewards=("dense", "sparse"), seeds=None, print_fn=print) -> dict:
     """runs[reward][variant] from srsa_jax.adapt_grid: the test tasks of split 1 x seeds x
     GRID_METHODS as one population a reward, resumable under <cache>/grid/<reward>; F of split 1
-    seed 0 retrieves for every seed. Unfinished at the time budget: common.Unfinished."""
+    seed 0 retrieves for every seed, and the retrieved skills the library lacks are trained
+    first (common.ensure_specialists). Unfinished at the time budget: common.Unfinished."""
     from srsa_jax.adapt_grid import adapt_grid, grid_cells
 
     world = art.world
@@ -42,6 +43,11 @@ def grid_runs(art, rewards=("dense", "sparse"), seeds=None, print_fn=print) -> d
     seeds = list(range(world.preset.seeds)) if seeds is None else list(seeds)
     fit = world.fit(art.matrix, split.train, 0)
     retriever = adaptation.space_retriever("srsa", world.features(), fit)
+    retrieved = [
+        adaptation.retrieve_source(art.library, t, "srsa", retriever, split.train).source_id
+        for t in targets
+    ]
+    common.ensure_specialists(world, art.library, retrieved, print_fn)
     lcfg = adaptation.learner_config(world.adapt_config())
     runs = {}
     for reward in rewards:

@@ -221,14 +221,47 @@ def specialist_library(world: World, print_fn=print):
     from srsa_jax.library import SkillLibrary
 
     library = SkillLibrary(world.cache / "library")
-    present = set(library.task_ids())
     if world.preset.preset == "procedural":
-        # Built by the study's library stage; a later machine may hold only the skills its
-        # stage reads (the retrieved ones, the continual initial ones).
+        # Built by the study's library stage; a later machine holds only the skills its stage
+        # starts from (ensure_specialists).
         return library
-    for task_id in world.task_ids:
-        if task_id in present:
-            continue
+    ensure_specialists(world, library, world.task_ids, print_fn)
+    return library
+
+
+def ensure_specialists(world: World, library, task_ids: Sequence[str], print_fn=print) -> None:
+    """Trains the specialists of `task_ids` that `library` lacks, at the preset's specialist
+    epochs: on the insertion world as one population (a machine without the study's library
+    trains again the skills a later stage starts from; resumable, Unfinished at the budget),
+    on the point-mass world one run a task."""
+    import time
+
+    present = set(library.task_ids()) if library.path.exists() else set()
+    missing = [t for t in dict.fromkeys(task_ids) if t not in present]
+    if not missing:
+        return
+    if world.preset.world == "insertion":
+        from srsa_jax.specialists import build_task_set
+
+        print_fn(
+            f"training {len(missing)} specialists that this stage starts from, as one "
+            f"population ({world.preset.specialist_epochs} paper epochs): {', '.join(missing)}"
+        )
+        left = seconds_left()
+        report = build_task_set(
+            library,
+            missing,
+            preset=world.preset.learner_preset,
+            overrides=tuple(world.preset.learner_overrides),
+            epochs=float(world.preset.specialist_epochs),
+            task_set=world.preset.tasks,
+            print_fn=print_fn,
+            pause_at=None if left is None else time.time() + max(60.0, left - 210.0),
+        )
+        if report.paused:
+            raise Unfinished(f"specialists {', '.join(missing)}: saved; rerun to resume")
+        return
+    for task_id in missing:
         cfg = world.adapt_config(
             retrieval="none", from_scratch=True, sil=False, epochs=world.preset.specialist_epochs
         )
@@ -245,7 +278,6 @@ def specialist_library(world: World, print_fn=print):
                 "config": {"adapt": result.config},
             },
         )
-    return library
 
 
 def transfer_matrix(world: World, library, print_fn=print):

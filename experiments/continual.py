@@ -33,6 +33,17 @@ def continual_config(art, strategy: str, seed: int, order: int = 0) -> ConfigDic
     return cfg
 
 
+def _run_name(strategy: str, seed: int, order: int) -> str:
+    return f"{strategy}-s{seed}" + (f"-o{order}" if order else "")
+
+
+def _unseeded(work: Path, initial) -> list[str]:
+    """The initial tasks a run's own library does not hold yet (seeded_library copies them)."""
+    library = SkillLibrary(work / "library")
+    have = set(library.task_ids()) if library.path.exists() else set()
+    return [t for t in initial if t not in have]
+
+
 def seeded_library(art, work: Path, initial) -> SkillLibrary:
     """The initial library: copies of the cached specialists of the initial tasks."""
     library = SkillLibrary(work / "library")
@@ -54,27 +65,30 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         env_factory = lambda ids: world.env(world.task_ids, "dense")  # noqa: E731
     else:
         env_factory = lambda ids: world.env(ids, "dense")  # noqa: E731
-    runs, names = [], []
+    specs = []  # (name, config, work folder, plan) of every run
     for order in range(int(world.preset.continual_orders)):
         for name, strategy in STRATEGIES.items():
             for seed in range(world.preset.continual_seeds):
                 cfg = continual_config(art, strategy, seed, order)
-                suffix = f"-o{order}" if order else ""
-                work = world.cache / "continual" / f"{strategy}-s{seed}{suffix}"
-                plan = continual.plan_batches(world.task_ids, cfg)
-                runs.append(
-                    continual_run.ContinualRun(
-                        world.task_ids,
-                        work,
-                        cfg,
-                        library=seeded_library(art, work, plan.initial),
-                        features=world.features(),
-                        env_factory=env_factory,
-                        transfer_env_factory=lambda ids: world.env(ids, "dense"),
-                        print_fn=print_fn,
-                    )
-                )
-                names.append(name)
+                work = world.cache / "continual" / _run_name(strategy, seed, order)
+                specs.append((name, cfg, work, continual.plan_batches(world.task_ids, cfg)))
+    # the initial skills a run starts from, trained first where the library lacks them
+    starts = [t for _, _, work, plan in specs for t in _unseeded(work, plan.initial)]
+    common.ensure_specialists(world, art.library, starts, print_fn)
+    runs = [
+        continual_run.ContinualRun(
+            world.task_ids,
+            work,
+            cfg,
+            library=seeded_library(art, work, plan.initial),
+            features=world.features(),
+            env_factory=env_factory,
+            transfer_env_factory=lambda ids: world.env(ids, "dense"),
+            print_fn=print_fn,
+        )
+        for _, cfg, work, plan in specs
+    ]
+    names = [name for name, *_ in specs]
     # every run's next batches train as one population (the orders, seeds and strategies are
     # independent runs of one learner setup)
     left = common.seconds_left()

@@ -186,16 +186,26 @@ def test_srsa_retrieval_beats_random_and_l2_on_a_known_answer():
     assert srsa > 0.6 * oracle, means
 
 
-def test_srsa_adaptation_beats_scratch_at_equal_epochs(shared):
+def test_srsa_adaptation_beats_scratch_at_equal_epochs(shared, tmp_path):
     """The adaptation grid (one population) on the 0-degree point mass, sparse reward: the
-    retrieved 20-degree skill fine-tuned with SIL is ahead of PPO from scratch at every epoch."""
-    _, _, art = shared
+    retrieved 20-degree skill fine-tuned with SIL is ahead of PPO from scratch at every epoch.
+    Its library lacks the retrieved skill (a machine without the study's library): the grid
+    trains it first."""
+    from srsa_jax.library import SkillLibrary
+
+    _, _, full = shared
+    library = SkillLibrary(tmp_path / "library")
+    for task_id in ("pm-rot070", "pm-rot160"):
+        entry = full.library.get(task_id)
+        library.add(task_id, entry.checkpoint_path, dict(entry.meta))
+    art = common.Artefacts(full.world, library, full.matrix)
     fixed = art.world.preset.test_tasks
     art.world.preset.test_tasks = ("pm-rot000",)
     try:
         runs = adaptation.grid_runs(art, rewards=("sparse",), seeds=(0,), print_fn=reports.quiet)
     finally:
         art.world.preset.test_tasks = fixed
+    assert library.task_ids() == ["pm-rot020", "pm-rot070", "pm-rot160"]
     by_variant = runs["sparse"]
     assert set(by_variant) == {"SRSA", "SRSA-noSIL", "SRSA-noRetr", "AutoMate"}
     (srsa,), (scratch,) = by_variant["SRSA"], by_variant["AutoMate"]
