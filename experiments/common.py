@@ -62,6 +62,8 @@ def check_time(what: str) -> None:
 
 # ----------------------------------------------------------------------------- the world
 
+_ENVS: dict = {}  # World.env's, by (preset, world, task ids, reward mode)
+
 
 @dataclasses.dataclass
 class World:
@@ -73,7 +75,6 @@ class World:
     features_factory: Callable[[], adaptation.FeatureSpace]
     cache: Path
     _features: Any = None
-    _envs: dict = dataclasses.field(default_factory=dict)
     _trainers: dict = dataclasses.field(default_factory=dict)
     _fits: dict = dataclasses.field(default_factory=dict)
 
@@ -104,10 +105,12 @@ class World:
         return self._features
 
     def env(self, task_ids: Sequence[str], reward_mode: str = "dense"):
-        key = (tuple(task_ids), reward_mode)
-        if key not in self._envs:
-            self._envs[key] = self.env_factory(list(task_ids), reward_mode)
-        return self._envs[key]
+        """The env over `task_ids`, built once a process: envs are pure functions, so the
+        stages of one study process share them (117 insertion tasks build in about a minute)."""
+        key = (self.preset.preset, self.preset.world, tuple(task_ids), reward_mode)
+        if key not in _ENVS:
+            _ENVS[key] = self.env_factory(list(task_ids), reward_mode)
+        return _ENVS[key]
 
     def adapt_config(self, **changes) -> ConfigDict:
         cfg = adaptation.default_config()

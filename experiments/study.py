@@ -74,6 +74,7 @@ def stage_library(preset: str, work: Path, out: Path, split, print_fn) -> dict:
             task_set=world.preset.tasks,
             print_fn=print_fn,
             pause_at=None if left is None else time.time() + max(60.0, left - MARGIN_S - 60),
+            env=world.env(world.task_ids, "dense"),  # the matrix stage after it reuses it
         )
         record_stage(
             library,

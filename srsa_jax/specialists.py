@@ -180,9 +180,11 @@ def build_task_set(
     print_fn=print,
     pause_at: float | None = None,
     finish_at: float | None = None,
+    env=None,
 ) -> PopulationBuildReport:
     """build_library_population over the insertion env of `task_ids`, the learner config from a
-    preset and `key=value` overrides; `epochs` in paper epochs (default: the preset's steps)."""
+    preset and `key=value` overrides; `epochs` in paper epochs (default: the preset's steps).
+    `env`: that env already built (its own config then stands for env_overrides)."""
     config = preset_config(preset, overrides)
     if epochs is not None:
         config.total_env_steps = int(round(epochs * PAPER_EPOCH_SAMPLES))
@@ -190,11 +192,14 @@ def build_task_set(
         config.eval.episodes = eval_episodes
     if time_limit_s:
         config.time_limit_s = time_limit_s
-    env_config = apply_overrides(env_default_config(), list(env_overrides))
-    started = time.monotonic()
-    print_fn(f"building the env of {len(task_ids)} tasks (about a second a task)")
-    env = make_env(list(task_ids), env_config)
-    print_fn(f"env built in {time.monotonic() - started:.0f} s")
+    if env is None:
+        env_config = apply_overrides(env_default_config(), list(env_overrides))
+        started = time.monotonic()
+        print_fn(f"building the env of {len(task_ids)} tasks (about a second a task)")
+        env = make_env(list(task_ids), env_config)
+        print_fn(f"env built in {time.monotonic() - started:.0f} s")
+    else:
+        env_config = env.config
     return build_library_population(
         library,
         task_ids,
