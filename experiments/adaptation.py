@@ -14,8 +14,11 @@ from experiments import common, reports
 from srsa_jax import adapt as adaptation
 
 GRID_METHODS = ("srsa", "srsa-nosil", "srsa-noretr", "automate")
-PAPER = {"dense": {"AutoMate": 69.4, "SRSA": 84.7}, "sparse": {"AutoMate": 30.1, "SRSA": 72.0}}
 VARIANTS = ("AutoMate", "SRSA")
+PAPER_TEXT = {  # mean (standard deviation) of the seed's Tables 2 and 3
+    "dense": "AutoMate 69.4 (12.7) vs SRSA 84.7 (3.4)",
+    "sparse": "AutoMate 30.1 (9.0) vs SRSA 72.0 (4.8)",
+}
 
 
 def collect(art, variants, rewards, print_fn=print) -> dict:
@@ -112,7 +115,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
     else:
         runs = collect(art, VARIANTS, ("dense", "sparse"), print_fn)
     test_tasks = list(art.split(0).test)
-    sections = [
+    notes = (
         f"Success rate (%) at fixed epochs: mean (standard deviation over "
         f"{art.world.preset.seeds} seeds); test tasks of split 1; library = its "
         f"{len(art.split(0).train)} prior tasks"
@@ -123,23 +126,32 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
             if grid
             else ""
         )
-        + ". Paper (1000 epochs, 5 seeds, average over 10 "
-        "AutoMate test tasks): dense AutoMate 69.4 (12.7) vs SRSA 84.7 (3.4); sparse 30.1 "
-        "(9.0) vs 72.0 (4.8). ![curves](adaptation.png)"
-    ]
-    data = {}
-    for reward in ("dense", "sparse"):
-        metric = reports.curve_metric([r for rs in runs[reward].values() for r in rs])
-        sections.append(f"## {reward} reward (success = {metric})")
-        sections.append(
-            success_table(runs[reward], test_tasks, art.world.preset.report_epochs, metric)
-        )
-        data[reward] = {v: [r.to_json() for r in rs] for v, rs in runs[reward].items()}
-    out.mkdir(parents=True, exist_ok=True)
-    reports.plot(reports.curves_figure, panels(runs), out / "adaptation.png")
-    return reports.write_report(
-        out, "adaptation", "Skill adaptation: SRSA vs AutoMate", preset, sections, {"runs": data}
+        + ". Paper (1000 epochs, 5 seeds, average over 10 AutoMate test tasks): "
     )
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for reward in ("dense", "sparse"):
+        name = f"adaptation-{reward}"
+        metric = reports.curve_metric([r for rs in runs[reward].values() for r in rs])
+        sections = [
+            notes + f"{PAPER_TEXT[reward]}. ![curves]({name}.png)",
+            f"## {reward} reward (success = {metric})",
+            success_table(runs[reward], test_tasks, art.world.preset.report_epochs, metric),
+        ]
+        data = {v: [r.to_json() for r in rs] for v, rs in runs[reward].items()}
+        reports.plot(reports.curves_figure, panels({reward: runs[reward]}), out / f"{name}.png")
+        paths.append(
+            reports.write_report(
+                out,
+                name,
+                f"Skill adaptation, {reward} reward: SRSA vs AutoMate",
+                preset,
+                sections,
+                {"reward": reward, "runs": {reward: data}},
+                command=f"python -m experiments.adaptation --preset {preset}",
+            )
+        )
+    return paths[0]
 
 
 def main(argv=None) -> int:

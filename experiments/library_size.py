@@ -58,7 +58,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
     reports.plot(
         line_plot,
         {t: (sizes, [float(np.mean(values[s][t])) for s in sizes]) for t in targets},
-        out / "library_size.png",
+        out / "library-size.png",
         bands={
             t: (
                 [float(np.mean(values[s][t]) - np.std(values[s][t])) for s in sizes],
@@ -76,15 +76,16 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         f"(standard deviation over {cfg.seeds} random libraries of that size). Targets: "
         f"{', '.join(targets)}"
         + ("" if cfg.ood_tasks else " (procedural stand-ins for the seed's OOD tasks)")
-        + ". ![plot](library_size.png)"
+        + ". ![plot](library-size.png)"
     )
     return reports.write_report(
         out,
-        "library_size",
+        "library-size",
         "Library size vs out-of-distribution transfer",
         preset,
         [notes, reports.markdown_table(header, rows)],
         {"values": {str(s): v for s, v in values.items()}},
+        command=f"python -m experiments.library_size --preset {preset}",
     )
 
 

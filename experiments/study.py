@@ -3,13 +3,15 @@ resumes from what the stages before it wrote under one work folder, and skips wh
 
     library       a specialist per task, trained as populations, into <work>/library
     matrix        every specialist zero-shot on every task -> <work>/transfer/transfer_matrix.npz
-                  (in shards of the skills a machine holds when it holds only some)
+                  (in shards of the skills a machine holds when it holds only some), recorded
+                  as results/<preset>/transfer_matrix.*
     features      disassembly paths, feature encoders, task records -> <work>/records
     fits          F (and F with source success) for every split x seed -> <work>/fits
     retrieval     results/<preset>/retrieval.*
-    adaptation    the adaptation grid (one population a reward) -> results/<preset>/adaptation.*
+    adaptation    the adaptation grid (one population a reward)
+                  -> results/<preset>/adaptation-dense.* and adaptation-sparse.*
     continual     each batch of new tasks as one population -> results/<preset>/continual.*
-    library_size  results/<preset>/library_size.*
+    library_size  results/<preset>/library-size.*
 
     python -m experiments.study --preset procedural --stage STAGE --work DIR [--minutes 9]
 

@@ -72,8 +72,10 @@ def test_retrieval(shared):
 def test_adaptation_and_ablations(shared):
     cache, out, art = shared
     adaptation.run("test", out, cache=cache, print_fn=reports.quiet)
-    text, data = _report(out, "adaptation")
-    assert "## dense reward" in text and "## sparse reward" in text
+    text, data = _report(out, "adaptation-dense")
+    assert "## dense reward" in text and data["reward"] == "dense"
+    sparse_text, _ = _report(out, "adaptation-sparse")
+    assert "## sparse reward" in sparse_text
     runs = data["runs"]["dense"]
     seeds = art.world.preset.seeds
     tests = len(art.split(0).test)
@@ -103,8 +105,8 @@ def test_continual(shared):
 def test_library_size_from_its_command_line(shared, capsys):
     cache, out, art = shared
     assert library_size.main(["--preset", "test", "--out", str(out), "--cache", str(cache)]) == 0
-    assert "library_size.md" in capsys.readouterr().out
-    text, data = _report(out, "library_size")
+    assert "library-size.md" in capsys.readouterr().out
+    text, data = _report(out, "library-size")
     assert set(data["values"]) == {str(s) for s in art.world.preset.library_sizes}
     # The retrieved skill's success never beats the best skill of the whole prior set.
     (target,) = art.split(0).test
