@@ -58,7 +58,7 @@ def test_resumes_between_batches(tmp_path, test_artefacts):
     cfg = continual.default_config()
     cfg.initial, cfg.batch, cfg.order_seed = 2, 1, -1
     cfg.geometry_until = 3  # batch 1 (library of 2): geometry; batch 2 (library of 3): F
-    cfg.adapt = world.adapt_config(epochs=8)
+    cfg.adapt = world.adapt_config(epochs=4)  # what is asserted is the bookkeeping, not success
     cfg.transfer.update(episodes=16, chunk_size=1024)
     work = tmp_path / "continual"
     library = SkillLibrary(work / "library")
