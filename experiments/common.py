@@ -38,6 +38,10 @@ class Unfinished(SrsaError):
     """A stage stopped at its time budget; what it did is saved and a rerun resumes it."""
 
 
+# Seconds a population of specialists keeps, after it pauses, for its save and the stage's writes.
+SPECIALISTS_MARGIN_S = 210
+
+
 _DEADLINE = [0.0]  # time.time() by which a budgeted stage stops; 0: no budget
 
 
@@ -232,36 +236,44 @@ def specialist_library(world: World, print_fn=print):
     return library
 
 
+def train_specialists(world: World, library, task_ids: Sequence[str], print_fn=print, env=None):
+    """srsa_jax.specialists.build_task_set over the insertion tasks `task_ids` (those `library`
+    lacks train) at the preset's learner preset, overrides and specialist epochs, as one
+    population that pauses, saved, SPECIALISTS_MARGIN_S before the stage's budget ends; its
+    report. `env`: the env over exactly `task_ids`, already built."""
+    import time
+
+    from srsa_jax.specialists import build_task_set
+
+    left = seconds_left()
+    return build_task_set(
+        library,
+        list(task_ids),
+        preset=world.preset.learner_preset,
+        overrides=tuple(world.preset.learner_overrides),
+        epochs=float(world.preset.specialist_epochs),
+        task_set=world.preset.tasks,
+        print_fn=print_fn,
+        pause_at=None if left is None else time.time() + max(60.0, left - SPECIALISTS_MARGIN_S),
+        env=env,
+    )
+
+
 def ensure_specialists(world: World, library, task_ids: Sequence[str], print_fn=print) -> None:
     """Trains the specialists of `task_ids` that `library` lacks, at the preset's specialist
     epochs: on the insertion world as one population (a machine without the study's library
     trains again the skills a later stage starts from; resumable, Unfinished at the budget),
     on the point-mass world one run a task."""
-    import time
-
-    present = set(library.task_ids()) if library.path.exists() else set()
+    present = set(library.task_ids())
     missing = [t for t in dict.fromkeys(task_ids) if t not in present]
     if not missing:
         return
     if world.preset.world == "insertion":
-        from srsa_jax.specialists import build_task_set
-
         print_fn(
             f"training {len(missing)} specialists that this stage starts from, as one "
             f"population ({world.preset.specialist_epochs} paper epochs): {', '.join(missing)}"
         )
-        left = seconds_left()
-        report = build_task_set(
-            library,
-            missing,
-            preset=world.preset.learner_preset,
-            overrides=tuple(world.preset.learner_overrides),
-            epochs=float(world.preset.specialist_epochs),
-            task_set=world.preset.tasks,
-            print_fn=print_fn,
-            pause_at=None if left is None else time.time() + max(60.0, left - 210.0),
-        )
-        if report.paused:
+        if train_specialists(world, library, missing, print_fn).paused:
             raise Unfinished(f"specialists {', '.join(missing)}: saved; rerun to resume")
         return
     for task_id in missing:

@@ -39,19 +39,16 @@ def _run_name(strategy: str, seed: int, order: int) -> str:
 
 def _unseeded(work: Path, initial) -> list[str]:
     """The initial tasks a run's own library does not hold yet (seeded_library copies them)."""
-    library = SkillLibrary(work / "library")
-    have = set(library.task_ids()) if library.path.exists() else set()
+    have = set(SkillLibrary(work / "library").task_ids())
     return [t for t in initial if t not in have]
 
 
 def seeded_library(art, work: Path, initial) -> SkillLibrary:
     """The initial library: copies of the cached specialists of the initial tasks."""
     library = SkillLibrary(work / "library")
-    present = set(library.task_ids())
-    for task_id in initial:
-        if task_id not in present:
-            entry = art.library.get(task_id)
-            library.add(task_id, entry.checkpoint_path, dict(entry.meta))
+    for task_id in _unseeded(work, initial):
+        entry = art.library.get(task_id)
+        library.add(task_id, entry.checkpoint_path, dict(entry.meta))
     return library
 
 

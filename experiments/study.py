@@ -61,23 +61,15 @@ def stage_library(preset: str, work: Path, out: Path, split, print_fn) -> dict:
     if world.preset.preset != "procedural":
         library = common.specialist_library(world, print_fn)
         return {"skills": len(library.task_ids())}
-    from srsa_jax.specialists import build_task_set, record_stage
+    from srsa_jax.specialists import record_stage
 
     library = SkillLibrary(work / "library")
     missing = [t for t in world.task_ids if t not in set(library.task_ids())]
     if missing:
-        started, left = time.time(), common.seconds_left()
-        report = build_task_set(
-            library,
-            world.task_ids,
-            preset=world.preset.learner_preset,
-            overrides=tuple(world.preset.learner_overrides),
-            epochs=float(world.preset.specialist_epochs),
-            task_set=world.preset.tasks,
-            print_fn=print_fn,
-            pause_at=None if left is None else time.time() + max(60.0, left - MARGIN_S - 60),
-            env=world.env(world.task_ids, "dense"),  # the matrix stage after it reuses it
-        )
+        started = time.time()
+        # on the env the matrix stage after it reuses
+        env = world.env(world.task_ids, "dense")
+        report = common.train_specialists(world, library, world.task_ids, print_fn, env=env)
         record_stage(
             library,
             report,
