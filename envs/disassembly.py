@@ -5,10 +5,12 @@ A trajectory starts from the assembled, grasped state (the env's reset with
 `reset.start_inserted_fraction = 1`) and follows waypoints through the env's own action interface,
 so every action is a valid policy action: a lift along the socket axis, then a move to a random
 pose above it (smoothstep in time, then hold). Step t holds the state before action a_t and a_t.
-A trajectory is kept when the plug cleared the socket by the end of the lift, is still clear and
-held at the end, and every number is finite. Output: `<dataset_dir>/<task_id>.npz` (fingertip
-pose, joints, action, plug and socket poses, world frame, quaternions wxyz with w >= 0) and its
-`.json`; tasks whose `.npz` exists are skipped (resumable).
+A trajectory is kept when the plug is clear of the socket and held at its end and every number
+is finite. A task where fewer clear (a deep, tight or sticky fit the arm lifts too slowly) is
+filled up with its held paths that ended highest, and its `.json` counts them as `uncleared`.
+Output: `<dataset_dir>/<task_id>.npz` (fingertip pose, joints, action, plug and socket poses,
+world frame, quaternions wxyz with w >= 0) and its `.json`; tasks whose `.npz` exists are
+skipped (resumable).
 """
 
 import dataclasses
@@ -78,7 +80,8 @@ class Trajectory(struct.PyTreeNode):
 class Outcome(struct.PyTreeNode):
     """Per-trajectory verdicts; leading axes (...)."""
 
-    cleared: jax.Array  # bool: plug above depth + margin at the end of the lift and at the end
+    cleared: jax.Array  # bool: plug above depth + margin at the end
+    cleared_at_lift: jax.Array  # bool: already clear at the end of the lift phase
     held: jax.Array  # bool: plug still in the hand at the end
     finite: jax.Array  # bool: no NaN/inf recorded
     success: jax.Array  # bool: all three
@@ -176,7 +179,7 @@ def make_rollout(env: insertion.InsertionEnv, cfg: ml_collections.ConfigDict) ->
         plug_pos, _ = env.plug_pose(d)
         slip = jnp.linalg.norm(_plug_in_hand(pos, quat, plug_pos) - in_hand0)
         final_height = carry.state.metrics["plug_height"]
-        cleared = carry.cleared_at_lift & (final_height > clear_height)
+        cleared = final_height > clear_height
         held = slip < cfg.hold_tolerance
         finite = jnp.all(
             jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(traj)])
@@ -184,6 +187,7 @@ def make_rollout(env: insertion.InsertionEnv, cfg: ml_collections.ConfigDict) ->
         info = carry.state.info
         outcome = Outcome(
             cleared=cleared,
+            cleared_at_lift=carry.cleared_at_lift,
             held=held,
             finite=finite,
             success=cleared & held & finite,
@@ -210,13 +214,21 @@ class TaskProgress:
     seconds: float
     eta_seconds: float | None
     skipped: bool
+    uncleared: int = 0  # of the kept, held paths whose plug did not clear the socket
 
     def line(self) -> str:
         """`[done/total] task: kept K of N (R%) in M:SS; ~H:MM:SS left`."""
         left = "" if self.eta_seconds is None else f"; ~{format_duration(self.eta_seconds)} left"
+        short = (
+            f", {self.uncleared} of them uncleared (the plug stays in the socket: its highest "
+            "held paths)"
+            if self.uncleared
+            else ""
+        )
         return (
             f"[{self.done}/{self.total}] {self.task_id}: kept {self.kept} of {self.attempted} "
-            f"({self.kept / max(1, self.attempted):.0%}) in {format_duration(self.seconds)}{left}"
+            f"({self.kept / max(1, self.attempted):.0%}){short} in "
+            f"{format_duration(self.seconds)}{left}"
         )
 
 
@@ -291,10 +303,11 @@ def collect_disassembly(
         chunk = pending[first : first + group]
         t0 = time.perf_counter()
         kept = {tid: [] for tid in chunk}
+        spare = dict.fromkeys(chunk)  # the highest held, uncleared paths so far
         attempted = dict.fromkeys(chunk, 0)
         outcomes = {tid: [] for tid in chunk}
         for round_index in range(int(cfg.max_rounds)):
-            short = [tid for tid in chunk if sum(len(k) for k in kept[tid]) < num_trajectories]
+            short = [tid for tid in chunk if _count(kept[tid]) < num_trajectories]
             if not short:
                 break
             # Pad to the chunk's full size so every call has one shape (one compile).
@@ -318,11 +331,29 @@ def collect_disassembly(
                     }
                 )
                 outcomes[tid].append(jax.tree.map(lambda x, sl=sl: x[sl], outcome))
+                rest = outcome.held[sl] & outcome.finite[sl] & ~ok
+                spare[tid] = _highest(
+                    spare[tid],
+                    {
+                        "traj": jax.tree.map(lambda x, sl=sl, r=rest: x[sl][r], traj),
+                        "socket_pose": outcome.socket_pose[sl][rest],
+                        "height": outcome.final_height[sl][rest],
+                    },
+                    num_trajectories,
+                )
         seconds = time.perf_counter() - t0
+        uncleared = {}
+        for tid in chunk:
+            missing = num_trajectories - _count(kept[tid])
+            uncleared[tid] = 0
+            if missing > 0 and spare[tid] is not None and len(spare[tid]["height"]):
+                fill = jax.tree.map(lambda x, m=missing: x[:m], spare[tid])
+                uncleared[tid] = len(fill["height"])
+                kept[tid].append({"traj": fill["traj"], "socket_pose": fill["socket_pose"]})
         for tid in chunk:
             path = _save_task(
                 out_dir, tid, kept[tid], outcomes[tid], attempted[tid], num_trajectories, cfg,
-                seed, env, seconds / len(chunk),
+                seed, env, seconds / len(chunk), uncleared[tid],
             )  # fmt: skip
             if path is not None:
                 result[tid] = path
@@ -331,18 +362,40 @@ def collect_disassembly(
             elapsed = time.perf_counter() - started
             eta = elapsed / finished * (len(pending) - finished)
             if progress is not None:
-                n_kept = min(num_trajectories, sum(len(k["socket_pose"]) for k in kept[tid]))
+                n_kept = min(num_trajectories, _count(kept[tid]))
                 progress(
                     TaskProgress(
                         tid, done, len(task_ids), n_kept, attempted[tid], seconds / len(chunk),
-                        eta, False,
+                        eta, False, uncleared[tid],
                     )
                 )  # fmt: skip
     return result
 
 
+def _count(kept: list[dict]) -> int:
+    return sum(len(k["socket_pose"]) for k in kept)
+
+
+def _highest(best: dict | None, new: dict, n: int) -> dict:
+    """The `n` paths of `best` and `new` whose plug ended highest (dicts of arrays with a
+    leading path axis and a "height" entry)."""
+    both = new if best is None else jax.tree.map(lambda a, b: np.concatenate([a, b]), best, new)
+    order = np.argsort(-both["height"], kind="stable")[:n]
+    return jax.tree.map(lambda x: x[order], both)
+
+
 def _save_task(
-    out_dir: Path, task_id, kept, outcomes, attempted, num_trajectories, cfg, seed, env, seconds
+    out_dir: Path,
+    task_id,
+    kept,
+    outcomes,
+    attempted,
+    num_trajectories,
+    cfg,
+    seed,
+    env,
+    seconds,
+    uncleared=0,
 ) -> Path | None:
     """Writes `<task_id>.json` then `<task_id>.npz` (the npz marks the task done)."""
     arrays = {
@@ -360,6 +413,8 @@ def _save_task(
         "attempted": int(attempted),
         "succeeded": int(sum(int(o.success.sum()) for o in outcomes)),
         "cleared": int(sum(int(o.cleared.sum()) for o in outcomes)),
+        "cleared_at_lift": int(sum(int(o.cleared_at_lift.sum()) for o in outcomes)),
+        "uncleared": int(uncleared),
         "held": int(sum(int(o.held.sum()) for o in outcomes)),
         "finite": int(sum(int(o.finite.sum()) for o in outcomes)),
         "steps": int(cfg.steps),

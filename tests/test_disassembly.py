@@ -108,6 +108,66 @@ def test_a_task_progress_line_names_the_task_its_yield_and_time_left():
     assert "left" not in dis.TaskProgress("t", 1, 1, 0, 0, 0.0, None, False).line()
 
 
+def _scripted_rollout(heights: dict[int, np.ndarray], steps: int):
+    """A stand-in for make_rollout: task index -> the final plug heights its paths reach, one
+    per env in order (depth 0.01 m: above 0.011 clears); path k's actions are all k."""
+
+    def rollout(keys, task_indices):
+        idx = np.asarray(task_indices)
+        b = len(idx)
+        slot = np.zeros(b, int)
+        for task in np.unique(idx):
+            slot[idx == task] = np.arange(np.sum(idx == task))
+        height = np.array(  # a padded call repeats a task: its extra envs repeat its paths
+            [heights[int(t)][s % len(heights[int(t)])] for t, s in zip(idx, slot, strict=True)],
+            np.float32,
+        )
+        z = lambda *shape: np.zeros((b, steps, *shape), np.float32)  # noqa: E731
+        action = np.broadcast_to(height[:, None, None], (b, steps, 6)).astype(np.float32)
+        traj = dis.Trajectory(z(3), z(4), z(7), action, z(7))
+        cleared = height > 0.011
+        true = np.ones(b, bool)
+        outcome = dis.Outcome(cleared, cleared, true, true, cleared, height, np.zeros((b, 7)))
+        return traj, outcome
+
+    return rollout
+
+
+class _FakeEnv:
+    def __init__(self, task_ids):
+        self.task_ids = list(task_ids)
+        self.task_data = type("TaskData", (), {"insertion_depth": np.full(len(task_ids), 0.01)})
+        self.dt = 1 / 60
+
+
+def test_collection_stops_when_enough_clear_and_fills_a_stuck_task_with_its_highest_paths(
+    tmp_path, monkeypatch
+):
+    n, steps = 4, 8
+    per_task = dis.envs_per_task(n, dis.default_config())  # 6 envs a round
+    cleared_all = np.full(per_task, 0.02)
+    stuck = np.linspace(0.001, 0.009, per_task)  # never above 0.011; the last ends highest
+    monkeypatch.setattr(
+        dis, "make_rollout", lambda env, cfg: _scripted_rollout({0: cleared_all, 1: stuck}, steps)
+    )
+    reports = []
+    cfg = dis.default_config()
+    cfg.tasks_per_call = 2
+    paths = dis.collect_disassembly(
+        ["easy", "stuck"], tmp_path, num_trajectories=n, steps=steps, config=cfg,
+        progress=reports.append, env=_FakeEnv(["easy", "stuck"]),
+    )  # fmt: skip
+    easy = json.loads((tmp_path / "easy.json").read_text())
+    assert easy["attempted"] == per_task and easy["uncleared"] == 0  # one round was enough
+    summary = json.loads((tmp_path / "stuck.json").read_text())
+    assert summary["attempted"] == per_task * cfg.max_rounds and summary["cleared"] == 0
+    assert summary["uncleared"] == n and summary["trajectories"] == n
+    kept_heights = dis.load_disassembly(paths["stuck"])["action"][:, 0, 0]
+    every_round = np.tile(stuck, cfg.max_rounds)  # the stand-in repeats its paths each round
+    np.testing.assert_allclose(sorted(kept_heights), sorted(every_round)[-n:], rtol=1e-6)
+    assert "4 of them uncleared" in reports[-1].line() and "uncleared" not in reports[0].line()
+
+
 # ----------------------------------------------------------------------------- one collection
 
 
