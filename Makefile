@@ -103,19 +103,22 @@ study:  ## make study PRESET=procedural [STAGE=one or several of $(STUDY_STAGES)
 	$(STUDY_PY) -m experiments.study --preset $(STUDY_PRESET) --stage $(STUDY_STAGE_ARG) \
 		--work $(WORK) $(if $(MINUTES),--minutes $(MINUTES))
 
-study-start:  ## make study ... with no budget, detached (setsid) so that it outlives the command starting it: log WORK/study.log, pid WORK/study.pid [STUDY_PY=python where there is no .venv]
+study-start:  ## make study ... with no budget, detached (setsid) so that it outlives the command starting it: log WORK/study.log, pid WORK/study.pid [LANE=NAME: a second process beside it, WORK/study-NAME.log and .pid] [AFTER=STAGE: its stages after STAGE wait for STAGE's marker] [STUDY_PY=python where there is no .venv]
 	@mkdir -p $(WORK)
-	@if [ -f $(WORK)/study.pid ] && kill -0 $$(cat $(WORK)/study.pid) 2>/dev/null; then \
-		echo "the study already runs (pid $$(cat $(WORK)/study.pid), log $(WORK)/study.log)"; else \
+	@run=$(WORK)/study$(if $(LANE),-$(LANE)); \
+	if [ -f $$run.pid ] && kill -0 $$(cat $$run.pid) 2>/dev/null; then \
+		echo "the study already runs (pid $$(cat $$run.pid), log $$run.log)"; else \
 		setsid nohup $(STUDY_PY) -m experiments.study --preset $(STUDY_PRESET) --stage $(STUDY_STAGE_ARG) \
-			--work $(WORK) --minutes 0 >> $(WORK)/study.log 2>&1 < /dev/null & echo $$! > $(WORK)/study.pid; \
-		echo "the study runs in the background (pid $$(cat $(WORK)/study.pid), log $(WORK)/study.log)"; fi
+			--work $(WORK) --minutes 0 $(if $(AFTER),--after $(AFTER)) >> $$run.log 2>&1 < /dev/null & echo $$! > $$run.pid; \
+		echo "the study runs in the background (pid $$(cat $$run.pid), log $$run.log)"; fi
 
-study-wait:  ## waits up to WAIT seconds (default 540) for the background study, then prints its log's last lines and whether it still runs
-	@pid=$$(cat $(WORK)/study.pid); end=$$(( $$(date +%s) + $(WAIT) )); \
-	while kill -0 $$pid 2>/dev/null && [ $$(date +%s) -lt $$end ]; do sleep 5; done; \
-	tail -n 30 $(WORK)/study.log; ls $(WORK)/stages 2>/dev/null; \
-	if kill -0 $$pid 2>/dev/null; then echo "the study still runs (pid $$pid)"; else echo "the study has ended"; fi
+study-wait:  ## waits up to WAIT seconds (default 540) for the background study (every lane), then prints each log's last lines and whether it still runs
+	@end=$$(( $$(date +%s) + $(WAIT) )); \
+	while (for f in $(WORK)/study*.pid; do kill -0 $$(cat $$f) 2>/dev/null && exit 0; done; exit 1); \
+		do [ $$(date +%s) -lt $$end ] || break; sleep 5; done; \
+	for f in $(WORK)/study*.pid; do tail -n 20 $${f%.pid}.log; \
+		if kill -0 $$(cat $$f) 2>/dev/null; then echo "$${f%.pid} still runs (pid $$(cat $$f))"; \
+		else echo "$${f%.pid} has ended"; fi; done; ls $(WORK)/stages 2>/dev/null
 
 study-export:  ## the study's small hand-off as one file, EXPORT= (default WORK/handoff.tar.xz): stage markers, the matrix, task records, fits, encoders, results; not the library, paths or checkpoints
 	tar -cJf $(or $(EXPORT),$(WORK)/handoff.tar.xz) --ignore-failed-read -C $(WORK) \

@@ -18,6 +18,8 @@ resumes from what the stages before it wrote under one work folder, and skips wh
 A finished stage writes <work>/stages/<stage>.json; exit status 3 says the budget ran out first
 (its progress is saved: rerun the same command). `--stage library,matrix` (or `all`) runs
 several in order within one budget (`--minutes 0`: none), stopping at the first unfinished.
+`--after STAGE` lets a second process share the machine: its stages that come after STAGE wait
+for STAGE's marker (features beside library,matrix, then fits and what follows).
 """
 
 import argparse
@@ -257,6 +259,12 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="default results/<preset>")
     parser.add_argument("--minutes", type=float, default=9.0, help="budget; 0 = none")
     parser.add_argument("--split", default=None, help="fixed test tasks of split 1 (ids)")
+    parser.add_argument(
+        "--after",
+        choices=STAGES,
+        default=None,
+        help="this stage runs in another process: stages after it wait for its marker",
+    )
     args = parser.parse_args(argv)
     compile_cache.enable()
     out = args.out or Path("results") / args.preset
@@ -269,9 +277,32 @@ def main(argv=None) -> int:
         if minutes is not None and minutes <= 0:
             print(f"{stage}: the budget ran out before it started; rerun the same command")
             return UNFINISHED
+        if args.after and STAGES.index(stage) > STAGES.index(args.after):
+            if not wait_for_stage(args.work, args.after, deadline):
+                print(
+                    f"{stage}: the budget ran out waiting for {args.after}; rerun the same command"
+                )
+                return UNFINISHED
         if run_stage(stage, args.preset, args.work, out, minutes, args.split) is None:
             return UNFINISHED
     return 0
+
+
+def wait_for_stage(work: Path, stage: str, deadline: float | None, print_fn=print, poll_s=5.0):
+    """Waits until `stage`'s marker exists (True) or the deadline passes (False), saying so
+    every minute."""
+    marker = Path(work) / "stages" / f"{stage}.json"
+    started = said = time.time()
+    if not marker.is_file():
+        print_fn(f"waiting for the {stage} stage (another process runs it): {marker}")
+    while not marker.is_file():
+        if deadline is not None and time.time() >= deadline:
+            return False
+        time.sleep(poll_s)
+        if time.time() - said >= 60:
+            said = time.time()
+            print_fn(f"  ... waiting for {stage}: {(said - started) / 60:.0f} min so far")
+    return True
 
 
 def parse_stages(text: str) -> list[str]:

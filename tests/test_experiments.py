@@ -7,6 +7,7 @@ are marked slow."""
 import json
 import shutil
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -330,3 +331,21 @@ def test_study_stages_parse_in_the_study_order():
     assert study.parse_stages("matrix, library") == ["library", "matrix"]
     with pytest.raises(SrsaError, match="unknown stage matrx"):
         study.parse_stages("library,matrx")
+
+
+def test_a_stage_after_another_process_s_stage_waits_for_its_marker(tmp_path):
+    import threading
+
+    from experiments import study
+
+    said = []
+    assert not study.wait_for_stage(tmp_path, "matrix", time.time() + 0.3, said.append, 0.05)
+    assert "another process runs it" in said[0]
+    marker = tmp_path / "stages" / "matrix.json"
+    marker.parent.mkdir()
+    writer = threading.Timer(0.2, marker.write_text, args=("{}",))
+    writer.start()
+    started = time.time()
+    assert study.wait_for_stage(tmp_path, "matrix", None, said.append, 0.05)
+    assert time.time() - started >= 0.15
+    writer.join()
