@@ -5,6 +5,8 @@ figures (skipped without matplotlib)."""
 from __future__ import annotations
 
 import math
+import shlex
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -42,11 +44,13 @@ def write_report(
     data: dict,
     command: str | None = None,
 ) -> Path:
-    """results/<name>.md (banner for non-full presets) and results/<name>.json (raw numbers);
-    `command` is what made it (default `python -m experiments.<name> --preset <preset>`)."""
+    """results/<name>.md (banner for non-full presets) and results/<name>.json (raw numbers),
+    both naming the command that made them: the `python -m experiments.<module> ...` this
+    process runs, else `command` (default `python -m experiments.<name> --preset <preset>`)."""
     out.mkdir(parents=True, exist_ok=True)
     from srsa_jax.provenance import stamp
 
+    command = invoked_command(command or f"python -m experiments.{name} --preset {preset}")
     provenance = stamp()
     parts = [f"# {title}", ""]
     if preset == "procedural":
@@ -54,8 +58,7 @@ def write_report(
     elif preset != "full":
         parts += [SMOKE_BANNER.format(preset=preset), ""]
     parts += [
-        f"Preset: `{preset}`. Command: "
-        f"`{command or f'python -m experiments.{name} --preset {preset}'}`. "
+        f"Preset: `{preset}`. Command: `{command}`. "
         f"Card {provenance['card']}, commit {provenance['commit']}, {provenance['date']}.",
         "",
     ]
@@ -63,8 +66,18 @@ def write_report(
         parts += [section, ""]
     path = out / f"{name}.md"
     atomic_write_text(path, "\n".join(parts))
-    atomic_write_json(out / f"{name}.json", {"preset": preset, **provenance, **data})
+    record = {"preset": preset, "command": command, **provenance, **data}
+    atomic_write_json(out / f"{name}.json", record)
     return path
+
+
+def invoked_command(default: str) -> str:
+    """`python -m experiments.<module> ARGS` when this process runs a module of experiments/
+    (the study's stages record the study command), else `default`."""
+    script = Path(sys.argv[0]) if sys.argv and sys.argv[0] else None
+    if script is None or script.parent.name != "experiments" or script.suffix != ".py":
+        return default
+    return " ".join([f"python -m experiments.{script.stem}", *map(shlex.quote, sys.argv[1:])])
 
 
 def curve_band(results: Sequence[adaptation.AdaptResult], metric: str = "train_success"):

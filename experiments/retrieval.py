@@ -108,9 +108,10 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
     )
     notes = (
         f"Mean (standard deviation over {cfg.split_seeds} predictor seeds) of the measured "
-        f"zero-shot success (%) of the retrieved skill, averaged over each split's "
-        f"{len(art.split(0).test)} test tasks; {len(art.world.task_ids)} tasks, random splits "
-        f"with test fraction {cfg.test_fraction}. Feature encoders are trained once per preset, "
+        f"zero-shot success (%) of the retrieved skill, averaged over each split's test "
+        f"tasks; {len(art.world.task_ids)} tasks in random splits of {len(art.split(0).train)} "
+        f"prior and {len(art.split(0).test)} test tasks. Feature encoders are trained once per "
+        "preset, "
         "so methods other than srsa (whose F is retrained per seed) show no spread over seeds. "
         "srsa+success: F also reads each source skill's own-task success (the matrix "
         "diagonal). random: the expected success of a uniformly drawn prior skill. "

@@ -349,3 +349,16 @@ def test_a_stage_after_another_process_s_stage_waits_for_its_marker(tmp_path):
     assert study.wait_for_stage(tmp_path, "matrix", None, said.append, 0.05)
     assert time.time() - started >= 0.15
     writer.join()
+
+
+def test_a_report_names_the_experiments_command_this_process_runs(tmp_path, monkeypatch):
+    study_py = str(Path(reports.__file__).with_name("study.py"))
+    argv = [study_py, "--preset", "test", "--stage", "retrieval", "--work", "my work"]
+    monkeypatch.setattr(sys, "argv", argv)
+    reports.write_report(tmp_path, "r", "R", "test", ["x"], {})
+    expected = "python -m experiments.study --preset test --stage retrieval --work 'my work'"
+    assert json.loads((tmp_path / "r.json").read_text())["command"] == expected
+    assert f"`{expected}`" in (tmp_path / "r.md").read_text()
+    monkeypatch.setattr(sys, "argv", ["/usr/bin/pytest", "-q"])
+    reports.write_report(tmp_path, "r", "R", "test", ["x"], {}, command="make it")
+    assert json.loads((tmp_path / "r.json").read_text())["command"] == "make it"
