@@ -40,13 +40,15 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
                 values.setdefault(size, {}).setdefault(target, []).append(
                     art.matrix.entry(source, target)
                 )
-    header = ["library size", *targets, "paper (00004/15/16/28/30)"]
+    header = ["library size", "mean over targets", *targets, "paper (00004/15/16/28/30)"]
     rows = []
     for size, by_target in values.items():
         paper = PAPER.get(size)
+        per_seed = np.mean([by_target[t] for t in targets], axis=0)  # (seeds,)
         rows.append(
             [
                 size,
+                reports.mean_std(per_seed),
                 *[reports.mean_std(by_target[t]) for t in targets],
                 " / ".join(f"{v:.1f}" for v in paper.values()) if paper else "-",
             ]
@@ -73,7 +75,8 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
     )
     notes = (
         f"Measured zero-shot success (%) of the SRSA-retrieved skill on each target, mean "
-        f"(standard deviation over {cfg.seeds} random libraries of that size). Targets: "
+        f"(standard deviation over {cfg.seeds} random libraries of that size); the mean over "
+        "targets is taken per library first. Targets: "
         f"{', '.join(targets)}"
         + ("" if cfg.ood_tasks else " (procedural stand-ins for the seed's OOD tasks)")
         + ". ![plot](library-size.png)"
@@ -84,7 +87,12 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         "Library size vs out-of-distribution transfer",
         preset,
         [notes, reports.markdown_table(header, rows)],
-        {"values": {str(s): v for s, v in values.items()}},
+        {
+            "values": {str(s): v for s, v in values.items()},
+            "mean_over_targets": {
+                str(s): float(np.mean([np.mean(v[t]) for t in targets])) for s, v in values.items()
+            },
+        },
         command=f"python -m experiments.library_size --preset {preset}",
     )
 

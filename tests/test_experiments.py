@@ -113,6 +113,9 @@ def test_library_size_from_its_command_line(shared, capsys):
     (target,) = art.split(0).test
     best = max(art.matrix.entry(s, target) for s in art.split(0).train)
     assert all(v <= best + 1e-9 for by_target in data["values"].values() for v in by_target[target])
+    for size, by_target in data["values"].items():  # one target: its mean is the mean over them
+        assert data["mean_over_targets"][size] == pytest.approx(np.mean(by_target[target]))
+    assert "mean over targets" in text
 
 
 @pytest.mark.slow
