@@ -77,24 +77,34 @@ def grid_runs(art, rewards=("dense", "sparse"), seeds=None, print_fn=print) -> d
 
 
 def success_table(runs_by_variant: dict, test_tasks, epochs, metric) -> str:
+    """Rows of `metric` on the curves at each of `epochs`, and a row of the deterministic
+    evaluation at the end where the runs have one."""
     header = ["variant", "epoch", *test_tasks, "average"]
     rows = []
     for variant, results in runs_by_variant.items():
         for epoch in epochs:
-            cells = []
-            per_seed_average = {}
-            for task in test_tasks:
-                values = [
-                    adaptation.success_at(r.curve, epoch, metric)
-                    for r in results
-                    if r.target_id == task
-                ]
-                cells.append(reports.mean_std(values))
-                for r, v in zip([r for r in results if r.target_id == task], values, strict=True):
-                    per_seed_average.setdefault(r.seed, []).append(v)
-            averages = [float(np.mean(v)) for v in per_seed_average.values()]
-            rows.append([variant, epoch, *cells, reports.mean_std(averages)])
+            cells = _task_cells(
+                results, test_tasks, lambda r, e=epoch: adaptation.success_at(r.curve, e, metric)
+            )
+            rows.append([variant, epoch, *cells])
+        finals = [r for r in results if r.final_eval_success is not None]
+        if finals:
+            label = f"{max(r.epochs for r in finals)} (deterministic eval)"
+            cells = _task_cells(finals, test_tasks, lambda r: r.final_eval_success)
+            rows.append([variant, label, *cells])
     return reports.markdown_table(header, rows)
+
+
+def _task_cells(results, test_tasks, value) -> list[str]:
+    """mean (std over seeds) of value(result) for each task, then of the per-seed averages."""
+    cells, per_seed = [], {}
+    for task in test_tasks:
+        own = [r for r in results if r.target_id == task]
+        values = [value(r) for r in own]
+        cells.append(reports.mean_std(values))
+        for r, v in zip(own, values, strict=True):
+            per_seed.setdefault(r.seed, []).append(v)
+    return [*cells, reports.mean_std([float(np.mean(v)) for v in per_seed.values()])]
 
 
 def panels(runs: dict) -> dict:

@@ -365,3 +365,19 @@ def test_a_report_names_the_experiments_command_this_process_runs(tmp_path, monk
     monkeypatch.setattr(sys, "argv", ["/usr/bin/pytest", "-q"])
     reports.write_report(tmp_path, "r", "R", "test", ["x"], {}, command="make it")
     assert json.loads((tmp_path / "r.json").read_text())["command"] == "make it"
+
+
+def test_adaptation_table_has_the_curve_epochs_and_the_final_deterministic_eval():
+    from types import SimpleNamespace
+
+    def run(task, seed, train, final):
+        curve = [{"epoch": e, "train_success": v} for e, v in zip((50, 100), train, strict=True)]
+        return SimpleNamespace(
+            target_id=task, seed=seed, curve=curve, epochs=100, final_eval_success=final
+        )
+
+    runs = {"SRSA": [run("a", 0, (0.2, 0.4), 0.5), run("a", 1, (0.4, 0.6), 0.7)]}
+    table = adaptation.success_table(runs, ["a"], (50, 100), "train_success")
+    rows = [line.split(" | ") for line in table.splitlines()[2:]]
+    assert [r[1] for r in rows] == ["50", "100", "100 (deterministic eval)"]
+    assert rows[0][2] == reports.mean_std([0.2, 0.4]) and rows[2][2] == reports.mean_std([0.5, 0.7])
