@@ -40,15 +40,16 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
                 values.setdefault(size, {}).setdefault(target, []).append(
                     art.matrix.entry(source, target)
                 )
+    # size -> the mean over targets of each random library (seeds,)
+    over_targets = {s: np.mean([v[t] for t in targets], axis=0) for s, v in values.items()}
     header = ["library size", "mean over targets", *targets, "paper (00004/15/16/28/30)"]
     rows = []
     for size, by_target in values.items():
         paper = PAPER.get(size)
-        per_seed = np.mean([by_target[t] for t in targets], axis=0)  # (seeds,)
         rows.append(
             [
                 size,
-                reports.mean_std(per_seed),
+                reports.mean_std(over_targets[size]),
                 *[reports.mean_std(by_target[t]) for t in targets],
                 " / ".join(f"{v:.1f}" for v in paper.values()) if paper else "-",
             ]
@@ -89,9 +90,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         [notes, reports.markdown_table(header, rows)],
         {
             "values": {str(s): v for s, v in values.items()},
-            "mean_over_targets": {
-                str(s): float(np.mean([np.mean(v[t]) for t in targets])) for s, v in values.items()
-            },
+            "mean_over_targets": {str(s): float(np.mean(v)) for s, v in over_targets.items()},
         },
         command=f"python -m experiments.library_size --preset {preset}",
     )

@@ -227,7 +227,7 @@ def run_stage(
     out first."""
     from srsa_jax.provenance import stamp
 
-    marker = Path(work) / "stages" / f"{stage}.json"
+    marker = stage_marker(work, stage)
     if marker.is_file():
         print_fn(f"{stage}: already done ({marker})")
         return {"skipped": True}
@@ -273,36 +273,42 @@ def main(argv=None) -> int:
     stages = parse_stages(args.stage)
     deadline = time.time() + args.minutes * 60 if args.minutes else None
     for stage in stages:
-        minutes = None if deadline is None else (deadline - time.time()) / 60
-        if minutes is not None and minutes <= 0:
-            print(f"{stage}: the budget ran out before it started; rerun the same command")
-            return UNFINISHED
         if args.after and STAGES.index(stage) > STAGES.index(args.after):
             if not wait_for_stage(args.work, args.after, deadline):
                 print(
                     f"{stage}: the budget ran out waiting for {args.after}; rerun the same command"
                 )
                 return UNFINISHED
+        # After any wait: the stage gets what is left of the budget.
+        minutes = None if deadline is None else (deadline - time.time()) / 60
+        if minutes is not None and minutes <= 0:
+            print(f"{stage}: the budget ran out before it started; rerun the same command")
+            return UNFINISHED
         if run_stage(stage, args.preset, args.work, out, minutes, args.split) is None:
             return UNFINISHED
     return 0
 
 
 def wait_for_stage(work: Path, stage: str, deadline: float | None, print_fn=print, poll_s=5.0):
-    """Waits until `stage`'s marker exists (True) or the deadline passes (False), saying so
-    every minute."""
-    marker = Path(work) / "stages" / f"{stage}.json"
-    started = said = time.time()
-    if not marker.is_file():
-        print_fn(f"waiting for the {stage} stage (another process runs it): {marker}")
-    while not marker.is_file():
-        if deadline is not None and time.time() >= deadline:
-            return False
-        time.sleep(poll_s)
-        if time.time() - said >= 60:
-            said = time.time()
-            print_fn(f"  ... waiting for {stage}: {(said - started) / 60:.0f} min so far")
+    """Waits until `stage`'s marker exists (True) or the deadline passes (False), with a
+    heartbeat every minute."""
+    from srsa_jax.progress import Heartbeat
+
+    marker = stage_marker(work, stage)
+    if marker.is_file():
+        return True
+    print_fn(f"waiting for the {stage} stage (another process runs it): {marker}")
+    with Heartbeat(f"waiting for {stage}", every_s=60.0):
+        while not marker.is_file():
+            if deadline is not None and time.time() >= deadline:
+                return False
+            time.sleep(poll_s)
     return True
+
+
+def stage_marker(work: Path, stage: str) -> Path:
+    """The file a finished stage writes: <work>/stages/<stage>.json."""
+    return Path(work) / "stages" / f"{stage}.json"
 
 
 def parse_stages(text: str) -> list[str]:
