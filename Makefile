@@ -99,9 +99,9 @@ experiments:  ## every paper experiment at EXPERIMENT_PRESET=test|smoke|full
 	for e in retrieval adaptation ablations continual library_size; do \
 		$(BIN)/python -m experiments.$$e --preset $(EXPERIMENT_PRESET) --out results/ || exit 1; done
 
-study:  ## make study PRESET=procedural [STAGE=one or several of $(STUDY_STAGES), default all] [WORK= MINUTES=]: the staged SRSA study (exit 3: budget ran out, rerun)
+study:  ## make study PRESET=procedural [STAGE=one or several of $(STUDY_STAGES), default all] [WORK= MINUTES= SET="KEY=VALUE ..."]: the staged SRSA study (exit 3: budget ran out, rerun)
 	$(STUDY_PY) -m experiments.study --preset $(STUDY_PRESET) --stage $(STUDY_STAGE_ARG) \
-		--work $(WORK) $(if $(MINUTES),--minutes $(MINUTES))
+		--work $(WORK) $(if $(MINUTES),--minutes $(MINUTES)) $(foreach s,$(SET),--set $(s))
 
 study-start:  ## make study ... with no budget, detached (setsid) so that it outlives the command starting it: log WORK/study.log, pid WORK/study.pid [LANE=NAME: a second process beside it, WORK/study-NAME.log and .pid] [AFTER=STAGE: its stages after STAGE wait for STAGE's marker] [STUDY_PY=python where there is no .venv]
 	@mkdir -p $(WORK)
@@ -109,7 +109,7 @@ study-start:  ## make study ... with no budget, detached (setsid) so that it out
 	if [ -f $$run.pid ] && kill -0 $$(cat $$run.pid) 2>/dev/null; then \
 		echo "the study already runs (pid $$(cat $$run.pid), log $$run.log)"; else \
 		setsid nohup $(STUDY_PY) -m experiments.study --preset $(STUDY_PRESET) --stage $(STUDY_STAGE_ARG) \
-			--work $(WORK) --minutes 0 $(if $(AFTER),--after $(AFTER)) >> $$run.log 2>&1 < /dev/null & echo $$! > $$run.pid; \
+			--work $(WORK) --minutes 0 $(if $(AFTER),--after $(AFTER)) $(foreach s,$(SET),--set $(s)) >> $$run.log 2>&1 < /dev/null & echo $$! > $$run.pid; \
 		echo "the study runs in the background (pid $$(cat $$run.pid), log $$run.log)"; fi
 
 study-wait:  ## waits up to WAIT seconds (default 540) for the background study (every lane), then prints each log's last lines and whether it still runs

@@ -24,6 +24,8 @@ from ml_collections import ConfigDict
 from srsa_jax.errors import SrsaError
 
 PRESETS = ("test", "smoke", "full", "procedural")
+# Scalar values set over every preset by `experiments.study --set KEY=VALUE` (set_overrides).
+_OVERRIDES: dict = {}
 PAPER_TEST_TASKS = (  # seed Tables 2 and 3
     "01029", "01036", "01041", "01053", "01079", "01092", "01102", "01125", "01129", "01136",
 )  # fmt: skip
@@ -113,7 +115,36 @@ def preset_config(preset: str) -> ConfigDict:
         # (a budgeted stage pauses before its call ends), not every 50 iterations.
         "procedural": ("checkpoint.interval=0",),
     }[preset]
+    cfg.update(_OVERRIDES)
     return cfg
+
+
+def set_overrides(assignments: Sequence[str]) -> dict:
+    """Parses KEY=VALUE settings of a preset's scalar sizes (`transfer_episodes=50`) and applies
+    them to every preset_config of this process; returns them as a dict."""
+    base = preset_config("procedural")
+    parsed = {}
+    for text in assignments:
+        key, sep, value = text.partition("=")
+        key = key.strip()
+        if not sep or key not in base:
+            raise SrsaError(f"--set {text!r}: use KEY=VALUE with KEY one of {', '.join(base)}")
+        kind = type(base[key])
+        if kind not in (int, float, str, bool):
+            raise SrsaError(f"--set {text!r}: {key} is not a number or a word; it cannot be set")
+        try:
+            parsed[key] = value.strip().lower() in ("1", "true") if kind is bool else kind(value)
+        except ValueError:
+            need = f"{key} needs a value of type {kind.__name__}"
+            raise SrsaError(f"--set {text!r}: {need}") from None
+    _OVERRIDES.clear()
+    _OVERRIDES.update(parsed)
+    return dict(parsed)
+
+
+def overrides() -> dict:
+    """The settings of set_overrides in force."""
+    return dict(_OVERRIDES)
 
 
 def fixed_test_tasks(split: str | None, ids: Sequence[str], preset: str) -> tuple[str, ...]:

@@ -241,6 +241,8 @@ def run_stage(
     finally:
         common.set_budget(None)
     record = {"stage": stage, "preset": preset, "seconds": round(time.time() - started, 1)}
+    if presets.overrides():
+        record["set"] = presets.overrides()
     record.update(info, **stamp())
     atomic_write_json(marker, record)
     print_fn(f"{stage}: done in {record['seconds']:.0f} s ({marker})")
@@ -265,7 +267,16 @@ def main(argv=None) -> int:
         default=None,
         help="this stage runs in another process: stages after it wait for its marker",
     )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a scalar size of the preset (experiments/presets.py), e.g. transfer_episodes=50; "
+        "stage records list it",
+    )
     args = parser.parse_args(argv)
+    presets.set_overrides(args.set)
     compile_cache.enable()
     out = args.out or Path("results") / args.preset
     writable_dir(args.work, "--work")

@@ -28,6 +28,7 @@ from experiments import (
     retrieval,
 )
 from srsa_jax.adapt import success_series
+from srsa_jax.errors import SrsaError
 
 
 @pytest.fixture(scope="module")
@@ -381,3 +382,21 @@ def test_adaptation_table_has_the_curve_epochs_and_the_final_deterministic_eval(
     rows = [line.split(" | ") for line in table.splitlines()[2:]]
     assert [r[1] for r in rows] == ["50", "100", "100 (deterministic eval)"]
     assert rows[0][2] == reports.mean_std([0.2, 0.4]) and rows[2][2] == reports.mean_std([0.5, 0.7])
+
+
+def test_study_set_overrides_a_preset_size_and_refuses_unknown_keys():
+    from experiments import presets
+
+    try:
+        assert presets.set_overrides(["transfer_episodes=50"]) == {"transfer_episodes": 50}
+        assert presets.preset_config("procedural").transfer_episodes == 50
+        assert presets.preset_config("full").transfer_episodes == 50
+        with pytest.raises(SrsaError, match="needs a value of type int"):
+            presets.set_overrides(["transfer_episodes=many"])
+        with pytest.raises(SrsaError, match="KEY one of"):
+            presets.set_overrides(["episodes=5"])
+        with pytest.raises(SrsaError, match="cannot be set"):
+            presets.set_overrides(["library_sizes=5"])
+    finally:
+        presets.set_overrides([])
+    assert presets.preset_config("procedural").transfer_episodes == 100
