@@ -99,9 +99,9 @@ experiments:  ## every paper experiment at EXPERIMENT_PRESET=test|smoke|full
 	for e in retrieval adaptation ablations continual library_size; do \
 		$(BIN)/python -m experiments.$$e --preset $(EXPERIMENT_PRESET) --out results/ || exit 1; done
 
-study:  ## make study PRESET=procedural [STAGE=one or several of $(STUDY_STAGES), default all] [WORK= MINUTES= SET="KEY=VALUE ..."]: the staged SRSA study (exit 3: budget ran out, rerun)
+study:  ## make study PRESET=procedural [STAGE=one or several of $(STUDY_STAGES), default all] [WORK= MINUTES= STUDY_OUT=results folder SET="KEY=VALUE ..."]: the staged SRSA study (exit 3: budget ran out, rerun)
 	$(STUDY_PY) -m experiments.study --preset $(STUDY_PRESET) --stage $(STUDY_STAGE_ARG) \
-		--work $(WORK) $(if $(MINUTES),--minutes $(MINUTES)) $(foreach s,$(SET),--set $(s))
+		--work $(WORK) $(if $(MINUTES),--minutes $(MINUTES)) $(if $(STUDY_OUT),--out $(STUDY_OUT)) $(foreach s,$(SET),--set $(s))
 
 study-start:  ## make study ... with no budget, detached (setsid) so that it outlives the command starting it: log WORK/study.log, pid WORK/study.pid [LANE=NAME: a second process beside it, WORK/study-NAME.log and .pid] [AFTER=STAGE: its stages after STAGE wait for STAGE's marker] [STUDY_PY=python where there is no .venv]
 	@mkdir -p $(WORK)
@@ -109,7 +109,7 @@ study-start:  ## make study ... with no budget, detached (setsid) so that it out
 	if [ -f $$run.pid ] && kill -0 $$(cat $$run.pid) 2>/dev/null; then \
 		echo "the study already runs (pid $$(cat $$run.pid), log $$run.log)"; else \
 		setsid nohup $(STUDY_PY) -m experiments.study --preset $(STUDY_PRESET) --stage $(STUDY_STAGE_ARG) \
-			--work $(WORK) --minutes 0 $(if $(AFTER),--after $(AFTER)) $(foreach s,$(SET),--set $(s)) >> $$run.log 2>&1 < /dev/null & echo $$! > $$run.pid; \
+			--work $(WORK) --minutes 0 $(if $(AFTER),--after $(AFTER)) $(if $(STUDY_OUT),--out $(STUDY_OUT)) $(foreach s,$(SET),--set $(s)) >> $$run.log 2>&1 < /dev/null & echo $$! > $$run.pid; \
 		echo "the study runs in the background (pid $$(cat $$run.pid), log $$run.log)"; fi
 
 study-wait:  ## waits up to WAIT seconds (default 540) for the background study (every lane), then prints each log's last lines and whether it still runs
@@ -123,7 +123,7 @@ study-wait:  ## waits up to WAIT seconds (default 540) for the background study 
 study-export:  ## the study's small hand-off as one file, EXPORT= (default WORK/handoff.tar.xz): stage markers, the matrix, task records, fits, encoders, results; not the library, paths or checkpoints
 	tar -cJf $(or $(EXPORT),$(WORK)/handoff.tar.xz) --ignore-failed-read -C $(WORK) \
 		$$(cd $(WORK) && ls -d stages transfer/transfer_matrix.* records fits features 2>/dev/null) \
-		-C $(CURDIR) $$(ls -d results/$(STUDY_PRESET) 2>/dev/null)
+		-C $(CURDIR) $$(ls -d $(or $(STUDY_OUT),results/$(STUDY_PRESET)) 2>/dev/null)
 
 bench-env:
 	$(BIN)/python -m srsa_jax.tools.env_bench
