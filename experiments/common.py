@@ -91,7 +91,13 @@ class World:
         from experiments import stored
 
         rates = stored.own_success(matrix) if source_success else None
-        path = stored.fit_path(self.cache, matrix, train_ids, seed, source_success)
+        features = self.features()
+        if features.encoders_dir is not None:
+            features.records(self.task_ids)  # the encoders F reads, trained if missing
+        features_id = features.encoders_id() + stored.config_id(
+            predictor_config(self.preset.preset)
+        )
+        path = stored.fit_path(self.cache, matrix, train_ids, seed, source_success, features_id)
         if path not in self._fits:
             fit = stored.load_fit(path, self.features())
             if fit is None:
@@ -105,7 +111,13 @@ class World:
         if self._features is None:
             from experiments import stored
 
-            self._features = stored.RecordCache(self.features_factory, self.cache / "records")
+            encoders = None if self.preset.world == "point_mass" else self.cache / "features"
+            self._features = stored.RecordCache(
+                self.features_factory,
+                self.cache / "records",
+                encoders,
+                features_config(self.preset.preset),
+            )
         return self._features
 
     def env(self, task_ids: Sequence[str], reward_mode: str = "dense"):

@@ -5,6 +5,7 @@ small npz: a record a few KB, an F with its samples under a megabyte for 117 tas
 from __future__ import annotations
 
 import hashlib
+import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -38,14 +39,46 @@ def load_matrix(cache: Path):
     return load_transfer_matrix(path)
 
 
+def config_id(*configs) -> str:
+    """A short digest of configs (ConfigDicts or plain values): what names the artefacts
+    they make, so a changed config does not pick up artefacts of the old one."""
+    plain = [c.to_dict() if hasattr(c, "to_dict") else c for c in configs]
+    text = json.dumps(plain, sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
 class RecordCache:
     """A FeatureSpace whose records are kept as npz files under `folder` (so retrieval runs
-    where the disassembly paths are not); F is trained by the space behind it."""
+    where the disassembly paths are not); F is trained by the space behind it. With
+    `encoders_dir`, records count only when they were made by the encoders saved there and
+    those were trained with `features_config` (else they are encoded again)."""
 
-    def __init__(self, factory: Callable[[], adaptation.FeatureSpace], folder: Path):
+    def __init__(
+        self,
+        factory: Callable[[], adaptation.FeatureSpace],
+        folder: Path,
+        encoders_dir: Path | None = None,
+        features_config=None,
+    ):
         self._factory = factory
         self._space = None
         self.folder = Path(folder)
+        self.encoders_dir = None if encoders_dir is None else Path(encoders_dir)
+        self.features_config = features_config
+
+    def encoders_id(self) -> str:
+        """The id of the current encoders ("" when none are saved for this config)."""
+        from srsa_jax.features import store
+
+        if self.encoders_dir is None:
+            return RECORDS_ID
+        path = self.encoders_dir / store.DESCRIPTION_FILE
+        if not path.is_file():
+            return ""
+        description = json.loads(path.read_text())
+        if not store.trained_with(description, self.features_config):
+            return ""
+        return str(description["encoders_id"])
 
     def space(self) -> adaptation.FeatureSpace:
         if self._space is None:
@@ -55,11 +88,12 @@ class RecordCache:
     def records(self, task_ids: Sequence[str]) -> dict:
         from srsa_jax.features import store
 
-        found = store.read_feature_cache(self.folder, list(task_ids), RECORDS_ID)
+        current = self.encoders_id()
+        found = store.read_feature_cache(self.folder, list(task_ids), current) if current else {}
         missing = [t for t in task_ids if t not in found]
         if missing:
             new = self.space().records(missing)
-            store.write_feature_cache(self.folder, list(new.values()), RECORDS_ID)
+            store.write_feature_cache(self.folder, list(new.values()), self.encoders_id())
             found.update(new)
         return {t: found[t] for t in task_ids}
 
@@ -67,8 +101,12 @@ class RecordCache:
         return self.space().fit_predictor(matrix, train_ids, seed, source_success)
 
 
-def fit_path(cache: Path, matrix, train_ids, seed: int, source_success: bool) -> Path:
-    digest = hashlib.sha1()
+def fit_path(
+    cache: Path, matrix, train_ids, seed: int, source_success: bool, features_id: str = ""
+) -> Path:
+    """Where F of this matrix, training tasks, seed and features (`features_id`: the
+    encoders' and the predictor config's ids) is kept."""
+    digest = hashlib.sha1(features_id.encode())
     digest.update(np.ascontiguousarray(matrix.success, np.float32).tobytes())
     digest.update(np.ascontiguousarray(matrix.counts, np.float32).tobytes())
     digest.update(",".join([*matrix.source_ids, "|", *matrix.target_ids]).encode())

@@ -474,8 +474,8 @@ class PipelineFeatures:
         saved = self.cache_dir is not None and (self.cache_dir / store.DESCRIPTION_FILE).is_file()
         if saved:
             encoders, description = store.load_encoders(self.cache_dir)
-            if list(description["data"].get("task_ids", [])) != self.task_ids:
-                saved = False
+            same_tasks = list(description["data"].get("task_ids", [])) == self.task_ids
+            saved = same_tasks and store.trained_with(description, self.features_config)
         if saved:
             task_data, _, _ = pipeline.load_task_data(
                 self.task_ids,

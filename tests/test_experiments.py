@@ -400,3 +400,40 @@ def test_study_set_overrides_a_preset_size_and_refuses_unknown_keys():
     finally:
         presets.set_overrides([])
     assert presets.preset_config("procedural").transfer_episodes == 100
+
+
+def test_record_cache_encodes_again_when_the_encoders_config_changes(tmp_path):
+    from ml_collections import ConfigDict
+
+    from experiments import stored
+    from srsa_jax.features import store
+    from srsa_jax.features.record import TaskFeatures
+    from srsa_jax.io import atomic_write_json
+
+    encoded = []
+
+    class Space:
+        def records(self, ids):
+            encoded.extend(ids)
+            z = np.zeros(2, np.float32)
+            return {t: TaskFeatures(t, z, z, z, z[None], z[None]) for t in ids}
+
+    def describe(config, encoders_id):
+        atomic_write_json(
+            tmp_path / "features" / store.DESCRIPTION_FILE,
+            {"encoders_id": encoders_id, "config": config.to_dict()},
+        )
+
+    config = ConfigDict({"epochs": 5, "sizes": (32, 32)})
+    describe(config, "first")
+    cache = stored.RecordCache(Space, tmp_path / "records", tmp_path / "features", config)
+    assert cache.encoders_id() == "first"
+    cache.records(["a", "b"])
+    cache.records(["a", "b"])
+    assert encoded == ["a", "b"]  # the second call reads the files
+    changed = ConfigDict({"epochs": 6, "sizes": (32, 32)})
+    stale = stored.RecordCache(Space, tmp_path / "records", tmp_path / "features", changed)
+    assert stale.encoders_id() == ""  # the saved encoders are of the old config
+    describe(changed, "second")  # what the space's training would write
+    stale.records(["a"])
+    assert encoded == ["a", "b", "a"]

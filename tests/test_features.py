@@ -322,6 +322,10 @@ def test_store_round_trips_encoders_and_feature_cache(trained, tmp_path):
     assert description["encoders_id"] == encoders_id
     assert description["config"]["geometry"]["num_points"] == config.geometry.num_points
     assert "last" in description["losses"]["dynamics_mse"]
+    assert store.trained_with(description, config)
+    changed = config.copy_and_resolve_references()
+    changed.geometry.num_points = config.geometry.num_points + 1
+    assert not store.trained_with(description, changed)
     before = pipeline.encode_tasks(encoders, task_data)
     after = pipeline.encode_tasks(loaded, task_data)
     for a, b in zip(before, after, strict=True):

@@ -12,6 +12,7 @@ A task feature file carries the id of the encoders (and predictor) that made it,
 """
 
 import datetime
+import json
 import os
 import shutil
 import uuid
@@ -26,7 +27,7 @@ from srsa_jax.errors import SrsaError
 from srsa_jax.features.data import Normalizer
 from srsa_jax.features.pipeline import FeatureEncoders
 from srsa_jax.features.record import TaskFeatures
-from srsa_jax.io import atomic_save_npz, atomic_write_json, load_npz, read_json
+from srsa_jax.io import atomic_save_npz, atomic_write_json, json_default, load_npz, read_json
 
 DESCRIPTION_FILE = "description.json"
 ENCODERS_DIR = "encoders"
@@ -118,6 +119,16 @@ def save_encoders(
         },
     )
     return encoders_id
+
+
+def trained_with(description: dict, config) -> bool:
+    """Whether encoders of this description were trained with `config` (compared as the JSON
+    that save_encoders writes)."""
+
+    def text(value):
+        return json.dumps(value, sort_keys=True, default=json_default)
+
+    return text(description.get("config")) == text(json.loads(text(config.to_dict())))
 
 
 def load_encoders(directory: str | os.PathLike) -> tuple[FeatureEncoders, dict]:
