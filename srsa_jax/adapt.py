@@ -469,6 +469,12 @@ class PipelineFeatures:
     def _ensure(self):
         if self._encoders is not None:
             return
+        from srsa_jax.progress import ChunkProgress, Heartbeat
+
+        with Heartbeat(f"feature encoders of {len(self.task_ids)} tasks: loading") as beat:
+            self._load_or_train(beat, ChunkProgress("feature encoders: ", beat.say))
+
+    def _load_or_train(self, beat, progress):
         from srsa_jax.features import pipeline, store
 
         saved = self.cache_dir is not None and (self.cache_dir / store.DESCRIPTION_FILE).is_file()
@@ -492,8 +498,9 @@ class PipelineFeatures:
                 self.features_config,
                 automate_dir=self.automate_dir,
             )
+            beat.set("feature encoders: training")
             encoders, losses = pipeline.train_feature_encoders(
-                task_data, state_norm, action_norm, self.features_config
+                task_data, state_norm, action_norm, self.features_config, progress
             )
             if self.cache_dir is not None:
                 store.save_encoders(
@@ -503,6 +510,7 @@ class PipelineFeatures:
                     pipeline.describe_task_data(task_data, self.dataset_dir),
                 )
         self._encoders, self._task_data = encoders, task_data
+        beat.set("feature encoders: encoding every task")
         records = pipeline.encode_tasks(encoders, task_data)
         self._records = {r.task_id: r for r in records}
 
@@ -533,9 +541,20 @@ class PipelineFeatures:
             train=tuple(t for t in self.task_ids if t in train_set),
             test=tuple(t for t in self.task_ids if t not in train_set),
         )
-        result = pipeline.train_transfer_predictor(
-            self._encoders, self._task_data, matrix, split, pcfg, source_success=source_success
-        )
+        from srsa_jax.progress import ChunkProgress, Heartbeat
+
+        what = f"F (seed {seed}, {len(split.train)} training tasks)"
+        with Heartbeat(what) as beat:
+            progress = ChunkProgress("", beat.say, parts=4)
+            result = pipeline.train_transfer_predictor(
+                self._encoders,
+                self._task_data,
+                matrix,
+                split,
+                pcfg,
+                on_chunk=lambda chunk, num_chunks, loss: progress(what, chunk, num_chunks, loss),
+                source_success=source_success,
+            )
         params = seed_params(result.params, 0)
         samples = pipeline.srsa_feature_samples(
             params["encoders"], self._task_data, self._encoders.config, pcfg

@@ -60,3 +60,27 @@ class Heartbeat:
                 line = f"  ... {self.what}: {format_duration(now - self._since)} so far"
                 print(line, file=self._out(), flush=True)
                 self._last = now
+
+
+class ChunkProgress:
+    """A `progress(name, chunk, num_chunks, loss)` callback for chunked training loops: a line
+    every 5% of a loop's chunks with its loss, time so far and time left, said through `say`
+    (a Heartbeat's, so the silence restarts)."""
+
+    def __init__(self, prefix: str, say=print, parts: int = 20):
+        self.prefix, self.say, self.parts = prefix, say, parts
+        self._name, self._start = None, 0.0
+
+    def __call__(self, name: str, chunk: int, num_chunks: int, loss) -> None:
+        if name != self._name:
+            self._name, self._start = name, time.monotonic()
+        every = max(1, num_chunks // self.parts)
+        if (chunk + 1) % every and chunk != num_chunks - 1:
+            return
+        spent = time.monotonic() - self._start
+        left = spent / (chunk + 1) * (num_chunks - chunk - 1)
+        value = float(getattr(loss, "mean", lambda: loss)())
+        self.say(
+            f"{self.prefix}{name} {chunk + 1}/{num_chunks} chunks, loss {value:.4g}, "
+            f"{format_duration(spent)} so far, ~{format_duration(left)} left of it"
+        )

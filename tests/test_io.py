@@ -47,3 +47,18 @@ def test_heartbeat_speaks_only_in_silences():
             time.sleep(0.02)
     lines = stream.getvalue().splitlines()
     assert lines and all(line.startswith("  ... compiling: 0:00:00 so far") for line in lines)
+
+
+def test_chunk_progress_says_a_line_every_fifth_of_a_loop_with_its_loss():
+    from srsa_jax.progress import ChunkProgress
+
+    lines = []
+    progress = ChunkProgress("encoders: ", lines.append, parts=5)
+    for chunk in range(10):
+        progress("geometry", chunk, 10, np.array([0.5, 0.25]))
+    for chunk in range(3):
+        progress("dynamics", chunk, 3, 2.0)
+    assert len(lines) == 5 + 3
+    assert lines[0].startswith("encoders: geometry 2/10 chunks, loss 0.375, 0:00:00 so far")
+    assert lines[4].startswith("encoders: geometry 10/10 chunks") and "~0:00:00 left" in lines[4]
+    assert lines[-1].startswith("encoders: dynamics 3/3 chunks, loss 2,")
