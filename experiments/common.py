@@ -92,8 +92,8 @@ class World:
 
         rates = stored.own_success(matrix) if source_success else None
         features = self.features()
-        if features.encoders_dir is not None:
-            features.records(self.task_ids)  # the encoders F reads, trained if missing
+        if not features.encoders_id():
+            features.records(self.task_ids)  # trains the encoders F reads
         features_id = features.encoders_id() + stored.config_id(
             predictor_config(self.preset.preset)
         )

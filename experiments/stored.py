@@ -13,7 +13,7 @@ import numpy as np
 
 from srsa_jax import adapt as adaptation
 from srsa_jax.errors import SrsaError
-from srsa_jax.io import atomic_save_npz, load_npz
+from srsa_jax.io import atomic_save_npz, load_npz, read_json
 
 RECORDS_ID = "experiments"
 
@@ -75,7 +75,9 @@ class RecordCache:
         path = self.encoders_dir / store.DESCRIPTION_FILE
         if not path.is_file():
             return ""
-        description = json.loads(path.read_text())
+        description = read_json(
+            path, "feature encoders description", f"delete {self.encoders_dir} to train them again"
+        )
         if not store.trained_with(description, self.features_config):
             return ""
         return str(description["encoders_id"])
