@@ -6,7 +6,8 @@ shape (envs.model_bank), so all mesh-mesh pairs of a condim run as one vmapped c
 gathered per side, and all plane-mesh pairs as another. A broad phase keeps the pairs with the
 smallest face-axis gap (`exact_mesh_pairs` of them); under jax.vmap only the kept pairs that touch
 run the separating-axis test, gathered over the batch (`_gathered`). Other pairs use MJX's own
-functions. Same contacts, in the same order, as mjx.collision. Uses private MJX modules, so
+functions. Same contacts, in the same order, as mjx.collision, except that no point of a face
+contact is deeper than the two hulls overlap along its normal. Uses private MJX modules, so
 mujoco-mjx is pinned.
 """
 
@@ -175,7 +176,10 @@ def _hull_contact(
         jnp.where(on1, normals2[f2], normals1[f1]),
         -best_axis,
     )
-    dist = jnp.where(face_separating, 1.0, dist)
+    # No point lies deeper along the axis than the hulls overlap along it; MJX's face clipping
+    # can put an incident face's points far below the reference face (a side face taken as the
+    # incident one), and such a reading is a kick, not a contact.
+    dist = jnp.where(face_separating, 1.0, jnp.maximum(dist, -face_sep[best]))
 
     edge_sep, edge_axis, edge_pts = _best_edge_axis(
         centroid1, edges1, edges2, edge_normals1, edge_normals2

@@ -180,3 +180,71 @@ def test_a_batch_of_16_finds_the_plug_inside_the_socket_wall():
     batch[1:, env.index.plug_qpos + 2] += 0.2
     dist = np.asarray(jax.jit(jax.vmap(contacts))(jnp.asarray(batch)))
     assert dist[0].min() < -0.004, f"deepest contact {dist[0].min() * 1e3:.2f} mm"
+
+
+def _placed_hull(hull, pos, mat):
+    return collision._ConvexInfo(
+        pos=pos, mat=mat, size=None, vert=hull.vert, face=hull.face,
+        face_normal=hull.face_normal, edge=hull.edge, edge_face_normal=hull.edge_face_normal,
+    )  # fmt: skip
+
+
+def test_no_contact_point_is_deeper_than_the_hulls_overlap_along_its_normal():
+    """A 4 mm sliver tetrahedron at 4096 random poses on a pentagonal prism (faces of 3, 4 and
+    5 vertices, padded to one size): MJX's face clipping puts some clipped points below the
+    reference face by more than the hulls overlap along the contact normal (garbage points of
+    a padded polygon, which kick the plug); ours bounds every point by that overlap and
+    otherwise returns MJX's contacts."""
+    import mujoco
+    from mujoco import mjx
+    from mujoco.mjx._src import collision_convex as mjx_convex
+    from mujoco.mjx._src import math as mjx_math
+
+    rng = np.random.default_rng(0)
+    angle = np.arange(5) * 2 * np.pi / 5
+    prism = np.concatenate(
+        [np.c_[np.cos(angle) * 0.01, np.sin(angle) * 0.01, np.full(5, z)] for z in (-4e-3, 4e-3)]
+    )
+    sliver = np.array([[0, 0, 0], [1, 0.2, 6], [1.6, 0.4, 0.5], [0.3, 1.5, 0.3]]) * 1e-3
+    mesh = '<mesh name="{}" vertex="{}"/>'.format
+    xml = (
+        f"<mujoco><asset>{mesh('prism', ' '.join(map(str, prism.ravel())))}"
+        f"{mesh('sliver', ' '.join(map(str, sliver.ravel())))}</asset><worldbody>"
+        '<geom type="mesh" mesh="prism"/><body><freejoint/><geom type="mesh" mesh="sliver"/>'
+        "</body></worldbody></mujoco>"
+    )
+    hulls = mjx.put_model(mujoco.MjModel.from_xml_string(xml))._impl.mesh_convex
+    base, tip = hulls
+    n = 4096
+    quat = rng.normal(size=(n, 4))
+    mats = jax.vmap(mjx_math.quat_to_mat)(jnp.asarray(quat / np.linalg.norm(quat, axis=1)[:, None]))
+    offsets = np.c_[rng.uniform(-0.012, 0.012, (n, 2)), rng.uniform(0.0, 0.006, n)]
+    offsets = jnp.asarray(offsets, jnp.float32)
+
+    def run(collider):
+        def one(offset, mat):
+            dist, _, normal = collider(
+                _placed_hull(tip, offset, mat), _placed_hull(base, jnp.zeros(3), jnp.eye(3))
+            )
+            return dist, normal.reshape(-1, 3)[0] if normal.ndim == 2 else normal[0, 0]
+
+        return jax.device_get(jax.jit(jax.vmap(one))(offsets, mats))
+
+    def excess(dist, normal):  # how much deeper than the overlap along the normal, per pose
+        tip_vert = np.asarray(offsets)[:, None] + np.einsum(
+            "vj,nij->nvi", np.asarray(tip.vert), np.asarray(mats)
+        )
+        a, b = np.einsum("nvi,ni->nv", tip_vert, normal), np.asarray(base.vert) @ normal.T
+        overlap = np.minimum(a.max(1) - b.min(0), b.max(0) - a.min(1))
+        return np.where((dist < 0).any(1), -dist.min(1) - overlap, 0.0)
+
+    (ours, our_normal), (theirs, their_normal) = (
+        run(collision._convex_convex),
+        run(lambda c1, c2: mjx_convex._convex_convex(c1, c2)),
+    )
+    theirs_excess = excess(theirs, their_normal)
+    assert (theirs_excess > 1e-4).sum() >= 3  # MJX's deep readings: the test can fail
+    assert excess(ours, our_normal).max() < 1e-5
+    within = theirs_excess <= 1e-6
+    np.testing.assert_allclose(ours[within], theirs[within], atol=1e-6)
+    assert (theirs[within] < 0).any(1).sum() > 1000
