@@ -7,6 +7,13 @@ import pytest
 
 # the tests' own compilation cache (below) stays in place when they call a command's main()
 os.environ.setdefault("SRSA_XLA_CACHE", "off")
+# The suite is compile-bound on CPU: without LLVM's optimisations XLA compiles the MJX and
+# learner programs much faster, and at the tests' small batches they run about as fast. Set
+# before jax starts a backend; the tests' subprocesses inherit it. Users' runs keep XLA's
+# default.
+_O0 = "--xla_backend_optimization_level=0"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_O0}".strip()
 
 
 @pytest.fixture(scope="session", autouse=True)
