@@ -245,6 +245,9 @@ def test_no_contact_point_is_deeper_than_the_hulls_overlap_along_its_normal():
     theirs_excess = excess(theirs, their_normal)
     assert (theirs_excess > 1e-4).sum() >= 3  # MJX's deep readings: the test can fail
     assert excess(ours, our_normal).max() < 1e-5
-    within = theirs_excess <= 1e-6
-    np.testing.assert_allclose(ours[within], theirs[within], atol=1e-6)
-    assert (theirs[within] < 0).any(1).sum() > 1000
+    within = (theirs_excess <= 1e-6) & (theirs < 0).any(1)
+    assert within.sum() > 1000
+    # Elsewhere the same contacts, but for the odd near-tie of two face axes that float rounding
+    # (XLA's optimisation level, a GPU) settles the other way: another reference face.
+    differ = (np.abs(ours - theirs) > 1e-6).any(1) & within
+    assert differ.sum() <= 0.005 * within.sum(), np.flatnonzero(differ)
