@@ -5,7 +5,8 @@ impedance controller (envs.controller) evaluated every substep. Actions are 6-D 
 fingertip target (position, axis-angle) in [-1, 1]. Episodes have a fixed length: done = 1 with
 info["truncation"] = 1 at the last step (under brax's EpisodeWrapper set done_at_time_limit =
 False); success is latched in info["success"]. Reset: socket uniform over config.reset's box,
-plug from first contact up to 2 cm higher with lateral noise (or partly inserted), arm by damped
+plug from where no part of it can touch the socket (`start_clear_lift`: the insertion depth on
+most tasks) up to 2 cm higher with lateral noise (or partly inserted), arm by damped
 least squares IK, plug in the achieved (weld) grasp. Many tasks run in one program: each env
 picks its task's model (envs.model_bank) and `TaskData` by info["task_index"] in the jitted step.
 """
@@ -84,10 +85,10 @@ def default_config() -> ml_collections.ConfigDict:
             socket_x=(0.4, 0.6),  # m, robot base at the origin
             socket_y=(-0.1, 0.1),
             socket_yaw=0.0,  # rad, +- this
-            start_height=(0.0, 0.02),  # m above first contact
+            start_height=(0.0, 0.02),  # m above the start lift (start_clear_lift)
             lateral_noise=0.01,  # m, +- this per axis
             # Curriculum knob: the plug starts this fraction of its insertion depth inside the
-            # socket (then without lateral noise); 0 = from first contact upwards.
+            # socket (then without lateral noise); 0 = from the start lift upwards.
             start_inserted_fraction=0.0,
             # s of simulation inside reset to settle the grasp (friction grasp); 0 skips it, and
             # with it a second compiled copy of the physics.
@@ -132,6 +133,10 @@ class TaskData(struct.PyTreeNode):
     # reaches below the socket frame's base (AutoMate 00471's plug, 3.1 mm), which would then
     # rest on the table short of full insertion.
     socket_lift: jax.Array
+    # (T,) lift above the assembled pose from which the plug starts (`start_clear_lift`): the
+    # insertion depth, or more where the lateral start noise could put a part of the plug into
+    # the socket.
+    start_lift: jax.Array
     # AutoMate reward ("automate" mode; one-element placeholders otherwise): the plug's SDF
     # grid in the plug frame, its surface samples, and reversed demo fingertip paths relative
     # to the goal in the socket frame.
@@ -161,6 +166,24 @@ def _grasp_half_width(task: Task) -> float:
     near = np.abs(local[:, 2]) < 0.009  # the pads' half height
     sel = local[near] if near.any() else local
     return float(np.abs(sel[:, 1]).max())
+
+
+def start_clear_lift(task: Task, lateral_noise: float) -> float:
+    """The lift (m) from the assembled pose at which no plug piece, moved sideways by up to
+    `lateral_noise` on each axis, can overlap a socket piece (their bounding boxes): at least
+    the insertion depth, more where a part of the plug hangs beside a taller part of the
+    socket (AutoMate 00308's side plate beside the post)."""
+    lift = float(task.insertion_depth)
+    for plug in task.plug_pieces:
+        p_lo, p_hi = plug.min(axis=0), plug.max(axis=0)
+        for socket in task.socket_pieces:
+            s_lo, s_hi = socket.min(axis=0), socket.max(axis=0)
+            beside = np.all(p_lo[:2] - lateral_noise < s_hi[:2]) and np.all(
+                p_hi[:2] + lateral_noise > s_lo[:2]
+            )
+            if beside:
+                lift = max(lift, float(s_hi[2] - p_lo[2]))
+    return lift
 
 
 def _automate_arrays(task: Task, config) -> dict:
@@ -193,6 +216,7 @@ def _task_arrays(task: Task, config) -> dict:
         keypoints=keypoints.astype(np.float32),
         surface_points=points.astype(np.float32),
         socket_lift=np.float32(max(0.0, -lowest)),
+        start_lift=np.float32(start_clear_lift(task, config.reset.lateral_noise)),
         **_automate_arrays(task, config),
     )
 
@@ -384,7 +408,10 @@ class InsertionEnv(Env):
         height = jax.random.uniform(
             height_rng, (), minval=cfg.start_height[0], maxval=cfg.start_height[1]
         )
-        rise = (1.0 - inserted) * td.insertion_depth + (height if inserted == 0.0 else 0.0)
+        if inserted == 0.0:
+            rise = td.start_lift + height
+        else:
+            rise = (1.0 - inserted) * td.insertion_depth
         lateral = jax.random.uniform(
             lateral_rng, (2,), minval=-cfg.lateral_noise, maxval=cfg.lateral_noise
         ) * (1.0 if inserted == 0.0 else 0.0)
@@ -394,7 +421,7 @@ class InsertionEnv(Env):
             )
             lateral = jax.random.uniform(
                 lateral_rng, (2,), minval=-cfg.lateral_noise, maxval=cfg.lateral_noise
-            ) * (rise >= td.insertion_depth)
+            ) * (rise >= td.start_lift)
         plug_in_socket = jnp.array([lateral[0], lateral[1], rise])
         plug_pos = socket_pos + pose.quat_rotate(socket_quat, plug_in_socket)
         plug_quat = socket_quat

@@ -37,6 +37,32 @@ def test_socket_is_raised_when_the_assembled_plug_reaches_below_its_base():
     assert lift == pytest.approx(0.003, abs=1e-7)
 
 
+def test_the_plug_starts_where_the_lateral_noise_cannot_put_it_into_a_taller_socket_part():
+    """A post 12 mm taller than the insertion depth stands 4 mm beside the plug (AutoMate 00308's
+    side plate beside its post): with 10 mm of lateral start noise the plug must start above the
+    post; 15 mm away the post is out of reach and the start lift is the insertion depth."""
+    task = get_task(EASY_TASK_ID)
+    noise = insertion.default_config().reset.lateral_noise
+    assert insertion.start_clear_lift(task, noise) == pytest.approx(task.insertion_depth)
+    plug = np.concatenate(task.plug_pieces)
+    bottom, right = float(plug[:, 2].min()), float(plug[:, 0].max())
+    top = bottom + task.insertion_depth + 0.012
+
+    def post(gap):
+        return np.array(
+            [[right + gap + dx, dy, z] for dx in (0.0, 0.005) for dy in (-0.005, 0.005)
+             for z in (0.0, top)]
+        )  # fmt: skip
+
+    near = dataclasses.replace(task, socket_pieces=(*task.socket_pieces, post(0.004)))
+    assert insertion.start_clear_lift(near, noise) == pytest.approx(top - bottom)
+    assert insertion._task_arrays(near, insertion.default_config())["start_lift"] == (
+        pytest.approx(top - bottom)
+    )
+    far = dataclasses.replace(task, socket_pieces=(*task.socket_pieces, post(0.015)))
+    assert insertion.start_clear_lift(far, noise) == pytest.approx(task.insertion_depth)
+
+
 @pytest.fixture(scope="module")
 def env():
     config = insertion.default_config()
