@@ -409,12 +409,12 @@ class InsertionEnv(Env):
             height_rng, (), minval=cfg.start_height[0], maxval=cfg.start_height[1]
         )
         if inserted == 0.0:
-            rise = td.start_lift + height
+            rise, lateral_scale = td.start_lift + height, 1.0
         else:
-            rise = (1.0 - inserted) * td.insertion_depth
-        lateral = jax.random.uniform(
+            rise, lateral_scale = (1.0 - inserted) * td.insertion_depth, 0.0
+        lateral = lateral_scale * jax.random.uniform(
             lateral_rng, (2,), minval=-cfg.lateral_noise, maxval=cfg.lateral_noise
-        ) * (1.0 if inserted == 0.0 else 0.0)
+        )
         if curriculum.enabled and curriculum_band is not None:
             rise = rewards.curriculum_start_height(
                 jax.random.fold_in(height_rng, 1), band, td.insertion_depth, curriculum.freespace

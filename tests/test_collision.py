@@ -183,10 +183,7 @@ def test_a_batch_of_16_finds_the_plug_inside_the_socket_wall():
 
 
 def _placed_hull(hull, pos, mat):
-    return collision._ConvexInfo(
-        pos=pos, mat=mat, size=None, vert=hull.vert, face=hull.face,
-        face_normal=hull.face_normal, edge=hull.edge, edge_face_normal=hull.edge_face_normal,
-    )  # fmt: skip
+    return collision._hull_info(hull, collision.Placed(pos=pos, mat=mat, size=None, row=None))
 
 
 def test_no_contact_point_is_deeper_than_the_hulls_overlap_along_its_normal():
