@@ -583,10 +583,7 @@ def test_fused_edge_test_gives_mjx_convex_convex_contacts(env):
     offsets = jnp.asarray(rng.normal(size=(n, 3)) * 0.4 * reach, jnp.float32)
 
     def placed(hull, pos, mat):
-        return collision._ConvexInfo(
-            pos=pos, mat=mat, size=None, vert=hull.vert, face=hull.face,
-            face_normal=hull.face_normal, edge=hull.edge, edge_face_normal=hull.edge_face_normal,
-        )  # fmt: skip
+        return collision._hull_info(hull, collision.Placed(pos=pos, mat=mat, size=None, row=None))
 
     def theirs(c1, c2):
         dist, pos, normal = mjx_convex._convex_convex(c1, c2)
