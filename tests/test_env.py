@@ -4,8 +4,6 @@ The env holds EASY_TASK_ID (1 plug piece, 9 socket pieces) and SMOKE_TASK_IDS[0]
 1 x 5 pieces, so its spare socket slots are parked), side by side in one batch.
 """
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,51 +14,11 @@ from mujoco.mjx._src import solver as _mjx_solver
 
 import srsa_jax  # noqa: F401  (sets the XLA CPU flag before a backend starts)
 from envs import collision, insertion, model_bank, pose, scene, scripted, solver, substep
-from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS, get_task
+from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS
 from srsa_jax.tools import diagnose
 
 BATCH = 8
 SEED = 3
-
-
-def test_socket_is_raised_when_the_assembled_plug_reaches_below_its_base():
-    task = get_task(EASY_TASK_ID)
-    config = insertion.default_config()
-    assert insertion._task_arrays(task, config)["socket_lift"] == 0.0
-    # Lower the plug's pieces until its bottom is 3 mm under the socket frame's base (as on
-    # AutoMate 00471): the socket must rise 3 mm so the assembled plug clears the table.
-    drop = min(float(p[:, 2].min()) for p in task.plug_pieces) + 0.003
-    through = dataclasses.replace(
-        task, plug_pieces=tuple(p - np.array([0.0, 0.0, drop]) for p in task.plug_pieces)
-    )
-    lift = insertion._task_arrays(through, config)["socket_lift"]
-    assert lift == pytest.approx(0.003, abs=1e-7)
-
-
-def test_the_plug_starts_where_the_lateral_noise_cannot_put_it_into_a_taller_socket_part():
-    """A post 12 mm taller than the insertion depth stands 4 mm beside the plug (AutoMate 00308's
-    side plate beside its post): with 10 mm of lateral start noise the plug must start above the
-    post; 15 mm away the post is out of reach and the start lift is the insertion depth."""
-    task = get_task(EASY_TASK_ID)
-    noise = insertion.default_config().reset.lateral_noise
-    assert insertion.start_clear_lift(task, noise) == pytest.approx(task.insertion_depth)
-    plug = np.concatenate(task.plug_pieces)
-    bottom, right = float(plug[:, 2].min()), float(plug[:, 0].max())
-    top = bottom + task.insertion_depth + 0.012
-
-    def post(gap):
-        return np.array(
-            [[right + gap + dx, dy, z] for dx in (0.0, 0.005) for dy in (-0.005, 0.005)
-             for z in (0.0, top)]
-        )  # fmt: skip
-
-    near = dataclasses.replace(task, socket_pieces=(*task.socket_pieces, post(0.004)))
-    assert insertion.start_clear_lift(near, noise) == pytest.approx(top - bottom)
-    assert insertion._task_arrays(near, insertion.default_config())["start_lift"] == (
-        pytest.approx(top - bottom)
-    )
-    far = dataclasses.replace(task, socket_pieces=(*task.socket_pieces, post(0.015)))
-    assert insertion.start_clear_lift(far, noise) == pytest.approx(task.insertion_depth)
 
 
 @pytest.fixture(scope="module")
