@@ -47,13 +47,13 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=json_default) + "\n")
 
 
-def atomic_save_npz(path: str | os.PathLike, **arrays: Any) -> None:
+def atomic_save_npz(path: str | os.PathLike, compressed: bool = False, **arrays: Any) -> None:
     import io
 
     import numpy as np
 
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
     atomic_write_bytes(path, buf.getvalue())
 
 

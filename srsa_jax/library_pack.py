@@ -1,10 +1,12 @@
 """Skills packed into one file that travels between machines, and unpacked into a library.
 
-A pack is one .npz: for each chosen entry its actor and critic parameters (float16 by default,
-half the size of the float32 checkpoint), its observation normaliser (float32: its counts
-outgrow float16) and its skill.json. Unpacking writes each skill back as a float32 policy
-checkpoint and adds it to a library with the library's atomic add, so the network fingerprint
-is the one every other entry has; the record keeps the packed entry's uid and the pack's dtype.
+A pack is one compressed .npz: for each chosen entry its actor and critic parameters (float16
+by default, half the size of the float32 checkpoint; int8 a quarter: each weight matrix as
+int8 with one float32 scale per output column, biases float16), its observation normaliser
+(float32: its counts outgrow float16) and its skill.json. Unpacking writes each skill back as a
+float32 policy checkpoint and adds it to a library with the library's atomic add, so the network
+fingerprint is the one every other entry has; the record keeps the packed entry's uid and the
+pack's dtype.
 """
 
 from __future__ import annotations
@@ -23,8 +25,22 @@ from srsa_jax.io import atomic_save_npz, load_npz
 from srsa_jax.library import SkillLibrary
 
 PACK_FORMAT = "srsa_jax.skill-pack/1"
-DTYPES = ("float16", "float32")
+DTYPES = ("int8", "float16", "float32")
 _SEP = "/"
+_SCALE = "#scale"  # suffix of an int8 matrix's per-column scales
+
+
+def _packed(key: str, value: np.ndarray, dtype: str) -> dict[str, np.ndarray]:
+    """One float parameter in the pack's dtype: int8 matrices carry their column scales."""
+    if value.dtype.kind != "f":
+        return {key: value}
+    if dtype != "int8":
+        return {key: value.astype(dtype)}
+    if value.ndim < 2:
+        return {key: value.astype(np.float16)}
+    scale = np.abs(value).max(axis=tuple(range(value.ndim - 1))) / 127.0
+    scale = np.where(scale == 0.0, 1.0, scale).astype(np.float32)
+    return {key: np.round(value / scale).astype(np.int8), key + _SCALE: scale}
 
 
 def _flatten(tree, prefix: str) -> dict[str, np.ndarray]:
@@ -59,13 +75,13 @@ def pack_skills(
         for key, value in _flatten(
             {"actor": tree["actor"], "critic": tree["critic"]}, prefix
         ).items():
-            arrays[key] = value.astype(dtype) if value.dtype.kind == "f" else value
+            arrays.update(_packed(key, value, dtype))
         arrays.update(_flatten({"normalizer": tree["normalizer"]}, prefix))
         records.append({"task_id": task_id, "skill": entry.meta, "policy_meta": bundle.meta})
     header = {"format": PACK_FORMAT, "dtype": dtype, "skills": records}
     arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
     path = Path(path)
-    atomic_save_npz(path, **arrays)
+    atomic_save_npz(path, compressed=True, **arrays)
     size = path.stat().st_size
     return {
         "skills": len(task_ids),
@@ -115,8 +131,10 @@ def _unflatten(data, prefix: str) -> dict:
     """The {actor, critic, normalizer} tree of one packed skill, floats back to float32."""
     tree: dict = {}
     for key, value in data.items():
-        if not key.startswith(prefix):
+        if not key.startswith(prefix) or key.endswith(_SCALE):
             continue
+        if key + _SCALE in data:
+            value = value.astype(np.float32) * data[key + _SCALE]
         parts = [p.strip("[]'\"") for p in key[len(prefix) :].split("]") if p]
         node = tree
         for part in parts[:-1]:

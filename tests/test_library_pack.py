@@ -1,6 +1,6 @@
-"""Skill packs: float16 halves a skill, unpacking gives back the same network (fingerprint,
-normaliser, records) with parameters within float16 rounding, and clashes or bad files are
-one-line errors."""
+"""Skill packs: float16 halves a skill and int8 halves it again, unpacking gives back the same
+network (fingerprint, normaliser, records) with parameters within the dtype's rounding, and
+clashes or bad files are one-line errors."""
 
 import jax
 import numpy as np
@@ -61,6 +61,49 @@ def test_pack_halves_a_skill_and_unpack_gives_the_same_network(library, tmp_path
     with pytest.raises(SrsaError, match="already in"):
         unpack_skills(tmp_path / "half.npz", other)
     assert sorted(unpack_skills(tmp_path / "half.npz", other, overwrite=True)) == IDS
+
+
+def test_int8_pack_keeps_every_weight_within_half_a_step_of_its_column(library, tmp_path):
+    """Each matrix comes back within half its column's quantisation step (absmax / 127 / 2),
+    biases within float16 rounding, the normaliser exactly."""
+    assert pack_skills(library, IDS, tmp_path / "quarter.npz", dtype="int8")["dtype"] == "int8"
+    other = SkillLibrary(tmp_path / "other")
+    assert sorted(unpack_skills(tmp_path / "quarter.npz", other)) == IDS
+    for task_id in IDS:
+        a = checkpoint.load_agent_bundle(library.get(task_id).checkpoint_path)
+        b = checkpoint.load_agent_bundle(other.get(task_id).checkpoint_path)
+        assert other.get(task_id).meta["packed"]["dtype"] == "int8"
+        matrices = 0
+        for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
+            x, y = np.asarray(x), np.asarray(y)
+            assert y.dtype == np.float32 and y.shape == x.shape
+            if x.ndim < 2:
+                np.testing.assert_allclose(y, x, rtol=2e-3, atol=1e-4)
+                continue
+            matrices += 1
+            step = np.abs(x).max(axis=tuple(range(x.ndim - 1))) / 127.0
+            assert np.all(np.abs(y - x) <= 0.5 * step + 1e-7)
+            assert not np.array_equal(y, x)  # quantised, not stored as it was
+        assert matrices >= 4
+        for x, y in zip(jax.tree.leaves(a.normalizer), jax.tree.leaves(b.normalizer), strict=True):
+            np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
+
+
+def test_int8_halves_a_float16_skill_of_the_paper_network(tmp_path):
+    """The paper's network (LSTM 256, MLPs 256-128-64; 448k parameters): int8 about half the
+    float16 pack."""
+    agent = networks.init_agent_params(jax.random.PRNGKey(0), 24, 44, 6)
+    tree = {
+        "actor": agent.actor,
+        "critic": agent.critic,
+        "normalizer": checkpoint.normalizer_to_dict(networks.init_normalizer(24, 44)),
+    }
+    checkpoint.write_policy(tmp_path / "skill", jax.tree.map(np.asarray, tree), {"name": "big"})
+    library = SkillLibrary(tmp_path / "lib")
+    library.add("big", tmp_path / "skill", {"success": {"rate": 1.0}, "task_set": "pm"})
+    half = pack_skills(library, ["big"], tmp_path / "half.npz")["bytes"]
+    quarter = pack_skills(library, ["big"], tmp_path / "quarter.npz", dtype="int8")["bytes"]
+    assert 0.8e6 < half < 0.95e6 and quarter < 0.55 * half
 
 
 def test_pack_and_unpack_from_the_command_line(library, tmp_path, capsys):

@@ -66,18 +66,21 @@ def register(subparsers) -> None:
 
     pack = with_library(
         commands.add_parser(
-            "pack", help="some skills in one file that travels (float16: half size)"
+            "pack",
+            help="some skills in one file that travels (float16: half size; int8: a quarter)",
         )
     )
     pack.add_argument("--tasks", default="all", help="comma-separated task ids, or all")
     pack.add_argument("--out", required=True, type=Path, help="the pack file to write (.npz)")
-    pack.add_argument("--dtype", default="float16", help="float16 (default) or float32")
+    pack.add_argument(
+        "--dtype", default="float16", help="float16 (default), int8 (half of float16) or float32"
+    )
     pack.add_argument(
         "--per-file",
         type=int,
         default=None,
         help="at most this many skills a file: OUT-1.npz, OUT-2.npz, ... (files a transfer "
-        "limit can take; a float16 skill of the paper network is ~0.85 MB)",
+        "limit can take; a skill of the paper network is ~0.85 MB in float16, ~0.44 MB in int8)",
     )
     pack.set_defaults(func=run_pack)
 
