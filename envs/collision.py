@@ -188,7 +188,12 @@ def _hull_contact(
     edge_wins = jnp.where(
         deepest < 0.0, edge_sep > deepest - 1e-6, (edge_sep < 0) & ~jnp.isinf(edge_sep)
     )
-    edge_wins = edge_wins & ~face_separating
+    # The edge pair's line distance is the hulls' separation along its axis only where the two
+    # edges support the hulls along it; where the hull's edge-face normals pass the Gauss-map
+    # test for edges that do not (AutoMate 00308), the line distance reads a gap where the
+    # hulls overlap, and the face contact stands.
+    support_sep = dot(edge_axis, verts2).min() - dot(edge_axis, verts1).max()
+    edge_wins = edge_wins & ~face_separating & (jnp.abs(support_sep - edge_sep) < 1e-5)
     p1, p2 = _mjx_math.closest_segment_to_segment_points(
         edge_pts[0, 0], edge_pts[0, 1], edge_pts[1, 0], edge_pts[1, 1]
     )

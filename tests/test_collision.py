@@ -248,3 +248,50 @@ def test_no_contact_point_is_deeper_than_the_hulls_overlap_along_its_normal():
     # (XLA's optimisation level, a GPU) settles the other way: another reference face.
     differ = (np.abs(ours - theirs) > 1e-6).any(1) & within
     assert differ.sum() <= 0.005 * within.sum(), np.flatnonzero(differ)
+
+
+def _box_hull(size):
+    """A cube of side `size` with a corner at the origin: vertices [8, 3], faces [6, 4, 3]
+    (counter-clockwise about their outward normals), normals [6, 3]."""
+    import itertools
+
+    corners = np.array(list(itertools.product((0.0, 1.0), repeat=3))) * size
+    normals = np.concatenate([np.eye(3), -np.eye(3)])
+    faces = []
+    for n in normals:
+        face = corners[np.isclose(corners @ n, (corners @ n).max())]
+        u = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.5 else [0, 1.0, 0])
+        rel = face - face.mean(0)
+        faces.append(face[np.argsort(np.arctan2(rel @ np.cross(n, u), rel @ u))])
+    return corners, np.array(faces), normals
+
+
+def test_an_edge_pair_that_does_not_support_the_hulls_reads_no_gap():
+    """A 1 cm cube tilted 0.1 rad about x sinks 2 mm into another; its vertical edge and the
+    lower cube's, 3 mm apart along x, come with edge-face normals that pass the Gauss-map test
+    (as the inexact normals of MJX's merged coplanar faces can, AutoMate 00308). Their line
+    distance, +3 mm along -x, is no separation of the hulls (which overlap along every axis):
+    the contact is the face contact, 2 mm deep along z."""
+    s, tilt = 0.01, 0.1
+    rot = np.array([[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]])
+    shift = np.array([0.003, 0.002, s - 0.002])
+    verts2, faces2, normals2 = _box_hull(s)
+    verts1, faces1, normals1 = verts2 @ rot.T + shift, faces2 @ rot.T + shift, normals2 @ rot.T
+    centroid1 = shift + rot @ np.full(3, s / 2)
+    edges1 = np.array([[shift, shift + rot @ [0, 0, s]]])
+    edges2 = np.array([[[0, 0, 0], [0, 0, s]]], float)
+    edge_normals1 = np.array([[[0.189, -0.198, 0.962], [0.16, -0.818, 0.552]]])
+    edge_normals2 = np.array([[[0.742, 0.539, -0.4], [-0.897, -0.442, 0.029]]])
+    args = [
+        jnp.asarray(x, jnp.float32)
+        for x in (faces1, faces2, verts1, verts2, normals1, normals2, centroid1, edges1, edges2)
+    ]
+    unit = [jnp.asarray(n / np.linalg.norm(n, axis=-1, keepdims=True), jnp.float32)
+            for n in (edge_normals1, edge_normals2)]  # fmt: skip
+    line_sep, axis, _ = collision._best_edge_axis(*args[6:], *unit)
+    assert abs(float(line_sep) - 0.003) < 1e-6  # the pair passes the test, reading a 3 mm gap
+    np.testing.assert_allclose(np.asarray(axis), [-1.0, 0.0, 0.0], atol=1e-6)
+
+    dist, _, normal = collision._hull_contact(*args, *unit)
+    np.testing.assert_allclose(float(np.min(dist)), -0.002, atol=1e-6)
+    np.testing.assert_allclose(np.abs(np.asarray(normal)), [0.0, 0.0, 1.0], atol=1e-6)
