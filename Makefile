@@ -44,7 +44,7 @@ TEST_WORKERS ?= 2
 EXTRAS ?= dev
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
-	features experiments study bench-env bench-train bench-learner bench-iteration bench-population bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
+	features experiments study study-start study-wait study-export study-import bench-env bench-train bench-learner bench-iteration bench-population bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
 	pair-count diagnose automate-scratch
 
 install:  ## create .venv and install the package with its test tools (CPU jax) [EXTRAS=dev,cluster for Ray]
@@ -120,10 +120,23 @@ study-wait:  ## waits up to WAIT seconds (default 540) for the background study 
 		if kill -0 $$(cat $$f) 2>/dev/null; then echo "$${f%.pid} still runs (pid $$(cat $$f))"; \
 		else echo "$${f%.pid} has ended"; fi; done; ls $(WORK)/stages 2>/dev/null
 
-study-export:  ## the study's small hand-off as one file, EXPORT= (default WORK/handoff.tar.xz): stage markers, the matrix, task records, fits, encoders, results; not the library, paths or checkpoints
-	tar -cJf $(or $(EXPORT),$(WORK)/handoff.tar.xz) --ignore-failed-read -C $(WORK) \
+study-export:  ## the study's small hand-off, EXPORT= (default WORK/handoff.tar.xz): stage markers, the matrix, task records, fits, encoders, results; not the library, paths or checkpoints. Over 15 MiB it is split into EXPORT.part0, .part1, ... (a GPU call returns files of at most 16 MiB)
+	@out=$(or $(EXPORT),$(WORK)/handoff.tar.xz); rm -f $$out $$out.part*; \
+	res=$$(ls -d $(or $(STUDY_OUT),results/$(STUDY_PRESET)) 2>/dev/null); \
+	tar -cJf $$out --ignore-failed-read -C $(WORK) \
 		$$(cd $(WORK) && ls -d stages transfer/transfer_matrix.* records fits features 2>/dev/null) \
-		-C $(CURDIR) $$(ls -d $(or $(STUDY_OUT),results/$(STUDY_PRESET)) 2>/dev/null)
+		$${res:+-C $(CURDIR) $$res} || exit 1; \
+	if [ $$(stat -c %s $$out) -gt 15728640 ]; then split -b 15M -d -a 1 $$out $$out.part && rm $$out; fi; \
+	ls -l $$out* | awk '{print "wrote " $$NF " (" $$5 " bytes)"}'
+
+study-import:  ## unpacks a hand-off of study-export, IMPORT= (the file, or the first of its .part files' name without .partN), into WORK (the results folder into the repository)
+	@in=$(IMPORT); [ -n "$$in" ] || { echo "study-import: name the hand-off with IMPORT=FILE" >&2; exit 2; }; \
+	if [ -f "$$in" ]; then src="$$in"; elif ls "$$in".part0 >/dev/null 2>&1; then src=-; \
+	else echo "study-import: $$in (or $$in.part0) is missing: write it with make study-export" >&2; exit 2; fi; \
+	mkdir -p $(WORK) && tmp=$$(mktemp -d) && \
+	{ if [ "$$src" = - ]; then cat "$$in".part*; else cat "$$in"; fi; } | tar -xJf - -C $$tmp || exit 1; \
+	for d in $$tmp/*; do case $$(basename $$d) in runs|results) cp -r $$d $(CURDIR)/;; *) cp -r $$d $(WORK)/;; esac; done; \
+	rm -rf $$tmp; echo "imported $$in into $(WORK)"
 
 bench-env:
 	$(BIN)/python -m srsa_jax.tools.env_bench

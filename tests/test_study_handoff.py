@@ -1,0 +1,44 @@
+"""make study-export / study-import: a hand-off over 15 MiB leaves in parts that a GPU call can
+return (files of at most 16 MiB) and comes back whole; a missing hand-off is a one-line error."""
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
+
+
+def _make(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        ["make", "-s", "-C", str(ROOT), *args], capture_output=True, text=True, timeout=300
+    )
+
+
+def test_a_large_hand_off_travels_in_parts_and_comes_back_whole(tmp_path):
+    work = tmp_path / "work"
+    (work / "records").mkdir(parents=True)
+    (work / "stages").mkdir()
+    noise = np.random.default_rng(0).integers(0, 256, 17 * 2**20, dtype=np.uint8)
+    (work / "records" / "big.npz").write_bytes(noise.tobytes())  # xz cannot shrink it
+    (work / "stages" / "features.json").write_text('{"stage": "features"}')
+    out = tmp_path / "out" / "handoff.tar.xz"
+    out.parent.mkdir()
+    done = _make("study-export", f"WORK={work}", f"STUDY_OUT={tmp_path / 'none'}", f"EXPORT={out}")
+    assert done.returncode == 0, done.stderr
+    parts = sorted(out.parent.iterdir())
+    assert [p.name for p in parts] == ["handoff.tar.xz.part0", "handoff.tar.xz.part1"]
+    assert all(p.stat().st_size <= 16 * 2**20 for p in parts)
+
+    back = tmp_path / "back"
+    done = _make("study-import", f"WORK={back}", f"IMPORT={out}")
+    assert done.returncode == 0, done.stderr
+    assert (back / "records" / "big.npz").read_bytes() == noise.tobytes()
+    assert (back / "stages" / "features.json").read_text() == '{"stage": "features"}'
+
+    done = _make("study-import", f"WORK={back}", f"IMPORT={tmp_path / 'nope.tar.xz'}")
+    assert done.returncode != 0
+    assert "nope.tar.xz" in done.stderr and "study-export" in done.stderr
