@@ -131,10 +131,9 @@ study-export:  ## the study's small hand-off, EXPORT= (default WORK/handoff.tar.
 
 study-import:  ## unpacks a hand-off of study-export, IMPORT= (the file, or the first of its .part files' name without .partN), into WORK (the results folder into the repository)
 	@in=$(IMPORT); [ -n "$$in" ] || { echo "study-import: name the hand-off with IMPORT=FILE" >&2; exit 2; }; \
-	if [ -f "$$in" ]; then src="$$in"; elif ls "$$in".part0 >/dev/null 2>&1; then src=-; \
+	if [ -f "$$in" ]; then files="$$in"; elif [ -f "$$in.part0" ]; then files="$$in.part*"; \
 	else echo "study-import: $$in (or $$in.part0) is missing: write it with make study-export" >&2; exit 2; fi; \
-	mkdir -p $(WORK) && tmp=$$(mktemp -d) && \
-	{ if [ "$$src" = - ]; then cat "$$in".part*; else cat "$$in"; fi; } | tar -xJf - -C $$tmp || exit 1; \
+	mkdir -p $(WORK) && tmp=$$(mktemp -d) && cat $$files | tar -xJf - -C $$tmp || exit 1; \
 	for d in $$tmp/*; do case $$(basename $$d) in runs|results) cp -r $$d $(CURDIR)/;; *) cp -r $$d $(WORK)/;; esac; done; \
 	rm -rf $$tmp; echo "imported $$in into $(WORK)"
 

@@ -163,7 +163,11 @@ def _hull_contact(
     # exactly, and a matmul, summing in another order, could break such a tie the other way
     # (another reference face, other contact points).
     dot = jax.vmap(functools.partial(jnp.dot, precision=jax.lax.Precision.HIGH), (None, 0))
-    face_sep = jax.vmap(lambda axis: dot(axis, verts1).max() - dot(axis, verts2).min())(axes)
+
+    def overlap(axis):  # how far the hulls' supports along `axis` overlap
+        return dot(axis, verts1).max() - dot(axis, verts2).min()
+
+    face_sep = jax.vmap(overlap)(axes)
     face_separating = jnp.any(face_sep < 0)
     best = jnp.argmin(jnp.where(face_sep < 0, 1e6, face_sep))
     best_axis = axes[best]
@@ -192,8 +196,7 @@ def _hull_contact(
     # edges support the hulls along it; where the hull's edge-face normals pass the Gauss-map
     # test for edges that do not (AutoMate 00308), the line distance reads a gap where the
     # hulls overlap, and the face contact stands.
-    support_sep = dot(edge_axis, verts2).min() - dot(edge_axis, verts1).max()
-    edge_wins = edge_wins & ~face_separating & (jnp.abs(support_sep - edge_sep) < 1e-5)
+    edge_wins = edge_wins & ~face_separating & (jnp.abs(overlap(edge_axis) + edge_sep) < 1e-5)
     p1, p2 = _mjx_math.closest_segment_to_segment_points(
         edge_pts[0, 0], edge_pts[0, 1], edge_pts[1, 0], edge_pts[1, 1]
     )
