@@ -118,14 +118,15 @@ study-wait:  ## waits up to WAIT seconds (default 540) for the background study 
 		do [ $$(date +%s) -lt $$end ] || break; sleep 5; done; \
 	for f in $(WORK)/study*.pid; do tail -n 20 $${f%.pid}.log; \
 		if kill -0 $$(cat $$f) 2>/dev/null; then echo "$${f%.pid} still runs (pid $$(cat $$f))"; \
-		else echo "$${f%.pid} has ended"; fi; done; ls $(WORK)/stages 2>/dev/null
+		else echo "$${f%.pid} has ended"; fi; done; ls $(WORK)/stages 2>/dev/null || true
 
-study-export:  ## the study's small hand-off, EXPORT= (default WORK/handoff.tar.xz): stage markers, the matrix, task records, fits, encoders, results; not the library, paths or checkpoints. Over 15 MiB it is split into EXPORT.part0, .part1, ... (a GPU call returns files of at most 16 MiB)
+study-export:  ## the study's small hand-off, EXPORT= (default WORK/handoff.tar.xz): stage markers, the matrix, task records, fits, encoders, results (STUDY_OUT or results/PRESET, as results/PRESET); not the library, paths or checkpoints. Over 15 MiB it is split into EXPORT.part0, .part1, ... (a GPU call returns files of at most 16 MiB)
 	@out=$(or $(EXPORT),$(WORK)/handoff.tar.xz); rm -f $$out $$out.part*; \
-	res=$$(ls -d $(or $(STUDY_OUT),results/$(STUDY_PRESET)) 2>/dev/null); \
-	tar -cJf $$out --ignore-failed-read -C $(WORK) \
+	res=$$(realpath -e $(or $(STUDY_OUT),results/$(STUDY_PRESET)) 2>/dev/null); \
+	link=$$(mktemp -d); mkdir $$link/results; [ -z "$$res" ] || ln -s $$res $$link/results/$(STUDY_PRESET); \
+	tar -chJf $$out --ignore-failed-read -C $(WORK) \
 		$$(cd $(WORK) && ls -d stages transfer/transfer_matrix.* records fits features 2>/dev/null) \
-		$${res:+-C $(CURDIR) $$res} || exit 1; \
+		$${res:+-C $$link results/$(STUDY_PRESET)} || { rm -rf $$link; exit 1; }; rm -rf $$link; \
 	if [ $$(stat -c %s $$out) -gt 15728640 ]; then split -b 15M -d -a 1 $$out $$out.part && rm $$out; fi; \
 	ls -l $$out* | awk '{print "wrote " $$NF " (" $$5 " bytes)"}'
 

@@ -18,8 +18,9 @@ resumes from what the stages before it wrote under one work folder, and skips wh
 A finished stage writes <work>/stages/<stage>.json; exit status 3 says the budget ran out first
 (its progress is saved: rerun the same command). `--stage library,matrix` (or `all`) runs
 several in order within one budget (`--minutes 0`: none), stopping at the first unfinished.
-`--after STAGE` lets a second process share the machine: its stages that come after STAGE wait
-for STAGE's marker (features beside library,matrix, then fits and what follows).
+`--after STAGE` lets a second process share the machine: its stages that read what STAGE writes
+(NEEDS, directly or through another stage) wait for STAGE's marker; the others start at once
+(features beside library,matrix, then fits and what follows once the matrix is written).
 """
 
 import argparse
@@ -51,6 +52,17 @@ STAGES = (
     "continual",
     "library_size",
 )
+# What each stage reads from the stages before it.
+NEEDS = {
+    "library": (),
+    "matrix": ("library",),
+    "features": (),
+    "fits": ("matrix", "features"),
+    "retrieval": ("matrix", "features", "fits"),
+    "adaptation": ("matrix", "features", "fits"),
+    "continual": ("features",),
+    "library_size": ("matrix", "features"),
+}
 UNFINISHED = 3
 # Seconds a budgeted stage keeps for what follows its last unit of work (eval, export, writes).
 MARGIN_S = 150
@@ -265,7 +277,7 @@ def main(argv=None) -> int:
         "--after",
         choices=STAGES,
         default=None,
-        help="this stage runs in another process: stages after it wait for its marker",
+        help="this stage runs in another process: the stages that need it wait for its marker",
     )
     parser.add_argument(
         "--set",
@@ -284,7 +296,7 @@ def main(argv=None) -> int:
     stages = parse_stages(args.stage)
     deadline = time.time() + args.minutes * 60 if args.minutes else None
     for stage in stages:
-        if args.after and STAGES.index(stage) > STAGES.index(args.after):
+        if args.after and needs(stage, args.after):
             if not wait_for_stage(args.work, args.after, deadline):
                 print(
                     f"{stage}: the budget ran out waiting for {args.after}; rerun the same command"
@@ -315,6 +327,11 @@ def wait_for_stage(work: Path, stage: str, deadline: float | None, print_fn=prin
                 return False
             time.sleep(poll_s)
     return True
+
+
+def needs(stage: str, other: str) -> bool:
+    """Whether `stage` reads what `other` writes, directly or through a stage between them."""
+    return any(dep == other or needs(dep, other) for dep in NEEDS[stage])
 
 
 def stage_marker(work: Path, stage: str) -> Path:

@@ -355,6 +355,18 @@ def test_a_stage_after_another_process_s_stage_waits_for_its_marker(tmp_path):
     writer.join()
 
 
+def test_a_second_lane_waits_only_for_the_stages_it_reads():
+    from experiments import study
+
+    # features beside library,matrix start at once; fits and what follows wait for the matrix
+    assert not study.needs("features", "matrix") and not study.needs("features", "library")
+    assert study.needs("fits", "matrix") and study.needs("library_size", "matrix")
+    assert study.needs("retrieval", "library")  # through the matrix
+    assert not study.needs("continual", "matrix")
+    for stage, deps in study.NEEDS.items():
+        assert all(study.STAGES.index(d) < study.STAGES.index(stage) for d in deps), stage
+
+
 def test_a_report_names_the_experiments_command_this_process_runs(tmp_path, monkeypatch):
     study_py = str(Path(reports.__file__).with_name("study.py"))
     argv = [study_py, "--preset", "test", "--stage", "retrieval", "--work", "my work"]

@@ -42,3 +42,23 @@ def test_a_large_hand_off_travels_in_parts_and_comes_back_whole(tmp_path):
     done = _make("study-import", f"WORK={back}", f"IMPORT={tmp_path / 'nope.tar.xz'}")
     assert done.returncode != 0
     assert "nope.tar.xz" in done.stderr and "study-export" in done.stderr
+
+
+def test_a_hand_off_carries_the_results_folder_as_results_preset(tmp_path):
+    import tarfile
+
+    work, results = tmp_path / "work", tmp_path / "work" / "results"
+    (work / "stages").mkdir(parents=True)
+    (work / "stages" / "retrieval.json").write_text("{}")
+    results.mkdir()
+    (results / "retrieval.md").write_text("# Retrieval\n")
+    out = tmp_path / "handoff.tar.xz"
+    done = _make(
+        "study-export", "PRESET=test", f"WORK={work}", f"STUDY_OUT={results}", f"EXPORT={out}"
+    )
+    assert done.returncode == 0, done.stderr
+    with tarfile.open(out) as tar:
+        names = tar.getnames()
+        assert tar.extractfile("results/test/retrieval.md").read() == b"# Retrieval\n"
+    assert "stages/retrieval.json" in names
+    assert not any(str(tmp_path).lstrip("/") in name for name in names)
