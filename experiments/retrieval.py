@@ -117,6 +117,12 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         "diagonal). random: the expected success of a uniformly drawn prior skill. "
         f"Transfer matrix: {cfg.transfer_episodes} episodes a pair. ![plot](retrieval.png)"
     )
+    measured = matrix_provenance(out)
+    if measured:
+        notes += (
+            f" The matrix was measured on {measured['card']} at commit {measured['commit']}, "
+            f"{measured['date']}."
+        )
     return reports.write_report(
         out,
         "retrieval",
@@ -126,8 +132,21 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         {
             "scores": {m: {str(k): v for k, v in s.items()} for m, s in scores.items()},
             "picks": picks,
+            "matrix": measured,
         },
     )
+
+
+def matrix_provenance(out: Path) -> dict | None:
+    """Card, commit and date of the transfer matrix recorded beside the report, if any (the
+    matrix is measured on a GPU; retrieval from it may run anywhere)."""
+    from srsa_jax.io import read_json
+
+    path = Path(out) / "transfer_matrix.json"
+    if not path.is_file():
+        return None
+    record = read_json(path, "transfer matrix record", "run the study's matrix stage again")
+    return {key: record.get(key) for key in ("card", "commit", "date")}
 
 
 def main(argv=None) -> int:

@@ -449,3 +449,16 @@ def test_record_cache_encodes_again_when_the_encoders_config_changes(tmp_path):
     describe(changed, "second")  # what the space's training would write
     stale.records(["a"])
     assert encoded == ["a", "b", "a"]
+
+
+def test_retrieval_names_the_card_that_measured_its_matrix(tmp_path):
+    from experiments import retrieval
+
+    assert retrieval.matrix_provenance(tmp_path) is None
+    record = {"card": "NVIDIA H100 80GB HBM3", "commit": "abc", "date": "2026-12-24", "sources": 3}
+    (tmp_path / "transfer_matrix.json").write_text(json.dumps(record))
+    assert retrieval.matrix_provenance(tmp_path) == {
+        "card": "NVIDIA H100 80GB HBM3",
+        "commit": "abc",
+        "date": "2026-12-24",
+    }
