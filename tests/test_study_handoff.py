@@ -44,21 +44,29 @@ def test_a_large_hand_off_travels_in_parts_and_comes_back_whole(tmp_path):
     assert "nope.tar.xz" in done.stderr and "study-export" in done.stderr
 
 
-def test_a_hand_off_carries_the_results_folder_as_results_preset(tmp_path):
+def test_a_hand_off_carries_the_parts_asked_for_and_the_results_as_results_preset(tmp_path):
     import tarfile
 
     work, results = tmp_path / "work", tmp_path / "work" / "results"
     (work / "stages").mkdir(parents=True)
     (work / "stages" / "retrieval.json").write_text("{}")
+    (work / "records").mkdir()
+    (work / "records" / "a.npz").write_bytes(b"record")
     results.mkdir()
     (results / "retrieval.md").write_text("# Retrieval\n")
     out = tmp_path / "handoff.tar.xz"
     done = _make(
-        "study-export", "PRESET=test", f"WORK={work}", f"STUDY_OUT={results}", f"EXPORT={out}"
+        "study-export",
+        "PRESET=test",
+        f"WORK={work}",
+        f"STUDY_OUT={results}",
+        f"EXPORT={out}",
+        "PARTS=stages",
     )
     assert done.returncode == 0, done.stderr
     with tarfile.open(out) as tar:
         names = tar.getnames()
         assert tar.extractfile("results/test/retrieval.md").read() == b"# Retrieval\n"
     assert "stages/retrieval.json" in names
+    assert not any(name.startswith("records") for name in names)  # PARTS=stages only
     assert not any(str(tmp_path).lstrip("/") in name for name in names)
