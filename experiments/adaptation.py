@@ -33,17 +33,25 @@ def collect(art, variants, rewards, print_fn=print) -> dict:
     return runs
 
 
-def grid_runs(art, rewards=("dense", "sparse"), seeds=None, print_fn=print) -> dict:
+def grid_runs(
+    art, rewards=("dense", "sparse"), seeds=None, print_fn=print, done=None, on_reward=None
+) -> dict:
     """runs[reward][variant] from srsa_jax.adapt_grid: the test tasks of split 1 x seeds x
     GRID_METHODS as one population a reward, resumable under <cache>/grid/<reward>; F of split 1
     seed 0 retrieves for every seed, and the retrieved skills the library lacks are trained
-    first (common.ensure_specialists). Unfinished at the time budget: common.Unfinished."""
+    first (common.ensure_specialists). `done` ({reward: runs by variant}) are taken as they are;
+    `on_reward(reward, by_variant)` is called as each grid finishes. Unfinished at the time
+    budget: common.Unfinished."""
     from srsa_jax.adapt_grid import adapt_grid, grid_cells
 
     world = art.world
     split = art.split(0)
     targets = list(split.test)
     seeds = list(range(world.preset.seeds)) if seeds is None else list(seeds)
+    runs = {reward: by_variant for reward, by_variant in (done or {}).items() if reward in rewards}
+    rewards = [reward for reward in rewards if reward not in runs]
+    if not rewards:
+        return runs
     fit = world.fit(art.matrix, split.train, 0)
     retriever = adaptation.space_retriever("srsa", world.features(), fit)
     retrieved = [
@@ -52,7 +60,6 @@ def grid_runs(art, rewards=("dense", "sparse"), seeds=None, print_fn=print) -> d
     ]
     common.ensure_specialists(world, art.library, retrieved, print_fn)
     lcfg = adaptation.learner_config(world.adapt_config())
-    runs = {}
     for reward in rewards:
         left = common.seconds_left()
         results = adapt_grid(
@@ -73,7 +80,30 @@ def grid_runs(art, rewards=("dense", "sparse"), seeds=None, print_fn=print) -> d
             if r.source_id is not None:
                 r.zero_shot_success = art.matrix.entry(r.source_id, r.target_id)
             runs.setdefault(reward, {}).setdefault(r.variant, []).append(r)
+        if on_reward is not None:
+            on_reward(reward, runs[reward])
     return runs
+
+
+def finished_report(out: Path, reward: str, preset: str, test_tasks, seeds: int, epochs) -> dict:
+    """{reward: runs by variant} from a report an earlier process wrote at `out` for the same
+    preset, test tasks, seeds and epochs (a grid that finished on another machine); else {}."""
+    path = Path(out) / f"adaptation-{reward}.json"
+    if not path.is_file():
+        return {}
+    from srsa_jax.io import read_json
+
+    data = read_json(path, "adaptation report", "delete it to train the grid again")
+    grid = data.get("grid", {})
+    same = {"preset": preset, "test_tasks": list(test_tasks), "seeds": seeds, "epochs": epochs}
+    if any(grid.get(key) != value for key, value in same.items()):
+        return {}
+    by_variant = data["runs"][reward]
+    return {
+        reward: {
+            v: [adaptation.AdaptResult.from_json(r) for r in rs] for v, rs in by_variant.items()
+        }
+    }
 
 
 def success_table(runs_by_variant: dict, test_tasks, epochs, metric) -> str:
@@ -119,49 +149,70 @@ def panels(runs: dict) -> dict:
 
 def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
     art = common.artefacts(preset, cache, print_fn, split=split)
+    cfg = art.world.preset
+    test_tasks = list(art.split(0).test)
     grid = preset == "procedural"
+
+    def write(reward, by_variant):
+        return write_reward_report(art, reward, by_variant, out, grid)
+
     if grid:
-        runs = grid_runs(art, print_fn=print_fn)
+        done = {}
+        for reward in ("dense", "sparse"):
+            done.update(finished_report(out, reward, preset, test_tasks, cfg.seeds, cfg.epochs))
+        runs = grid_runs(art, print_fn=print_fn, done=done, on_reward=write)
     else:
         runs = collect(art, VARIANTS, ("dense", "sparse"), print_fn)
+        for reward in ("dense", "sparse"):
+            write(reward, runs[reward])
+    return Path(out) / "adaptation-dense.md"
+
+
+def write_reward_report(art, reward: str, by_variant: dict, out: Path, grid: bool) -> Path:
+    """results/adaptation-<reward>.{md,json,png}: the success table at the preset's report
+    epochs, the curves, and (grid) what a later process needs to take the grid as finished."""
+    preset = art.world.preset.preset
+    cfg = art.world.preset
     test_tasks = list(art.split(0).test)
     notes = (
         f"Success rate (%) at fixed epochs: mean (standard deviation over "
-        f"{art.world.preset.seeds} seeds); test tasks of split 1; library = its "
+        f"{cfg.seeds} seeds); test tasks of split 1; library = its "
         f"{len(art.split(0).train)} prior tasks"
         + (
             f"; every variant of a reward trained as one population for "
-            f"{art.world.preset.epochs} paper epochs (256 envs x 32 steps a member), SRSA "
+            f"{cfg.epochs} paper epochs (256 envs x 32 steps a member), SRSA "
             "retrieving with F of split 1, seed 0"
             if grid
             else ""
         )
         + ". Paper (1000 epochs, 5 seeds, average over 10 AutoMate test tasks): "
     )
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for reward in ("dense", "sparse"):
-        name = f"adaptation-{reward}"
-        metric = reports.curve_metric([r for rs in runs[reward].values() for r in rs])
-        sections = [
-            notes + f"{PAPER_TEXT[reward]}. ![curves]({name}.png)",
-            f"## {reward} reward (success = {metric})",
-            success_table(runs[reward], test_tasks, art.world.preset.report_epochs, metric),
-        ]
-        data = {v: [r.to_json() for r in rs] for v, rs in runs[reward].items()}
-        reports.plot(reports.curves_figure, panels({reward: runs[reward]}), out / f"{name}.png")
-        paths.append(
-            reports.write_report(
-                out,
-                name,
-                f"Skill adaptation, {reward} reward: SRSA vs AutoMate",
-                preset,
-                sections,
-                {"reward": reward, "runs": {reward: data}},
-                command=f"python -m experiments.adaptation --preset {preset}",
-            )
-        )
-    return paths[0]
+    name = f"adaptation-{reward}"
+    metric = reports.curve_metric([r for rs in by_variant.values() for r in rs])
+    sections = [
+        notes + f"{PAPER_TEXT[reward]}. ![curves]({name}.png)",
+        f"## {reward} reward (success = {metric})",
+        success_table(by_variant, test_tasks, cfg.report_epochs, metric),
+    ]
+    data = {v: [r.to_json() for r in rs] for v, rs in by_variant.items()}
+    reports.plot(reports.curves_figure, panels({reward: by_variant}), out / f"{name}.png")
+    identity = {
+        "preset": preset,
+        "test_tasks": test_tasks,
+        "seeds": cfg.seeds,
+        "epochs": cfg.epochs,
+    }
+    return reports.write_report(
+        out,
+        name,
+        f"Skill adaptation, {reward} reward: SRSA vs AutoMate",
+        preset,
+        sections,
+        {"reward": reward, "runs": {reward: data}, **({"grid": identity} if grid else {})},
+        command=f"python -m experiments.adaptation --preset {preset}",
+    )
 
 
 def main(argv=None) -> int:

@@ -208,10 +208,28 @@ def test_srsa_adaptation_beats_scratch_at_equal_epochs(shared, tmp_path):
     art = common.Artefacts(full.world, library, full.matrix)
     fixed = art.world.preset.test_tasks
     art.world.preset.test_tasks = ("pm-rot000",)
+    out, cfg = tmp_path / "results", art.world.preset
     try:
-        runs = adaptation.grid_runs(art, rewards=("sparse",), seeds=(0,), print_fn=reports.quiet)
+        runs = adaptation.grid_runs(
+            art,
+            rewards=("sparse",),
+            seeds=(0,),
+            print_fn=reports.quiet,
+            on_reward=lambda reward, runs: adaptation.write_reward_report(
+                art, reward, runs, out, grid=True
+            ),
+        )
+        # a later process takes the finished grid from its report, training nothing
+        done = adaptation.finished_report(
+            out, "sparse", cfg.preset, ("pm-rot000",), cfg.seeds, cfg.epochs
+        )
+        assert adaptation.grid_runs(art, rewards=("sparse",), done=done) == done
+        assert not adaptation.finished_report(out, "sparse", cfg.preset, ("pm-rot000",), 9, 1)
     finally:
         art.world.preset.test_tasks = fixed
+    assert [r.to_json() for r in done["sparse"]["SRSA"]] == [
+        r.to_json() for r in runs["sparse"]["SRSA"]
+    ]
     assert library.task_ids() == ["pm-rot020", "pm-rot070", "pm-rot160"]
     by_variant = runs["sparse"]
     assert set(by_variant) == {"SRSA", "SRSA-noSIL", "SRSA-noRetr", "AutoMate"}
