@@ -6,6 +6,7 @@ srsa_jax.retrieval, a random library skill (its expected success) and the best c
     python -m experiments.retrieval --preset smoke|full [--out results/]
 """
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +33,11 @@ def fit_all(art, print_fn=print) -> int:
         for seed in range(art.world.preset.split_seeds):
             for with_success in (False, True):
                 common.check_time(f"fits ({count} trained or found, each saved)")
-                print_fn(f"F: split {split_index + 1}, seed {seed}, source success {with_success}")
+                what = f"F: split {split_index + 1}, seed {seed}, source success {with_success}"
+                print_fn(what)
+                started = time.time()
                 art.world.fit(art.matrix, split.train, seed, source_success=with_success)
+                print_fn(f"{what}: ready in {time.time() - started:.0f} s")
                 count += 1
     return count
 
