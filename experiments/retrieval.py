@@ -111,9 +111,10 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         ylim=(0, 1),
     )
     notes = (
-        f"Mean (standard deviation over {cfg.split_seeds} predictor seeds) of the measured "
-        f"zero-shot success (%) of the retrieved skill, averaged over each split's test "
-        f"tasks; {len(art.world.task_ids)} tasks in random splits of {len(art.split(0).train)} "
+        f"Mean (standard deviation over {reports.count(cfg.split_seeds, 'predictor seed')}) "
+        f"of the measured zero-shot success (%) of the retrieved skill, averaged over each "
+        f"split's test tasks; {len(art.world.task_ids)} tasks in "
+        f"{reports.count(cfg.splits, 'random split')} of {len(art.split(0).train)} "
         f"prior and {len(art.split(0).test)} test tasks. Feature encoders are trained once per "
         "preset, "
         "so methods other than srsa (whose F is retrained per seed) show no spread over seeds. "
