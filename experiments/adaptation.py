@@ -85,18 +85,27 @@ def grid_runs(
     return runs
 
 
-def finished_report(out: Path, reward: str, preset: str, test_tasks, seeds: int, epochs) -> dict:
-    """{reward: runs by variant} from a report an earlier process wrote at `out` for the same
-    preset, test tasks, seeds and epochs (a grid that finished on another machine); else {}."""
+def grid_identity(art) -> dict:
+    """What makes two adaptation grids the same: preset, split 1's test tasks, seeds, epochs."""
+    cfg = art.world.preset
+    return {
+        "preset": cfg.preset,
+        "test_tasks": list(art.split(0).test),
+        "seeds": cfg.seeds,
+        "epochs": cfg.epochs,
+    }
+
+
+def finished_report(out: Path, reward: str, identity: dict) -> dict:
+    """{reward: runs by variant} from a report an earlier process wrote at `out` for a grid of
+    the same `identity` (grid_identity; a grid that finished on another machine); else {}."""
     path = Path(out) / f"adaptation-{reward}.json"
     if not path.is_file():
         return {}
     from srsa_jax.io import read_json
 
     data = read_json(path, "adaptation report", "delete it to train the grid again")
-    grid = data.get("grid", {})
-    same = {"preset": preset, "test_tasks": list(test_tasks), "seeds": seeds, "epochs": epochs}
-    if any(grid.get(key) != value for key, value in same.items()):
+    if data.get("grid") != identity:
         return {}
     by_variant = data["runs"][reward]
     return {
@@ -149,8 +158,6 @@ def panels(runs: dict) -> dict:
 
 def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
     art = common.artefacts(preset, cache, print_fn, split=split)
-    cfg = art.world.preset
-    test_tasks = list(art.split(0).test)
     grid = preset == "procedural"
 
     def write(reward, by_variant):
@@ -159,7 +166,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
     if grid:
         done = {}
         for reward in ("dense", "sparse"):
-            done.update(finished_report(out, reward, preset, test_tasks, cfg.seeds, cfg.epochs))
+            done.update(finished_report(out, reward, grid_identity(art)))
         runs = grid_runs(art, print_fn=print_fn, done=done, on_reward=write)
     else:
         runs = collect(art, VARIANTS, ("dense", "sparse"), print_fn)
@@ -171,8 +178,8 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
 def write_reward_report(art, reward: str, by_variant: dict, out: Path, grid: bool) -> Path:
     """results/adaptation-<reward>.{md,json,png}: the success table at the preset's report
     epochs, the curves, and (grid) what a later process needs to take the grid as finished."""
-    preset = art.world.preset.preset
     cfg = art.world.preset
+    preset = cfg.preset
     test_tasks = list(art.split(0).test)
     notes = (
         f"Success rate (%) at fixed epochs: mean (standard deviation over "
@@ -198,19 +205,17 @@ def write_reward_report(art, reward: str, by_variant: dict, out: Path, grid: boo
     ]
     data = {v: [r.to_json() for r in rs] for v, rs in by_variant.items()}
     reports.plot(reports.curves_figure, panels({reward: by_variant}), out / f"{name}.png")
-    identity = {
-        "preset": preset,
-        "test_tasks": test_tasks,
-        "seeds": cfg.seeds,
-        "epochs": cfg.epochs,
-    }
     return reports.write_report(
         out,
         name,
         f"Skill adaptation, {reward} reward: SRSA vs AutoMate",
         preset,
         sections,
-        {"reward": reward, "runs": {reward: data}, **({"grid": identity} if grid else {})},
+        {
+            "reward": reward,
+            "runs": {reward: data},
+            **({"grid": grid_identity(art)} if grid else {}),
+        },
         command=f"python -m experiments.adaptation --preset {preset}",
     )
 

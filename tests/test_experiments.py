@@ -220,11 +220,16 @@ def test_srsa_adaptation_beats_scratch_at_equal_epochs(shared, tmp_path):
             ),
         )
         # a later process takes the finished grid from its report, training nothing
-        done = adaptation.finished_report(
-            out, "sparse", cfg.preset, ("pm-rot000",), cfg.seeds, cfg.epochs
-        )
+        identity = adaptation.grid_identity(art)
+        assert identity == {
+            "preset": cfg.preset,
+            "test_tasks": ["pm-rot000"],
+            "seeds": cfg.seeds,
+            "epochs": cfg.epochs,
+        }
+        done = adaptation.finished_report(out, "sparse", identity)
         assert adaptation.grid_runs(art, rewards=("sparse",), done=done) == done
-        assert not adaptation.finished_report(out, "sparse", cfg.preset, ("pm-rot000",), 9, 1)
+        assert not adaptation.finished_report(out, "sparse", {**identity, "seeds": 9, "epochs": 1})
     finally:
         art.world.preset.test_tasks = fixed
     assert [r.to_json() for r in done["sparse"]["SRSA"]] == [
