@@ -117,3 +117,20 @@ def load_npz(
     if missing:
         raise corrupt_file_error(path, what, f"no {', '.join(missing)} array", fix)
     return arrays
+
+
+def restore_tree_on_host(path: str | os.PathLike) -> Any:
+    """An orbax StandardCheckpointer tree as numpy arrays, whatever devices it was saved from
+    (a jax.Array's saved sharding names devices this process may not have: a GPU's checkpoint
+    read on a CPU)."""
+    import jax
+    import numpy as np
+    import orbax.checkpoint as ocp
+
+    path = Path(path).absolute()
+    checkpointer = ocp.StandardCheckpointer()
+    metadata = checkpointer.metadata(path)
+    tree = getattr(metadata, "item_metadata", metadata)
+    tree = getattr(tree, "tree", tree)
+    target = jax.tree.map(lambda leaf: np.zeros(leaf.shape, leaf.dtype), tree)
+    return checkpointer.restore(path, target)

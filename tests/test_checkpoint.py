@@ -293,3 +293,41 @@ def test_truncated_checkpoint_metadata_is_named(uninterrupted, tmp_path):
     truncate(meta)
     with pytest.raises(SrsaError, match=rf"checkpoint metadata {meta} is corrupt or incomplete"):
         checkpoint.load_policy_params(run)
+
+
+SAVE_ON_ANOTHER_DEVICE = """
+import sys
+from pathlib import Path
+import jax, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from srsa_jax.agents import checkpoint
+bundle = checkpoint.load_agent_bundle(sys.argv[1])
+tree = {"actor": bundle.params.actor, "critic": bundle.params.critic,
+        "normalizer": checkpoint.normalizer_to_dict(bundle.normalizer)}
+mesh = Mesh(np.array(jax.devices()[-1:]), ("d",))
+tree = jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+checkpoint.write_policy(Path(sys.argv[2]), tree, bundle.meta)
+"""
+
+
+def test_a_policy_saved_from_devices_this_process_lacks_loads(uninterrupted, tmp_path):
+    """A GPU's checkpoint read on a CPU: the saved arrays' sharding names device 3 of 4."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    env["JAX_PLATFORMS"] = "cpu"
+    folder = tmp_path / "from-device-3"
+    subprocess.run(
+        [sys.executable, "-c", SAVE_ON_ANOTHER_DEVICE, str(uninterrupted), str(folder)],
+        check=True,
+        env=env,
+        timeout=300,
+    )
+    assert jax.device_count() == 1
+    with pytest.raises(ValueError, match="Topology mismatch"):
+        ocp.StandardCheckpointer().restore(folder / "policy")
+    loaded = checkpoint.load_policy_params(folder)
+    expected = checkpoint.load_policy_params(uninterrupted)
+    for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(expected), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

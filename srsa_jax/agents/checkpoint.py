@@ -42,7 +42,7 @@ from brax.training.acme import running_statistics
 from srsa_jax.agents import networks, wrappers
 from srsa_jax.agents.networks import AgentParams, PolicyParams
 from srsa_jax.errors import SrsaError
-from srsa_jax.io import corrupt_file_error, read_json
+from srsa_jax.io import corrupt_file_error, read_json, restore_tree_on_host
 
 POLICY_FORMAT = "srsa_jax.policy/1"
 CORRUPT_FIX = "delete that step folder (an earlier checkpoint, if any, is then used) or retrain"
@@ -438,7 +438,7 @@ def write_policy(folder: str | Path, tree: dict, meta: dict) -> None:
 def load_agent_bundle(path: str | Path) -> AgentBundle:
     """Actor, critic and normaliser of a saved policy (no training script needed)."""
     step_dir = resolve_policy_dir(path)
-    tree = _read(step_dir, lambda: ocp.StandardCheckpointer().restore(step_dir / "policy"))
+    tree = _read(step_dir, lambda: restore_tree_on_host(step_dir / "policy"))
     missing = {"actor", "critic", "normalizer"} - set(tree if isinstance(tree, dict) else ())
     if missing:
         raise corrupt_file_error(

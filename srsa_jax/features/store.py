@@ -27,7 +27,14 @@ from srsa_jax.errors import SrsaError
 from srsa_jax.features.data import Normalizer
 from srsa_jax.features.pipeline import FeatureEncoders
 from srsa_jax.features.record import TaskFeatures
-from srsa_jax.io import atomic_save_npz, atomic_write_json, json_default, load_npz, read_json
+from srsa_jax.io import (
+    atomic_save_npz,
+    atomic_write_json,
+    json_default,
+    load_npz,
+    read_json,
+    restore_tree_on_host,
+)
 
 DESCRIPTION_FILE = "description.json"
 ENCODERS_DIR = "encoders"
@@ -55,11 +62,9 @@ def _save_tree(path: Path, tree: Any) -> None:
 
 
 def _load_tree(path: Path) -> Any:
-    import orbax.checkpoint as ocp
-
     if not path.is_dir():
         raise SrsaError(f"no checkpoint at {path}")
-    return ocp.StandardCheckpointer().restore(path.absolute())
+    return restore_tree_on_host(path)
 
 
 def _read_description(directory: Path, what: str, command: str) -> dict:
