@@ -25,7 +25,7 @@ STAGE ?=
 STUDY_PRESET = $(or $(filter test smoke full procedural,$(PRESET)),procedural)
 WORK ?= runs/study-$(STUDY_PRESET)
 # what study-export packs from WORK (PARTS=...: e.g. features/description.json instead of features, without the encoders)
-STUDY_PARTS = $(or $(PARTS),stages transfer/transfer_matrix.* records fits features)
+STUDY_PARTS = $(or $(PARTS),stages transfer/transfer_matrix.* records fits features continual/*/state.json)
 STUDY_STAGES := library matrix features fits retrieval adaptation continual library_size
 comma := ,
 STUDY_STAGE_ARG = $(subst $(eval) ,$(comma),$(strip $(or $(STAGE),all)))
@@ -122,7 +122,7 @@ study-wait:  ## waits up to WAIT seconds (default 540) for the background study 
 		if kill -0 $$(cat $$f) 2>/dev/null; then echo "$${f%.pid} still runs (pid $$(cat $$f))"; \
 		else echo "$${f%.pid} has ended"; fi; done; ls $(WORK)/stages 2>/dev/null || true
 
-study-export:  ## the study's small hand-off, EXPORT= (default WORK/handoff.tar.xz): stage markers, the matrix, task records, fits, encoders (PARTS= to choose), results (STUDY_OUT or results/PRESET, as results/PRESET; STUDY_OUT=none: no results); not the library, paths or checkpoints. Over 15 MiB it is split into EXPORT.part0, .part1, ... (a GPU call returns files of at most 16 MiB)
+study-export:  ## the study's small hand-off, EXPORT= (default WORK/handoff.tar.xz): stage markers, the matrix, task records, fits, encoders, the continual runs' states (PARTS= to choose), results (STUDY_OUT or results/PRESET, as results/PRESET; STUDY_OUT=none: no results); not the library, paths or checkpoints. Over 15 MiB it is split into EXPORT.part0, .part1, ... (a GPU call returns files of at most 16 MiB)
 	@out=$(or $(EXPORT),$(WORK)/handoff.tar.xz); rm -f $$out $$out.part*; \
 	res=$$(realpath -e $(or $(STUDY_OUT),results/$(STUDY_PRESET)) 2>/dev/null); \
 	link=$$(mktemp -d); mkdir $$link/results; [ -z "$$res" ] || ln -s $$res $$link/results/$(STUDY_PRESET); \

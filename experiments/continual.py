@@ -37,10 +37,37 @@ def _run_name(strategy: str, seed: int, order: int) -> str:
     return f"{strategy}-s{seed}" + (f"-o{order}" if order else "")
 
 
+def _donors(specs, work: Path, cfg: ConfigDict) -> dict:
+    """The from-scratch records that the other orders' AutoMate runs of this seed have made."""
+    donors = {}
+    for _, other_cfg, other_work, _ in specs:
+        if other_work != work and other_cfg.adapt.seed == cfg.adapt.seed:
+            donors.update(continual.scratch_records(other_work, cfg))
+    return donors
+
+
 def _unseeded(work: Path, initial) -> list[str]:
     """The initial tasks a run's own library does not hold yet (seeded_library copies them)."""
     have = set(SkillLibrary(work / "library").task_ids())
     return [t for t in initial if t not in have]
+
+
+def _finished(work: Path, plan) -> bool:
+    """Whether the run in `work` has done every batch (its state may come from another machine,
+    without the library it grew there)."""
+    path = work / continual.STATE_FILE
+    if not path.is_file():
+        return False
+    from srsa_jax.io import read_json
+
+    state = read_json(path, "continual-learning state", "delete it to start the run over")
+    return int(state.get("batches_done", 0)) >= len(plan.batches)
+
+
+def _needs_initial_skills(strategy: str, work: Path, plan) -> bool:
+    """SRSA's runs retrieve from their initial library until they are done; the baseline's
+    never read it."""
+    return strategy == "srsa" and not _finished(work, plan)
 
 
 def seeded_library(art, work: Path, initial) -> SkillLibrary:
@@ -69,21 +96,33 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
                 cfg = continual_config(art, strategy, seed, order)
                 work = world.cache / "continual" / _run_name(strategy, seed, order)
                 specs.append((name, cfg, work, continual.plan_batches(world.task_ids, cfg)))
-    # the initial skills a run starts from, trained first where the library lacks them
-    starts = [t for _, _, work, plan in specs for t in _unseeded(work, plan.initial)]
+    # the initial skills an unfinished SRSA run starts from, trained first where the library
+    # lacks them
+    seeded = [_needs_initial_skills(cfg.strategy, work, plan) for _, cfg, work, plan in specs]
+    starts = [
+        t
+        for (_, _, work, plan), seed_it in zip(specs, seeded, strict=True)
+        if seed_it
+        for t in _unseeded(work, plan.initial)
+    ]
     common.ensure_specialists(world, art.library, starts, print_fn)
     runs = [
         continual_run.ContinualRun(
             world.task_ids,
             work,
             cfg,
-            library=seeded_library(art, work, plan.initial),
+            library=(
+                seeded_library(art, work, plan.initial)
+                if seed_it
+                else SkillLibrary(work / "library")
+            ),
             features=world.features(),
             env_factory=env_factory,
             transfer_env_factory=lambda ids: world.env(ids, "dense"),
+            donors=_donors(specs, work, cfg),
             print_fn=print_fn,
         )
-        for _, cfg, work, plan in specs
+        for (_, cfg, work, plan), seed_it in zip(specs, seeded, strict=True)
     ]
     names = [name for name, *_ in specs]
     # every run's next batches train as one population (the orders, seeds and strategies are

@@ -8,7 +8,9 @@ uses geometry features alone while the library holds fewer than `geometry_until`
 from then on F is trained, at the start of each batch, on the library's own transfer matrix
 (every library skill zero-shot on every library task). Strategy "automate" is the baseline:
 every task is learned from scratch with PPO (no retrieval, no SIL); since none of its batches
-depends on the library, all of them train as one population (records keep their batch).
+depends on the library, all of them train as one population (records keep their batch), its
+initial tasks need no skill, and a run of another task order takes the records of the tasks one
+has already trained (`scratch_records`) instead of training them again.
 
 Retrieval candidates are the library as it stands at the start of the batch, so the tasks of a
 batch are independent of one another (they could run in parallel) and of their order.
@@ -173,6 +175,25 @@ def add_skill(library, result: adaptation.AdaptResult, config: ConfigDict) -> No
         },
         overwrite=True,
     )
+
+
+def scratch_records(work_dir: str | Path, config: ConfigDict) -> dict:
+    """{task id: record} of the tasks another AutoMate-strategy run (its work folder) trained
+    from scratch with the settings of `config` but another task order: a from-scratch run of a
+    task does not depend on the order, so a run of another order may take these records as
+    they are (ContinualRun's `donors`) instead of training the same cells again. {} when the
+    folder holds no such run."""
+    path = Path(work_dir) / STATE_FILE
+    if config.strategy != "automate" or not path.is_file():
+        return {}
+    from srsa_jax.io import read_json
+
+    state = read_json(path, "continual-learning state", "delete it to start the run over")
+    theirs = dict(state.get("identity", {}).get("config", {}))
+    ours = identity_of([], config)["config"]
+    if {**theirs, "order_seed": None} != {**ours, "order_seed": None}:
+        return {}
+    return {t: r for t, r in state.get("tasks", {}).items() if int(r.get("batch", 0)) >= 1}
 
 
 def run_name(batch: int, batch_of: dict) -> str:

@@ -48,6 +48,8 @@ class ContinualRun:
       transfer_env_factory: task ids -> multi-task env for the library's transfer matrix
         (default: env_factory).
       name: the run's name among runs trained together (default: the work folder's).
+      donors: {task id: record} that an AutoMate-strategy run takes instead of training the task
+        (continual.scratch_records of a run of another task order).
     """
 
     def __init__(
@@ -61,6 +63,7 @@ class ContinualRun:
         env_factory: Callable[[Sequence[str]], Any] | None = None,
         transfer_env_factory: Callable[[Sequence[str]], Any] | None = None,
         name: str | None = None,
+        donors: dict | None = None,
         print_fn=print,
     ):
         from srsa_jax.library import SkillLibrary
@@ -80,6 +83,7 @@ class ContinualRun:
         self.state_path = self.work / continual.STATE_FILE
         self.state = self._load_state(continual.identity_of(task_ids, config))
         self.trained_now: list[str] = []
+        self.donors = dict(donors or {})
 
     def _load_state(self, identity: dict) -> dict:
         if not self.state_path.is_file():
@@ -151,6 +155,23 @@ class ContinualRun:
             self.trained_now.append(result.target_id)
         self.save()
 
+    def _adopt(self, batch_of: dict) -> None:
+        """Records the donors' from-scratch records of these tasks as this run's (task ->
+        this run's batch number)."""
+        for task_id, number in batch_of.items():
+            if task_id in self.state["tasks"]:
+                continue
+            record = dict(self.donors[task_id])
+            record.update(
+                batch=number,
+                library_size=continual.library_size_at(self.plan, number),
+                adopted_from=record.get("adopted_from") or record.get("run_dir"),
+            )
+            self.state["tasks"][task_id] = record
+        if batch_of:
+            self.print_fn(f"{self.name}: {len(batch_of)} tasks taken from another order's run")
+            self.save()
+
     def _train(self, request: BatchRequest):
         """Yields `request`; True once its results are recorded, False when it paused."""
         results = yield request
@@ -164,8 +185,10 @@ class ContinualRun:
         then ends and a later call resumes the batch)."""
         config, plan, state = self.config, self.plan, self.state
         present = set(self.library.task_ids())
+        scratch = config.strategy == "automate"
         for task_id in plan.initial:
-            if task_id in present and task_id not in state["tasks"]:
+            # the baseline never reads its library: its initial tasks need no skill
+            if (scratch or task_id in present) and task_id not in state["tasks"]:
                 state["tasks"][task_id] = {
                     "task_id": task_id,
                     "batch": 0,
@@ -190,6 +213,7 @@ class ContinualRun:
                 if number > state["batches_done"]
                 for task_id in batch
             }
+            self._adopt({t: n for t, n in pending.items() if t in self.donors})
             cfg = continual.adapt_config_for(config, adaptation.NO_RETRIEVAL)
             first = min(pending.values(), default=last)
             request = self._request(list(pending), cfg, first, batch_of=pending)
@@ -202,6 +226,14 @@ class ContinualRun:
                 self.save()
             return
 
+        grown = [t for t, r in state["tasks"].items() if int(r.get("batch", 0)) >= 1]
+        lost = [t for t in grown if t not in present]
+        if lost and state["batches_done"] < len(plan.batches):
+            raise SrsaError(
+                f"continual run {self.work}: its library lacks {len(lost)} skills it trained "
+                f"({', '.join(lost[:3])}, ...; a state without the library it grew): bring "
+                f"{self.library.path} along, or delete {self.state_path} to start the run over"
+            )
         for number, batch in enumerate(plan.batches, 1):
             if number <= state["batches_done"]:
                 continue

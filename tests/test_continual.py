@@ -91,6 +91,16 @@ def test_resumes_between_batches(tmp_path, test_artefacts):
     state = json.loads((work / continual.STATE_FILE).read_text())
     assert state["batches_done"] == 1 and "pm-rot160" not in state["tasks"]
 
+    # the state alone on another machine, with a library of the initial skills only: refused
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / continual.STATE_FILE).write_text((work / continual.STATE_FILE).read_text())
+    bare = SkillLibrary(elsewhere / "library")
+    for task_id in IDS[:2]:
+        bare.add(task_id, art.library.get(task_id).checkpoint_path, {})
+    with pytest.raises(SrsaError, match=r"its library lacks 1 skills it trained \(pm-rot070"):
+        continual_run.run_continual(IDS, elsewhere, cfg, library=bare, print_fn=reports.quiet)
+
     second = run()
     assert second.trained_now == ["pm-rot160"], "batch 1 and the initial skills are not retrained"
     assert second.batches_done == 2
@@ -199,3 +209,63 @@ def test_cli_needs_disassembly_paths_for_srsa(tmp_path):
     )
     with pytest.raises(SrsaError, match="--dataset"):
         args.func(args)
+
+
+def test_another_orders_automate_run_takes_the_tasks_already_trained_from_scratch(
+    tmp_path, test_artefacts
+):
+    """The baseline needs no initial skills, and a from-scratch task is not trained again for a
+    second task order: order 0 trains 020 alone and takes 160 from the first run."""
+    _, art = test_artefacts
+    world = art.world
+
+    def config(order_seed):
+        cfg = continual.default_config()
+        cfg.initial, cfg.batch, cfg.order_seed, cfg.strategy = 2, 1, order_seed, "automate"
+        cfg.adapt = world.adapt_config(epochs=4)
+        return cfg
+
+    def run(name, cfg, donors=None):
+        return continual_run.run_continual(
+            IDS,
+            tmp_path / name,
+            cfg,
+            env_factory=lambda ids: world.env(world.task_ids, "dense"),
+            donors=donors,
+            print_fn=reports.quiet,
+        )
+
+    first = run("given-order", config(-1))  # initial 000, 020; batches 070, 160
+    assert sorted(first.trained_now) == ["pm-rot070", "pm-rot160"]
+    assert [p.name for p in (tmp_path / "given-order" / "runs").iterdir()] == ["b01-02"]
+    assert first.tasks["pm-rot000"]["method"] == "given"
+
+    cfg = config(0)  # initial 070, 000; batches 020, 160
+    other = config(0)
+    other.adapt.epochs = 5  # another learner setup: its runs share nothing
+    assert continual.scratch_records(tmp_path / "given-order", other) == {}
+    donors = continual.scratch_records(tmp_path / "given-order", cfg)
+    assert sorted(donors) == ["pm-rot070", "pm-rot160"]
+    second = run("order-0", cfg, donors)
+    assert second.batches_done == 2 and second.trained_now == ["pm-rot020"]
+    taken = second.tasks["pm-rot160"]
+    assert taken["batch"] == 2 and taken["library_size"] == 3
+    assert taken["epochs_to"] == first.tasks["pm-rot160"]["epochs_to"]
+    assert taken["adopted_from"] == first.tasks["pm-rot160"]["run_dir"]
+    assert (
+        second.tasks["pm-rot020"]["batch"] == 1 and "adopted_from" not in second.tasks["pm-rot020"]
+    )
+
+
+def test_only_an_unfinished_srsa_run_needs_its_initial_skills(tmp_path):
+    from experiments import continual as experiment
+
+    cfg = continual.default_config()
+    cfg.initial, cfg.batch, cfg.order_seed = 2, 1, -1
+    plan = continual.plan_batches(IDS, cfg)
+    assert experiment._needs_initial_skills("srsa", tmp_path, plan)
+    assert not experiment._needs_initial_skills("automate", tmp_path, plan)
+    (tmp_path / continual.STATE_FILE).write_text(json.dumps({"batches_done": 1}))
+    assert experiment._needs_initial_skills("srsa", tmp_path, plan)
+    (tmp_path / continual.STATE_FILE).write_text(json.dumps({"batches_done": 2}))
+    assert not experiment._needs_initial_skills("srsa", tmp_path, plan)

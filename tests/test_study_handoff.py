@@ -25,6 +25,9 @@ def test_a_large_hand_off_travels_in_parts_and_comes_back_whole(tmp_path):
     noise = np.random.default_rng(0).integers(0, 256, 17 * 2**20, dtype=np.uint8)
     (work / "records" / "big.npz").write_bytes(noise.tobytes())  # xz cannot shrink it
     (work / "stages" / "features.json").write_text('{"stage": "features"}')
+    (work / "continual" / "SRSA-s0").mkdir(parents=True)
+    (work / "continual" / "SRSA-s0" / "state.json").write_text('{"batches_done": 10}')
+    (work / "continual" / "SRSA-s0" / "library").mkdir()  # stays: a library does not travel
     out = tmp_path / "out" / "handoff.tar.xz"
     out.parent.mkdir()
     done = _make("study-export", f"WORK={work}", f"STUDY_OUT={tmp_path / 'none'}", f"EXPORT={out}")
@@ -38,6 +41,8 @@ def test_a_large_hand_off_travels_in_parts_and_comes_back_whole(tmp_path):
     assert done.returncode == 0, done.stderr
     assert (back / "records" / "big.npz").read_bytes() == noise.tobytes()
     assert (back / "stages" / "features.json").read_text() == '{"stage": "features"}'
+    assert (back / "continual" / "SRSA-s0" / "state.json").read_text() == '{"batches_done": 10}'
+    assert not (back / "continual" / "SRSA-s0" / "library").exists()
 
     done = _make("study-import", f"WORK={back}", f"IMPORT={tmp_path / 'nope.tar.xz'}")
     assert done.returncode != 0
