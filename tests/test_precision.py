@@ -66,3 +66,27 @@ def test_unrolled_lstm_scan_gives_the_same_means():
         for u in (1, 4)
     ]
     np.testing.assert_allclose(np.asarray(means[1]), np.asarray(means[0]), rtol=1e-5, atol=1e-6)
+
+
+def test_sil_microbatches_give_the_update_of_the_whole_batch():
+    """sil.microbatches slices one SIL update's batch for memory: the same parameters."""
+
+    def run(slices: int):
+        config = apply_overrides(default_config(), SMALL + [f"sil.microbatches={slices}"])
+        trainer = train.Trainer(point_mass.PointMass(), config)
+        state, active = trainer.init_state(config.seed), 0.0
+        for _ in range(6):
+            state, metrics = trainer.iteration(state)
+            active += float(np.asarray(metrics["sil_active"]).mean())
+        return state.params, active
+
+    whole, active = run(1)
+    sliced, active_sliced = run(4)
+    assert active > 0 and active_sliced == active, "SIL updated in some of the iterations"
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(sliced), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5, rtol=1e-4)
+    with pytest.raises(SrsaError, match="sil.microbatches=3 does not divide the SIL batch of 256"):
+        train.Trainer(
+            point_mass.PointMass(),
+            apply_overrides(default_config(), SMALL + ["sil.microbatches=3"]),
+        )

@@ -64,6 +64,9 @@ def default_config() -> ConfigDict:
     cfg.sil.value_coef = 0.01  # beta
     cfg.sil.loss_weight = 1.0
     cfg.sil.num_updates = 1
+    # one update's batch taken in this many equal slices whose gradients are averaged before
+    # the step: the same update, a slice's activations in memory at a time
+    cfg.sil.microbatches = 1
     cfg.sil.learning_rate = 1e-4
 
     cfg.eval = ConfigDict()
@@ -86,7 +89,8 @@ def presets() -> dict[str, dict]:
         "gpu": {"num_envs": 4096, "ppo.minibatch_size": 8192, "sil.batch_size": 8192},
         # AutoMate's rl_games setting behind the paper's epochs: 256 envs x horizon 32 a member,
         # 16 minibatches of 512 transitions in LSTM sequences of 4, 8 mini-epochs, no global
-        # gradient clip, the critic at 1e-3; SIL takes an iteration's samples in 16 updates of 512
+        # gradient clip, the critic at 1e-3; SIL as the seed's Table 1: one update of 8192 an
+        # iteration (its gradient over 16 slices of 512)
         "paper": {
             "ppo.max_grad_norm": None,
             "ppo.critic_learning_rate": 1e-3,
@@ -95,8 +99,9 @@ def presets() -> dict[str, dict]:
             "ppo.sequence_length": 4,
             # the whole 4-step sequence in one loop trip: no per-step buffers in the PPO update
             "network.lstm_unroll": 4,
-            "sil.batch_size": 512,
-            "sil.num_updates": 16,
+            "sil.batch_size": 8192,
+            "sil.num_updates": 1,
+            "sil.microbatches": 16,
             "sil.capacity": 32768,
             "eval.episodes": 128,
             # at 256 envs the env states and episode rings are over half a member's state (117

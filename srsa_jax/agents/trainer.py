@@ -422,10 +422,30 @@ class Trainer:
         any_positive = jax.lax.pmin(any_positive[0].astype(jnp.int32), DEVICE_AXIS) > 0
         active = any_positive & state.settings.sil
 
+        slices = int(cfg.get("microbatches", 1))
+
+        def gradient(params, batch):
+            """The batch's mean SIL gradient, over `slices` equal slices of it at a time."""
+            if slices == 1:
+                (_, metrics), grads = grad_fn(
+                    params, state.normalizer, batch, jnp.ones_like(batch.ret)
+                )
+                return grads, metrics
+
+            def add(total, part):
+                (_, metrics), grads = grad_fn(
+                    params, state.normalizer, part, jnp.ones_like(part.ret)
+                )
+                return jax.tree.map(jnp.add, total, grads), metrics
+
+            parts = jax.tree.map(lambda x: x.reshape(slices, -1, *x.shape[1:]), batch)
+            zeros = jax.tree.map(jnp.zeros_like, params)
+            total, metrics = jax.lax.scan(add, zeros, parts)
+            return jax.tree.map(lambda g: g / slices, total), jax.tree.map(jnp.mean, metrics)
+
         def update(carry, batch):
             params, opt_state = carry
-            weights = jnp.ones_like(batch.ret)
-            (_, metrics), grads = grad_fn(params, state.normalizer, batch, weights)
+            grads, metrics = gradient(params, batch)
             grads = jax.tree.map(lambda g: g * cfg.loss_weight, grads)
             grads = jax.lax.pmean(grads, DEVICE_AXIS)
             updates, new_opt = self.sil_optimizer.update(grads, opt_state, params)

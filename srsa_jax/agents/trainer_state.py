@@ -149,6 +149,13 @@ def make_layout(config: ConfigDict, episode_length: int, num_devices: int) -> La
             "rollout; use a minibatch of (a divisor of num_envs x horizon / sequence_length) "
             "x sequence_length transitions"
         )
+    sil_batch = max(1, config.sil.batch_size // num_devices)
+    slices = int(config.sil.get("microbatches", 1))
+    if slices < 1 or sil_batch % slices:
+        raise SrsaError(
+            f"sil.microbatches={slices} does not divide the SIL batch of {sil_batch} per device "
+            "(sil.batch_size / devices); pick a divisor"
+        )
     return Layout(
         num_devices=num_devices,
         envs_per_device=envs,
@@ -158,5 +165,5 @@ def make_layout(config: ConfigDict, episode_length: int, num_devices: int) -> La
         num_minibatches=chunks // sequences,
         ring_length=episode_length + horizon,
         replay_capacity=max(1, config.sil.capacity // num_devices),
-        sil_batch=max(1, config.sil.batch_size // num_devices),
+        sil_batch=sil_batch,
     )
