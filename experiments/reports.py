@@ -77,7 +77,23 @@ def invoked_command(default: str) -> str:
     script = Path(sys.argv[0]) if sys.argv and sys.argv[0] else None
     if script is None or script.parent.name != "experiments" or script.suffix != ".py":
         return default
-    return " ".join([f"python -m experiments.{script.stem}", *map(shlex.quote, sys.argv[1:])])
+    args = [shlex.quote(_from_here(arg)) for arg in sys.argv[1:]]
+    return " ".join([f"python -m experiments.{script.stem}", *args])
+
+
+def _from_here(arg: str) -> str:
+    """An absolute path under the working directory as a relative one (`--out=PATH` too): the
+    command as anyone would type it in their checkout, not this machine's folders."""
+    flag, sep, value = arg.partition("=") if arg.startswith("--") else ("", "", arg)
+    if not sep:
+        flag, value = "", arg
+    path = Path(value)
+    if path.is_absolute():
+        try:
+            value = str(path.relative_to(Path.cwd())) or "."
+        except ValueError:
+            pass
+    return flag + sep + value
 
 
 def curve_band(results: Sequence[adaptation.AdaptResult], metric: str = "train_success"):

@@ -398,6 +398,13 @@ def test_a_report_names_the_experiments_command_this_process_runs(tmp_path, monk
     expected = "python -m experiments.study --preset test --stage retrieval --work 'my work'"
     assert json.loads((tmp_path / "r.json").read_text())["command"] == expected
     assert f"`{expected}`" in (tmp_path / "r.md").read_text()
+    # this machine's folders under the working directory read as the user would type them
+    monkeypatch.chdir(tmp_path)
+    here = str(tmp_path / "runs" / "study")
+    monkeypatch.setattr(sys, "argv", [study_py, "--work", here, f"--out={here}/r", "--x", "/opt"])
+    reports.write_report(tmp_path, "r", "R", "test", ["x"], {})
+    command = json.loads((tmp_path / "r.json").read_text())["command"]
+    assert command == "python -m experiments.study --work runs/study --out=runs/study/r --x /opt"
     monkeypatch.setattr(sys, "argv", ["/usr/bin/pytest", "-q"])
     reports.write_report(tmp_path, "r", "R", "test", ["x"], {}, command="make it")
     assert json.loads((tmp_path / "r.json").read_text())["command"] == "make it"
