@@ -118,7 +118,8 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
             ),
             features=world.features(),
             env_factory=env_factory,
-            transfer_env_factory=lambda ids: world.env(ids, "dense"),
+            # the library's transfer pairs play on the same env (built and compiled once)
+            transfer_env_factory=env_factory,
             donors=_donors(specs, work, cfg),
             print_fn=print_fn,
         )

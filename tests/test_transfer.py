@@ -381,6 +381,28 @@ def test_transfer_matrix_from_a_library_skips_bad_entries(tmp_path):
     assert saved["source_ids"].tolist() == TOY_IDS
 
 
+def test_an_env_over_more_tasks_plays_each_target_as_its_own_task(monkeypatch):
+    from srsa_jax.transfer import run as transfer_run
+
+    monkeypatch.setattr(transfer_run, "load_sources", lambda _, ids, __: (toy_sources(ids), []))
+    targets = ["toy-c", "toy-b"]
+
+    def matrix(env_factory):
+        return transfer.transfer_matrix(
+            None, targets, 8, 3, 12, None, source_ids=TOY_IDS, env_factory=env_factory,
+            policy=TOY_POLICY,
+        )  # fmt: skip
+
+    wider = matrix(lambda _: ToyMultiTaskEnv(TOY_IDS))  # toy-a, toy-b, toy-c
+    assert wider.target_ids == targets
+    expected = reference_matrix(3, 8, TOY_IDS, targets)
+    assert expected[:, 0].tolist() != expected[:, 1].tolist()  # the two targets differ
+    np.testing.assert_array_equal(wider.success_sum, expected)
+    np.testing.assert_array_equal(matrix(ToyMultiTaskEnv).success_sum, expected)
+    with pytest.raises(SrsaError, match="lacks the targets"):
+        matrix(lambda _: ToyMultiTaskEnv(["toy-a", "toy-b"]))
+
+
 @pytest.mark.slow
 def test_real_env_and_learner_matrix_resume_and_diagonal(tmp_path):
     """3 procedural smoke tasks x 3 random real policies (saved as real checkpoints), 8 episodes.

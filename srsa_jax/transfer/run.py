@@ -356,7 +356,8 @@ def transfer_matrix(
     memory. Bad library entries are reported in `result.problems` and skipped. `announce`
     names the run on stdout: what builds and compiles first, a heartbeat, and (when `progress`
     is None) a progress line a chunk. Other keyword arguments are TransferConfig fields
-    (fresh, episode_length, stop_at_success).
+    (fresh, episode_length, stop_at_success). `env_factory(target_ids)` may return an env over
+    more tasks (its `task_ids`): each target is then played as its task there.
     """
     with Heartbeat(announce) if announce is not None else contextlib.nullcontext() as beat:
         if beat is not None:
@@ -366,6 +367,13 @@ def transfer_matrix(
             progress = progress or (lambda info: beat.say(info.line()))
         sources, problems = load_sources(library, source_ids, target_ids)
         env = (env_factory or default_env_factory)(list(target_ids))
+        env_ids = list(getattr(env, "task_ids", None) or [])
+        if "target_indices" not in config_fields and env_ids and env_ids != list(target_ids):
+            # an env over more tasks than the targets (one env, one compile, for every call)
+            missing = [t for t in target_ids if t not in env_ids]
+            if missing:
+                raise SrsaError(f"the env of the transfer matrix lacks the targets {missing[:3]}")
+            config_fields["target_indices"] = [env_ids.index(t) for t in target_ids]
         config = TransferConfig(episodes, seed, chunk_size, out_path, **config_fields)
         result = evaluate_transfer(
             sources,
