@@ -55,13 +55,8 @@ def _unseeded(work: Path, initial) -> list[str]:
 def _finished(work: Path, plan) -> bool:
     """Whether the run in `work` has done every batch (its state may come from another machine,
     without the library it grew there)."""
-    path = work / continual.STATE_FILE
-    if not path.is_file():
-        return False
-    from srsa_jax.io import read_json
-
-    state = read_json(path, "continual-learning state", "delete it to start the run over")
-    return int(state.get("batches_done", 0)) >= len(plan.batches)
+    state = continual.read_state(work)
+    return state is not None and int(state.get("batches_done", 0)) >= len(plan.batches)
 
 
 def _needs_initial_skills(strategy: str, work: Path, plan) -> bool:

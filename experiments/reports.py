@@ -84,15 +84,10 @@ def invoked_command(default: str) -> str:
 def _from_here(arg: str) -> str:
     """An absolute path under the working directory as a relative one (`--out=PATH` too): the
     command as anyone would type it in their checkout, not this machine's folders."""
-    flag, sep, value = arg.partition("=") if arg.startswith("--") else ("", "", arg)
-    if not sep:
-        flag, value = "", arg
+    flag, sep, value = arg.partition("=") if arg.startswith("--") and "=" in arg else ("", "", arg)
     path = Path(value)
-    if path.is_absolute():
-        try:
-            value = str(path.relative_to(Path.cwd())) or "."
-        except ValueError:
-            pass
+    if path.is_absolute() and path.is_relative_to(Path.cwd()):
+        value = str(path.relative_to(Path.cwd()))
     return flag + sep + value
 
 

@@ -177,18 +177,25 @@ def add_skill(library, result: adaptation.AdaptResult, config: ConfigDict) -> No
     )
 
 
+def read_state(work_dir: str | Path) -> dict | None:
+    """A run's <work>/state.json as written, or None where there is none."""
+    from srsa_jax.io import read_json
+
+    path = Path(work_dir) / STATE_FILE
+    if not path.is_file():
+        return None
+    return read_json(path, "continual-learning state", "delete it to start the run over")
+
+
 def scratch_records(work_dir: str | Path, config: ConfigDict) -> dict:
     """{task id: record} of the tasks another AutoMate-strategy run (its work folder) trained
     from scratch with the settings of `config` but another task order: a from-scratch run of a
     task does not depend on the order, so a run of another order may take these records as
     they are (ContinualRun's `donors`) instead of training the same cells again. {} when the
     folder holds no such run."""
-    path = Path(work_dir) / STATE_FILE
-    if config.strategy != "automate" or not path.is_file():
+    state = read_state(work_dir) if config.strategy == "automate" else None
+    if state is None:
         return {}
-    from srsa_jax.io import read_json
-
-    state = read_json(path, "continual-learning state", "delete it to start the run over")
     theirs = dict(state.get("identity", {}).get("config", {}))
     ours = identity_of([], config)["config"]
     if {**theirs, "order_seed": None} != {**ours, "order_seed": None}:

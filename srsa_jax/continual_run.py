@@ -18,7 +18,7 @@ from srsa_jax import adapt as adaptation
 from srsa_jax import continual
 from srsa_jax.continual import ContinualResult
 from srsa_jax.errors import SrsaError
-from srsa_jax.io import atomic_write_json, corrupt_file_error, read_json
+from srsa_jax.io import atomic_write_json, corrupt_file_error
 from srsa_jax.library_matrix import library_matrix
 
 
@@ -86,7 +86,8 @@ class ContinualRun:
         self.donors = dict(donors or {})
 
     def _load_state(self, identity: dict) -> dict:
-        if not self.state_path.is_file():
+        state = continual.read_state(self.work)
+        if state is None:
             state = {
                 "identity": identity,
                 "plan": dataclasses.asdict(self.plan),
@@ -96,7 +97,6 @@ class ContinualRun:
             atomic_write_json(self.state_path, state)
             return state
         fix = "delete it to start the run over"
-        state = read_json(self.state_path, "continual-learning state", fix)
         if not isinstance(state, dict) or not {"identity", "tasks", "batches_done"} <= set(state):
             raise corrupt_file_error(
                 self.state_path,

@@ -422,20 +422,22 @@ class Trainer:
         any_positive = jax.lax.pmin(any_positive[0].astype(jnp.int32), DEVICE_AXIS) > 0
         active = any_positive & state.settings.sil
 
-        slices = int(cfg.get("microbatches", 1))
+        slices = self.layout.sil_slices
 
         def gradient(params, batch):
             """The batch's mean SIL gradient, over `slices` equal slices of it at a time."""
-            if slices == 1:
-                (_, metrics), grads = grad_fn(
-                    params, state.normalizer, batch, jnp.ones_like(batch.ret)
-                )
-                return grads, metrics
 
-            def add(total, part):
+            def of(part):
                 (_, metrics), grads = grad_fn(
                     params, state.normalizer, part, jnp.ones_like(part.ret)
                 )
+                return grads, metrics
+
+            if slices == 1:
+                return of(batch)
+
+            def add(total, part):
+                grads, metrics = of(part)
                 return jax.tree.map(jnp.add, total, grads), metrics
 
             parts = jax.tree.map(lambda x: x.reshape(slices, -1, *x.shape[1:]), batch)

@@ -104,6 +104,7 @@ class Layout:
     ring_length: int
     replay_capacity: int
     sil_batch: int
+    sil_slices: int  # equal slices of one SIL update's batch, their gradients averaged
 
     @property
     def env_steps_per_iteration(self) -> int:
@@ -166,4 +167,5 @@ def make_layout(config: ConfigDict, episode_length: int, num_devices: int) -> La
         ring_length=episode_length + horizon,
         replay_capacity=max(1, config.sil.capacity // num_devices),
         sil_batch=sil_batch,
+        sil_slices=slices,
     )
