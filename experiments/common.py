@@ -88,6 +88,13 @@ class World:
         """F on the measured pairs among `train_ids` of `matrix` (with the sources' own-task
         success, the matrix diagonal, when `source_success`), memoised in memory and under
         <cache>/fits (experiments and study stages share it; retraining it would only cost time)."""
+        return self.fit_many(matrix, [(train_ids, seed)], source_success)[0]
+
+    def fit_many(
+        self, matrix, wanted: Sequence[tuple[Sequence[str], int]], source_success: bool = False
+    ) -> list[adaptation.PredictorFit]:
+        """fit() of every (training tasks, seed) in `wanted`; the ones not saved yet train side
+        by side (one program for each number of steps an epoch)."""
         from experiments import stored
 
         rates = stored.own_success(matrix) if source_success else None
@@ -97,15 +104,27 @@ class World:
         features_id = features.encoders_id() + stored.config_id(
             predictor_config(self.preset.preset)
         )
-        path = stored.fit_path(self.cache, matrix, train_ids, seed, source_success, features_id)
-        if path not in self._fits:
-            fit = stored.load_fit(path, self.features())
-            if fit is None:
-                fit = self.features().fit_predictor(matrix, list(train_ids), seed, rates)
+        paths = [
+            stored.fit_path(self.cache, matrix, ids, seed, source_success, features_id)
+            for ids, seed in wanted
+        ]
+        todo = []  # (path, ids, seed) to train
+        for path, (ids, seed) in zip(paths, wanted, strict=True):
+            if path in self._fits or path in [p for p, *_ in todo]:
+                continue
+            fit = stored.load_fit(path, features)
+            if fit is not None:
+                self._fits[path] = fit
+            else:
+                todo.append((path, list(ids), int(seed)))
+        if todo:
+            fits = features.fit_predictors(
+                matrix, [ids for _, ids, _ in todo], [seed for *_, seed in todo], rates
+            )
+            for (path, _, _), fit in zip(todo, fits, strict=True):
                 stored.save_fit(path, fit, self.task_ids)
-                fit = stored.load_fit(path, self.features())
-            self._fits[path] = fit
-        return self._fits[path]
+                self._fits[path] = stored.load_fit(path, features)
+        return [self._fits[path] for path in paths]
 
     def features(self) -> adaptation.FeatureSpace:
         if self._features is None:

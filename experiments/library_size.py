@@ -29,11 +29,18 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
     values = {}  # size -> target -> [per seed]
     for size in cfg.library_sizes:
         size = min(int(size), len(prior))
-        for seed in range(cfg.seeds):
-            rng = np.random.default_rng(1000 * size + seed)
-            subset = sorted(rng.choice(prior, size=size, replace=False).tolist())
-            common.check_time(f"library_size (size {size}, seed {seed}; Fs so far are saved)")
-            fit = art.world.fit(art.matrix, subset, seed)
+        subsets = [
+            sorted(
+                np.random.default_rng(1000 * size + seed)
+                .choice(prior, size=size, replace=False)
+                .tolist()
+            )
+            for seed in range(cfg.seeds)
+        ]
+        common.check_time(f"library_size (size {size}; Fs so far are saved)")
+        # the seeds' Fs of one size train side by side
+        fits = art.world.fit_many(art.matrix, [(s, i) for i, s in enumerate(subsets)])
+        for subset, fit in zip(subsets, fits, strict=True):
             retriever = adaptation.space_retriever("srsa", features, fit)
             for target in targets:
                 source = retriever(target, subset)[0][0]

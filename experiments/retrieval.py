@@ -26,20 +26,22 @@ PAPER = {  # seed A.7 / A.10: test task sets 1-3
 
 
 def fit_all(art, print_fn=print) -> int:
-    """Trains (or finds under the cache) both Fs of every split and seed; returns how many."""
-    count = 0
-    for split_index in range(art.world.preset.splits):
-        split = art.split(split_index)
-        for seed in range(art.world.preset.split_seeds):
-            for with_success in (False, True):
-                common.check_time(f"fits ({count} trained or found, each saved)")
-                what = f"F: split {split_index + 1}, seed {seed}, source success {with_success}"
-                print_fn(what)
-                started = time.time()
-                art.world.fit(art.matrix, split.train, seed, source_success=with_success)
-                print_fn(f"{what}: ready in {time.time() - started:.0f} s")
-                count += 1
-    return count
+    """Trains (or finds under the cache) both Fs of every split and seed, the splits' and seeds'
+    Fs of each kind side by side; returns how many."""
+    wanted = [
+        (art.split(split_index).train, seed)
+        for split_index in range(art.world.preset.splits)
+        for seed in range(art.world.preset.split_seeds)
+    ]
+    for with_success in (False, True):
+        common.check_time("fits (each F saved as it is trained)")
+        what = f"F of {art.world.preset.splits} splits x {art.world.preset.split_seeds} seeds"
+        what += ", with the source success" if with_success else ""
+        print_fn(what)
+        started = time.time()
+        art.world.fit_many(art.matrix, wanted, source_success=with_success)
+        print_fn(f"{what}: ready in {time.time() - started:.0f} s")
+    return 2 * len(wanted)
 
 
 def evaluate(art, split_index: int, seed: int) -> dict:

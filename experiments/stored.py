@@ -102,6 +102,16 @@ class RecordCache:
     def fit_predictor(self, matrix, train_ids, seed, source_success=None):
         return self.space().fit_predictor(matrix, train_ids, seed, source_success)
 
+    def fit_predictors(self, matrix, train_sets, seeds, source_success=None):
+        """The space's Fs side by side where it trains them so, else one after another."""
+        space = self.space()
+        if hasattr(space, "fit_predictors"):
+            return space.fit_predictors(matrix, train_sets, seeds, source_success)
+        return [
+            space.fit_predictor(matrix, ids, seed, source_success)
+            for ids, seed in zip(train_sets, seeds, strict=True)
+        ]
+
 
 def fit_path(
     cache: Path, matrix, train_ids, seed: int, source_success: bool, features_id: str = ""

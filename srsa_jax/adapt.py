@@ -527,43 +527,63 @@ class PipelineFeatures:
     def fit_predictor(
         self, matrix, train_ids: Sequence[str], seed: int, source_success: dict | None = None
     ) -> PredictorFit:
+        return self.fit_predictors(matrix, [train_ids], [seed], source_success)[0]
+
+    def fit_predictors(
+        self,
+        matrix,
+        train_sets: Sequence[Sequence[str]],
+        seeds: Sequence[int],
+        source_success: dict | None = None,
+    ) -> list[PredictorFit]:
+        """One F per (training tasks, seed), trained side by side in one program (the sets must
+        be of one size); as fit_predictor for each."""
         from srsa_jax.features import pipeline
         from srsa_jax.features.data import TaskSplit
-        from srsa_jax.features.predictor import seed_params
+        from srsa_jax.progress import ChunkProgress, Heartbeat
         from srsa_jax.retrieval import TrainedPredictor
 
         self._ensure()
         pcfg = ConfigDict(self.predictor_config.to_dict())
-        pcfg.seed = int(seed)
-        pcfg.num_seeds = 1
-        train_set = set(train_ids)
-        split = TaskSplit(
-            train=tuple(t for t in self.task_ids if t in train_set),
-            test=tuple(t for t in self.task_ids if t not in train_set),
-        )
-        from srsa_jax.progress import ChunkProgress, Heartbeat
-
-        what = f"F (seed {seed}, {len(split.train)} training tasks)"
+        pcfg.seed, pcfg.num_seeds = int(seeds[0]), len(seeds)
+        splits = []
+        for train_ids in train_sets:
+            train_set = set(train_ids)
+            splits.append(
+                TaskSplit(
+                    train=tuple(t for t in self.task_ids if t in train_set),
+                    test=tuple(t for t in self.task_ids if t not in train_set),
+                )
+            )
+        sizes = sorted({len(s.train) for s in splits})
+        what = f"F x {len(splits)} ({'/'.join(map(str, sizes))} training tasks)"
         with Heartbeat(what) as beat:
             progress = ChunkProgress("", beat.say, parts=4)
-            result = pipeline.train_transfer_predictor(
+            member_params = pipeline.train_transfer_predictors(
                 self._encoders,
                 self._task_data,
                 matrix,
-                split,
+                splits,
+                [int(s) for s in seeds],
                 pcfg,
-                on_chunk=lambda chunk, num_chunks, loss: progress(what, chunk, num_chunks, loss),
+                on_chunk=lambda chunk, num_chunks, loss: progress(
+                    what, chunk, num_chunks, float(np.mean(loss))
+                ),
                 source_success=source_success,
             )
-        params = seed_params(result.params, 0)
-        samples = pipeline.srsa_feature_samples(
-            params["encoders"], self._task_data, self._encoders.config, pcfg
-        )
         index = {t: k for k, t in enumerate(self._task_data.task_ids)}
+        fits = []
+        for params in member_params:
+            samples = pipeline.srsa_feature_samples(
+                params["encoders"], self._task_data, self._encoders.config, pcfg
+            )
 
-        def with_samples(task_ids):
-            table = self.records(task_ids)
-            return {t: r.with_srsa_samples(samples[index[t]]) for t, r in table.items()}
+            def with_samples(task_ids, samples=samples):
+                table = self.records(task_ids)
+                return {t: r.with_srsa_samples(samples[index[t]]) for t, r in table.items()}
 
-        predictor = TrainedPredictor(params["predictor"], pcfg.hidden, source_success is not None)
-        return PredictorFit(predictor, with_samples)
+            predictor = TrainedPredictor(
+                params["predictor"], pcfg.hidden, source_success is not None
+            )
+            fits.append(PredictorFit(predictor, with_samples))
+        return fits

@@ -365,6 +365,36 @@ def test_predictor_fine_tunes_saves_and_retrieves(trained, tmp_path):
         store.load_predictor(tmp_path, 2)
 
 
+def test_fs_of_several_splits_train_side_by_side(trained):
+    """train_transfer_predictors: one F per (split, seed), each as its solo F; splits whose pairs
+    take different steps an epoch train in separate programs, in the order given."""
+    from srsa_jax.features import predictor
+
+    config, task_data, encoders, _ = trained
+    ids = task_data.task_ids
+    success = np.array([[0.9, 0.1, 0.8], [0.2, 0.9, 0.1], [0.7, 0.2, 0.9]], np.float32)
+    matrix = data.TransferMatrix(success, np.full_like(success, 10.0), ids, ids)
+    splits = [
+        data.TaskSplit(train=("task0", "task1"), test=("task2",)),
+        data.TaskSplit(train=("task1", "task2"), test=("task0",)),
+        data.TaskSplit(train=ids, test=()),  # 9 pairs: 3 steps an epoch at batch 4
+    ]
+    pcfg = predictor.default_config()
+    pcfg.update(epochs=2, num_points=32, steps_per_log=2, batch_size=4)
+    members = pipeline.train_transfer_predictors(
+        encoders, task_data, matrix, splits, [5, 6, 5], pcfg
+    )
+    for split, seed, params in zip(splits, [5, 6, 5], members, strict=True):
+        pcfg.seed = seed
+        alone = pipeline.train_transfer_predictor(encoders, task_data, matrix, split, pcfg)
+        for a, b in zip(
+            jax.tree.leaves(params),
+            jax.tree.leaves(predictor.seed_params(alone.params, 0)),
+            strict=True,
+        ):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
 def test_retrieve_cli_prints_a_ranking(trained, tmp_path, capsys):
     import json
 

@@ -120,3 +120,34 @@ def test_transfer_matrix_loading(tmp_path):
     assert matrix.counts[0, 1] == 0 and matrix.entry("b", "c") == pytest.approx(0.5)
     with pytest.raises(SrsaError, match="no transfer matrix"):
         data.load_transfer_matrix(tmp_path / "missing.npz")
+
+
+def test_members_side_by_side_match_solo_fits():
+    """Fs of different training sets and seeds trained at once give each member's solo F (to
+    float tolerance): no gradient or sample crosses between members."""
+    matrix, clean, ids = low_rank_problem(num_tasks=12)
+    feature_fn = noisy_feature_fn(clean)
+    encoder_params = MLP((16,)).init(jax.random.PRNGKey(1), clean)
+    config = predictor.default_config()
+    config.update(epochs=4, batch_size=32, steps_per_log=4)
+    sets = [ids[:8], ids[4:], ids[:8]]  # 64 pairs each: 2 steps an epoch
+    pair_sets = [predictor.make_pairs(matrix, ids, s, sources=s) for s in sets]
+    seeds = [3, 3, 7]
+    together = predictor.train_predictors(pair_sets, seeds, feature_fn, encoder_params, config)
+    for member, (pairs, seed) in enumerate(zip(pair_sets, seeds, strict=True)):
+        config.seed = seed
+        alone = predictor.train_predictor(pairs, feature_fn, encoder_params, config)
+        for a, b in zip(
+            jax.tree.leaves(predictor.seed_params(together.params, member)),
+            jax.tree.leaves(predictor.seed_params(alone.params, 0)),
+            strict=True,
+        ):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+    first = predictor.seed_params(together.params, 0)["predictor"]
+    other = predictor.seed_params(together.params, 1)["predictor"]
+    assert not np.allclose(jax.tree.leaves(first)[0], jax.tree.leaves(other)[0])
+    with pytest.raises(SrsaError, match="steps an epoch"):
+        small = predictor.make_pairs(matrix, ids, ids[:4], sources=ids[:4])  # 16 pairs: 1 step
+        predictor.train_predictors(
+            [pair_sets[0], small], [0, 1], feature_fn, encoder_params, config
+        )

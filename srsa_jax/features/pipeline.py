@@ -363,6 +363,22 @@ def training_feature_fn(task_data: TaskData, config: ConfigDict, predictor_confi
     return feature_fn
 
 
+def _split_pairs(matrix, task_data: TaskData, split):
+    """The measured pairs F trains on for a split: non-test sources x train targets."""
+    from srsa_jax.features import predictor
+
+    test = set(split.test)
+    sources = [s for s in matrix.source_ids if s not in test]
+    targets = [t for t in split.train if t in matrix.target_ids]
+    return predictor.make_pairs(matrix, task_data.task_ids, targets, sources=sources)
+
+
+def _rates(task_data: TaskData, source_success: dict | None):
+    if source_success is None:
+        return None
+    return np.asarray([source_success.get(t, 0.0) for t in task_data.task_ids], np.float32)
+
+
 def train_transfer_predictor(
     encoders: FeatureEncoders,
     task_data: TaskData,
@@ -373,18 +389,53 @@ def train_transfer_predictor(
     source_success: dict | None = None,
 ):
     """F trained on the measured pairs among the split's train tasks (sources that are test tasks
-    are left out, as are test targets), fine-tuning the encoders on `task_data`'s tasks;
-    `source_success` ({task id: own-task success}) makes it the SRSA + source success F."""
+    are left out, as are test targets), fine-tuning the encoders on `task_data`'s tasks, for
+    `predictor_config.num_seeds` seeds; `source_success` ({task id: own-task success}) makes it
+    the SRSA + source success F."""
     from srsa_jax.features import predictor
 
-    test = set(split.test)
-    sources = [s for s in matrix.source_ids if s not in test]
-    targets = [t for t in split.train if t in matrix.target_ids]
-    pairs = predictor.make_pairs(matrix, task_data.task_ids, targets, sources=sources)
-    feature_fn = training_feature_fn(task_data, encoders.config, predictor_config)
-    rates = None
-    if source_success is not None:
-        rates = np.asarray([source_success.get(t, 0.0) for t in task_data.task_ids], np.float32)
     return predictor.train_predictor(
-        pairs, feature_fn, encoders.encoder_params(), predictor_config, source_success=rates
+        _split_pairs(matrix, task_data, split),
+        training_feature_fn(task_data, encoders.config, predictor_config),
+        encoders.encoder_params(),
+        predictor_config,
+        on_chunk,
+        _rates(task_data, source_success),
     )
+
+
+def train_transfer_predictors(
+    encoders: FeatureEncoders,
+    task_data: TaskData,
+    matrix,
+    splits,
+    seeds,
+    predictor_config: ConfigDict,
+    on_chunk=None,
+    source_success: dict | None = None,
+) -> list[dict]:
+    """One F per (split, seed), as train_transfer_predictor; the members whose pairs take the
+    same steps an epoch train side by side (predictor.train_predictors), one program a step
+    count. Returns each member's params ({"predictor", "encoders"}), in the order given."""
+    from srsa_jax.features import predictor
+
+    pair_sets = [_split_pairs(matrix, task_data, split) for split in splits]
+    feature_fn = training_feature_fn(task_data, encoders.config, predictor_config)
+    groups: dict = {}  # steps an epoch -> member indices
+    for member, pairs in enumerate(pair_sets):
+        count = int(np.sum(pairs.weight > 0))
+        groups.setdefault(max(1, -(-count // predictor_config.batch_size)), []).append(member)
+    params: list = [None] * len(pair_sets)
+    for members in groups.values():
+        result = predictor.train_predictors(
+            [pair_sets[m] for m in members],
+            [int(seeds[m]) for m in members],
+            feature_fn,
+            encoders.encoder_params(),
+            predictor_config,
+            on_chunk,
+            _rates(task_data, source_success),
+        )
+        for index, member in enumerate(members):
+            params[member] = predictor.seed_params(result.params, index)
+    return params

@@ -135,22 +135,65 @@ def train_predictor(
     on_chunk=None,
     source_success: np.ndarray | None = None,
 ) -> PredictorResult:
-    """Trains F (and fine-tunes the encoders behind `feature_fn`) on the measured pairs;
-    `source_success` (K,), one rate per task of `pairs.task_ids`, is appended to every source
-    feature when given (the SRSA + source success rate variant)."""
-    measured = pairs.weight > 0
-    if not measured.any():
+    """Trains F (and fine-tunes the encoders behind `feature_fn`) on the measured pairs, for
+    `config.num_seeds` seeds at once; `source_success` (K,), one rate per task of
+    `pairs.task_ids`, is appended to every source feature when given (the SRSA + source
+    success rate variant)."""
+    seeds = [int(config.seed) + s for s in range(config.num_seeds)]
+    return train_predictors(
+        [pairs] * len(seeds), seeds, feature_fn, encoder_params, config, on_chunk, source_success
+    )
+
+
+def _measured(pairs: PairSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    keep = pairs.weight > 0
+    if not keep.any():
         raise SrsaError("the transfer matrix has no measured pairs among the training tasks")
-    source = jnp.asarray(pairs.source[measured])
-    target = jnp.asarray(pairs.target[measured])
-    success = jnp.asarray(pairs.success[measured])
-    num_pairs = int(source.shape[0])
+    return pairs.source[keep], pairs.target[keep], pairs.success[keep]
+
+
+def train_predictors(
+    pair_sets: Sequence[PairSet],
+    seeds: Sequence[int],
+    feature_fn: FeatureFn,
+    encoder_params: Any,
+    config: ConfigDict,
+    on_chunk=None,
+    source_success: np.ndarray | None = None,
+) -> PredictorResult:
+    """Trains one F per member, member m on `pair_sets[m]` from PRNGKey(seeds[m]), all members
+    at once under vmap (one compiled program; nothing crosses between members). Every pair
+    set must give the same steps an epoch (ceil(measured pairs / batch_size)); the result's
+    params and losses carry a leading member axis."""
+    if len(pair_sets) != len(seeds) or not seeds:
+        raise SrsaError(f"{len(pair_sets)} pair sets for {len(seeds)} seeds: give one seed a set")
+    measured = [_measured(p) for p in pair_sets]
+    counts = [len(m[0]) for m in measured]
+    steps = {max(1, -(-n // config.batch_size)) for n in counts}
+    if len(steps) > 1:
+        raise SrsaError(
+            f"pair sets of {sorted(set(counts))} measured pairs take {sorted(steps)} steps an "
+            "epoch: train sets of one step count together"
+        )
+    width = max(counts)
+
+    def padded(column: int, dtype) -> jax.Array:
+        rows = [np.resize(m[column], width) for m in measured]  # repeats: never sampled
+        return jnp.asarray(np.stack(rows), dtype)
+
+    data = (
+        padded(0, jnp.int32),
+        padded(1, jnp.int32),
+        padded(2, jnp.float32),
+        jnp.asarray(counts, jnp.int32),
+    )
+    task_count = len(pair_sets[0].task_ids)
     model = TransferPredictor(config.hidden)
     rates = None if source_success is None else jnp.asarray(source_success, jnp.float32)
-    if rates is not None and rates.shape != (len(pairs.task_ids),):
+    if rates is not None and rates.shape != (task_count,):
         raise SrsaError(
             f"source_success has shape {rates.shape}, not one rate per task "
-            f"({len(pairs.task_ids)}): pass the own-task success of every task"
+            f"({task_count}): pass the own-task success of every task"
         )
 
     def source_inputs(features, index):
@@ -171,10 +214,10 @@ def train_predictor(
         lambda params: jax.tree_util.tree_map_with_path(labels, params),
     )
 
-    def loss_fn(params, key):
+    def loss_fn(params, key, source, target, success, count):
         feature_key, batch_key = jax.random.split(key)
         features = feature_fn(params["encoders"], feature_key)  # (K, D)
-        batch = jax.random.randint(batch_key, (config.batch_size,), 0, num_pairs)
+        batch = jax.random.randint(batch_key, (config.batch_size,), 0, count)
         logits = model.apply(
             params["predictor"], source_inputs(features, source[batch]), features[target[batch]]
         )
@@ -188,16 +231,15 @@ def train_predictor(
         params = {"predictor": f_params, "encoders": encoder_params}
         return training.init_train_state(params, optimizer, train_key)
 
-    seed_keys = jnp.stack([jax.random.PRNGKey(config.seed + s) for s in range(config.num_seeds)])
-    state = jax.vmap(init)(seed_keys)
-    steps_per_epoch = max(1, -(-num_pairs // config.batch_size))
+    state = jax.vmap(init)(jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds]))
     state, losses = training.run_training(
         training.make_sgd_step(loss_fn, optimizer),
         state,
-        num_steps=config.epochs * steps_per_epoch,
+        num_steps=config.epochs * steps.pop(),
         steps_per_log=config.steps_per_log,
         over_seeds=True,
         on_chunk=on_chunk,
+        member_data=data,
     )
     return PredictorResult(params=state.params, losses=losses, config=config)
 

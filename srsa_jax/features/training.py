@@ -28,11 +28,12 @@ def init_train_state(params: Any, optimizer: optax.GradientTransformation, key: 
 def make_sgd_step(
     loss_fn: Callable[[Any, jax.Array], jax.Array], optimizer: optax.GradientTransformation
 ) -> Callable[[TrainState], tuple[TrainState, jax.Array]]:
-    """One optimiser step on `loss_fn(params, key) -> scalar`, which samples its own minibatch."""
+    """One optimiser step on `loss_fn(params, key, *data) -> scalar`, which samples its own
+    minibatch (of `data`, where the step is given any)."""
 
-    def step(state: TrainState) -> tuple[TrainState, jax.Array]:
+    def step(state: TrainState, *data) -> tuple[TrainState, jax.Array]:
         key, batch_key = jax.random.split(state.key)
-        loss, grads = jax.value_and_grad(loss_fn)(state.params, batch_key)
+        loss, grads = jax.value_and_grad(loss_fn)(state.params, batch_key, *data)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         return TrainState(params, opt_state, key, state.step + 1), loss
@@ -47,23 +48,27 @@ def run_training(
     steps_per_log: int,
     over_seeds: bool = False,
     on_chunk: Callable[[int, int, np.ndarray], None] | None = None,
+    member_data: tuple = (),
 ) -> tuple[TrainState, np.ndarray]:
     """Runs `num_steps` steps (rounded up to whole chunks) as jitted scans of `steps_per_log`
     steps, so one function is compiled; returns the state and the mean loss of every chunk,
     (num_chunks,) or (num_chunks, num_seeds) when `over_seeds` (the state then carries a leading
     seed axis and every seed trains at once under vmap). `on_chunk(chunk, num_chunks, loss)` is
-    called on the host after every chunk (progress, timing)."""
+    called on the host after every chunk (progress, timing). `member_data`: arrays every step
+    reads (`step_fn(state, *member_data)`), with the seed axis too when `over_seeds`."""
     steps_per_log = max(1, min(steps_per_log, num_steps))
     num_chunks = -(-num_steps // steps_per_log)
 
-    def chunk(state: TrainState):
-        state, losses = jax.lax.scan(lambda s, _: step_fn(s), state, None, length=steps_per_log)
+    def chunk(state: TrainState, *data):
+        state, losses = jax.lax.scan(
+            lambda s, _: step_fn(s, *data), state, None, length=steps_per_log
+        )
         return state, jnp.mean(losses)
 
     run_chunk = jax.jit(jax.vmap(chunk) if over_seeds else chunk)
     history = []
     for index in range(num_chunks):
-        state, loss = run_chunk(state)
+        state, loss = run_chunk(state, *member_data)
         history.append(np.asarray(loss))
         if on_chunk is not None:
             on_chunk(index, num_chunks, history[-1])
