@@ -254,8 +254,9 @@ def disassembly_dataset(task_ids: Sequence[str], cache: Path, cfg: ConfigDict) -
 
 
 def specialist_library(world: World, print_fn=print):
-    """A skill library with one specialist per task of the world (AutoMate: PPO from scratch,
-    no SIL), trained once into the cache; resumable per task."""
+    """A skill library with one specialist per task of the world (from scratch: PPO + SIL as one
+    population on the insertion env, PPO alone on the point-mass world), trained once into the
+    cache; resumable."""
     from srsa_jax.library import SkillLibrary
 
     library = SkillLibrary(world.cache / "library")

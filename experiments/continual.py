@@ -22,6 +22,7 @@ def continual_config(art, strategy: str, seed: int, order: int = 0) -> ConfigDic
     cfg.order_seed = order
     preset = art.world.preset
     cfg.initial, cfg.batch = int(preset.continual_initial), int(preset.continual_batch)
+    cfg.max_batches = int(preset.continual_batches)
     cfg.geometry_until = int(preset.geometry_until)
     cfg.strategy = strategy
     cfg.task_set = preset.tasks
@@ -181,8 +182,9 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         f"Epochs to reach each success level: mean (standard deviation over tasks and "
         f"{world.preset.continual_seeds} seeds); a task that never reached a level counts as "
         f"its epoch budget ({world.preset.epochs}). Initial library of "
-        f"{world.preset.continual_initial}, batches of {world.preset.continual_batch} (the "
-        f"runs' next batches train as one population), {world.preset.continual_orders} task "
+        f"{world.preset.continual_initial}, {batches} batches of "
+        f"{world.preset.continual_batch} (the runs' next batches train as one population), "
+        f"{world.preset.continual_orders} task "
         "order(s); epochs are "
         "paper epochs (256 envs x 32 steps a member); "
         "geometry retrieval while the library holds "

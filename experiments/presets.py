@@ -88,6 +88,8 @@ def preset_config(preset: str) -> ConfigDict:
     cfg.continual_seeds = {"test": 1, "smoke": 1, "full": 5, "procedural": 1}[preset]
     cfg.continual_initial = {"test": 2, "smoke": 2, "full": 10, "procedural": 17}[preset]
     cfg.continual_batch = {"test": 1, "smoke": 1, "full": 10, "procedural": 10}[preset]
+    # batches of new tasks a run adds after its initial library; 0: as many as the tasks make
+    cfg.continual_batches = 0
     cfg.geometry_until = {"test": 3, "smoke": 3, "full": 40, "procedural": 40}[preset]
     cfg.library_sizes = {
         "test": (1, 2),

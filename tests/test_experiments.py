@@ -444,6 +444,35 @@ def test_study_set_overrides_a_preset_size_and_refuses_unknown_keys():
     assert presets.preset_config("procedural").transfer_episodes == 100
 
 
+def test_continual_batches_caps_the_batches_of_a_run():
+    """--set continual_batches=N: a run adds N batches after its initial library, and every
+    strategy's run plans the same tasks."""
+    from types import SimpleNamespace
+
+    from experiments import presets
+    from srsa_jax import continual as continual_lib
+
+    ids = [f"t{i:03d}" for i in range(117)]
+
+    def plan(strategy):
+        world = SimpleNamespace(
+            preset=presets.preset_config("procedural"),
+            adapt_config=lambda **_: common.adaptation.default_config(),
+        )
+        config = continual.continual_config(SimpleNamespace(world=world), strategy, 0)
+        return continual_lib.plan_batches(ids, config)
+
+    try:
+        presets.set_overrides(["continual_batches=4"])
+        plans = [plan("srsa"), plan("automate")]
+    finally:
+        presets.set_overrides([])
+    for capped in plans:
+        assert len(capped.initial) == 17 and [len(b) for b in capped.batches] == [10] * 4
+    assert plans[0].batches == plans[1].batches
+    assert len(plan("srsa").batches) == 10  # the preset's own setting: every batch
+
+
 def test_record_cache_encodes_again_when_the_encoders_config_changes(tmp_path):
     from ml_collections import ConfigDict
 
