@@ -92,3 +92,23 @@ def test_procedural_stand_in_with_the_insertion_env(tmp_path):
     assert automate_scratch.main(_argv(tmp_path, EASY_TASK_ID)) == 0
     record = json.loads((tmp_path / "results" / "scratch.json").read_text())
     assert len(record["tasks"][EASY_TASK_ID]["success"]) == 2
+
+
+def test_tasks_run_apart_join_one_record_of_the_same_settings(tmp_path):
+    first, second = EASY_TASK_ID, SMOKE_TASK_IDS[0]
+    for task in (first, second):
+        args = automate_scratch.parse_args(_argv(tmp_path / task, task))
+        args.results = tmp_path / "results" / "scratch"
+        assert automate_scratch.run(args, make_env=_point_mass) == 0
+    record = json.loads((tmp_path / "results" / "scratch.json").read_text())
+    assert list(record["tasks"]) == [first, second]
+    for row in record["tasks"].values():
+        assert {"card", "commit", "date", "command"} <= set(row) and len(row["success"]) == 2
+    assert f"--tasks {first}" in record["tasks"][first]["command"]
+    markdown = (tmp_path / "results" / "scratch.md").read_text()
+    assert first in markdown and second in markdown and "measured on" in markdown
+    # another epoch budget is another experiment: its record replaces the table
+    other = automate_scratch.merge_records(record, {**record, "epochs": 2.0, "tasks": {}})
+    assert other["tasks"] == {}
+    same = automate_scratch.merge_records(record, {**record, "tasks": {}})
+    assert list(same["tasks"]) == [first, second]

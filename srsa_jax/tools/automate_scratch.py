@@ -6,6 +6,8 @@ paper's AutoMate success beside each task.
 
 --pause-after checkpoints and exits 0 without evaluating; the same command continues the run.
 At the end every member is evaluated deterministically on its task (curriculum off: the full task).
+A record already at --results with the same settings keeps its other tasks, so `--tasks 01029`,
+`--tasks 01036` and `--tasks 01079` may run on three machines into one table.
 """
 
 import argparse
@@ -20,7 +22,7 @@ import srsa_jax  # noqa: F401  (XLA flags before jax starts a backend)
 from srsa_jax import compile_cache, provenance
 from srsa_jax.config import add_override_option
 from srsa_jax.errors import SrsaError
-from srsa_jax.io import atomic_write_json, atomic_write_text
+from srsa_jax.io import atomic_write_json, atomic_write_text, read_json
 
 PROG = "python -m srsa_jax.tools.automate_scratch"
 # The paper's AutoMate (PPO from scratch) success (%) after 1000 epochs, dense reward (Table 2).
@@ -46,7 +48,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     add_override_option(parser, "--set", "learner config")
     add_override_option(parser, "--env-set", "env config")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # the command, for the record
+    return args
 
 
 def scratch_config(args: argparse.Namespace):
@@ -84,9 +88,14 @@ def scratch_members(task_ids, seeds: int):
     ]
 
 
+# The settings two records must share for their tasks to stand in one table.
+SETTINGS = ("reward", "curriculum", "sil", "epochs", "envs_per_run", "eval_episodes")
+
+
 def scratch_record(summary, task_ids, config, env_config, command: str, wall_s: float) -> dict:
-    """The results record: provenance, settings and per task the seeds' success (%) and the
-    paper's AutoMate beside it."""
+    """The results record: provenance, settings and per task the seeds' success (%), the paper's
+    AutoMate beside it and the card, commit, date and command of the run that measured it."""
+    stamp = provenance.stamp()
     tasks = {}
     for task in task_ids:
         rows = [m for m in summary.members if m["task_id"] == task]
@@ -97,9 +106,11 @@ def scratch_record(summary, task_ids, config, env_config, command: str, wall_s: 
             "mean": float(np.mean(rates)),
             "std": float(np.std(rates)),
             "paper_automate": PAPER_AUTOMATE.get(task),
+            **{k: stamp[k] for k in ("card", "commit", "date")},
+            "command": command,
         }
     return {
-        **provenance.stamp(),
+        **stamp,
         "command": command,
         "reward": str(env_config.reward_mode),
         "curriculum": bool(env_config.curriculum.enabled),
@@ -115,23 +126,35 @@ def scratch_record(summary, task_ids, config, env_config, command: str, wall_s: 
     }
 
 
+def merge_records(old: dict | None, new: dict) -> dict:
+    """`new` with the tasks of `old` that it did not run, where both were measured with the same
+    settings (so the three tasks may run on three machines); `new` alone otherwise."""
+    if not old or any(old.get(k) != new.get(k) for k in SETTINGS):
+        return new
+    tasks = {t: row for t, row in old.get("tasks", {}).items() if t not in new["tasks"]}
+    return {**new, "tasks": {**tasks, **new["tasks"]}}
+
+
 def scratch_markdown(record: dict) -> str:
     lines = [
         "# AutoMate tasks from scratch (PPO, AutoMate's reward and curriculum)",
         "",
-        f"{record['card']}, commit {record['commit']}, {record['date']}: {record['epochs']:g} "
-        f"paper epochs, {record['envs_per_run']} envs a run, {record['eval_episodes']} "
-        "deterministic evaluation episodes a run (curriculum off).",
-        "",
+        f"{record['epochs']:g} paper epochs, {record['envs_per_run']} envs a run, "
+        f"{record['eval_episodes']} deterministic evaluation episodes a run (curriculum off). "
+        f"Last run: {record['card']}, commit {record['commit']}, {record['date']}: "
         f"`{record['command']}`",
         "",
-        "| task | success per seed (%) | mean (std over seeds) | AutoMate (paper) |",
-        "|---|---|---|---|",
+        "| task | success per seed (%) | mean (std over seeds) | AutoMate (paper) | measured on |",
+        "|---|---|---|---|---|",
     ]
     for task, row in record["tasks"].items():
         seeds = ", ".join(f"{r:.1f}" for r in row["success"])
         paper = "-" if row["paper_automate"] is None else f"{row['paper_automate']:.1f}"
-        lines.append(f"| {task} | {seeds} | {row['mean']:.1f} ({row['std']:.1f}) | {paper} |")
+        where = f"{row.get('card', record['card'])}, {str(row.get('commit', ''))[:7]}, "
+        where += str(row.get("date", record["date"]))
+        lines.append(
+            f"| {task} | {seeds} | {row['mean']:.1f} ({row['std']:.1f}) | {paper} | {where} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -171,9 +194,11 @@ def run(args: argparse.Namespace, make_env=None) -> int:
             flush=True,
         )
         return 0
-    command = f"{PROG} " + " ".join(sys.argv[1:])
+    command = f"{PROG} " + " ".join(args.argv)
     record = scratch_record(summary, task_ids, config, env_config, command, time.time() - started)
     stem = Path(args.results)
+    if stem.with_suffix(".json").is_file():
+        record = merge_records(read_json(stem.with_suffix(".json"), "scratch record"), record)
     atomic_write_json(stem.with_suffix(".json"), record)
     atomic_write_text(stem.with_suffix(".md"), scratch_markdown(record))
     for task, row in record["tasks"].items():
