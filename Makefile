@@ -37,6 +37,7 @@ PER_TASK ?=
 NAN_TASKS ?= all
 NAN_STEPS ?=
 SCRATCH_OUT ?= runs/automate-scratch
+SCRATCH_TASKS ?=
 PAUSE_AFTER ?=
 LEARNER_MINUTES ?= 8
 LEARNER_ONLY ?=
@@ -84,8 +85,9 @@ library:  ## make library TASKS=<set> [EPOCHS= MEMBERS=]: the set's specialists 
 	$(SRSA) library build --tasks $(TASKS) --preset paper --library $(LIBRARY) \
 		$(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(MEMBERS),--members $(MEMBERS))
 
-automate-scratch:  ## AutoMate 01029, 01036, 01079 from scratch, 5 seeds, as one population [EPOCHS=1000 SCRATCH_OUT= PAUSE_AFTER=min MINUTES=]; the same command continues a paused run
+automate-scratch:  ## AutoMate 01029, 01036, 01079 from scratch, 5 seeds, as one population [EPOCHS=1000 SCRATCH_OUT= PAUSE_AFTER=min MINUTES= SCRATCH_TASKS=01029 SCRATCH_OUT=runs/scratch-01029: some of them, in their own folder, joining the record of the others]; the same command continues a paused run
 	$(BIN)/python -m srsa_jax.tools.automate_scratch --epochs $(EPOCHS) --out $(SCRATCH_OUT) \
+		$(if $(SCRATCH_TASKS),--tasks $(SCRATCH_TASKS)) \
 		$(if $(PAUSE_AFTER),--pause-after $(PAUSE_AFTER)) $(if $(MINUTES),--minutes $(MINUTES))
 
 transfer-matrix:  ## make transfer-matrix TASKS=<set> [EPISODES=]
