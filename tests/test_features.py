@@ -381,18 +381,19 @@ def test_fs_of_several_splits_train_side_by_side(trained):
     ]
     pcfg = predictor.default_config()
     pcfg.update(epochs=2, num_points=32, steps_per_log=2, batch_size=4)
-    members = pipeline.train_transfer_predictors(
-        encoders, task_data, matrix, splits, [5, 6, 5], pcfg
-    )
-    for split, seed, params in zip(splits, [5, 6, 5], members, strict=True):
+    seeds = [5, 6, 5]
+    alone = []
+    for split, seed in zip(splits, seeds, strict=True):
         pcfg.seed = seed
-        alone = pipeline.train_transfer_predictor(encoders, task_data, matrix, split, pcfg)
-        for a, b in zip(
-            jax.tree.leaves(params),
-            jax.tree.leaves(predictor.seed_params(alone.params, 0)),
-            strict=True,
-        ):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+        result = pipeline.train_transfer_predictor(encoders, task_data, matrix, split, pcfg)
+        alone.append(predictor.seed_params(result.params, 0))
+    for at_once in (9, 1):  # side by side, and one program a member
+        members = pipeline.train_transfer_predictors(
+            encoders, task_data, matrix, splits, seeds, pcfg, members_at_once=at_once
+        )
+        for params, solo in zip(members, alone, strict=True):
+            for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(solo), strict=True):
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
 
 
 def test_retrieve_cli_prints_a_ranking(trained, tmp_path, capsys):

@@ -413,10 +413,12 @@ def train_transfer_predictors(
     predictor_config: ConfigDict,
     on_chunk=None,
     source_success: dict | None = None,
+    members_at_once: int = 9,
 ) -> list[dict]:
     """One F per (split, seed), as train_transfer_predictor; the members whose pairs take the
-    same steps an epoch train side by side (predictor.train_predictors), one program a step
-    count. Returns each member's params ({"predictor", "encoders"}), in the order given."""
+    same steps an epoch train side by side (predictor.train_predictors), up to
+    `members_at_once` a program (GPU memory: the encoders run on every task's clouds for each).
+    Returns each member's params ({"predictor", "encoders"}), in the order given."""
     from srsa_jax.features import predictor
 
     pair_sets = [_split_pairs(matrix, task_data, split) for split in splits]
@@ -426,7 +428,9 @@ def train_transfer_predictors(
         count = int(np.sum(pairs.weight > 0))
         groups.setdefault(max(1, -(-count // predictor_config.batch_size)), []).append(member)
     params: list = [None] * len(pair_sets)
-    for members in groups.values():
+    size = max(1, members_at_once)
+    chunks = [m[i : i + size] for m in groups.values() for i in range(0, len(m), size)]
+    for members in chunks:
         result = predictor.train_predictors(
             [pair_sets[m] for m in members],
             [int(seeds[m]) for m in members],
