@@ -7,6 +7,7 @@ import pytest
 
 import srsa_jax  # noqa: F401  (XLA flags before jax)
 from srsa_jax.agents import point_mass
+from srsa_jax.errors import SrsaError
 from srsa_jax.tasks import EASY_TASK_ID, SMOKE_TASK_IDS
 from srsa_jax.tools import automate_scratch
 
@@ -112,3 +113,14 @@ def test_tasks_run_apart_join_one_record_of_the_same_settings(tmp_path):
     assert other["tasks"] == {}
     same = automate_scratch.merge_records(record, {**record, "tasks": {}})
     assert list(same["tasks"]) == [first, second]
+
+
+def test_another_population_in_the_same_folder_is_refused(tmp_path):
+    """A checkpoint resumes only the members that saved it: other tasks in its folder would
+    continue its weights under their names."""
+    paused = automate_scratch.parse_args(_argv(tmp_path, EASY_TASK_ID, "--pause-after", "0"))
+    assert automate_scratch.run(paused, make_env=_point_mass) == 0
+    other = automate_scratch.parse_args(_argv(tmp_path, SMOKE_TASK_IDS[0]))
+    with pytest.raises(SrsaError, match="holds the checkpoint of another population"):
+        automate_scratch.run(other, make_env=_point_mass)
+    assert (tmp_path / "run" / "population" / "1").is_dir()  # left as it was

@@ -28,7 +28,7 @@ from srsa_jax.agents.networks import ACTOR_OBS_KEY, PolicyParams
 from srsa_jax.agents.run_logs import plot_success_curves, tensorboard_writer
 from srsa_jax.agents.trainer import MemberInit, Trainer
 from srsa_jax.errors import SrsaError
-from srsa_jax.io import atomic_write_json
+from srsa_jax.io import atomic_write_json, read_json
 from srsa_jax.progress import format_duration
 
 
@@ -185,6 +185,42 @@ class PopulationSummary:
         return dataclasses.asdict(self)
 
 
+# What makes a member the same one on a resume (its meta, e.g. a retrieval's scores, is only
+# recorded).
+IDENTITY = ("name", "seed", "task_index", "sparse_reward", "sil")
+
+
+def _describe(member: MemberSpec) -> dict:
+    """A member as population.json keeps it."""
+    init = member.init
+    return {
+        "name": member.name,
+        "seed": init.seed,
+        "task_index": init.task_index,
+        "sparse_reward": init.sparse_reward,
+        "sil": init.sil,
+        **member.meta,
+    }
+
+
+def _check_same_members(out: Path, described: list[dict]) -> None:
+    """A checkpoint resumes only the population that saved it: other members (names, tasks,
+    seeds, rewards, SIL) would continue its weights under the wrong names."""
+    path = out / "population.json"
+    if not path.is_file():
+        return
+    saved = read_json(path, "population record", "delete the folder to start over")
+    theirs = [{k: m.get(k) for k in IDENTITY} for m in saved.get("members", [])]
+    ours = [{k: m[k] for k in IDENTITY} for m in described]
+    if theirs != ours:
+        names = [m.get("name") for m in theirs]
+        raise SrsaError(
+            f"{out} holds the checkpoint of another population ({len(names)} members: "
+            f"{', '.join(map(str, names[:4]))}{', ...' if len(names) > 4 else ''}): give this "
+            "run another output folder, or delete that one to start over"
+        )
+
+
 def train_population(
     env: Env,
     config: ConfigDict,
@@ -221,7 +257,9 @@ def train_population(
     interval = int(config.checkpoint.interval) or num_iterations
     fresh = trainer.init_population([m.init for m in members])
     history: list[dict] = []
+    described = [_describe(m) for m in members]
     if resume and store.latest_step() is not None:
+        _check_same_members(out, described)
         t_restore = time.time()
         state, history = store.restore(fresh, trainer, [m.init.seed for m in members])
         print_fn(
@@ -230,23 +268,7 @@ def train_population(
         )
     else:
         state = fresh
-    atomic_write_json(
-        out / "population.json",
-        {
-            "members": [
-                {
-                    "name": m.name,
-                    "seed": m.init.seed,
-                    "task_index": m.init.task_index,
-                    "sparse_reward": m.init.sparse_reward,
-                    "sil": m.init.sil,
-                    **m.meta,
-                }
-                for m in members
-            ],
-            "config": config.to_dict(),
-        },
-    )
+    atomic_write_json(out / "population.json", {"members": described, "config": config.to_dict()})
     start = int(np.asarray(state.iteration)[0, 0])
     p = len(members)
     print_fn(
