@@ -85,7 +85,7 @@ library:  ## make library TASKS=<set> [EPOCHS= MEMBERS=]: the set's specialists 
 	$(SRSA) library build --tasks $(TASKS) --preset paper --library $(LIBRARY) \
 		$(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(MEMBERS),--members $(MEMBERS))
 
-automate-scratch:  ## AutoMate 01029, 01036, 01079 from scratch, 5 seeds, as one population [EPOCHS=1000 SCRATCH_OUT= PAUSE_AFTER=min MINUTES= SCRATCH_TASKS=01029 SCRATCH_OUT=runs/scratch-01029: some of them, in their own folder, joining the record of the others]; the same command continues a paused run
+automate-scratch:  ## AutoMate 01029, 01036, 01079 from scratch, 5 seeds, as one population [EPOCHS=1000 SCRATCH_OUT= PAUSE_AFTER=min MINUTES= SCRATCH_TASKS=01029: some of them, each set in a SCRATCH_OUT of its own, joining one record]; the same command continues a paused run
 	$(BIN)/python -m srsa_jax.tools.automate_scratch --epochs $(EPOCHS) --out $(SCRATCH_OUT) \
 		$(if $(SCRATCH_TASKS),--tasks $(SCRATCH_TASKS)) \
 		$(if $(PAUSE_AFTER),--pause-after $(PAUSE_AFTER)) $(if $(MINUTES),--minutes $(MINUTES))

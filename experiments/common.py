@@ -108,15 +108,16 @@ class World:
             stored.fit_path(self.cache, matrix, ids, seed, source_success, features_id)
             for ids, seed in wanted
         ]
-        todo = []  # (path, ids, seed) to train
+        todo, queued = [], set()  # (path, ids, seed) to train
         for path, (ids, seed) in zip(paths, wanted, strict=True):
-            if path in self._fits or path in [p for p, *_ in todo]:
+            if path in self._fits or path in queued:
                 continue
             fit = stored.load_fit(path, features)
             if fit is not None:
                 self._fits[path] = fit
             else:
                 todo.append((path, list(ids), int(seed)))
+                queued.add(path)
         if todo:
             fits = features.fit_predictors(
                 matrix, [ids for _, ids, _ in todo], [seed for *_, seed in todo], rates

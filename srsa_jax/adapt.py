@@ -536,16 +536,15 @@ class PipelineFeatures:
         seeds: Sequence[int],
         source_success: dict | None = None,
     ) -> list[PredictorFit]:
-        """One F per (training tasks, seed), trained side by side in one program (the sets must
-        be of one size); as fit_predictor for each."""
+        """One F per (training tasks, seed), trained side by side
+        (pipeline.train_transfer_predictors); as fit_predictor for each."""
         from srsa_jax.features import pipeline
         from srsa_jax.features.data import TaskSplit
         from srsa_jax.progress import ChunkProgress, Heartbeat
         from srsa_jax.retrieval import TrainedPredictor
 
         self._ensure()
-        pcfg = ConfigDict(self.predictor_config.to_dict())
-        pcfg.seed, pcfg.num_seeds = int(seeds[0]), len(seeds)
+        pcfg = self.predictor_config
         splits = []
         for train_ids in train_sets:
             train_set = set(train_ids)
@@ -566,9 +565,7 @@ class PipelineFeatures:
                 splits,
                 [int(s) for s in seeds],
                 pcfg,
-                on_chunk=lambda chunk, num_chunks, loss: progress(
-                    what, chunk, num_chunks, float(np.mean(loss))
-                ),
+                on_chunk=lambda chunk, num_chunks, loss: progress(what, chunk, num_chunks, loss),
                 source_success=source_success,
             )
         index = {t: k for k, t in enumerate(self._task_data.task_ids)}

@@ -423,10 +423,11 @@ def train_transfer_predictors(
 
     pair_sets = [_split_pairs(matrix, task_data, split) for split in splits]
     feature_fn = training_feature_fn(task_data, encoders.config, predictor_config)
+    rates = _rates(task_data, source_success)
     groups: dict = {}  # steps an epoch -> member indices
     for member, pairs in enumerate(pair_sets):
-        count = int(np.sum(pairs.weight > 0))
-        groups.setdefault(max(1, -(-count // predictor_config.batch_size)), []).append(member)
+        steps = predictor.steps_per_epoch(pairs, predictor_config.batch_size)
+        groups.setdefault(steps, []).append(member)
     params: list = [None] * len(pair_sets)
     size = max(1, members_at_once)
     chunks = [m[i : i + size] for m in groups.values() for i in range(0, len(m), size)]
@@ -438,7 +439,7 @@ def train_transfer_predictors(
             encoders.encoder_params(),
             predictor_config,
             on_chunk,
-            _rates(task_data, source_success),
+            rates,
         )
         for index, member in enumerate(members):
             params[member] = predictor.seed_params(result.params, index)

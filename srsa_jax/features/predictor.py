@@ -145,6 +145,11 @@ def train_predictor(
     )
 
 
+def steps_per_epoch(pairs: PairSet, batch_size: int) -> int:
+    """Minibatch steps of one epoch over the measured pairs (at least one)."""
+    return max(1, -(-int(np.sum(pairs.weight > 0)) // batch_size))
+
+
 def _measured(pairs: PairSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     keep = pairs.weight > 0
     if not keep.any():
@@ -163,13 +168,13 @@ def train_predictors(
 ) -> PredictorResult:
     """Trains one F per member, member m on `pair_sets[m]` from PRNGKey(seeds[m]), all members
     at once under vmap (one compiled program; nothing crosses between members). Every pair
-    set must give the same steps an epoch (ceil(measured pairs / batch_size)); the result's
+    set must give the same steps an epoch (steps_per_epoch); the result's
     params and losses carry a leading member axis."""
     if len(pair_sets) != len(seeds) or not seeds:
         raise SrsaError(f"{len(pair_sets)} pair sets for {len(seeds)} seeds: give one seed a set")
     measured = [_measured(p) for p in pair_sets]
     counts = [len(m[0]) for m in measured]
-    steps = {max(1, -(-n // config.batch_size)) for n in counts}
+    steps = {steps_per_epoch(p, config.batch_size) for p in pair_sets}
     if len(steps) > 1:
         raise SrsaError(
             f"pair sets of {sorted(set(counts))} measured pairs take {sorted(steps)} steps an "
