@@ -1,5 +1,5 @@
 """The NaN/penetration sweep counts non-finite states once per env-episode and reads the
-deepest contact distance, overall and per pair kind, on a fake env whose task 1 blows up and task
+deepest constraint depth, overall and per pair kind, on a fake env whose task 1 blows up and task
 2 penetrates 2 mm."""
 
 import jax
@@ -13,6 +13,7 @@ from srsa_jax.tools import nan_sweep
 @struct.dataclass
 class Contact:
     dist: jax.Array
+    includemargin: jax.Array
     geom: jax.Array
 
 
@@ -50,8 +51,12 @@ class FakeEnv:
                 jnp.where(task == 0, -0.0003, 0.002),
             ]
         )
+        # the plug-socket contact of task 0 is with a socket piece eroded by 0.4 mm: 0.9 mm of
+        # hull overlap is 0.5 mm of constraint depth
+        dist = dist.at[0].add(jnp.where(task == 0, -0.0004, 0.0))
+        margin = jnp.array([-0.0004, 0.0, 0.0, 0.0])
         geom = jnp.array([[1, 2], [1, 0], [4, 1], [2, 3]])
-        data = Data(jnp.zeros(3), qvel, Impl(Contact(dist, geom)), t, task)
+        data = Data(jnp.zeros(3), qvel, Impl(Contact(dist, margin, geom)), t, task)
         zero = jnp.zeros(())
         return State(data, {"state": jnp.zeros(1)}, zero, zero, {})
 
@@ -79,6 +84,7 @@ def test_sweep_counts_each_blown_episode_once_and_the_deepest_contact():
         "table": 0.8,
         "other": 2.0,
     }
+    assert result["max_plug_socket_hull_overlap_mm"] == 0.9
     assert next(iter(result["deepest_tasks_mm"])) == "t2"
     assert result["episodes_over_1mm"] == 4
     record = {"card": "cpu", "commit": "abc", "date": "d", "command": "nan_sweep", "tasks": 3}
@@ -87,7 +93,8 @@ def test_sweep_counts_each_blown_episode_once_and_the_deepest_contact():
     record["groups"] = {"procedural": {**result, "env_build_s": 1.5}}
     table = nan_sweep.markdown(record)
     assert "**4 NaN, deepest penetration 2.000 mm**" in table
-    by_pair = "plug-socket 0.500, finger-socket 0.300, table 0.800, other 2.000"
+    by_pair = "plug-socket 0.500, finger-socket 0.300, table 0.800, other 2.000 (plug-socket hull "
+    by_pair += "overlap 0.900)"
     assert f"| procedural | 3 | {steps:,} | 4 | 2.000 | {by_pair} | t2 2.000" in table
 
 
@@ -106,6 +113,7 @@ def test_a_sweep_keeps_the_groups_of_an_earlier_record_with_the_same_settings(tm
     args = argparse.Namespace(tasks="all", set=[], seed=0)
     record = {"card": "cpu", "task_set": "all", "steps_requested": 100, "batch": 4}
     record.update(episode_length=8, env_overrides=[], seed=0, scene=scene.SCENE_VERSION)
+    record["depth"] = nan_sweep.DEPTH
     record["groups"] = {"procedural": {"tasks": 117, "commit": "abc"}}
     path = tmp_path / nan_sweep.RESULT_FILE
     path.write_text(json.dumps(record))
@@ -113,6 +121,9 @@ def test_a_sweep_keeps_the_groups_of_an_earlier_record_with_the_same_settings(tm
     assert kept == {"procedural": {"tasks": 117, "commit": "abc"}}
     assert nan_sweep.earlier_groups(path, args, device, 200, 4, 8) == {}  # other steps
     path.write_text(json.dumps({**record, "scene": "1"}))  # swept on another scene's physics
+    assert nan_sweep.earlier_groups(path, args, device, 100, 4, 8) == {}
+    record.pop("depth")  # a record whose penetration was the raw contact distance
+    path.write_text(json.dumps(record))
     assert nan_sweep.earlier_groups(path, args, device, 100, 4, 8) == {}
     assert nan_sweep.earlier_groups(tmp_path / "none.json", args, device, 100, 4, 8) == {}
 

@@ -3,10 +3,13 @@
 Envs of one batch take the tasks in turn (env slot i runs task i mod T), each episode starts from
 a fresh randomised reset and runs `episode_length` policy steps of uniform random actions in
 [-1, 1]. After every policy step each env is checked: a state whose qpos or qvel is not finite
-counts once per episode in `nan_count`; the deepest penetration is the most negative contact
-distance (mjx contact `dist`, from the collision of the step's last substep) of a finite state,
-also per pair kind (PAIR_KINDS: plug-socket, plug-finger, finger-socket, table for a contact of
-the table with anything, other).
+counts once per episode in `nan_count`; the deepest penetration is the deepest constraint depth
+(mjx contact `includemargin - dist`, from the collision of the step's last substep) of a finite
+state, as the reward's interpenetration term reads it: a socket piece eroded to restore the
+clearance its convex hull takes from the hole (envs/scene.py, `erode_socket`) counts from its
+eroded surface. It is also kept per pair kind (PAIR_KINDS: plug-socket, plug-finger,
+finger-socket, table for a contact of the table with anything, other), and plug-socket hull
+overlap (`-dist`, from the uneroded hulls) beside it.
 Procedural and AutoMate tasks run as separate envs (the AutoMate ones have more convex pieces,
 so sharing a scene layout would slow the procedural ones down), with the physics steps split by
 task count. Writes <out>/nan-sweep.json: card, commit, date, tasks, steps (physics steps),
@@ -37,6 +40,8 @@ PENETRATION_LIMIT_MM = 1.0  # env-episodes deeper than this are counted apart
 RESULT_FILE = "nan-sweep.json"
 # Which geoms a contact joins: the table with anything, else the two sides' roles (finger: a pad)
 PAIR_KINDS = ("plug-socket", "plug-finger", "finger-socket", "table", "other")
+# What a contact's penetration is: its constraint depth (records without this key read -dist)
+DEPTH = "includemargin - dist"
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -166,11 +171,11 @@ def pair_kinds(env) -> np.ndarray:
 
 def make_episode(env, batch: int, episode_length: int):
     """jitted fn(key, task_index [B]) -> (nan [B] bool, penetration [B] m, penetration by pair
-    kind [B, K] m (PAIR_KINDS)): one episode of random actions on `batch` envs
-    on their tasks (`slot_tasks`). `env` has num_geoms and plug, socket, finger and table geoms
-    (insertion_geoms). The task index is an argument, not a constant of the program: XLA would
-    fold the per-task tables gathered by a constant index into [B, ...] constants (minutes of
-    compile for the 100 AutoMate tasks)."""
+    kind and plug-socket hull overlap [B, K + 1] m (PAIR_KINDS, then the overlap)): one
+    episode of random actions on `batch` envs on their tasks (`slot_tasks`). `env` has
+    num_geoms and plug, socket, finger and table geoms (insertion_geoms). The task index is an
+    argument, not a constant of the program: XLA would fold the per-task tables gathered by a
+    constant index into [B, ...] constants (minutes of compile for the 100 AutoMate tasks)."""
     import jax
     import jax.numpy as jnp
 
@@ -179,15 +184,20 @@ def make_episode(env, batch: int, episode_length: int):
     kinds = jnp.asarray(pair_kinds(env))
 
     def check(state):
-        """(non-finite [B], deepest penetration [B] m, deepest by pair kind [B, K] m)."""
+        """(non-finite [B], deepest penetration [B] m, deepest by pair kind [B, K + 1] m: the
+        last column is plug-socket hull overlap)."""
         d = state.pipeline_state
         finite = jnp.isfinite(d.qpos).all(-1) & jnp.isfinite(d.qvel).all(-1)
         contact = d._impl.contact
-        depth = jnp.maximum(0.0, -contact.dist.reshape(batch, -1))
+        dist = contact.dist.reshape(batch, -1)
+        depth = jnp.maximum(0.0, contact.includemargin.reshape(batch, -1) - dist)
         geom = contact.geom.reshape(batch, -1, 2)
         of_kind = kinds[geom[..., 0], geom[..., 1]][..., None] == jnp.arange(len(PAIR_KINDS))
         deepest = jnp.max(depth, axis=-1, initial=0.0)
         by_kind = jnp.max(jnp.where(of_kind, depth[..., None], 0.0), axis=1, initial=0.0)
+        plug_socket = of_kind[..., PAIR_KINDS.index("plug-socket")]
+        overlap = jnp.max(jnp.where(plug_socket, -dist, 0.0), axis=-1, initial=0.0)
+        by_kind = jnp.concatenate([by_kind, overlap[:, None]], axis=-1)
         return ~finite, jnp.where(finite, deepest, 0.0), jnp.where(finite[:, None], by_kind, 0.0)
 
     @jax.jit
@@ -236,7 +246,7 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
     )
     nan_by_task = np.zeros(env.num_tasks, np.int64)
     pen_by_task = np.zeros(env.num_tasks)
-    by_kind = np.zeros(len(PAIR_KINDS))
+    by_kind = np.zeros(len(PAIR_KINDS) + 1)
     deep_episodes = 0
     done = 0
     start = time.perf_counter()
@@ -257,7 +267,7 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
         if minutes is not None and time.perf_counter() - t0 >= 60.0 * minutes:
             print_fn(f"  stopped after {done} episodes: --minutes {minutes:g} reached")
             break
-    by_pair = {n: round(float(m) * 1e3, 4) for n, m in zip(PAIR_KINDS, by_kind, strict=True)}
+    by_pair = {n: round(float(m) * 1e3, 4) for n, m in zip(PAIR_KINDS, by_kind[:-1], strict=True)}
     return {
         "tasks": env.num_tasks,
         "steps": done * physics_per_episode,
@@ -266,6 +276,7 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
         "max_penetration_mm": round(float(pen_by_task.max()) * 1e3, 4),
         "max_plug_socket_penetration_mm": by_pair["plug-socket"],
         "max_penetration_by_pair_mm": by_pair,
+        "max_plug_socket_hull_overlap_mm": round(float(by_kind[-1]) * 1e3, 4),
         "episodes_over_1mm": deep_episodes,
         "compile_s": round(compile_s, 1),
         "run_s": round(time.perf_counter() - start, 1),
@@ -407,6 +418,7 @@ def sweep_settings(args, device, steps, batch, episode_length) -> dict:
         "env_overrides": list(args.set),
         "seed": args.seed,
         "scene": scene.SCENE_VERSION,
+        "depth": DEPTH,
     }
 
 
@@ -433,6 +445,8 @@ def markdown(record: dict) -> str:
         deepest = ", ".join(f"{t} {mm:.3f}" for t, mm in worst)
         pairs = g.get("max_penetration_by_pair_mm", {})  # absent from records before it
         by_pair = ", ".join(f"{k} {mm:.3f}" for k, mm in pairs.items() if mm > 0) or "-"
+        if "max_plug_socket_hull_overlap_mm" in g:
+            by_pair += f" (plug-socket hull overlap {g['max_plug_socket_hull_overlap_mm']:.3f})"
         rate = g["steps"] / max(g["run_s"], 1e-9)
         lines.append(
             f"| {name} | {g['tasks']} | {g['steps']:,} | {g['nan_count']} | "
