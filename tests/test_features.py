@@ -396,6 +396,52 @@ def test_fs_of_several_splits_train_side_by_side(trained):
                 np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
 
 
+def test_fs_that_do_not_fit_the_memory_side_by_side_train_in_halves(trained, monkeypatch):
+    """A program of Fs the device has no memory for trains again as two of half its members,
+    each F as its solo F; an F that does not fit alone is one line naming what to lower."""
+    from srsa_jax.features import predictor
+
+    config, task_data, encoders, _ = trained
+    ids = task_data.task_ids
+    success = np.array([[0.9, 0.1, 0.8], [0.2, 0.9, 0.1], [0.7, 0.2, 0.9]], np.float32)
+    matrix = data.TransferMatrix(success, np.full_like(success, 10.0), ids, ids)
+    split = data.TaskSplit(train=("task0", "task1"), test=("task2",))
+    pcfg = predictor.default_config()
+    pcfg.update(epochs=2, num_points=32, steps_per_log=2, batch_size=4)
+    seeds = [5, 6, 7]
+    alone = []
+    for seed in seeds:
+        pcfg.seed = seed
+        result = pipeline.train_transfer_predictor(encoders, task_data, matrix, split, pcfg)
+        alone.append(predictor.seed_params(result.params, 0))
+    real = predictor.train_predictors
+    programs = []
+
+    def small_device(pair_sets, *args, **kwargs):
+        programs.append(len(pair_sets))
+        if len(pair_sets) > 1:
+            raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 26 GB")
+        return real(pair_sets, *args, **kwargs)
+
+    monkeypatch.setattr(predictor, "train_predictors", small_device)
+    said = []
+    members = pipeline.train_transfer_predictors(
+        encoders, task_data, matrix, [split] * 3, seeds, pcfg, print_fn=said.append
+    )
+    assert programs == [3, 2, 1, 1, 1]
+    assert said[0] == "F x 3 does not fit the device's memory: 2 and 1 a program instead"
+    for params, solo in zip(members, alone, strict=True):
+        for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(solo), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+    def no_memory(*args, **kwargs):
+        raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 26 GB")
+
+    monkeypatch.setattr(predictor, "train_predictors", no_memory)
+    with pytest.raises(SrsaError, match="one F does not fit the device's memory"):
+        pipeline.train_transfer_predictors(encoders, task_data, matrix, [split], [5], pcfg)
+
+
 def test_retrieve_cli_prints_a_ranking(trained, tmp_path, capsys):
     import json
 

@@ -414,11 +414,14 @@ def train_transfer_predictors(
     on_chunk=None,
     source_success: dict | None = None,
     members_at_once: int = 9,
+    print_fn=print,
 ) -> list[dict]:
     """One F per (split, seed), as train_transfer_predictor; the members whose pairs take the
     same steps an epoch train side by side (predictor.train_predictors), up to
-    `members_at_once` a program (GPU memory: the encoders run on every task's clouds for each).
-    Returns each member's params ({"predictor", "encoders"}), in the order given."""
+    `members_at_once` a program (memory: the encoders run on every task's clouds for each). A
+    program the device has no memory for trains again as two of half its members (the Fs do
+    not depend on their neighbours). Returns each member's params ({"predictor",
+    "encoders"}), in the order given."""
     from srsa_jax.features import predictor
 
     pair_sets = [_split_pairs(matrix, task_data, split) for split in splits]
@@ -431,16 +434,33 @@ def train_transfer_predictors(
     params: list = [None] * len(pair_sets)
     size = max(1, members_at_once)
     chunks = [m[i : i + size] for m in groups.values() for i in range(0, len(m), size)]
-    for members in chunks:
-        result = predictor.train_predictors(
-            [pair_sets[m] for m in members],
-            [int(seeds[m]) for m in members],
-            feature_fn,
-            encoders.encoder_params(),
-            predictor_config,
-            on_chunk,
-            rates,
-        )
+    while chunks:
+        members = chunks.pop(0)
+        try:
+            result = predictor.train_predictors(
+                [pair_sets[m] for m in members],
+                [int(seeds[m]) for m in members],
+                feature_fn,
+                encoders.encoder_params(),
+                predictor_config,
+                on_chunk,
+                rates,
+            )
+        except jax.errors.JaxRuntimeError as error:
+            if "RESOURCE_EXHAUSTED" not in str(error):
+                raise
+            if len(members) == 1:
+                raise SrsaError(
+                    "F training: one F does not fit the device's memory; lower "
+                    "predictor.batch_size or predictor.num_points"
+                ) from None
+            half = (len(members) + 1) // 2
+            print_fn(
+                f"F x {len(members)} does not fit the device's memory: "
+                f"{half} and {len(members) - half} a program instead"
+            )
+            chunks[:0] = [members[:half], members[half:]]
+            continue
         for index, member in enumerate(members):
             params[member] = predictor.seed_params(result.params, index)
     return params
