@@ -339,14 +339,19 @@ def test_store_round_trips_encoders_and_feature_cache(trained, tmp_path):
         store.load_encoders(tmp_path / "missing")
 
 
+def three_task_matrix(ids) -> data.TransferMatrix:
+    """A 3 x 3 transfer matrix over `ids` whose diagonal and task0 <-> task2 pairs transfer."""
+    success = np.array([[0.9, 0.1, 0.8], [0.2, 0.9, 0.1], [0.7, 0.2, 0.9]], np.float32)
+    return data.TransferMatrix(success, np.full_like(success, 10.0), ids, ids)
+
+
 def test_predictor_fine_tunes_saves_and_retrieves(trained, tmp_path):
     from srsa_jax import retrieval
     from srsa_jax.features import predictor
 
     config, task_data, encoders, losses = trained
     ids = task_data.task_ids
-    success = np.array([[0.9, 0.1, 0.8], [0.2, 0.9, 0.1], [0.7, 0.2, 0.9]], np.float32)
-    matrix = data.TransferMatrix(success, np.full_like(success, 10.0), ids, ids)
+    matrix = three_task_matrix(ids)
     split = data.TaskSplit(train=("task0", "task1"), test=("task2",))
     predictor_config = predictor.default_config()
     predictor_config.update(epochs=4, num_points=32, steps_per_log=2, num_seeds=2)
@@ -372,8 +377,7 @@ def test_fs_of_several_splits_train_side_by_side(trained):
 
     config, task_data, encoders, _ = trained
     ids = task_data.task_ids
-    success = np.array([[0.9, 0.1, 0.8], [0.2, 0.9, 0.1], [0.7, 0.2, 0.9]], np.float32)
-    matrix = data.TransferMatrix(success, np.full_like(success, 10.0), ids, ids)
+    matrix = three_task_matrix(ids)
     splits = [
         data.TaskSplit(train=("task0", "task1"), test=("task2",)),
         data.TaskSplit(train=("task1", "task2"), test=("task0",)),
@@ -403,8 +407,7 @@ def test_fs_that_do_not_fit_the_memory_side_by_side_train_in_halves(trained, mon
 
     config, task_data, encoders, _ = trained
     ids = task_data.task_ids
-    success = np.array([[0.9, 0.1, 0.8], [0.2, 0.9, 0.1], [0.7, 0.2, 0.9]], np.float32)
-    matrix = data.TransferMatrix(success, np.full_like(success, 10.0), ids, ids)
+    matrix = three_task_matrix(ids)
     split = data.TaskSplit(train=("task0", "task1"), test=("task2",))
     pcfg = predictor.default_config()
     pcfg.update(epochs=2, num_points=32, steps_per_log=2, batch_size=4)
