@@ -567,6 +567,7 @@ class PipelineFeatures:
                 pcfg,
                 on_chunk=lambda chunk, num_chunks, loss: progress(what, chunk, num_chunks, loss),
                 source_success=source_success,
+                print_fn=beat.say,
             )
         index = {t: k for k, t in enumerate(self._task_data.task_ids)}
         fits = []
