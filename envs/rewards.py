@@ -340,6 +340,13 @@ def automate_reward(
 # ----------------------------------------------------------------------------- scales, bonus
 
 
+def constraint_depth(dist: jax.Array, includemargin: jax.Array) -> jax.Array:
+    """How deep each contact (any shape) penetrates, m >= 0: its constraint's depth,
+    includemargin - dist (an eroded socket piece's margin is negative, so its depth counts
+    from the eroded surface)."""
+    return jnp.maximum(includemargin - dist, 0.0)
+
+
 def contact_penetration(
     dist: jax.Array,
     includemargin: jax.Array,
@@ -348,12 +355,11 @@ def contact_penetration(
     is_socket: jax.Array,
 ) -> jax.Array:
     """Deepest plug-socket penetration (m, >= 0) among contacts: dist (C,), includemargin (C,),
-    geom (C, 2) geom ids; is_plug, is_socket (G,) booleans over geoms. A contact penetrates
-    by includemargin - dist (its constraint's depth; an eroded socket piece's margin is
-    negative, so its depth counts from the eroded surface)."""
+    geom (C, 2) geom ids; is_plug, is_socket (G,) booleans over geoms; each contact's depth
+    as constraint_depth."""
     g0, g1 = geom[:, 0], geom[:, 1]
     pair = (is_plug[g0] & is_socket[g1]) | (is_socket[g0] & is_plug[g1])
-    return jnp.max(jnp.where(pair, jnp.maximum(includemargin - dist, 0.0), 0.0), initial=0.0)
+    return jnp.max(jnp.where(pair, constraint_depth(dist, includemargin), 0.0), initial=0.0)
 
 
 def interpenetration_scale(penetration: jax.Array, threshold: float) -> jax.Array:

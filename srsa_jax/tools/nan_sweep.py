@@ -171,34 +171,40 @@ def pair_kinds(env) -> np.ndarray:
 
 def make_episode(env, batch: int, episode_length: int):
     """jitted fn(key, task_index [B]) -> (nan [B] bool, penetration [B] m, penetration by pair
-    kind and plug-socket hull overlap [B, K + 1] m (PAIR_KINDS, then the overlap)): one
-    episode of random actions on `batch` envs on their tasks (`slot_tasks`). `env` has
-    num_geoms and plug, socket, finger and table geoms (insertion_geoms). The task index is an
-    argument, not a constant of the program: XLA would fold the per-task tables gathered by a
-    constant index into [B, ...] constants (minutes of compile for the 100 AutoMate tasks)."""
+    kind [B, K] m (PAIR_KINDS), plug-socket hull overlap [B] m): one episode of random actions
+    on `batch` envs on their tasks (`slot_tasks`). `env` has num_geoms and plug, socket, finger
+    and table geoms (insertion_geoms). The task index is an argument, not a constant of the
+    program: XLA would fold the per-task tables gathered by a constant index into [B, ...]
+    constants (minutes of compile for the 100 AutoMate tasks)."""
     import jax
     import jax.numpy as jnp
 
     reset = jax.vmap(env.reset_task)
     step = jax.vmap(env.step)
+    from envs.rewards import constraint_depth
+
     kinds = jnp.asarray(pair_kinds(env))
 
     def check(state):
-        """(non-finite [B], deepest penetration [B] m, deepest by pair kind [B, K + 1] m: the
-        last column is plug-socket hull overlap)."""
+        """(non-finite [B], deepest penetration [B] m, deepest by pair kind [B, K] m, deepest
+        plug-socket hull overlap [B] m), zero where not finite."""
         d = state.pipeline_state
         finite = jnp.isfinite(d.qpos).all(-1) & jnp.isfinite(d.qvel).all(-1)
         contact = d._impl.contact
         dist = contact.dist.reshape(batch, -1)
-        depth = jnp.maximum(0.0, contact.includemargin.reshape(batch, -1) - dist)
+        depth = constraint_depth(dist, contact.includemargin.reshape(batch, -1))
         geom = contact.geom.reshape(batch, -1, 2)
         of_kind = kinds[geom[..., 0], geom[..., 1]][..., None] == jnp.arange(len(PAIR_KINDS))
         deepest = jnp.max(depth, axis=-1, initial=0.0)
         by_kind = jnp.max(jnp.where(of_kind, depth[..., None], 0.0), axis=1, initial=0.0)
         plug_socket = of_kind[..., PAIR_KINDS.index("plug-socket")]
         overlap = jnp.max(jnp.where(plug_socket, -dist, 0.0), axis=-1, initial=0.0)
-        by_kind = jnp.concatenate([by_kind, overlap[:, None]], axis=-1)
-        return ~finite, jnp.where(finite, deepest, 0.0), jnp.where(finite[:, None], by_kind, 0.0)
+        return (
+            ~finite,
+            jnp.where(finite, deepest, 0.0),
+            jnp.where(finite[:, None], by_kind, 0.0),
+            jnp.where(finite, overlap, 0.0),
+        )
 
     @jax.jit
     def episode(key, task_index):
@@ -206,20 +212,16 @@ def make_episode(env, batch: int, episode_length: int):
         state = reset(jax.random.split(key_reset, batch), task_index)
 
         def body(carry, key):
-            state, nan, pen, by_kind = carry
+            state, (nan, *deepest) = carry
             action = jax.random.uniform(key, (batch, env.action_size), minval=-1.0, maxval=1.0)
             state = step(state, action)
-            nan_now, pen_now, by_kind_now = check(state)
-            return (
-                state,
-                nan | nan_now,
-                jnp.maximum(pen, pen_now),
-                jnp.maximum(by_kind, by_kind_now),
-            ), None
+            nan_now, *deepest_now = check(state)
+            deepest = [jnp.maximum(a, b) for a, b in zip(deepest, deepest_now, strict=True)]
+            return (state, (nan | nan_now, *deepest)), None
 
         keys = jax.random.split(key_actions, episode_length)
-        (_, nan, pen, by_kind), _ = jax.lax.scan(body, (state, *check(state)), keys)
-        return nan, pen, by_kind
+        (_, worst), _ = jax.lax.scan(body, (state, check(state)), keys)
+        return worst
 
     return episode
 
@@ -246,12 +248,16 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
     )
     nan_by_task = np.zeros(env.num_tasks, np.int64)
     pen_by_task = np.zeros(env.num_tasks)
-    by_kind = np.zeros(len(PAIR_KINDS) + 1)
+    by_kind = np.zeros(len(PAIR_KINDS))
+    hull_overlap = 0.0
     deep_episodes = 0
     done = 0
     start = time.perf_counter()
     for k in range(episodes):
-        nan, pen, pen_kinds = jax.device_get(compiled(jax.random.fold_in(key, k), tasks_in))
+        nan, pen, pen_kinds, overlap = jax.device_get(
+            compiled(jax.random.fold_in(key, k), tasks_in)
+        )
+        hull_overlap = max(hull_overlap, float(overlap.max()))
         np.add.at(nan_by_task, tasks_in, nan.astype(np.int64))
         np.maximum.at(pen_by_task, tasks_in, pen)
         by_kind = np.maximum(by_kind, pen_kinds.max(axis=0))
@@ -267,7 +273,7 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
         if minutes is not None and time.perf_counter() - t0 >= 60.0 * minutes:
             print_fn(f"  stopped after {done} episodes: --minutes {minutes:g} reached")
             break
-    by_pair = {n: round(float(m) * 1e3, 4) for n, m in zip(PAIR_KINDS, by_kind[:-1], strict=True)}
+    by_pair = {n: round(float(m) * 1e3, 4) for n, m in zip(PAIR_KINDS, by_kind, strict=True)}
     return {
         "tasks": env.num_tasks,
         "steps": done * physics_per_episode,
@@ -276,7 +282,7 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
         "max_penetration_mm": round(float(pen_by_task.max()) * 1e3, 4),
         "max_plug_socket_penetration_mm": by_pair["plug-socket"],
         "max_penetration_by_pair_mm": by_pair,
-        "max_plug_socket_hull_overlap_mm": round(float(by_kind[-1]) * 1e3, 4),
+        "max_plug_socket_hull_overlap_mm": round(hull_overlap * 1e3, 4),
         "episodes_over_1mm": deep_episodes,
         "compile_s": round(compile_s, 1),
         "run_s": round(time.perf_counter() - start, 1),
