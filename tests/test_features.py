@@ -345,6 +345,24 @@ def three_task_matrix(ids) -> data.TransferMatrix:
     return data.TransferMatrix(success, np.full_like(success, 10.0), ids, ids)
 
 
+def solo_fits(encoders, task_data, matrix, splits, seeds, pcfg) -> list:
+    """Each (split, seed)'s F trained alone (train_transfer_predictor), its params."""
+    from srsa_jax.features import predictor
+
+    fits = []
+    for split, seed in zip(splits, seeds, strict=True):
+        pcfg.seed = seed
+        result = pipeline.train_transfer_predictor(encoders, task_data, matrix, split, pcfg)
+        fits.append(predictor.seed_params(result.params, 0))
+    return fits
+
+
+def assert_same_fits(members, alone) -> None:
+    for params, solo in zip(members, alone, strict=True):
+        for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(solo), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
 def test_predictor_fine_tunes_saves_and_retrieves(trained, tmp_path):
     from srsa_jax import retrieval
     from srsa_jax.features import predictor
@@ -386,18 +404,12 @@ def test_fs_of_several_splits_train_side_by_side(trained):
     pcfg = predictor.default_config()
     pcfg.update(epochs=2, num_points=32, steps_per_log=2, batch_size=4)
     seeds = [5, 6, 5]
-    alone = []
-    for split, seed in zip(splits, seeds, strict=True):
-        pcfg.seed = seed
-        result = pipeline.train_transfer_predictor(encoders, task_data, matrix, split, pcfg)
-        alone.append(predictor.seed_params(result.params, 0))
+    alone = solo_fits(encoders, task_data, matrix, splits, seeds, pcfg)
     for at_once in (9, 1):  # side by side, and one program a member
         members = pipeline.train_transfer_predictors(
             encoders, task_data, matrix, splits, seeds, pcfg, members_at_once=at_once
         )
-        for params, solo in zip(members, alone, strict=True):
-            for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(solo), strict=True):
-                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+        assert_same_fits(members, alone)
 
 
 def test_fs_that_do_not_fit_the_memory_side_by_side_train_in_halves(trained, monkeypatch):
@@ -412,11 +424,7 @@ def test_fs_that_do_not_fit_the_memory_side_by_side_train_in_halves(trained, mon
     pcfg = predictor.default_config()
     pcfg.update(epochs=2, num_points=32, steps_per_log=2, batch_size=4)
     seeds = [5, 6, 7]
-    alone = []
-    for seed in seeds:
-        pcfg.seed = seed
-        result = pipeline.train_transfer_predictor(encoders, task_data, matrix, split, pcfg)
-        alone.append(predictor.seed_params(result.params, 0))
+    alone = solo_fits(encoders, task_data, matrix, [split] * 3, seeds, pcfg)
     real = predictor.train_predictors
     programs = []
 
@@ -433,9 +441,7 @@ def test_fs_that_do_not_fit_the_memory_side_by_side_train_in_halves(trained, mon
     )
     assert programs == [3, 2, 1, 1, 1]
     assert said[0] == "F x 3 does not fit the device's memory: 2 and 1 a program instead"
-    for params, solo in zip(members, alone, strict=True):
-        for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(solo), strict=True):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+    assert_same_fits(members, alone)
 
     def no_memory(*args, **kwargs):
         raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 26 GB")
