@@ -62,25 +62,7 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
             ]
         )
     out.mkdir(parents=True, exist_ok=True)
-    from srsa_jax.plots import line_plot
-
-    sizes = list(values)
-    reports.plot(
-        line_plot,
-        {t: (sizes, [float(np.mean(values[s][t])) for s in sizes]) for t in targets},
-        out / "library-size.png",
-        bands={
-            t: (
-                [float(np.mean(values[s][t]) - np.std(values[s][t])) for s in sizes],
-                [float(np.mean(values[s][t]) + np.std(values[s][t])) for s in sizes],
-            )
-            for t in targets
-        },
-        title=f"transfer success of the retrieved skill vs library size ({preset})",
-        xlabel="library size",
-        ylabel="success rate",
-        ylim=(-0.02, 1.02),
-    )
+    plot_values(values, targets, out / "library-size.png", preset)
     notes = (
         f"Measured zero-shot success (%) of the SRSA-retrieved skill on each target, mean "
         f"(standard deviation over {cfg.seeds} random libraries of that size); the mean over "
@@ -100,6 +82,39 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
             "mean_over_targets": {str(s): float(np.mean(v)) for s, v in over_targets.items()},
         },
         command=f"python -m experiments.library_size --preset {preset}",
+    )
+
+
+def plot_values(values: dict, targets: list, path: Path, preset: str) -> Path:
+    """Success against library size: a line per target (band: one standard deviation over the
+    random libraries) and their mean in black. `values[size][target]` lists one value a library."""
+    from srsa_jax.plots import line_plot
+
+    sizes = sorted(values, key=int)
+
+    def stat(fn, target):
+        return [float(fn(values[s][target])) for s in sizes]
+
+    curves = {t: ([int(s) for s in sizes], stat(np.mean, t)) for t in targets}
+    bands = {
+        t: (
+            [m - d for m, d in zip(stat(np.mean, t), stat(np.std, t), strict=True)],
+            [m + d for m, d in zip(stat(np.mean, t), stat(np.std, t), strict=True)],
+        )
+        for t in targets
+    }
+    mean = [float(np.mean([np.mean(values[s][t]) for t in targets])) for s in sizes]
+    curves["mean over targets"] = ([int(s) for s in sizes], mean)
+    return reports.plot(
+        line_plot,
+        curves,
+        path,
+        bands=bands,
+        highlight="mean over targets",
+        title=f"transfer success of the retrieved skill vs library size ({preset})",
+        xlabel="library size",
+        ylabel="success rate",
+        ylim=(-0.02, 1.02),
     )
 
 

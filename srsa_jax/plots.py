@@ -167,20 +167,30 @@ def line_plot(
     xlabel: str = "",
     ylabel: str = "",
     ylim: tuple[float, float] | None = None,
+    highlight: str | None = None,
 ) -> Path:
-    """One line per `curves[name] = (x, y)`; optional shaded `bands[name] = (low, high)`."""
+    """One line per `curves[name] = (x, y)`; optional shaded `bands[name] = (low, high)`; the
+    curve named `highlight` drawn thick and black. Over 10 curves the colours come from tab20
+    and the legend stands beside the axes."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name, (xs, ys) in curves.items():
-        (line,) = ax.plot(xs, ys, label=name)
+    many = len(curves) > 10
+    fig, ax = plt.subplots(figsize=(8.5 if many else 6, 4))
+    colours = plt.get_cmap("tab20").colors if many else None
+    for i, (name, (xs, ys)) in enumerate(curves.items()):
+        style = {"color": colours[i % len(colours)]} if colours else {}
+        if name == highlight:
+            style = {"color": "black", "linewidth": 2.5}
+        (line,) = ax.plot(xs, ys, label=name, **style)
         if bands is not None and name in bands:
             low, high = bands[name]
-            ax.fill_between(xs, low, high, color=line.get_color(), alpha=0.2)
+            ax.fill_between(xs, low, high, color=line.get_color(), alpha=0.15 if many else 0.2)
     if ylim is not None:
         ax.set_ylim(*ylim)
     ax.set_title(title)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    if len(curves) > 1:
+    if many:
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    elif len(curves) > 1:
         ax.legend(fontsize=8)
     return _save(fig, path)

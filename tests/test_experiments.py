@@ -119,6 +119,17 @@ def test_library_size_from_its_command_line(shared, capsys):
     assert "mean over targets" in text
 
 
+def test_library_size_plot_draws_each_target_and_their_mean(tmp_path, monkeypatch):
+    drawn = {}
+    monkeypatch.setattr(reports, "plot", lambda fn, curves, path, **kw: drawn.update(curves, **kw))
+    values = {"10": {"a": [0.0, 0.2], "b": [0.4, 0.4]}, "50": {"a": [1.0, 0.6], "b": [0.0, 0.2]}}
+    library_size.plot_values(values, ["a", "b"], tmp_path / "p.png", "test")
+    assert drawn["a"] == ([10, 50], pytest.approx([0.1, 0.8]))
+    assert drawn["mean over targets"] == ([10, 50], pytest.approx([0.25, 0.45]))
+    assert drawn["bands"]["b"] == (pytest.approx([0.4, 0.0]), pytest.approx([0.4, 0.2]))
+    assert drawn["highlight"] == "mean over targets"
+
+
 @pytest.mark.slow
 def test_smoke_preset_on_the_insertion_env(tmp_path):
     """The real insertion env, procedural smoke tasks (CPU: tens of minutes, compiles)."""
