@@ -47,7 +47,7 @@ TEST_WORKERS ?= 2
 EXTRAS ?= dev
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
-	features experiments study study-start study-wait study-export study-import bench-env bench-train bench-learner bench-iteration bench-population bench-matrix bench-suite bench-scaling bench-nan scripted-table decomposition-report \
+	features experiments study study-start study-wait study-export study-import bench-env bench-train bench-learner bench-iteration bench-population bench-matrix bench-suite bench-scaling bench-nan bench-nan-pack scripted-table decomposition-report \
 	pair-count diagnose automate-scratch
 
 install:  ## create .venv and install the package with its test tools (CPU jax) [EXTRAS=dev,cluster for Ray]
@@ -168,6 +168,14 @@ bench-suite:  ## the benchmarks of docs/benchmarks.md in one run within BUDGET s
 
 bench-nan:  ## random actions on all 217 tasks (NAN_TASKS=procedural on a CPU): NaN count and deepest penetration to results/bench/nan-sweep.json [NAN_STEPS=]
 	$(BIN)/python -m srsa_jax.tools.nan_sweep --tasks $(NAN_TASKS) $(if $(NAN_STEPS),--steps $(NAN_STEPS)) --out results/bench
+
+NAN_PACK ?= automate-pack
+NAN_AUTOMATE_DIR ?= $(or $(SRSA_AUTOMATE_DIR),../shared/automate)
+bench-nan-pack:  ## the AutoMate assemblies and their convex pieces as two tar.xz in NAN_PACK (automate-pack) for one GPU call of bench-nan; decomposes the missing ones on this CPU first [NAN_AUTOMATE_DIR=]
+	$(BIN)/python -m srsa_jax.tools.nan_sweep --tasks all --build-only --automate-dir $(NAN_AUTOMATE_DIR) --cache $(NAN_PACK)/cache
+	tar -cJf $(NAN_PACK)/automate.tar.xz -C $(NAN_AUTOMATE_DIR) .
+	tar -cJf $(NAN_PACK)/pieces.tar.xz -C $(NAN_PACK)/cache automate
+	@ls -l $(NAN_PACK)/*.tar.xz | awk '{print "wrote " $$NF " (" $$5 " bytes)"}'
 
 bench-scaling:  ## learner and transfer-matrix throughput on 1, 2, 4, 8 local GPUs
 	$(BIN)/python -m srsa_jax.tools.scaling_bench --markdown scaling.md
