@@ -91,20 +91,12 @@ def plot_values(values: dict, targets: list, path: Path, preset: str) -> Path:
     from srsa_jax.plots import line_plot
 
     sizes = sorted(values, key=int)
-
-    def stat(fn, target):
-        return [float(fn(values[s][target])) for s in sizes]
-
-    curves = {t: ([int(s) for s in sizes], stat(np.mean, t)) for t in targets}
-    bands = {
-        t: (
-            [m - d for m, d in zip(stat(np.mean, t), stat(np.std, t), strict=True)],
-            [m + d for m, d in zip(stat(np.mean, t), stat(np.std, t), strict=True)],
-        )
-        for t in targets
-    }
-    mean = [float(np.mean([np.mean(values[s][t]) for t in targets])) for s in sizes]
-    curves["mean over targets"] = ([int(s) for s in sizes], mean)
+    xs = [int(s) for s in sizes]
+    mean = {t: np.array([np.mean(values[s][t]) for s in sizes]) for t in targets}
+    std = {t: np.array([np.std(values[s][t]) for s in sizes]) for t in targets}
+    curves = {t: (xs, mean[t].tolist()) for t in targets}
+    bands = {t: ((mean[t] - std[t]).tolist(), (mean[t] + std[t]).tolist()) for t in targets}
+    curves["mean over targets"] = (xs, np.mean([mean[t] for t in targets], axis=0).tolist())
     return reports.plot(
         line_plot,
         curves,
