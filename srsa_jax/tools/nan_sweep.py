@@ -179,10 +179,10 @@ def make_episode(env, batch: int, episode_length: int):
     import jax
     import jax.numpy as jnp
 
-    reset = jax.vmap(env.reset_task)
-    step = jax.vmap(env.step)
     from envs.rewards import constraint_depth
 
+    reset = jax.vmap(env.reset_task)
+    step = jax.vmap(env.step)
     kinds = jnp.asarray(pair_kinds(env))
 
     def check(state):
