@@ -25,6 +25,7 @@ from experiments.presets import (
     fixed_test_tasks,
     predictor_config,
     preset_config,
+    set_overrides,
 )
 from srsa_jax import adapt as adaptation
 from srsa_jax import compile_cache
@@ -398,7 +399,8 @@ def retriever_for(art: Artefacts, method: str, train_ids: Sequence[str], seed: i
 # ----------------------------------------------------------------------------- command line
 
 
-def parse_args(name: str, description: str, argv=None) -> argparse.Namespace:
+def parse_args(name: str, description: str, argv=None, flags=None) -> argparse.Namespace:
+    """The experiments' shared options; `flags` ({name: help}) adds on/off options."""
     parser = argparse.ArgumentParser(prog=f"python -m experiments.{name}", description=description)
     parser.add_argument("--preset", choices=PRESETS, default="smoke")
     parser.add_argument("--out", type=Path, default=Path("results"))
@@ -414,15 +416,27 @@ def parse_args(name: str, description: str, argv=None) -> argparse.Namespace:
         help="fixed test tasks of split 1: comma-separated ids, or 'paper' (the seed's ten "
         "AutoMate test tasks, --preset full); default a random split",
     )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a preset size, as experiments.study --set (transfer_episodes=64); repeatable",
+    )
+    for flag, text in (flags or {}).items():
+        parser.add_argument(f"--{flag.replace('_', '-')}", action="store_true", help=text)
     return parser.parse_args(argv)
 
 
-def run_main(fn, name: str, description: str, argv=None) -> int:
-    args = parse_args(name, description, argv)
+def run_main(fn, name: str, description: str, argv=None, flags=None) -> int:
+    args = parse_args(name, description, argv, flags)
     writable_dir(args.out, "--out")
     if args.cache is not None:
         writable_dir(args.cache, "--cache")
-    path = fn(args.preset, args.out, cache=args.cache, split=args.split)
+    if args.set:
+        set_overrides(args.set)
+    extra = {flag: getattr(args, flag) for flag in flags or {}}
+    path = fn(args.preset, args.out, cache=args.cache, split=args.split, **extra)
     print(f"wrote {path}")
     return 0
 

@@ -2,16 +2,18 @@
 0.6 / 0.7 / 0.8 for every batch of new tasks, SRSA (library grows, retrieval + PPO/SIL) against
 AutoMate (every task from scratch).
 
-    python -m experiments.continual --preset smoke|full [--out results/]
+    python -m experiments.continual --preset smoke|full [--out results/] [--saved]
 """
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 from ml_collections import ConfigDict
 
 from experiments import common, reports
 from srsa_jax import continual, continual_run
+from srsa_jax.errors import SrsaError
 from srsa_jax.library import SkillLibrary
 
 STRATEGIES = {"SRSA": "srsa", "AutoMate": "automate"}
@@ -75,23 +77,58 @@ def seeded_library(art, work: Path, initial) -> SkillLibrary:
     return library
 
 
-def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
+def _specs(world) -> list:
+    """(name, config, work folder, plan) of every run: orders x strategies x seeds."""
+    specs = []
+    for order in range(int(world.preset.continual_orders)):
+        for name, strategy in STRATEGIES.items():
+            for seed in range(world.preset.continual_seeds):
+                cfg = continual_config(SimpleNamespace(world=world), strategy, seed, order)
+                work = world.cache / "continual" / _run_name(strategy, seed, order)
+                specs.append((name, cfg, work, continual.plan_batches(world.task_ids, cfg)))
+    return specs
+
+
+def saved_result(world, cfg: ConfigDict, work: Path, plan) -> continual.ContinualResult:
+    """The result a run's state.json holds (the batches it has done), without its library."""
+    state = continual.read_state(work)
+    if state is None:
+        raise SrsaError(f"continual run {work} has no state.json: run the continual stage first")
+    if state.get("identity") != continual.identity_of(world.task_ids, cfg):
+        raise SrsaError(
+            f"{work / continual.STATE_FILE} was written with other tasks or settings: pass the "
+            "--preset and --set of the run that wrote it"
+        )
+    return continual.ContinualResult(
+        str(work), plan, dict(state["tasks"]), int(state["batches_done"]), []
+    )
+
+
+def run(preset: str, out: Path, cache=None, print_fn=print, split=None, saved=False) -> Path:
+    """Trains every run's batches (or, `saved`, reads the batches their states hold) and writes
+    the report of the batches that every run has done."""
+    if saved:
+        world = common.make_world(preset, cache, split=split)
+        specs = _specs(world)
+        outcomes = [saved_result(world, cfg, work, plan) for _, cfg, work, plan in specs]
+    else:
+        world, specs, outcomes = _train(preset, cache, print_fn, split)
+    results = {}
+    for (name, *_), result in zip(specs, outcomes, strict=True):
+        results.setdefault(name, []).append(result)
+    return write_report(world, preset, out, results, saved)
+
+
+def _train(preset: str, cache, print_fn, split):
     art = common.artefacts(preset, cache, print_fn, split=split)
     world = art.world
-    levels = continual.default_config().thresholds
     # The insertion env over every task serves each population: one program, whose compile the
     # persistent cache keeps for the next one.
     if world.preset.world == "insertion":
         env_factory = lambda ids: world.env(world.task_ids, "dense")  # noqa: E731
     else:
         env_factory = lambda ids: world.env(ids, "dense")  # noqa: E731
-    specs = []  # (name, config, work folder, plan) of every run
-    for order in range(int(world.preset.continual_orders)):
-        for name, strategy in STRATEGIES.items():
-            for seed in range(world.preset.continual_seeds):
-                cfg = continual_config(art, strategy, seed, order)
-                work = world.cache / "continual" / _run_name(strategy, seed, order)
-                specs.append((name, cfg, work, continual.plan_batches(world.task_ids, cfg)))
+    specs = _specs(world)
     # the initial skills an unfinished SRSA run starts from, trained first where the library
     # lacks them
     seeded = [_needs_initial_skills(cfg.strategy, work, plan) for _, cfg, work, plan in specs]
@@ -121,7 +158,6 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         )
         for (_, cfg, work, plan), seed_it in zip(specs, seeded, strict=True)
     ]
-    names = [name for name, *_ in specs]
     # every run's next batches train as one population (the orders, seeds and strategies are
     # independent runs of one learner setup)
     left = common.seconds_left()
@@ -130,12 +166,21 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         together_dir=world.cache / "continual" / "together",
         time_limit_s=None if left is None else max(30.0, left - 240.0),
     )
-    results = {}
-    for name, result in zip(names, outcomes, strict=True):
+    for (name, *_), result in zip(specs, outcomes, strict=True):
         if result.batches_done < len(result.plan.batches):
             raise common.Unfinished(f"continual {name}: saved; rerun")
-        results.setdefault(name, []).append(result)
-    batches = len(next(iter(results.values()))[0].plan.batches)
+    return world, specs, outcomes
+
+
+def write_report(world, preset: str, out: Path, results: dict, saved: bool = False) -> Path:
+    """continual.{md,json,png} over the batches that every run of `results` ({strategy name:
+    [ContinualResult]}) has done."""
+    levels = continual.default_config().thresholds
+    everyone = [r for rs in results.values() for r in rs]
+    batches = min(r.batches_done for r in everyone)
+    planned = max(len(r.plan.batches) for r in everyone)
+    if batches < 1:
+        raise SrsaError("no continual run has finished its first batch yet: nothing to report")
     header = ["batch", *[f"{n} to {lv:g}" for lv in levels for n in STRATEGIES]]
     rows = []
 
@@ -143,7 +188,10 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         values = []
         for result in results[name]:
             for record in result.tasks.values():
-                wanted = record["batch"] >= 1 if batch is None else record["batch"] == batch
+                if batch is None:
+                    wanted = 1 <= record["batch"] <= batches
+                else:
+                    wanted = record["batch"] == batch
                 if not wanted:
                     continue
                 got = record["epochs_to"].get(f"{level:g}")
@@ -178,6 +226,13 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         title=f"epochs to reach success 0.8 per batch ({preset})",
         ylabel="epochs",
     )
+    partial = (
+        f" The runs planned {planned} batches; the table covers the {batches} that every run "
+        "has done."
+        if batches < planned
+        else ""
+    )
+    source = " Read from the runs' state.json files." if saved else ""
     notes = (
         f"Epochs to reach each success level: mean (standard deviation over tasks and "
         f"{world.preset.continual_seeds} seeds); a task that never reached a level counts as "
@@ -189,8 +244,8 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         "paper epochs (256 envs x 32 steps a member); "
         "geometry retrieval while the library holds "
         f"fewer than {world.preset.geometry_until} skills, then F on the library's own transfer "
-        "matrix. Paper (Fig. 13, 90 tasks, 5 runs): SRSA needs markedly fewer epochs than "
-        "AutoMate at every level. ![plot](continual.png)"
+        f"matrix.{partial}{source} Paper (Fig. 13, 90 tasks, 5 runs): SRSA needs markedly "
+        "fewer epochs than AutoMate at every level. ![plot](continual.png)"
     )
     data = {
         n: [{"tasks": r.tasks, "batches_done": r.batches_done} for r in rs]
@@ -202,12 +257,13 @@ def run(preset: str, out: Path, cache=None, print_fn=print, split=None) -> Path:
         "Continual learning: epochs to success levels",
         preset,
         [notes, table],
-        {"results": data},
+        {"results": data, "batches_reported": batches, "batches_planned": planned},
     )
 
 
 def main(argv=None) -> int:
-    return common.run_main(run, "continual", __doc__, argv)
+    saved = "report the batches the runs' state.json files hold, without training"
+    return common.run_main(run, "continual", __doc__, argv, flags={"saved": saved})
 
 
 if __name__ == "__main__":

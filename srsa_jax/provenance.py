@@ -24,6 +24,10 @@ def commit() -> str:
 
 
 def card() -> str:
+    """$SRSA_CARD when set (a report written elsewhere from a GPU run's saved state), else the
+    first JAX device's kind."""
+    if os.environ.get("SRSA_CARD"):
+        return os.environ["SRSA_CARD"]
     import jax
 
     device = jax.devices()[0]

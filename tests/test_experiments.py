@@ -532,3 +532,48 @@ def test_retrieval_names_the_card_that_measured_its_matrix(tmp_path):
         "commit": "abc",
         "date": "2026-12-24",
     }
+
+
+def test_continual_saved_reports_the_batches_every_run_has_done(tmp_path, capsys):
+    """--saved reads the runs' state.json files: the table covers the batches every run has
+    done (a batch only the baseline finished stays out of the "all" row), and a state written
+    with other settings, or none, is a one-line error."""
+    from srsa_jax import continual as continual_lib
+    from srsa_jax.io import atomic_write_json
+
+    world = common.make_world("test", tmp_path / "cache")
+    specs = continual._specs(world)
+
+    def record(task_id, batch, to_08):
+        return {"task_id": task_id, "batch": batch, "epochs": 10, "epochs_to": {"0.8": to_08}}
+
+    def write(done_by, identity_of=continual_lib.identity_of):
+        for name, cfg, work, plan in specs:
+            done = done_by[name]
+            tasks = {t: record(t, 0, None) for t in plan.initial}
+            for number, batch in enumerate(plan.batches[:done], 1):
+                for t in batch:
+                    tasks[t] = record(t, number, 3.0 if name == "SRSA" else (9.0, None)[number - 1])
+            state = {
+                "identity": identity_of(world.task_ids, cfg),
+                "tasks": tasks,
+                "batches_done": done,
+            }
+            atomic_write_json(work / continual_lib.STATE_FILE, state)
+
+    with pytest.raises(SrsaError, match="run the continual stage first"):
+        continual.run("test", tmp_path / "out", cache=tmp_path / "cache", saved=True)
+    write({"SRSA": 1, "AutoMate": 2})
+    out = tmp_path / "out"
+    argv = ["--preset", "test", "--cache", str(tmp_path / "cache"), "--out", str(out), "--saved"]
+    assert continual.main(argv) == 0
+    assert "continual.md" in capsys.readouterr().out
+    text, data = _report(out, "continual")
+    assert data["batches_reported"] == 1 and data["batches_planned"] == len(specs[0][3].batches)
+    rows = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("|")}
+    assert "2" not in rows and "covers the 1 that every run has done" in text
+    srsa_08, automate_08 = (c.strip() for c in rows["all"].split("|")[-3:-1])
+    assert srsa_08.startswith("3.0") and automate_08.startswith("9.0")  # not 9.5 with batch 2
+    write({"SRSA": 1, "AutoMate": 1}, identity_of=lambda ids, cfg: {"tasks": list(ids)[:1]})
+    with pytest.raises(SrsaError, match="--set of the run that wrote it"):
+        continual.run("test", out, cache=tmp_path / "cache", saved=True)
