@@ -94,7 +94,7 @@ def saved_result(world, cfg: ConfigDict, work: Path, plan) -> continual.Continua
     state = continual.read_state(work)
     if state is None:
         raise SrsaError(f"continual run {work} has no state.json: run the continual stage first")
-    if state.get("identity") != continual.identity_of(world.task_ids, cfg):
+    if not continual.same_run(state.get("identity"), continual.identity_of(world.task_ids, cfg)):
         raise SrsaError(
             f"{work / continual.STATE_FILE} was written with other tasks or settings: pass the "
             "--preset and --set of the run that wrote it"
@@ -177,7 +177,8 @@ def write_report(world, preset: str, out: Path, results: dict, saved: bool = Fal
     [ContinualResult]}) has done."""
     levels = continual.default_config().thresholds
     everyone = [r for rs in results.values() for r in rs]
-    batches = min(r.batches_done for r in everyone)
+    # a state may hold more batches than this cap plans (continual_batches)
+    batches = min(min(r.batches_done, len(r.plan.batches)) for r in everyone)
     planned = max(len(r.plan.batches) for r in everyone)
     if batches < 1:
         raise SrsaError("no continual run has finished its first batch yet: nothing to report")

@@ -132,10 +132,24 @@ class ContinualResult:
         return [r for r in self.tasks.values() if r["batch"] == batch]
 
 
+# Settings that do not change what a run's batches compute: a cap on the batches only says how
+# far the run goes (plan_batches' batches under one cap are a prefix of those under a higher one).
+_NOT_IDENTITY = ("max_batches",)
+
+
 def identity_of(task_ids: Sequence[str], config: ConfigDict) -> dict:
-    return json.loads(
-        json.dumps({"tasks": list(task_ids), "config": config.to_dict()}, default=list)
-    )
+    """What a run's state must match to be resumed: its tasks and settings, less the batch cap."""
+    settings = {k: v for k, v in config.to_dict().items() if k not in _NOT_IDENTITY}
+    return json.loads(json.dumps({"tasks": list(task_ids), "config": settings}, default=list))
+
+
+def same_run(stored: dict, identity: dict) -> bool:
+    """Whether a state's stored identity (any cap, as identity_of writes or once wrote it) is
+    the run of `identity`."""
+    if not isinstance(stored, dict):
+        return False
+    config = {k: v for k, v in dict(stored.get("config", {})).items() if k not in _NOT_IDENTITY}
+    return {**stored, "config": config} == identity
 
 
 def task_record(
@@ -198,7 +212,9 @@ def scratch_records(work_dir: str | Path, config: ConfigDict) -> dict:
         return {}
     theirs = dict(state.get("identity", {}).get("config", {}))
     ours = identity_of([], config)["config"]
-    if {**theirs, "order_seed": None} != {**ours, "order_seed": None}:
+    if not same_run(
+        {"config": {**theirs, "order_seed": None}}, {"config": {**ours, "order_seed": None}}
+    ):
         return {}
     return {t: r for t, r in state.get("tasks", {}).items() if int(r.get("batch", 0)) >= 1}
 

@@ -104,7 +104,7 @@ class ContinualRun:
                 "no identity, tasks or batches_done",
                 fix,
             )
-        if state["identity"] != identity:
+        if not continual.same_run(state["identity"], identity):
             raise SrsaError(
                 f"{self.state_path} belongs to a run with other tasks or settings: choose another "
                 "--out or delete it to start over"

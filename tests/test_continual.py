@@ -37,6 +37,25 @@ def test_plan_batches_by_hand():
         continual.plan_batches(ids, cfg)
 
 
+def test_a_run_under_a_lower_batch_cap_is_the_same_run():
+    """continual_batches only says how far a run goes: its batches under a cap are a prefix of
+    those under a higher one, so a state written under either is the same run; any other
+    setting is another run."""
+    cfg = continual.default_config()
+    cfg.initial, cfg.batch, cfg.order_seed = 2, 2, 1
+    ids = [f"t{i}" for i in range(9)]
+    cfg.max_batches = 3
+    stored = json.loads(json.dumps(continual.identity_of(ids, cfg)))
+    stored["config"]["max_batches"] = 3  # as states wrote it before the cap left the identity
+    three = continual.plan_batches(ids, cfg)
+    cfg.max_batches = 2
+    assert continual.same_run(stored, continual.identity_of(ids, cfg))
+    assert continual.plan_batches(ids, cfg).batches == three.batches[:2]
+    cfg.batch = 3
+    assert not continual.same_run(stored, continual.identity_of(ids, cfg))
+    assert not continual.same_run(None, continual.identity_of(ids, cfg))
+
+
 def test_retrieval_schedule():
     cfg = continual.default_config()
     assert continual.method_for(cfg, 39) == "geometry"

@@ -574,6 +574,16 @@ def test_continual_saved_reports_the_batches_every_run_has_done(tmp_path, capsys
     assert "2" not in rows and "covers the 1 that every run has done" in text
     srsa_08, automate_08 = (c.strip() for c in rows["all"].split("|")[-3:-1])
     assert srsa_08.startswith("3.0") and automate_08.startswith("9.0")  # not 9.5 with batch 2
+    try:  # under a lower cap the same states are finished runs: the cap's batches only
+        presets.set_overrides(["continual_batches=1"])
+        specs = continual._specs(world)
+        write({"SRSA": 2, "AutoMate": 2})
+        continual.run("test", out, cache=tmp_path / "cache", saved=True)
+    finally:
+        presets.set_overrides([])
+    data = json.loads((out / "continual.json").read_text())
+    assert data["batches_reported"] == data["batches_planned"] == 1
+    assert "every run has done" not in (out / "continual.md").read_text()
     write({"SRSA": 1, "AutoMate": 1}, identity_of=lambda ids, cfg: {"tasks": list(ids)[:1]})
     with pytest.raises(SrsaError, match="--set of the run that wrote it"):
         continual.run("test", out, cache=tmp_path / "cache", saved=True)
