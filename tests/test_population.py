@@ -3,6 +3,7 @@ others do), per-member SIL and sparse reward, and a killed population resumes ex
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -189,6 +190,9 @@ def test_killed_population_resumes_with_nothing_lost(tmp_path):
         check=True,
     )
     assert "resumed the population at iteration" in resumed.stdout
+    # its first iteration read the program the killed run compiled back from the disk cache
+    cache = re.search(r"first iteration .*persistent cache (\d+) hits?, (\d+) miss", resumed.stdout)
+    assert cache and int(cache.group(1)) >= 1, resumed.stdout
     subprocess.run(
         [sys.executable, str(script), str(whole), "0"],
         env=env_vars,

@@ -20,6 +20,7 @@ import orbax.checkpoint as ocp
 from brax.envs.base import Env
 from ml_collections import ConfigDict
 
+from srsa_jax import compile_cache
 from srsa_jax.agents import checkpoint as ckpt
 from srsa_jax.agents import networks, wrappers
 from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES
@@ -277,6 +278,7 @@ def train_population(
         "the first iteration compiles (minutes on a CPU, 1-2 on a GPU)"
     )
     writer = tensorboard_writer(out / "tb")
+    cache_before = compile_cache.counts()
     t_start = time.time()
     t_first, t_window, done_window = None, None, 0
     for iteration in range(start, num_iterations):
@@ -321,7 +323,9 @@ def train_population(
                 left = (num_iterations - done) * samples * p / rate
                 parts += [f"{rate:,.0f} steps/s", f"left {format_duration(left)}"]
             else:
-                parts.append(f"first iteration {t_first:.0f} s (compile)")
+                cache = compile_cache.describe(cache_before)
+                cache = f"; {cache}" if cache else ""
+                parts.append(f"first iteration {t_first:.0f} s (compile{cache})")
             if np.isfinite(success).any():
                 parts.append(
                     f"train success mean {np.nanmean(success):.2f} "
