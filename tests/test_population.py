@@ -342,3 +342,34 @@ def test_adaptation_grid_is_one_population_of_its_cells(env, tmp_path):
     assert [r.variant for r in results] == ["SRSA", "SRSA", "AutoMate", "AutoMate"]
     assert all(r.curve and 0 <= r.final_eval_success <= 1 for r in results)
     assert len(json.loads((tmp_path / "grid" / "grid.json").read_text())) == 4
+
+
+def test_populations_of_one_setup_share_their_compiled_trainer(env, tmp_path):
+    """A second population of the same env, settings and size takes the first one's Trainer (no
+    new trace or compile) and learns exactly what a Trainer of its own would."""
+    from srsa_jax.agents import compiled
+
+    compiled.clear()
+    config = small_config(f"total_env_steps={2 * 16 * 8}", "eval.episodes=8")
+    first = [
+        population.MemberSpec("a", MemberInit(0, 0)),
+        population.MemberSpec("b", MemberInit(1, 1)),
+    ]
+    second = [
+        population.MemberSpec("c", MemberInit(5, 2)),
+        population.MemberSpec("d", MemberInit(6, 0)),
+    ]
+    quiet = lambda *_: 0  # noqa: E731
+    population.train_population(env, config, first, tmp_path / "one", print_fn=quiet)
+    shared = compiled.trainer_for(env, config, 2)
+    population.train_population(env, config, second, tmp_path / "two", print_fn=quiet)
+    assert compiled.trainer_for(env, config, 2) is shared and len(compiled._TRAINERS) == 1
+    assert compiled.trainer_for(env, config, 3) is not shared
+    assert compiled.trainer_for(env, small_config("ppo.num_epochs=1"), 2) is not shared
+    own = Trainer(env, config, members=2)
+    population.train_population(env, config, second, tmp_path / "own", print_fn=quiet, trainer=own)
+    for name in ("c", "d"):
+        got = checkpoint.load_agent_bundle(tmp_path / "two" / "members" / name)
+        want = checkpoint.load_agent_bundle(tmp_path / "own" / "members" / name)
+        assert_close(jax.tree.leaves(got.params), jax.tree.leaves(want.params))
+    compiled.clear()

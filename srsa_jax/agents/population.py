@@ -22,7 +22,7 @@ from ml_collections import ConfigDict
 
 from srsa_jax import compile_cache
 from srsa_jax.agents import checkpoint as ckpt
-from srsa_jax.agents import networks, wrappers
+from srsa_jax.agents import compiled, networks, wrappers
 from srsa_jax.agents.config import PAPER_EPOCH_SAMPLES
 from srsa_jax.agents.evaluate import wilson_interval
 from srsa_jax.agents.networks import ACTOR_OBS_KEY, PolicyParams
@@ -245,7 +245,7 @@ def train_population(
     names = [m.name for m in members]
     if len(set(names)) != len(names):
         raise SrsaError(f"member names must be unique: {names}")
-    trainer = trainer or Trainer(env, config, members=len(members))
+    trainer = trainer or compiled.trainer_for(env, config, len(members))
     layout = trainer.layout
     samples = layout.env_steps_per_iteration  # per member and iteration
     num_iterations = max(1, math.ceil(config.total_env_steps / samples))
@@ -414,8 +414,12 @@ def _evaluate_and_export(trainer, state, members, out, config, done, print_fn) -
     evals = [None] * len(members)
     if episodes > 0:
         print_fn(f"evaluating {len(members)} members, {episodes} deterministic episodes each")
-        evaluate = make_population_evaluator(
-            trainer.raw_env, episodes, trainer.episode_length, config.success_key
+        evaluate = compiled.evaluator_for(
+            make_population_evaluator,
+            trainer.raw_env,
+            episodes,
+            trainer.episode_length,
+            config.success_key,
         )
         policies = population_policies(state)
         t_eval = time.time()
