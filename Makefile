@@ -128,9 +128,10 @@ study-export:  ## the study's small hand-off, EXPORT= (default WORK/handoff.tar.
 	@out=$(or $(EXPORT),$(WORK)/handoff.tar.xz); rm -f $$out $$out.part*; \
 	res=$$(realpath -e $(or $(STUDY_OUT),results/$(STUDY_PRESET)) 2>/dev/null); \
 	link=$$(mktemp -d); mkdir $$link/results; [ -z "$$res" ] || ln -s $$res $$link/results/$(STUDY_PRESET); \
-	tar -chJf $$out --ignore-failed-read -C $(WORK) \
+	tar -chJf $$out --ignore-failed-read --warning=no-file-changed -C $(WORK) \
 		$$(cd $(WORK) && ls -d $(STUDY_PARTS) 2>/dev/null) \
-		$${res:+-C $$link results/$(STUDY_PRESET)} || { rm -rf $$link; exit 1; }; rm -rf $$link; \
+		$${res:+-C $$link results/$(STUDY_PRESET)}; rc=$$?; rm -rf $$link; \
+	[ $$rc -le 1 ] || { echo "study-export: tar failed ($$rc); $$out is not a hand-off" >&2; rm -f $$out; exit 1; }; \
 	if [ $$(stat -c %s $$out) -gt 15728640 ]; then split -b 15M -d -a 1 $$out $$out.part && rm $$out; fi; \
 	ls -l $$out* | awk '{print "wrote " $$NF " (" $$5 " bytes)"}'
 

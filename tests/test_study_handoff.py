@@ -1,6 +1,7 @@
 """make study-export / study-import: a hand-off over 15 MiB leaves in parts that a GPU call can
 return (files of at most 16 MiB) and comes back whole; a missing hand-off is a one-line error."""
 
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -75,3 +76,31 @@ def test_a_hand_off_carries_the_parts_asked_for_and_the_results_as_results_prese
     assert "stages/retrieval.json" in names
     assert not any(name.startswith("records") for name in names)  # PARTS=stages only
     assert not any(str(tmp_path).lstrip("/") in name for name in names)
+
+
+def test_a_file_that_changes_while_it_is_packed_does_not_lose_the_hand_off(tmp_path):
+    """tar's status 1 (a file changed as it was read: a stage still writes beside the export)
+    keeps the hand-off; a fatal status (2) is an error and leaves no half-written file."""
+    work = tmp_path / "work"
+    (work / "stages").mkdir(parents=True)
+    (work / "stages" / "features.json").write_text("{}")
+    real = shutil.which("tar")
+    for status, ok in ((1, True), (2, False)):
+        bin_dir = tmp_path / f"bin{status}"
+        bin_dir.mkdir()
+        (bin_dir / "tar").write_text(f'#!/bin/sh\n"{real}" "$@"\nexit {status}\n')
+        (bin_dir / "tar").chmod(0o755)
+        out = tmp_path / f"out{status}" / "handoff.tar.xz"
+        out.parent.mkdir()
+        done = subprocess.run(
+            ["make", "-s", "-C", str(ROOT), "study-export", f"WORK={work}", f"EXPORT={out}"]
+            + ["STUDY_OUT=none"],  # no results: a small hand-off in one file
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env={**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}"},
+        )
+        assert (done.returncode == 0) is ok, done.stderr
+        assert out.exists() is ok
+        if not ok:
+            assert "study-export: tar failed (2)" in done.stderr
