@@ -13,7 +13,7 @@ from ml_collections import ConfigDict
 
 from srsa_jax.agents.trainer import Trainer
 
-KEEP = 4  # programs kept a kind (each holds its executables, not the populations' buffers)
+KEEP = 2  # programs kept a kind: each holds its executables (and their constants) on the device
 
 _TRAINERS: OrderedDict = OrderedDict()
 _EVALUATORS: OrderedDict = OrderedDict()
