@@ -137,9 +137,13 @@ class ContinualResult:
 _NOT_IDENTITY = ("max_batches",)
 
 
+def _identity_settings(settings: dict) -> dict:
+    return {k: v for k, v in settings.items() if k not in _NOT_IDENTITY}
+
+
 def identity_of(task_ids: Sequence[str], config: ConfigDict) -> dict:
     """What a run's state must match to be resumed: its tasks and settings, less the batch cap."""
-    settings = {k: v for k, v in config.to_dict().items() if k not in _NOT_IDENTITY}
+    settings = _identity_settings(config.to_dict())
     return json.loads(json.dumps({"tasks": list(task_ids), "config": settings}, default=list))
 
 
@@ -148,8 +152,7 @@ def same_run(stored: dict, identity: dict) -> bool:
     the run of `identity`."""
     if not isinstance(stored, dict):
         return False
-    config = {k: v for k, v in dict(stored.get("config", {})).items() if k not in _NOT_IDENTITY}
-    return {**stored, "config": config} == identity
+    return {**stored, "config": _identity_settings(dict(stored.get("config", {})))} == identity
 
 
 def task_record(
@@ -210,11 +213,9 @@ def scratch_records(work_dir: str | Path, config: ConfigDict) -> dict:
     state = read_state(work_dir) if config.strategy == "automate" else None
     if state is None:
         return {}
-    theirs = dict(state.get("identity", {}).get("config", {}))
+    theirs = _identity_settings(dict(state.get("identity", {}).get("config", {})))
     ours = identity_of([], config)["config"]
-    if not same_run(
-        {"config": {**theirs, "order_seed": None}}, {"config": {**ours, "order_seed": None}}
-    ):
+    if {**theirs, "order_seed": None} != {**ours, "order_seed": None}:
         return {}
     return {t: r for t, r in state.get("tasks", {}).items() if int(r.get("batch", 0)) >= 1}
 
