@@ -6,7 +6,6 @@ AutoMate (every task from scratch).
 """
 
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 from ml_collections import ConfigDict
@@ -19,16 +18,16 @@ from srsa_jax.library import SkillLibrary
 STRATEGIES = {"SRSA": "srsa", "AutoMate": "automate"}
 
 
-def continual_config(art, strategy: str, seed: int, order: int = 0) -> ConfigDict:
+def continual_config(world, strategy: str, seed: int, order: int = 0) -> ConfigDict:
     cfg = continual.default_config()
     cfg.order_seed = order
-    preset = art.world.preset
+    preset = world.preset
     cfg.initial, cfg.batch = int(preset.continual_initial), int(preset.continual_batch)
     cfg.max_batches = int(preset.continual_batches)
     cfg.geometry_until = int(preset.geometry_until)
     cfg.strategy = strategy
     cfg.task_set = preset.tasks
-    cfg.adapt = art.world.adapt_config(seed=seed)
+    cfg.adapt = world.adapt_config(seed=seed)
     cfg.transfer.update(
         episodes=int(preset.transfer_episodes), chunk_size=int(preset.transfer_chunk)
     )
@@ -83,7 +82,7 @@ def _specs(world) -> list:
     for order in range(int(world.preset.continual_orders)):
         for name, strategy in STRATEGIES.items():
             for seed in range(world.preset.continual_seeds):
-                cfg = continual_config(SimpleNamespace(world=world), strategy, seed, order)
+                cfg = continual_config(world, strategy, seed, order)
                 work = world.cache / "continual" / _run_name(strategy, seed, order)
                 specs.append((name, cfg, work, continual.plan_batches(world.task_ids, cfg)))
     return specs

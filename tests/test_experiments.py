@@ -470,7 +470,7 @@ def test_continual_batches_caps_the_batches_of_a_run():
             preset=presets.preset_config("procedural"),
             adapt_config=lambda **_: common.adaptation.default_config(),
         )
-        config = continual.continual_config(SimpleNamespace(world=world), strategy, 0)
+        config = continual.continual_config(world, strategy, 0)
         return continual_lib.plan_batches(ids, config)
 
     try:
