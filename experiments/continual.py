@@ -93,6 +93,7 @@ def saved_result(world, cfg: ConfigDict, work: Path, plan) -> continual.Continua
     state = continual.read_state(work)
     if state is None:
         raise SrsaError(f"continual run {work} has no state.json: run the continual stage first")
+    continual.check_state(state, work)
     if not continual.same_run(state.get("identity"), continual.identity_of(world.task_ids, cfg)):
         raise SrsaError(
             f"{work / continual.STATE_FILE} was written with other tasks or settings: pass the "

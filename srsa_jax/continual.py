@@ -204,6 +204,21 @@ def read_state(work_dir: str | Path) -> dict | None:
     return read_json(path, "continual-learning state", "delete it to start the run over")
 
 
+def check_state(state, work_dir: str | Path) -> dict:
+    """`state` (read_state's) when it has an identity, tasks and batches_done; else the
+    one-line error naming the file."""
+    from srsa_jax.io import corrupt_file_error
+
+    if not isinstance(state, dict) or not {"identity", "tasks", "batches_done"} <= set(state):
+        raise corrupt_file_error(
+            Path(work_dir) / STATE_FILE,
+            "continual-learning state",
+            "no identity, tasks or batches_done",
+            "delete it to start the run over",
+        )
+    return state
+
+
 def scratch_records(work_dir: str | Path, config: ConfigDict) -> dict:
     """{task id: record} of the tasks another AutoMate-strategy run (its work folder) trained
     from scratch with the settings of `config` but another task order: a from-scratch run of a

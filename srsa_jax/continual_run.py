@@ -18,7 +18,7 @@ from srsa_jax import adapt as adaptation
 from srsa_jax import continual
 from srsa_jax.continual import ContinualResult
 from srsa_jax.errors import SrsaError
-from srsa_jax.io import atomic_write_json, corrupt_file_error
+from srsa_jax.io import atomic_write_json
 from srsa_jax.library_matrix import library_matrix
 
 
@@ -96,14 +96,7 @@ class ContinualRun:
             }
             atomic_write_json(self.state_path, state)
             return state
-        fix = "delete it to start the run over"
-        if not isinstance(state, dict) or not {"identity", "tasks", "batches_done"} <= set(state):
-            raise corrupt_file_error(
-                self.state_path,
-                "continual-learning state",
-                "no identity, tasks or batches_done",
-                fix,
-            )
+        continual.check_state(state, self.work)
         if not continual.same_run(state["identity"], identity):
             raise SrsaError(
                 f"{self.state_path} belongs to a run with other tasks or settings: choose another "

@@ -537,7 +537,7 @@ def test_retrieval_names_the_card_that_measured_its_matrix(tmp_path):
 def test_continual_saved_reports_the_batches_every_run_has_done(tmp_path, capsys):
     """--saved reads the runs' state.json files: the table covers the batches every run has
     done (a batch only the baseline finished stays out of the "all" row), and a state written
-    with other settings, or none, is a one-line error."""
+    with other settings, broken, or none, is a one-line error."""
     from srsa_jax import continual as continual_lib
     from srsa_jax.io import atomic_write_json
 
@@ -584,6 +584,10 @@ def test_continual_saved_reports_the_batches_every_run_has_done(tmp_path, capsys
     data = json.loads((out / "continual.json").read_text())
     assert data["batches_reported"] == data["batches_planned"] == 1
     assert "every run has done" not in (out / "continual.md").read_text()
+    _, _, broken, _ = specs[0]
+    atomic_write_json(broken / continual_lib.STATE_FILE, {"batches_done": 1})
+    with pytest.raises(SrsaError, match=r"state\.json is corrupt or incomplete \(no identity"):
+        continual.run("test", out, cache=tmp_path / "cache", saved=True)
     write({"SRSA": 1, "AutoMate": 1}, identity_of=lambda ids, cfg: {"tasks": list(ids)[:1]})
     with pytest.raises(SrsaError, match="--set of the run that wrote it"):
         continual.run("test", out, cache=tmp_path / "cache", saved=True)
