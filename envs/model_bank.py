@@ -20,7 +20,7 @@ class ModelBank:
     """One mjx.Model per task, stored as a shared model plus the leaves that differ, stacked."""
 
     def __init__(self, models: Sequence[mjx.Model]):
-        models = pad_convex([without_degenerate_faces(m) for m in models])
+        models = pad_convex([with_face_plane_normals(without_degenerate_faces(m)) for m in models])
         leaves0, self.treedef = jax.tree.flatten(models[0])
         all_leaves = [jax.tree.flatten(m)[0] for m in models]
         if any(len(leaves) != len(leaves0) for leaves in all_leaves):
@@ -130,6 +130,72 @@ def without_degenerate_faces(model: mjx.Model) -> mjx.Model:
                 edge=jnp.asarray(np.asarray(mesh.edge)[edges]),
                 edge_face_normal=jnp.asarray(efn[edges]),
             )
+        )
+        changed = True
+    if not changed:
+        return model
+    return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+
+
+# m: a face whose vertices spread further than this along its normal does not lie in the plane
+# of that normal (the coplanar merge of a hull's faces leaves micrometres).
+FACE_PLANE_TOLERANCE = 1e-5
+
+
+def _face_plane_normal(points: np.ndarray, centroid: np.ndarray) -> np.ndarray | None:
+    """The outward unit normal of the plane through a face's distinct `points` [N, 3] (least
+    squares), or None for fewer than three points."""
+    if points.shape[0] < 3:
+        return None
+    _, _, vt = np.linalg.svd(points - points.mean(axis=0))
+    normal = vt[-1]
+    return normal if normal @ (points.mean(axis=0) - centroid) > 0 else -normal
+
+
+def with_face_plane_normals(model: mjx.Model) -> mjx.Model:
+    """`model` whose convex meshes give each face the normal of the plane it lies in.
+
+    MJX takes a merged face's normal from two of its edges at one vertex (mjx/_src/mesh.py);
+    for some decomposed AutoMate pieces that is another face's direction (00700's socket_piece7
+    and plug_piece1: side faces with a +-z or +-x normal, their vertices 2.9 and 6.3 mm apart
+    along it). The separating-axis test then takes such a face as the reference face of the
+    overlap axis, the clipping finds no point, and hulls 2 mm into each other read as apart.
+    A face whose vertices spread more than FACE_PLANE_TOLERANCE along its normal, or whose
+    normal points into the hull, gets its plane's outward normal, and the edges beside it the
+    same; sound faces are left as they are.
+    """
+    convex, changed = [], False
+    for mesh in model._impl.mesh_convex:
+        face, normal = np.asarray(mesh.face), np.asarray(mesh.face_normal)
+        vert = np.asarray(mesh.vert)
+        centroid, tolerance = vert.mean(axis=0), FACE_PLANE_TOLERANCE
+        along = np.einsum("fvk,fk->fv", face, normal)  # each face's vertices along its normal
+        beyond = (vert @ normal.T).max(axis=0) - along.max(axis=1)  # > 0: not a bounding plane
+        unsound = np.nonzero((np.ptp(along, axis=1) > tolerance) | (beyond > tolerance))[0]
+        fixed = normal.copy()
+        for f in unsound:
+            points = np.unique(face[f], axis=0)
+            plane = _face_plane_normal(points, centroid)
+            # only a plane that bounds the hull: a face polygon that is not flat keeps its normal
+            if plane is not None and (vert @ plane).max() - (points @ plane).max() < tolerance:
+                fixed[f] = plane
+        repaired = np.nonzero(np.any(fixed != normal, axis=1))[0]
+        if repaired.size == 0:
+            convex.append(mesh)
+            continue
+        edge = np.asarray(mesh.edge)
+        stored = np.asarray(mesh.edge_face_normal)
+        edge_normal = stored.copy()
+        ends = vert[edge]  # [E, 2, 3]
+        for f in repaired:
+            # the edges of face f: both end points among its vertices
+            on_face = np.all(
+                np.any(np.all(np.isclose(ends[:, :, None], face[f][None, None]), -1), -1), -1
+            )
+            side = on_face[:, None] & np.all(stored == normal[f], axis=-1)
+            edge_normal[side] = fixed[f]
+        convex.append(
+            mesh.replace(face_normal=jnp.asarray(fixed), edge_face_normal=jnp.asarray(edge_normal))
         )
         changed = True
     if not changed:

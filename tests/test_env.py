@@ -473,6 +473,57 @@ def test_degenerate_hull_faces_are_replaced_so_contacts_stay_those_of_the_sound_
     assert model_bank.without_degenerate_faces(clean) is clean  # sound hulls are left as they are
 
 
+def test_faces_get_the_normal_of_their_plane_so_contacts_stay_those_of_the_sound_hull(
+    env, pushed_down
+):
+    """MJX gives some merged hull faces another face's direction as their normal (00700's
+    socket_piece7: side faces with a +-x normal); the SAT then clips against the wrong face and
+    finds no contact. Each socket piece's face normals handed one face on (and the edges' as
+    MJX copies them), the hulls give other contacts; `with_face_plane_normals` makes them the
+    sound hulls' contacts again, and leaves sound hulls as they are."""
+    final, _ = pushed_down
+    socket_meshes = {int(env.bank.base.geom_dataid[g]) for g in np.asarray(env.index.socket_geoms)}
+
+    def shifted(model):
+        convex = list(model._impl.mesh_convex)
+        for i in socket_meshes:
+            c = convex[i]
+            normal = np.asarray(c.face_normal)
+            wrong = np.roll(normal, 1, axis=0)
+            edge_normal = np.asarray(c.edge_face_normal)
+            of_face = np.all(edge_normal[:, :, None] == normal[None, None], axis=-1)  # [E, 2, F]
+            edge_normal = np.where(
+                of_face.any(-1)[..., None], wrong[of_face.argmax(-1)], edge_normal
+            )
+            convex[i] = c.replace(
+                face_normal=jnp.asarray(wrong), edge_face_normal=jnp.asarray(edge_normal)
+            )
+        return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+
+    collide = jax.jit(collision.batched_collision)
+    differed = 0
+    for b, task in enumerate(_task(env, final)):
+        d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
+        sound = env.bank.model(task)
+        bad = shifted(sound)
+        fixed = model_bank.with_face_plane_normals(bad)
+        for c_fixed, c_sound in zip(fixed._impl.mesh_convex, sound._impl.mesh_convex, strict=True):
+            np.testing.assert_allclose(c_fixed.face_normal, c_sound.face_normal, atol=1e-5)
+            np.testing.assert_allclose(
+                c_fixed.edge_face_normal, c_sound.edge_face_normal, atol=1e-5
+            )
+        want = collide(sound, d_b)._impl.contact
+        got = collide(fixed, d_b)._impl.contact
+        np.testing.assert_allclose(np.asarray(got.dist), np.asarray(want.dist), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(got.pos), np.asarray(want.pos), atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
+        broken = collide(bad, d_b)._impl.contact
+        differed += not np.allclose(np.asarray(broken.dist), np.asarray(want.dist), atol=1e-6)
+    assert differed > 0  # the shifted normals do change contacts: the test can fail
+    clean = env.bank.model(0)
+    assert model_bank.with_face_plane_normals(clean) is clean  # sound hulls are left as they are
+
+
 def _active_by_pair(contact) -> dict:
     """{(geom, geom): (active points, deepest distance)} of a contact set."""
     dist, geom = np.asarray(contact.dist), np.asarray(contact.geom)
