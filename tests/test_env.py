@@ -427,6 +427,29 @@ def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, pushed_down):
         np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
 
 
+def _repaired_contacts_match(env, final, corrupt, repair, atol=1e-7):
+    """(repaired, sound) models of each env's task in `final`, after asserting that the
+    repaired model's contacts are the sound model's and that the corrupt model's differ in at
+    least one env (so the check can fail)."""
+    collide = jax.jit(collision.batched_collision)
+    differed, out = 0, []
+    for b, task in enumerate(_task(env, final)):
+        d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
+        sound = env.bank.model(task)
+        bad = corrupt(sound)
+        fixed = repair(bad)
+        want = collide(sound, d_b)._impl.contact
+        got = collide(fixed, d_b)._impl.contact
+        np.testing.assert_allclose(np.asarray(got.dist), np.asarray(want.dist), atol=atol)
+        np.testing.assert_allclose(np.asarray(got.pos), np.asarray(want.pos), atol=atol)
+        np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
+        broken = collide(bad, d_b)._impl.contact
+        differed += not np.allclose(np.asarray(broken.dist), np.asarray(want.dist), atol=atol)
+        out.append((fixed, sound))
+    assert differed > 0  # the corruption does change contacts
+    return out
+
+
 def test_degenerate_hull_faces_are_replaced_so_contacts_stay_those_of_the_sound_hull(
     env, pushed_down
 ):
@@ -453,22 +476,10 @@ def test_degenerate_hull_faces_are_replaced_so_contacts_stay_those_of_the_sound_
             )
         return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
 
-    collide = jax.jit(collision.batched_collision)
-    differed = 0
-    for b, task in enumerate(_task(env, final)):
-        d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
-        sound = env.bank.model(task)
-        bad = degenerate(sound)
-        fixed = model_bank.without_degenerate_faces(bad)
+    for fixed, _ in _repaired_contacts_match(
+        env, final, degenerate, model_bank.without_degenerate_faces
+    ):
         assert all(np.isfinite(np.asarray(c.face_normal)).all() for c in fixed._impl.mesh_convex)
-        want = collide(sound, d_b)._impl.contact
-        got = collide(fixed, d_b)._impl.contact
-        np.testing.assert_allclose(np.asarray(got.dist), np.asarray(want.dist), atol=1e-7)
-        np.testing.assert_allclose(np.asarray(got.pos), np.asarray(want.pos), atol=1e-7)
-        np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
-        broken = collide(bad, d_b)._impl.contact
-        differed += not np.array_equal(np.asarray(broken.dist), np.asarray(want.dist))
-    assert differed > 0  # the degenerate faces do change contacts: the test can fail
     clean = env.bank.model(0)
     assert model_bank.without_degenerate_faces(clean) is clean  # sound hulls are left as they are
 
@@ -500,26 +511,14 @@ def test_faces_get_the_normal_of_their_plane_so_contacts_stay_those_of_the_sound
             )
         return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
 
-    collide = jax.jit(collision.batched_collision)
-    differed = 0
-    for b, task in enumerate(_task(env, final)):
-        d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
-        sound = env.bank.model(task)
-        bad = shifted(sound)
-        fixed = model_bank.with_face_plane_normals(bad)
+    for fixed, sound in _repaired_contacts_match(
+        env, final, shifted, model_bank.with_face_plane_normals, atol=1e-6
+    ):
         for c_fixed, c_sound in zip(fixed._impl.mesh_convex, sound._impl.mesh_convex, strict=True):
             np.testing.assert_allclose(c_fixed.face_normal, c_sound.face_normal, atol=1e-5)
             np.testing.assert_allclose(
                 c_fixed.edge_face_normal, c_sound.edge_face_normal, atol=1e-5
             )
-        want = collide(sound, d_b)._impl.contact
-        got = collide(fixed, d_b)._impl.contact
-        np.testing.assert_allclose(np.asarray(got.dist), np.asarray(want.dist), atol=1e-6)
-        np.testing.assert_allclose(np.asarray(got.pos), np.asarray(want.pos), atol=1e-6)
-        np.testing.assert_array_equal(np.asarray(got.geom), np.asarray(want.geom))
-        broken = collide(bad, d_b)._impl.contact
-        differed += not np.allclose(np.asarray(broken.dist), np.asarray(want.dist), atol=1e-6)
-    assert differed > 0  # the shifted normals do change contacts: the test can fail
     clean = env.bank.model(0)
     assert model_bank.with_face_plane_normals(clean) is clean  # sound hulls are left as they are
 
