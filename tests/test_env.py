@@ -429,14 +429,23 @@ def test_contacts_do_not_depend_on_how_the_meshes_are_padded(env, pushed_down):
 
 def _repaired_contacts_match(env, final, corrupt, repair, atol=1e-7):
     """(repaired, sound) models of each env's task in `final`, after asserting that the
-    repaired model's contacts are the sound model's and that the corrupt model's differ in at
-    least one env (so the check can fail)."""
+    repaired model's contacts are the sound model's and that those of the model with
+    `corrupt` (mesh -> mesh) applied to every socket piece differ in at least one env (so the
+    check can fail)."""
+    socket_meshes = {int(env.bank.base.geom_dataid[g]) for g in np.asarray(env.index.socket_geoms)}
+
+    def corrupted(model):
+        convex = list(model._impl.mesh_convex)
+        for i in socket_meshes:
+            convex[i] = corrupt(convex[i])
+        return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+
     collide = jax.jit(collision.batched_collision)
     differed, out = 0, []
     for b, task in enumerate(_task(env, final)):
         d_b = jax.tree.map(lambda x, b=b: x[b], final.pipeline_state)
         sound = env.bank.model(task)
-        bad = corrupt(sound)
+        bad = corrupted(sound)
         fixed = repair(bad)
         want = collide(sound, d_b)._impl.contact
         got = collide(fixed, d_b)._impl.contact
@@ -458,23 +467,16 @@ def test_degenerate_hull_faces_are_replaced_so_contacts_stay_those_of_the_sound_
     with such a face and an edge with NaN normals, the hulls give other contacts (NaN or
     missing); `_without_degenerate_faces` makes them the sound hulls' contacts again."""
     final, _ = pushed_down
-    socket_meshes = {int(env.bank.base.geom_dataid[g]) for g in np.asarray(env.index.socket_geoms)}
 
-    def degenerate(model):
-        convex = list(model._impl.mesh_convex)
-        for i in socket_meshes:
-            c = convex[i]
-            face = jnp.asarray(c.face)
-            bad_face = face[0].at[2:].set(face[0, 0])  # vertices A, B, A, A, ...
-            convex[i] = c.replace(
-                face=jnp.concatenate([face, bad_face[None]]),
-                face_normal=jnp.concatenate([c.face_normal, jnp.full((1, 3), jnp.nan)]),
-                edge=jnp.concatenate([c.edge, c.edge[:1]]),
-                edge_face_normal=jnp.concatenate(
-                    [c.edge_face_normal, jnp.full((1, 2, 3), jnp.nan)]
-                ),
-            )
-        return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+    def degenerate(c):
+        face = jnp.asarray(c.face)
+        bad_face = face[0].at[2:].set(face[0, 0])  # vertices A, B, A, A, ...
+        return c.replace(
+            face=jnp.concatenate([face, bad_face[None]]),
+            face_normal=jnp.concatenate([c.face_normal, jnp.full((1, 3), jnp.nan)]),
+            edge=jnp.concatenate([c.edge, c.edge[:1]]),
+            edge_face_normal=jnp.concatenate([c.edge_face_normal, jnp.full((1, 2, 3), jnp.nan)]),
+        )
 
     for fixed, _ in _repaired_contacts_match(
         env, final, degenerate, model_bank.without_degenerate_faces
@@ -493,23 +495,14 @@ def test_faces_get_the_normal_of_their_plane_so_contacts_stay_those_of_the_sound
     MJX copies them), the hulls give other contacts; `with_face_plane_normals` makes them the
     sound hulls' contacts again, and leaves sound hulls as they are."""
     final, _ = pushed_down
-    socket_meshes = {int(env.bank.base.geom_dataid[g]) for g in np.asarray(env.index.socket_geoms)}
 
-    def shifted(model):
-        convex = list(model._impl.mesh_convex)
-        for i in socket_meshes:
-            c = convex[i]
-            normal = np.asarray(c.face_normal)
-            wrong = np.roll(normal, 1, axis=0)
-            edge_normal = np.asarray(c.edge_face_normal)
-            of_face = np.all(edge_normal[:, :, None] == normal[None, None], axis=-1)  # [E, 2, F]
-            edge_normal = np.where(
-                of_face.any(-1)[..., None], wrong[of_face.argmax(-1)], edge_normal
-            )
-            convex[i] = c.replace(
-                face_normal=jnp.asarray(wrong), edge_face_normal=jnp.asarray(edge_normal)
-            )
-        return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+    def shifted(c):
+        normal = np.asarray(c.face_normal)
+        wrong = np.roll(normal, 1, axis=0)
+        edge_normal = np.asarray(c.edge_face_normal)
+        of_face = np.all(edge_normal[:, :, None] == normal[None, None], axis=-1)  # [E, 2, F]
+        edge_normal = np.where(of_face.any(-1)[..., None], wrong[of_face.argmax(-1)], edge_normal)
+        return c.replace(face_normal=jnp.asarray(wrong), edge_face_normal=jnp.asarray(edge_normal))
 
     for fixed, sound in _repaired_contacts_match(
         env, final, shifted, model_bank.with_face_plane_normals, atol=1e-6
