@@ -87,6 +87,7 @@ def test_sweep_counts_each_blown_episode_once_and_the_deepest_contact():
     assert result["max_plug_socket_hull_overlap_mm"] == 0.9
     assert next(iter(result["deepest_tasks_mm"])) == "t2"
     assert result["episodes_over_1mm"] == 4
+    assert result["episodes_over_1mm_by_task"] == {"t2": 4}  # its 2 envs, in both episodes
     record = {"card": "cpu", "commit": "abc", "date": "d", "command": "nan_sweep", "tasks": 3}
     record.update(steps=steps, batch=6, episode_length=5, nan_count=4, episodes_over_1mm=4)
     record.update(max_penetration_mm=2.0, max_plug_socket_penetration_mm=0.5)
@@ -96,6 +97,7 @@ def test_sweep_counts_each_blown_episode_once_and_the_deepest_contact():
     by_pair = "plug-socket 0.500, finger-socket 0.300, table 0.800, other 2.000 (plug-socket hull "
     by_pair += "overlap 0.900)"
     assert f"| procedural | 3 | {steps:,} | 4 | 2.000 | {by_pair} | t2 2.000" in table
+    assert "Env-episodes deeper than 1 mm by task: t2 4." in table
 
 
 def test_task_groups_split_procedural_and_automate():

@@ -250,7 +250,7 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
     pen_by_task = np.zeros(env.num_tasks)
     by_kind = np.zeros(len(PAIR_KINDS))
     hull_overlap = 0.0
-    deep_episodes = 0
+    deep_by_task = np.zeros(env.num_tasks, np.int64)
     done = 0
     start = time.perf_counter()
     for k in range(episodes):
@@ -261,7 +261,7 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
         np.add.at(nan_by_task, tasks_in, nan.astype(np.int64))
         np.maximum.at(pen_by_task, tasks_in, pen)
         by_kind = np.maximum(by_kind, pen_kinds.max(axis=0))
-        deep_episodes += int(np.sum(pen * 1e3 > PENETRATION_LIMIT_MM))
+        np.add.at(deep_by_task, tasks_in, (pen * 1e3 > PENETRATION_LIMIT_MM).astype(np.int64))
         done += 1
         elapsed = time.perf_counter() - start
         if done == 1 or done == episodes or done % 10 == 0:
@@ -283,7 +283,10 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
         "max_plug_socket_penetration_mm": by_pair["plug-socket"],
         "max_penetration_by_pair_mm": by_pair,
         "max_plug_socket_hull_overlap_mm": round(hull_overlap * 1e3, 4),
-        "episodes_over_1mm": deep_episodes,
+        "episodes_over_1mm": int(deep_by_task.sum()),
+        "episodes_over_1mm_by_task": {
+            t: int(n) for t, n in zip(env.task_ids, deep_by_task, strict=True) if n
+        },
         "compile_s": round(compile_s, 1),
         "run_s": round(time.perf_counter() - start, 1),
         "nan_by_task": {t: int(n) for t, n in zip(env.task_ids, nan_by_task, strict=True) if n},
@@ -460,6 +463,17 @@ def markdown(record: dict) -> str:
             f"{g.get('env_build_s', '-')} | {g['compile_s']} | "
             f"{g.get('commit', record['commit'])}, {g.get('date', record['date'][:10])} |"
         )
+    deep = {}  # absent from records before it
+    for g in record["groups"].values():
+        deep.update(g.get("episodes_over_1mm_by_task", {}))
+    if deep:
+        most = sorted(deep.items(), key=lambda kv: -kv[1])
+        listed = ", ".join(f"{t} {n}" for t, n in most[:12])
+        more = f" and {len(most) - 12} more" if len(most) > 12 else ""
+        lines += [
+            "",
+            f"Env-episodes deeper than {PENETRATION_LIMIT_MM:g} mm by task: {listed}{more}.",
+        ]
     if record.get("not_swept"):
         lines += ["", f"Not swept (not in the cache): {', '.join(record['not_swept'])}."]
     return "\n".join(lines) + "\n"
