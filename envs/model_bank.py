@@ -76,23 +76,18 @@ def pad_convex(models: Sequence[mjx.Model], by_body: bool = True) -> list[mjx.Mo
             shape = (c.vert.shape[0], c.face.shape[0], c.face.shape[1], c.edge.shape[0])
             size[body] = tuple(max(a, b) for a, b in zip(size.get(body, shape), shape, strict=True))
 
-    def pad(model: mjx.Model) -> mjx.Model:
-        convex = []
-        for mesh_id, mesh in enumerate(model._impl.mesh_convex):
-            nvert, nface, width, nedge = size[bodies.get(mesh_id, -1)]
-            face = _repeat_last(mesh.face, width, axis=1)
-            convex.append(
-                mesh.replace(
-                    vert=_repeat_last(mesh.vert, nvert, 0),
-                    face=_repeat_last(face, nface, 0),
-                    face_normal=_repeat_last(mesh.face_normal, nface, 0),
-                    edge=_repeat_last(mesh.edge, nedge, 0),
-                    edge_face_normal=_repeat_last(mesh.edge_face_normal, nedge, 0),
-                )
-            )
-        return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+    def pad(mesh_id: int, mesh):
+        nvert, nface, width, nedge = size[bodies.get(mesh_id, -1)]
+        face = _repeat_last(mesh.face, width, axis=1)
+        return mesh.replace(
+            vert=_repeat_last(mesh.vert, nvert, 0),
+            face=_repeat_last(face, nface, 0),
+            face_normal=_repeat_last(mesh.face_normal, nface, 0),
+            edge=_repeat_last(mesh.edge, nedge, 0),
+            edge_face_normal=_repeat_last(mesh.edge_face_normal, nedge, 0),
+        )
 
-    return [pad(model) for model in models]
+    return [_with_meshes(model, pad) for model in models]
 
 
 def without_degenerate_faces(model: mjx.Model) -> mjx.Model:
@@ -106,35 +101,40 @@ def without_degenerate_faces(model: mjx.Model) -> mjx.Model:
     and any edge with a NaN adjacent normal become copies of the mesh's first sound one, which,
     like the padding, changes no support function, SAT maximum or contact face.
     """
-    convex, changed = [], False
-    for mesh_id, mesh in enumerate(model._impl.mesh_convex):
-        sound_face = np.isfinite(np.asarray(mesh.face_normal)).all(axis=1)
-        efn = np.asarray(mesh.edge_face_normal)
-        sound_edge = np.isfinite(efn.reshape(efn.shape[0], -1)).all(axis=1)
-        if sound_face.all() and sound_edge.all():
-            convex.append(mesh)
-            continue
-        if not sound_face.any() or (sound_edge.size and not sound_edge.any()):
-            raise SrsaError(
-                f"mesh {mesh_id}: no face or edge of its convex hull has a finite normal "
-                "(a degenerate piece: check the task's decomposition)"
-            )
-        faces = np.where(sound_face, np.arange(sound_face.size), np.argmax(sound_face))
-        edges = np.arange(sound_edge.size)
-        if sound_edge.size:
-            edges = np.where(sound_edge, edges, np.argmax(sound_edge))
-        convex.append(
-            mesh.replace(
-                face=jnp.asarray(np.asarray(mesh.face)[faces]),
-                face_normal=jnp.asarray(np.asarray(mesh.face_normal)[faces]),
-                edge=jnp.asarray(np.asarray(mesh.edge)[edges]),
-                edge_face_normal=jnp.asarray(efn[edges]),
-            )
+    return _with_meshes(model, _without_degenerate_faces)
+
+
+def _without_degenerate_faces(mesh_id: int, mesh):
+    sound_face = np.isfinite(np.asarray(mesh.face_normal)).all(axis=1)
+    efn = np.asarray(mesh.edge_face_normal)
+    sound_edge = np.isfinite(efn.reshape(efn.shape[0], -1)).all(axis=1)
+    if sound_face.all() and sound_edge.all():
+        return mesh
+    if not sound_face.any() or (sound_edge.size and not sound_edge.any()):
+        raise SrsaError(
+            f"mesh {mesh_id}: no face or edge of its convex hull has a finite normal "
+            "(a degenerate piece: check the task's decomposition)"
         )
-        changed = True
-    if not changed:
+    faces = np.where(sound_face, np.arange(sound_face.size), np.argmax(sound_face))
+    edges = np.arange(sound_edge.size)
+    if sound_edge.size:
+        edges = np.where(sound_edge, edges, np.argmax(sound_edge))
+    return mesh.replace(
+        face=jnp.asarray(np.asarray(mesh.face)[faces]),
+        face_normal=jnp.asarray(np.asarray(mesh.face_normal)[faces]),
+        edge=jnp.asarray(np.asarray(mesh.edge)[edges]),
+        edge_face_normal=jnp.asarray(efn[edges]),
+    )
+
+
+def _with_meshes(model: mjx.Model, fix) -> mjx.Model:
+    """`model` with fix(mesh id, mesh) for each of its convex meshes; `model` itself where fix
+    returns every mesh as it was."""
+    meshes = model._impl.mesh_convex
+    convex = tuple(fix(i, mesh) for i, mesh in enumerate(meshes))
+    if all(new is old for new, old in zip(convex, meshes, strict=True)):
         return model
-    return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+    return model.replace(_impl=model._impl.replace(mesh_convex=convex))
 
 
 # m: a face whose vertices spread further than this along its normal does not lie in the plane
@@ -164,43 +164,37 @@ def with_face_plane_normals(model: mjx.Model) -> mjx.Model:
     normal points into the hull, gets its plane's outward normal, and the edges beside it the
     same; sound faces are left as they are.
     """
-    convex, changed = [], False
-    for mesh in model._impl.mesh_convex:
-        face, normal = np.asarray(mesh.face), np.asarray(mesh.face_normal)
-        vert = np.asarray(mesh.vert)
-        centroid, tolerance = vert.mean(axis=0), FACE_PLANE_TOLERANCE
-        along = np.einsum("fvk,fk->fv", face, normal)  # each face's vertices along its normal
-        beyond = (vert @ normal.T).max(axis=0) - along.max(axis=1)  # > 0: not a bounding plane
-        unsound = np.nonzero((np.ptp(along, axis=1) > tolerance) | (beyond > tolerance))[0]
-        fixed = normal.copy()
-        for f in unsound:
-            points = np.unique(face[f], axis=0)
-            plane = _face_plane_normal(points, centroid)
-            # only a plane that bounds the hull: a face polygon that is not flat keeps its normal
-            if plane is not None and (vert @ plane).max() - (points @ plane).max() < tolerance:
-                fixed[f] = plane
-        repaired = np.nonzero(np.any(fixed != normal, axis=1))[0]
-        if repaired.size == 0:
-            convex.append(mesh)
-            continue
-        edge = np.asarray(mesh.edge)
-        stored = np.asarray(mesh.edge_face_normal)
-        edge_normal = stored.copy()
-        ends = vert[edge]  # [E, 2, 3]
-        for f in repaired:
-            # the edges of face f: both end points among its vertices
-            on_face = np.all(
-                np.any(np.all(np.isclose(ends[:, :, None], face[f][None, None]), -1), -1), -1
-            )
-            side = on_face[:, None] & np.all(stored == normal[f], axis=-1)
-            edge_normal[side] = fixed[f]
-        convex.append(
-            mesh.replace(face_normal=jnp.asarray(fixed), edge_face_normal=jnp.asarray(edge_normal))
+    return _with_meshes(model, _with_face_plane_normals)
+
+
+def _with_face_plane_normals(_, mesh):
+    face, normal = np.asarray(mesh.face), np.asarray(mesh.face_normal)
+    vert = np.asarray(mesh.vert)
+    centroid, tolerance = vert.mean(axis=0), FACE_PLANE_TOLERANCE
+    along = np.einsum("fvk,fk->fv", face, normal)  # each face's vertices along its normal
+    beyond = (vert @ normal.T).max(axis=0) - along.max(axis=1)  # > 0: not a bounding plane
+    unsound = np.nonzero((np.ptp(along, axis=1) > tolerance) | (beyond > tolerance))[0]
+    fixed = normal.copy()
+    for f in unsound:
+        points = np.unique(face[f], axis=0)
+        plane = _face_plane_normal(points, centroid)
+        # only a plane that bounds the hull: a face polygon that is not flat keeps its normal
+        if plane is not None and (vert @ plane).max() - (points @ plane).max() < tolerance:
+            fixed[f] = plane
+    repaired = np.nonzero(np.any(fixed != normal, axis=1))[0]
+    if repaired.size == 0:
+        return mesh
+    stored = np.asarray(mesh.edge_face_normal)
+    edge_normal = stored.copy()
+    ends = vert[np.asarray(mesh.edge)]  # [E, 2, 3]
+    for f in repaired:
+        # the edges of face f: both end points among its vertices
+        on_face = np.all(
+            np.any(np.all(np.isclose(ends[:, :, None], face[f][None, None]), -1), -1), -1
         )
-        changed = True
-    if not changed:
-        return model
-    return model.replace(_impl=model._impl.replace(mesh_convex=tuple(convex)))
+        side = on_face[:, None] & np.all(stored == normal[f], axis=-1)
+        edge_normal[side] = fixed[f]
+    return mesh.replace(face_normal=jnp.asarray(fixed), edge_face_normal=jnp.asarray(edge_normal))
 
 
 def _repeat_last(x, size, axis):
