@@ -103,10 +103,17 @@ def _unit(x: jax.Array) -> jax.Array:
     return x / jnp.where(n == 0.0, 1e-6, n)
 
 
+# Edges closer to parallel than about 1.1 degrees give no edge axis (MJX: 0.06 degrees). Their
+# cross product's direction is set by the meshes' rounding, and on inexact hulls (AutoMate
+# 00308) such a pair wins the Gauss-map test as a gap where the hulls overlap; the face axes
+# beside them cover that contact.
+_PARALLEL_EDGES_SIN = 0.02
+
+
 def _best_edge_axis(centroid1, edges1, edges2, edge_normals1, edge_normals2):
     """The edge x edge separating axis of two hulls (one frame) with the largest separation.
 
-    The same test as MJX's `_sat_gaussmap` (Gauss-map arcs crossing, degenerate axes out, axis
+    The test of MJX's `_sat_gaussmap` (Gauss-map arcs crossing, nearly parallel edges out, axis
     pointing away from hull 1's centroid) but written as [E2, E1] broadcasts, where MJX gathers
     E1 * E2 copies of each edge first: XLA fuses the broadcasts into the argmax, so nothing of
     size E1 * E2 x 3 is written to memory (at 16 pairs x 720 edge pairs x 8192 envs each such
@@ -130,7 +137,7 @@ def _best_edge_axis(centroid1, edges1, edges2, edge_normals1, edge_normals2):
 
     dir1, dir2 = _unit(a0 - edges1[:, 1]), _unit(b0 - edges2[:, 1])
     axis = jnp.cross(dir1[None, :, :], dir2[:, None, :])  # [E2, E1, 3]
-    degenerate = _dot3(axis, axis) < 1e-6
+    degenerate = _dot3(axis, axis) < _PARALLEL_EDGES_SIN**2
     axis = _unit(axis)
     outward = _dot3(axis, (a0 - centroid1)[None]) > 0.0
     sep = _dot3(axis, b0[:, None, :] - a0[None, :, :])

@@ -295,3 +295,24 @@ def test_an_edge_pair_that_does_not_support_the_hulls_reads_no_gap():
     dist, _, normal = collision._hull_contact(*args, *unit)
     np.testing.assert_allclose(float(np.min(dist)), -0.002, atol=1e-6)
     np.testing.assert_allclose(np.abs(np.asarray(normal)), [0.0, 0.0, 1.0], atol=1e-6)
+
+
+def test_nearly_parallel_edges_give_no_edge_axis():
+    """The Gauss-map-passing edge pair of the test above with the upper cube tilted 0.3 degrees
+    instead of 5.7: edges that close to parallel give no edge axis (their cross product points
+    where the meshes' rounding sends it); at 3 degrees the pair's axis stands."""
+    edge_normals1 = np.array([[[0.189, -0.198, 0.962], [0.16, -0.818, 0.552]]])
+    edge_normals2 = np.array([[[0.742, 0.539, -0.4], [-0.897, -0.442, 0.029]]])
+    unit = [jnp.asarray(n / np.linalg.norm(n, axis=-1, keepdims=True), jnp.float32)
+            for n in (edge_normals1, edge_normals2)]  # fmt: skip
+    edges2 = jnp.asarray([[[0, 0, 0], [0, 0, 0.01]]], jnp.float32)
+    shift = np.array([0.003, 0.002, 0.008])
+
+    def line_sep(tilt):
+        top = shift + 0.01 * np.array([0.0, -np.sin(tilt), np.cos(tilt)])
+        edges1 = jnp.asarray([[shift, top]], jnp.float32)
+        centroid1 = jnp.asarray(shift + [0.005, 0.005, 0.005], jnp.float32)
+        return float(collision._best_edge_axis(centroid1, edges1, edges2, *unit)[0])
+
+    assert np.isneginf(line_sep(0.005))
+    assert abs(line_sep(0.05) - 0.003) < 1e-6
