@@ -100,6 +100,23 @@ def test_sweep_counts_each_blown_episode_once_and_the_deepest_contact():
     assert "Env-episodes deeper than 1 mm by task: t2 4." in table
 
 
+def test_minutes_stop_a_group_after_its_compile_and_the_table_says_so():
+    env = FakeEnv()
+    steps = 3 * 6 * 5 * env.n_substeps
+    result = nan_sweep.sweep_group(env, steps, 6, 5, seed=0, minutes=0.0, print_fn=lambda *_: 0)
+    assert result["steps"] == steps // 3 and result["stopped_by_minutes"]
+    full = nan_sweep.sweep_group(env, steps, 6, 5, seed=0, minutes=60.0, print_fn=lambda *_: 0)
+    assert full["steps"] == steps and not full["stopped_by_minutes"]
+    record = {"card": "cpu", "commit": "abc", "date": "d", "command": "nan_sweep", "tasks": 3}
+    record.update(steps=result["steps"], steps_requested=steps, batch=6, episode_length=5)
+    record.update(nan_count=0, episodes_over_1mm=0, max_penetration_mm=2.0)
+    record.update(max_plug_socket_penetration_mm=0.5)
+    record["groups"] = {"automate": {**result, "env_build_s": 1.5, "run_s": 1.0}}
+    assert f"{steps:,} were asked for; --minutes stopped automate short" in nan_sweep.markdown(
+        record
+    )
+
+
 def test_task_groups_split_procedural_and_automate():
     groups = nan_sweep.task_groups("procedural", None)
     assert [name for name, _ in groups] == ["procedural"] and len(groups[0][1]) == 117
@@ -121,6 +138,10 @@ def test_a_sweep_keeps_the_groups_of_an_earlier_record_with_the_same_settings(tm
     path.write_text(json.dumps(record))
     kept = nan_sweep.earlier_groups(path, args, device, 100, 4, 8)
     assert kept == {"procedural": {"tasks": 117, "commit": "abc"}}
+    short = {"procedural": {"tasks": 117, "commit": "abc", "stopped_by_minutes": True}}
+    path.write_text(json.dumps({**record, "groups": short}))
+    assert nan_sweep.earlier_groups(path, args, device, 100, 4, 8) == {}
+    path.write_text(json.dumps(record))
     assert nan_sweep.earlier_groups(path, args, device, 200, 4, 8) == {}  # other steps
     path.write_text(json.dumps({**record, "scene": "1"}))  # swept on another scene's physics
     assert nan_sweep.earlier_groups(path, args, device, 100, 4, 8) == {}

@@ -232,7 +232,8 @@ def slot_tasks(env, batch: int):
 
 
 def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, minutes, print_fn):
-    """Runs episodes until `steps` physics steps (or `minutes`) are done; per-task results."""
+    """Runs episodes until `steps` physics steps (or `minutes` of them, after the compile) are
+    done; per-task results."""
     import jax
 
     physics_per_episode = batch * episode_length * env.n_substeps
@@ -270,13 +271,14 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
                 f"  episode {done}/{episodes}: {int(nan_by_task.sum())} NaN, deepest "
                 f"{pen_by_task.max() * 1e3:.3f} mm, {rate:,.0f} physics steps/s"
             )
-        if minutes is not None and time.perf_counter() - t0 >= 60.0 * minutes:
+        if minutes is not None and elapsed >= 60.0 * minutes and done < episodes:
             print_fn(f"  stopped after {done} episodes: --minutes {minutes:g} reached")
             break
     by_pair = {n: round(float(m) * 1e3, 4) for n, m in zip(PAIR_KINDS, by_kind, strict=True)}
     return {
         "tasks": env.num_tasks,
         "steps": done * physics_per_episode,
+        "stopped_by_minutes": done < episodes,
         "episodes": done * batch,
         "nan_count": int(nan_by_task.sum()),
         "max_penetration_mm": round(float(pen_by_task.max()) * 1e3, 4),
@@ -401,7 +403,8 @@ def main(argv=None) -> int:
 
 def earlier_groups(path: Path, args, device, steps, batch, episode_length) -> dict:
     """Groups of an earlier record at `path` swept with the same card and settings (a sweep
-    continues over calls: the groups done are kept, the rest run)."""
+    continues over calls: the groups done are kept, the rest run; one --minutes stopped short
+    runs again)."""
     from srsa_jax.io import read_json
 
     if not path.is_file():
@@ -411,7 +414,8 @@ def earlier_groups(path: Path, args, device, steps, batch, episode_length) -> di
     same = sweep_settings(args, device, steps, batch, episode_length)
     if any(record.get(k) != v for k, v in same.items()):
         return {}
-    return dict(record.get("groups", {}))
+    groups = record.get("groups", {})
+    return {n: g for n, g in groups.items() if not g.get("stopped_by_minutes")}
 
 
 def sweep_settings(args, device, steps, batch, episode_length) -> dict:
@@ -431,6 +435,17 @@ def sweep_settings(args, device, steps, batch, episode_length) -> dict:
     }
 
 
+def _short_note(record: dict) -> str:
+    """Names the groups that --minutes stopped short of their share of the steps."""
+    short = [n for n, g in record.get("groups", {}).items() if g.get("stopped_by_minutes")]
+    if not short:
+        return ""
+    return (
+        f" {record['steps_requested']:,} were asked for; --minutes stopped "
+        f"{', '.join(short)} short of its share."
+    )
+
+
 def markdown(record: dict) -> str:
     """The record as a table, one row a group."""
     lines = [
@@ -443,7 +458,8 @@ def markdown(record: dict) -> str:
         f"{record['episode_length']}-step episodes: **{record['nan_count']} NaN, deepest "
         f"penetration {record['max_penetration_mm']:.3f} mm** (plug into socket "
         f"{record['max_plug_socket_penetration_mm']:.3f} mm); {record['episodes_over_1mm']} "
-        f"env-episodes deeper than {PENETRATION_LIMIT_MM:g} mm.",
+        f"env-episodes deeper than {PENETRATION_LIMIT_MM:g} mm."
+        + _short_note(record),
         "",
         "| group | tasks | physics steps | NaN | deepest (mm) | deepest by pair (mm) | deepest "
         "tasks (mm) | physics steps/s | env build s | compile s | commit, date |",
