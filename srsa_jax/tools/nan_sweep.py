@@ -458,8 +458,7 @@ def markdown(record: dict) -> str:
         f"{record['episode_length']}-step episodes: **{record['nan_count']} NaN, deepest "
         f"penetration {record['max_penetration_mm']:.3f} mm** (plug into socket "
         f"{record['max_plug_socket_penetration_mm']:.3f} mm); {record['episodes_over_1mm']} "
-        f"env-episodes deeper than {PENETRATION_LIMIT_MM:g} mm."
-        + _short_note(record),
+        f"env-episodes deeper than {PENETRATION_LIMIT_MM:g} mm." + _short_note(record),
         "",
         "| group | tasks | physics steps | NaN | deepest (mm) | deepest by pair (mm) | deepest "
         "tasks (mm) | physics steps/s | env build s | compile s | commit, date |",
