@@ -5,6 +5,9 @@ import os
 
 import pytest
 
+# the env tests' shared world: its module-scoped fixtures (env, wrapped, start, pushed_down)
+pytest_plugins = ("env_world",)
+
 # the tests' own compilation cache (below) stays in place when they call a command's main()
 os.environ.setdefault("SRSA_XLA_CACHE", "off")
 # The suite is compile-bound on CPU: without LLVM's optimisations XLA compiles the MJX and
