@@ -204,6 +204,11 @@ def _hull_contact(
     # test for edges that do not (AutoMate 00308), the line distance reads a gap where the
     # hulls overlap, and the face contact stands.
     edge_wins = edge_wins & ~face_separating & (jnp.abs(overlap(edge_axis) + edge_sep) < 1e-5)
+    # Nor does an edge contact read deeper than the hulls overlap along the best face axis. MJX
+    # lets any penetrating edge pair win where a face contact point is not below its reference
+    # face, which is most touching contacts: AutoMate 00855's pieces, touching along a face
+    # axis, read 1-1.6 mm deep along an edge axis and were kicked apart.
+    edge_wins = edge_wins & (edge_sep >= -face_sep[best] - 1e-6)
     p1, p2 = _mjx_math.closest_segment_to_segment_points(
         edge_pts[0, 0], edge_pts[0, 1], edge_pts[1, 0], edge_pts[1, 1]
     )

@@ -316,3 +316,38 @@ def test_nearly_parallel_edges_give_no_edge_axis():
 
     assert np.isneginf(line_sep(0.005))
     assert abs(line_sep(0.05) - 0.003) < 1e-6
+
+
+def test_an_edge_contact_reads_no_deeper_than_the_best_face_axis():
+    """A 1 cm cube over another, 1 mm into it along x and y and 10 um along z. Its bottom
+    face's polygon is given the top face's vertices (a face whose polygon is not where its
+    normal says, as on inexact hulls), so the face contact along z clips to points above the
+    reference face: no penetrating point. Its bottom x edge and the lower cube's vertical edge
+    (Gauss-map normals as above) support the hulls along y, 1 mm deep; MJX's rule takes that
+    pair wherever the face contact has a point that is not penetrating. The reading is bounded
+    by the 10 um along z."""
+    s = 0.01
+    verts2, faces2, normals2 = _box_hull(s)
+    shift = np.array([s - 0.001, s - 0.001, s - 1e-5])
+    verts1, faces1, normals1 = verts2 + shift, faces2 + shift, normals2
+    top, bottom = np.argmax(normals1[:, 2]), np.argmin(normals1[:, 2])
+    faces1 = faces1.copy()
+    faces1[bottom] = faces1[top][::-1]
+    centroid1 = shift + s / 2
+    edges1 = np.array([[shift, shift + [s, 0, 0]]])
+    edges2 = np.array([[[s, s, 0], [s, s, s]]])
+    edge_normals1 = np.array([[[0.189, -0.198, 0.962], [0.16, -0.818, 0.552]]])
+    edge_normals2 = np.array([[[0.742, 0.539, -0.4], [-0.897, -0.442, 0.029]]])
+    args = [
+        jnp.asarray(x, jnp.float32)
+        for x in (faces1, faces2, verts1, verts2, normals1, normals2, centroid1, edges1, edges2)
+    ]
+    unit = [jnp.asarray(n / np.linalg.norm(n, axis=-1, keepdims=True), jnp.float32)
+            for n in (edge_normals1, edge_normals2)]  # fmt: skip
+    edge_sep, axis, _ = collision._best_edge_axis(*args[6:], *unit)
+    np.testing.assert_allclose(float(edge_sep), -0.001, atol=1e-6)  # the pair: 1 mm along y
+    np.testing.assert_allclose(np.abs(np.asarray(axis)), [0.0, 1.0, 0.0], atol=1e-6)
+
+    dist, _, normal = collision._hull_contact(*args, *unit)
+    assert float(np.min(dist)) > -1.1e-5
+    np.testing.assert_allclose(np.abs(np.asarray(normal)), [0.0, 0.0, 1.0], atol=1e-6)
