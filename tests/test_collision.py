@@ -266,6 +266,22 @@ def _box_hull(size):
     return corners, np.array(faces), normals
 
 
+# Edge-face normals for one edge of each hull that pass the Gauss-map test together, whatever
+# the edges (the test reads only the normals), as inexact hull normals can.
+_GAUSS_PASSING_EDGE_NORMALS = (
+    np.array([[[0.189, -0.198, 0.962], [0.16, -0.818, 0.552]]]),
+    np.array([[[0.742, 0.539, -0.4], [-0.897, -0.442, 0.029]]]),
+)
+
+
+def _pair_args(*hull_arrays):
+    """`_hull_contact`'s first nine arguments as float32 and its two edge-face normals, the
+    unit _GAUSS_PASSING_EDGE_NORMALS."""
+    unit = [jnp.asarray(n / np.linalg.norm(n, axis=-1, keepdims=True), jnp.float32)
+            for n in _GAUSS_PASSING_EDGE_NORMALS]  # fmt: skip
+    return [jnp.asarray(x, jnp.float32) for x in hull_arrays], unit
+
+
 def test_an_edge_pair_that_does_not_support_the_hulls_reads_no_gap():
     """A 1 cm cube tilted 0.1 rad about x sinks 2 mm into another; its vertical edge and the
     lower cube's, 3 mm apart along x, come with edge-face normals that pass the Gauss-map test
@@ -280,14 +296,9 @@ def test_an_edge_pair_that_does_not_support_the_hulls_reads_no_gap():
     centroid1 = shift + rot @ np.full(3, s / 2)
     edges1 = np.array([[shift, shift + rot @ [0, 0, s]]])
     edges2 = np.array([[[0, 0, 0], [0, 0, s]]], float)
-    edge_normals1 = np.array([[[0.189, -0.198, 0.962], [0.16, -0.818, 0.552]]])
-    edge_normals2 = np.array([[[0.742, 0.539, -0.4], [-0.897, -0.442, 0.029]]])
-    args = [
-        jnp.asarray(x, jnp.float32)
-        for x in (faces1, faces2, verts1, verts2, normals1, normals2, centroid1, edges1, edges2)
-    ]
-    unit = [jnp.asarray(n / np.linalg.norm(n, axis=-1, keepdims=True), jnp.float32)
-            for n in (edge_normals1, edge_normals2)]  # fmt: skip
+    args, unit = _pair_args(
+        faces1, faces2, verts1, verts2, normals1, normals2, centroid1, edges1, edges2
+    )
     line_sep, axis, _ = collision._best_edge_axis(*args[6:], *unit)
     assert abs(float(line_sep) - 0.003) < 1e-6  # the pair passes the test, reading a 3 mm gap
     np.testing.assert_allclose(np.asarray(axis), [-1.0, 0.0, 0.0], atol=1e-6)
@@ -301,10 +312,7 @@ def test_nearly_parallel_edges_give_no_edge_axis():
     """The Gauss-map-passing edge pair of the test above with the upper cube tilted 0.3 degrees
     instead of 5.7: edges that close to parallel give no edge axis (their cross product points
     where the meshes' rounding sends it); at 3 degrees the pair's axis stands."""
-    edge_normals1 = np.array([[[0.189, -0.198, 0.962], [0.16, -0.818, 0.552]]])
-    edge_normals2 = np.array([[[0.742, 0.539, -0.4], [-0.897, -0.442, 0.029]]])
-    unit = [jnp.asarray(n / np.linalg.norm(n, axis=-1, keepdims=True), jnp.float32)
-            for n in (edge_normals1, edge_normals2)]  # fmt: skip
+    _, unit = _pair_args()
     edges2 = jnp.asarray([[[0, 0, 0], [0, 0, 0.01]]], jnp.float32)
     shift = np.array([0.003, 0.002, 0.008])
 
@@ -336,14 +344,9 @@ def test_an_edge_contact_reads_no_deeper_than_the_best_face_axis():
     centroid1 = shift + s / 2
     edges1 = np.array([[shift, shift + [s, 0, 0]]])
     edges2 = np.array([[[s, s, 0], [s, s, s]]])
-    edge_normals1 = np.array([[[0.189, -0.198, 0.962], [0.16, -0.818, 0.552]]])
-    edge_normals2 = np.array([[[0.742, 0.539, -0.4], [-0.897, -0.442, 0.029]]])
-    args = [
-        jnp.asarray(x, jnp.float32)
-        for x in (faces1, faces2, verts1, verts2, normals1, normals2, centroid1, edges1, edges2)
-    ]
-    unit = [jnp.asarray(n / np.linalg.norm(n, axis=-1, keepdims=True), jnp.float32)
-            for n in (edge_normals1, edge_normals2)]  # fmt: skip
+    args, unit = _pair_args(
+        faces1, faces2, verts1, verts2, normals1, normals2, centroid1, edges1, edges2
+    )
     edge_sep, axis, _ = collision._best_edge_axis(*args[6:], *unit)
     np.testing.assert_allclose(float(edge_sep), -0.001, atol=1e-6)  # the pair: 1 mm along y
     np.testing.assert_allclose(np.abs(np.asarray(axis)), [0.0, 1.0, 0.0], atol=1e-6)
