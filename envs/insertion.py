@@ -23,6 +23,7 @@ from mujoco import mjx
 
 from envs import controller as ctl
 from envs import panda, pose, rewards, scene, solver
+from envs.kinematics import kinematics
 from envs.model_bank import ModelBank
 from envs.substep import physics_substep
 from envs.task_data import TaskData, task_arrays
@@ -329,7 +330,7 @@ class InsertionEnv(Env):
         )
         arm_q = self._solve_ik(m, d, tip_pos, tip_quat)
         d = d.replace(qpos=d.qpos.at[:7].set(arm_q))
-        d = mjx.kinematics(m, d)
+        d = kinematics(m, d)
         ft_pos, ft_quat = ctl.fingertip_pose(d, self.index.robot)
         # Plug placed in the achieved grasp: plug = fingertip * grasp^-1.
         inv_pos, inv_quat = pose.pose_inv(td.grasp_pos, td.grasp_quat)
@@ -346,7 +347,7 @@ class InsertionEnv(Env):
 
         if self.settle_substeps > 0:
             d, _ = jax.lax.scan(settle, d, None, length=self.settle_substeps)
-        d = mjx.kinematics(m, d)
+        d = kinematics(m, d)
         d = mjx.com_pos(m, d)
 
         goal_pos, goal_quat = pose.pose_mul(socket_pos, socket_quat, td.grasp_pos, td.grasp_quat)
@@ -403,7 +404,7 @@ class InsertionEnv(Env):
 
         d, _ = jax.lax.scan(substep, d, None, length=self.n_substeps)
         # Kinematics of the new state (mjx.step leaves positions of the substep's start).
-        d = mjx.kinematics(m, d)
+        d = kinematics(m, d)
         d = mjx.com_pos(m, d)
 
         success_now, terms, extras = self._evaluate(d, info, td)
@@ -480,7 +481,7 @@ class InsertionEnv(Env):
 
         def body(q, _):
             dd = d.replace(qpos=d.qpos.at[:7].set(q))
-            dd = mjx.kinematics(m, dd)
+            dd = kinematics(m, dd)
             dd = mjx.com_pos(m, dd)
             pos, quat = ctl.fingertip_pose(dd, self.index.robot)
             err = jnp.concatenate([tip_pos - pos, pose.rotation_error(tip_quat, quat)])

@@ -8,11 +8,12 @@ fwd_actuation, fwd_acceleration, the constraint solve (envs.solver), integration
 from mujoco import mjx
 
 from envs.collision import batched_collision
+from envs.kinematics import kinematics
 
 
 def fwd_position(m, d):
-    """mjx.fwd_position with `batched_collision` in place of mjx.collision."""
-    d = mjx.kinematics(m, d)
+    """mjx.fwd_position with envs.kinematics and `batched_collision` in place of MJX's own."""
+    d = kinematics(m, d)
     d = mjx.com_pos(m, d)
     d = mjx.camlight(m, d)
     d = mjx.tendon(m, d)

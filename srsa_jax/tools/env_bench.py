@@ -33,6 +33,7 @@ from envs import controller as ctl
 from envs import solver
 from envs.collision import active_contacts, batched_collision
 from envs.insertion import default_config, make_env
+from envs.kinematics import kinematics as kinematics_of
 from envs.substep import fwd_position, physics_substep
 from srsa_jax.config import add_override_option, apply_overrides
 from srsa_jax.errors import SrsaError
@@ -165,7 +166,7 @@ def breakdown(env, state) -> dict:
         )
 
     def kinematics(m, d, i):
-        return mjx.com_pos(m, mjx.kinematics(m, d))
+        return mjx.com_pos(m, kinematics_of(m, d))
 
     # The env's own position stage and collision (its batched mesh-mesh collision).
     def collision(m, d, i):
