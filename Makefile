@@ -47,7 +47,7 @@ TEST_WORKERS ?= 2
 EXTRAS ?= dev
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
-	features experiments study study-start study-wait study-export study-import bench-env bench-train bench-learner bench-iteration bench-population bench-matrix bench-suite bench-scaling bench-nan bench-nan-pack scripted-table decomposition-report \
+	features experiments study study-start study-wait study-export study-import bench-env bench-train bench-learner bench-iteration bench-compile bench-population bench-matrix bench-suite bench-scaling bench-nan bench-nan-pack scripted-table decomposition-report \
 	pair-count diagnose automate-scratch
 
 install:  ## create .venv and install the package with its test tools (CPU jax) [EXTRAS=dev,cluster for Ray]
@@ -156,6 +156,9 @@ bench-learner:  ## learner samples/s (point mass: solo 4096/16384, 64 x 256 popu
 bench-iteration:  ## one training iteration of the 117 x 256 procedural population phase by phase (rollout, GAE, PPO, SIL, whole, evaluation) to results/bench/iteration-profile.{json,md}
 	$(BIN)/python -m srsa_jax.tools.iteration_profile --tasks procedural --members 117 \
 		--envs-per-member 256 --json results/bench/iteration-profile.json
+
+bench-compile:  ## the 117 x 256 procedural population's first training iteration with envs.kinematics against mjx.kinematics to results/bench/compile-bench.{json,md}
+	$(BIN)/python -m srsa_jax.tools.compile_bench --tasks procedural --members 117 --out results/bench
 
 bench-population:  ## 117 procedural members x 256 envs against one 4096-env run: env steps/s, compile, memory
 	$(BIN)/python -m srsa_jax.tools.population_bench --tasks procedural --envs-per-member 256 \
