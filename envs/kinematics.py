@@ -60,9 +60,14 @@ def quat_to_mat(q):
     return jnp.sum(_M * (q[..., :, None] * q[..., None, :])[..., None, None, :, :], axis=(-2, -1))
 
 
+def _apply(mat, v):
+    """[..., 3, 3] @ [..., 3] as a product and a sum, elementwise work that XLA fuses."""
+    return jnp.sum(mat * v[..., None, :], axis=-1)
+
+
 def rotate(v, q):
     """[..., 3] vectors rotated by [..., 4] unit quaternions."""
-    return jnp.sum(quat_to_mat(q) * v[..., None, :], axis=-1)
+    return _apply(quat_to_mat(q), v)
 
 
 def _normalize(q):
@@ -87,36 +92,40 @@ def kinematics(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     qpos = d.qpos
     pos = [jnp.zeros(3, qpos.dtype)] * m.nbody
     quat = [jnp.array([1.0, 0.0, 0.0, 0.0], qpos.dtype)] * m.nbody
+    mat = [jnp.eye(3, dtype=qpos.dtype)] * m.nbody
     anchors, axes = [None] * m.njnt, [None] * m.njnt
     for b in range(1, m.nbody):
         if mocap[b] >= 0:
             pos[b] = d.mocap_pos[mocap[b]]
             quat[b] = _normalize(d.mocap_quat[mocap[b]])
+            mat[b] = quat_to_mat(quat[b])
             continue
         p = parent[b]
-        x = pos[p] + rotate(m.body_pos[b], quat[p])
+        x = pos[p] + _apply(mat[p], m.body_pos[b])
         q = quat_mul(quat[p], m.body_quat[b])
+        r = quat_to_mat(q)
         if jnt_num[b]:
             j, a = jnt_adr[b], qpos_adr[jnt_adr[b]]
             if jnt_type[j] == _FREE:
                 x, q = qpos[a : a + 3], _normalize(qpos[a + 3 : a + 7])
+                r = quat_to_mat(q)
                 qpos = qpos.at[a + 3 : a + 7].set(q)
                 anchors[j], axes[j] = x, jnp.array([0.0, 0.0, 1.0], qpos.dtype)
             else:
-                anchor = rotate(m.jnt_pos[j], q) + x
-                axis = rotate(m.jnt_axis[j], q)
+                anchor = _apply(r, m.jnt_pos[j]) + x
+                axis = _apply(r, m.jnt_axis[j])
                 anchors[j], axes[j] = anchor, axis
                 amount = qpos[a] - m.qpos0[a]
                 if jnt_type[j] == _HINGE:
                     half = 0.5 * amount
                     local = jnp.concatenate([jnp.cos(half)[None], m.jnt_axis[j] * jnp.sin(half)])
                     q = quat_mul(q, local)
-                    x = anchor - rotate(m.jnt_pos[j], q)
+                    r = quat_to_mat(q)
+                    x = anchor - _apply(r, m.jnt_pos[j])
                 else:
                     x = x + axis * amount
-        pos[b], quat[b] = x, q
-    xpos, xquat = jnp.stack(pos), jnp.stack(quat)
-    xmat = quat_to_mat(xquat)
+        pos[b], quat[b], mat[b] = x, q, r
+    xpos, xquat, xmat = jnp.stack(pos), jnp.stack(quat), jnp.stack(mat)
     empty = jnp.zeros((0, 3), qpos.dtype)
     d = d.replace(
         qpos=qpos,
