@@ -169,7 +169,7 @@ def _hull_contact(
     # Per axis, vertex by vertex, as MJX computes it: parallel faces of plug and socket tie
     # exactly, and a matmul, summing in another order, could break such a tie the other way
     # (another reference face, other contact points).
-    dot = jax.vmap(functools.partial(jnp.dot, precision=jax.lax.Precision.HIGH), (None, 0))
+    dot = jax.vmap(functools.partial(jnp.dot, precision=jax.lax.Precision.HIGHEST), (None, 0))
 
     def overlap(axis):  # how far the hulls' supports along `axis` overlap
         return dot(axis, verts1).max() - dot(axis, verts2).min()

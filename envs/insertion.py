@@ -12,6 +12,7 @@ picks its task's model (envs.model_bank) and `TaskData` by info["task_index"] in
 """
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 
 import jax
@@ -161,6 +162,19 @@ class SceneIndex:
     socket_geoms: tuple[int, ...]
 
 
+def full_float32_matmuls(method):
+    """Traces `method` with every matrix product in full float32. A GPU runs a float32 matmul
+    of default precision in TF32 (10-bit mantissa), and the physics' products (constraint
+    Jacobians, the solver's Hessian, the hulls' frames) are tested in full float32 on the CPU."""
+
+    @functools.wraps(method)
+    def traced(*args, **kwargs):
+        with jax.default_matmul_precision("float32"):
+            return method(*args, **kwargs)
+
+    return traced
+
+
 class InsertionEnv(Env):
     """Insert a grasped plug into a socket; one or several tasks side by side."""
 
@@ -268,6 +282,7 @@ class InsertionEnv(Env):
         task_index = jax.random.randint(task_rng, (), 0, self.num_tasks)
         return self.reset_task(rng, task_index, curriculum_band)
 
+    @full_float32_matmuls
     def reset_task(
         self, rng: jax.Array, task_index: jax.Array, curriculum_band: jax.Array | None = None
     ) -> State:
@@ -383,6 +398,7 @@ class InsertionEnv(Env):
             info=info,
         )
 
+    @full_float32_matmuls
     def step(self, state: State, action: jax.Array) -> State:
         cfg = self._config
         m = self.bank.model(state.info["task_index"])

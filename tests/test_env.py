@@ -219,6 +219,20 @@ def test_dense_reward_is_the_sum_of_its_scaled_terms(env, wrapped, start):
     assert np.all(np.asarray(s.metrics["keypoint_fine"]) > 0)
 
 
+def test_reset_and_step_run_every_matrix_product_in_full_float32(env):
+    """A GPU runs default-precision float32 matmuls in TF32; the physics must not."""
+    keys, tasks = jax.random.split(jax.random.PRNGKey(0), 2), jnp.zeros(2, jnp.int32)
+    state = jax.eval_shape(jax.vmap(env.reset_task), keys, tasks)
+    action = jax.ShapeDtypeStruct((2, env.action_size), jnp.float32)
+    for program in (
+        jax.jit(jax.vmap(env.reset_task)).lower(keys, tasks),
+        jax.jit(jax.vmap(env.step)).lower(state, action),
+    ):
+        dots = [line for line in program.as_text().splitlines() if "dot_general" in line]
+        assert dots
+        assert all("precision = [HIGHEST, HIGHEST]" in line for line in dots)
+
+
 def test_multi_task_uses_each_tasks_data(env, start):
     goal_z = np.asarray(start.obs["state"][:, 16]) - np.asarray(start.info["socket_pos"][:, 2])
     want = np.array([env.tasks[k].grasp_pose[2] for k in task_of(start)])
