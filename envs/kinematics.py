@@ -65,11 +65,6 @@ def _apply(mat, v):
     return jnp.sum(mat * v[..., None, :], axis=-1)
 
 
-def rotate(v, q):
-    """[..., 3] vectors rotated by [..., 4] unit quaternions."""
-    return _apply(quat_to_mat(q), v)
-
-
 def _normalize(q):
     return q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), 1e-15)
 
@@ -134,19 +129,19 @@ def kinematics(m: mjx.Model, d: mjx.Data) -> mjx.Data:
         xpos=xpos,
         xquat=xquat,
         xmat=xmat,
-        xipos=xpos + rotate(m.body_ipos, xquat),
+        xipos=xpos + _apply(xmat, m.body_ipos),
         ximat=quat_to_mat(quat_mul(xquat, m.body_iquat)),
     )
     if m.ngeom:
         g = np.asarray(m.geom_bodyid)
         d = d.replace(
-            geom_xpos=xpos[g] + rotate(m.geom_pos, xquat[g]),
+            geom_xpos=xpos[g] + _apply(xmat[g], m.geom_pos),
             geom_xmat=quat_to_mat(quat_mul(xquat[g], m.geom_quat)),
         )
     if m.nsite:
         s = np.asarray(m.site_bodyid)
         d = d.replace(
-            site_xpos=xpos[s] + rotate(m.site_pos, xquat[s]),
+            site_xpos=xpos[s] + _apply(xmat[s], m.site_pos),
             site_xmat=quat_to_mat(quat_mul(xquat[s], m.site_quat)),
         )
     return d

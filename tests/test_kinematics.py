@@ -72,7 +72,8 @@ def test_quaternion_helpers_match_mujoco():
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     np.testing.assert_allclose(kinematics.quat_mul(f32(u), f32(v)), expected_mul, atol=1e-6)
     np.testing.assert_allclose(kinematics.quat_to_mat(f32(u)).ravel(), expected_mat, atol=1e-6)
-    np.testing.assert_allclose(kinematics.rotate(f32(vec), f32(u)), expected_rot, atol=1e-5)
+    rotated = kinematics._apply(kinematics.quat_to_mat(f32(u)), f32(vec))
+    np.testing.assert_allclose(rotated, expected_rot, atol=1e-5)
 
 
 def test_a_ball_joint_goes_to_mjx():
