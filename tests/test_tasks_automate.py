@@ -1,5 +1,6 @@
 """AutoMate importer, convex decomposition in worker processes, hole opening, bad inputs."""
 
+import importlib.util
 import json
 import os
 
@@ -197,13 +198,28 @@ def test_worker_abort_is_survived_with_a_retry():
     assert len(result.pieces) == 1 and len(result.pieces[0]) == 8
 
 
-def test_all_attempts_crashing_falls_back_to_slabs():
+def test_all_attempts_crashing_falls_back_to_slabs_and_says_so(capsys):
     ring = trimesh.creation.annulus(r_min=0.004, r_max=0.008, height=0.01)
     attempts = (decompose.CoacdSettings(seed=0),)
-    result = decompose.decompose(ring, 16, attempts, hull_fn=always_abort, timeout_s=60)
+    result = decompose.decompose(
+        ring, 16, attempts, hull_fn=always_abort, timeout_s=60, label="ring.obj"
+    )
     assert result.method == "slab-fallback"
     assert 1 < len(result.pieces) <= 16
     assert all(len(p) <= 32 for p in result.pieces)
+    warning = capsys.readouterr().err.strip()
+    assert warning.startswith("srsa: warning: every coacd attempt on ring.obj failed")
+    assert "died" in warning and warning.endswith("slab fallback") and "\n" not in warning
+
+
+def test_missing_coacd_is_one_line_not_slab_pieces(monkeypatch):
+    found = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "coacd" else found(name, *a)
+    )
+    cube = box([0, 0, 0], [0.01, 0.01, 0.01])
+    with pytest.raises(SrsaError, match=r"^coacd is not installed.*pip install coacd"):
+        decompose.decompose(cube, 4, timeout_s=60)
 
 
 def test_run_isolated_reports_exceptions():

@@ -507,8 +507,12 @@ def build_automate_task(
     depth = insertion_depth_from_meshes(plug, socket)
     clearance = estimate_clearance(plug, socket, depth)
     # the pieces are cached by the bytes they come from: a repaired mesh's include the repair
-    plug_dec = cached_decompose(plug, _keyed(plug_bytes, plug_repair), MAX_PLUG_PIECES)
-    socket_dec = cached_decompose(socket, _keyed(socket_bytes, socket_repair), MAX_SOCKET_PIECES)
+    plug_dec = cached_decompose(
+        plug, _keyed(plug_bytes, plug_repair), MAX_PLUG_PIECES, label=str(plug_path)
+    )
+    socket_dec = cached_decompose(
+        socket, _keyed(socket_bytes, socket_repair), MAX_SOCKET_PIECES, label=str(socket_path)
+    )
     socket_points, _ = surface_points(socket, 3e-4, seed=4, max_points=300_000)
     plug_points, _ = surface_points(plug, 3e-4, seed=5, max_points=300_000)
     opening = keep_hole_open(

@@ -10,9 +10,11 @@ simplification only shrinks pieces, which cannot close a hole (it can only loose
 """
 
 import dataclasses
+import importlib.util
 import json
 import multiprocessing
 import os
+import sys
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -22,6 +24,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
+from srsa_jax.errors import SrsaError
 from srsa_jax.io import READ_ERRORS, atomic_save_npz, atomic_write_json
 from srsa_jax.paths import cache_dir
 from srsa_jax.tasks.meshio import content_hash
@@ -315,12 +318,20 @@ def decompose(
     max_vertices: int = MAX_PIECE_VERTICES,
     timeout_s: float = 600.0,
     hull_fn: Callable = coacd_hulls,
+    label: str = "a mesh",
 ) -> Decomposition:
     """Convex pieces of `mesh` (<= max_pieces, each <= max_vertices vertices).
 
-    Each coacd attempt runs in its own process; the first that returns wins. `hull_fn` is the
-    worker function (tests pass one that crashes).
+    Each coacd attempt runs in its own process; the first that returns wins; when none does,
+    a warning naming `label` says the pieces are the slab fallback. `hull_fn` is the worker
+    function (tests pass one that crashes).
     """
+    if hull_fn is coacd_hulls and importlib.util.find_spec("coacd") is None:
+        # every attempt would fail on the import and the mesh would get the coarse slab pieces
+        raise SrsaError(
+            "coacd is not installed, so meshes cannot be split into convex pieces: install it "
+            "(`pip install coacd`; `make install` does) or carry a cache that holds the tasks"
+        )
     start = time.perf_counter()
     failures: list[str] = []
     hulls, method, used = None, "slab-fallback", None
@@ -338,6 +349,13 @@ def decompose(
             break
         failures.append(f"{settings.as_dict()}: no pieces")
     if not hulls:
+        last = failures[-1][-120:] if failures else "no attempt given"
+        print(
+            f"srsa: warning: every coacd attempt on {label} failed (last: {last}); "
+            "its pieces are the coarser slab fallback",
+            file=sys.stderr,
+            flush=True,
+        )
         hulls = slab_pieces(mesh)
     hulls = _merge_smallest(hulls, max_pieces)
     simplified = [simplify_hull(h, max_vertices) for h in hulls]
@@ -604,6 +622,7 @@ def cached_decompose(
     attempts: Sequence[CoacdSettings] | None = None,
     max_vertices: int = MAX_PIECE_VERTICES,
     timeout_s: float = 900.0,
+    label: str = "a mesh",
 ) -> Decomposition:
     """decompose() with the result stored under cache_dir()/pieces, keyed by the mesh file's bytes,
     the settings and DECOMPOSE_VERSION."""
@@ -628,7 +647,7 @@ def cached_decompose(
             )
         except READ_ERRORS:
             pass  # a damaged (e.g. truncated) entry is rebuilt below
-    result = decompose(mesh, max_pieces, attempts, max_vertices, timeout_s)
+    result = decompose(mesh, max_pieces, attempts, max_vertices, timeout_s, label=label)
     atomic_save_npz(npz_path, **_pack_pieces(result.pieces))
     atomic_write_json(
         meta_path,
