@@ -5,7 +5,8 @@
 # copy its log and record to OUT. Run the same command again in the next call of the machine.
 #
 #   experiments/scratch-call.sh TASKS [automate_scratch flags ...]
-#   env: OUT (runs/scratch-out) LIMIT (560) PACK (automate-pack) SCRATCH_PY (python, else python3)
+#   env: OUT (runs/scratch-out) LIMIT (560) PACK (automate-pack) AP (runs/ap: where it unpacks)
+#        SCRATCH_PY (python, else python3)
 #        WORK (runs/scratch-TASKS: the run, its log and record)
 set -u
 tasks=${1:?usage: experiments/scratch-call.sh TASKS [automate_scratch flags ...]}
@@ -17,15 +18,8 @@ out=$(realpath -m "${OUT:-runs/scratch-out}")
 python=${SCRATCH_PY:-$(command -v python || command -v python3)}
 work=$(realpath -m "${WORK:-runs/scratch-${tasks//,/-}}")
 mkdir -p "$work" "$out"
-pack=${PACK:-automate-pack}
-if [ -f "$pack/automate.tar.xz" ] && [ ! -f runs/ap/unpacked ]; then
-  mkdir -p runs/ap/automate runs/ap/cache
-  tar -xJf "$pack/automate.tar.xz" -C runs/ap/automate &&
-    tar -xJf "$pack/pieces.tar.xz" -C runs/ap/cache && touch runs/ap/unpacked || exit 1
-fi
-if [ -f runs/ap/unpacked ]; then
-  export SRSA_AUTOMATE_DIR=$root/runs/ap/automate SRSA_CACHE=$root/runs/ap/cache
-fi
+# shellcheck source=experiments/automate-pack.sh
+. "$root/experiments/automate-pack.sh"
 # The record lives under runs/: a call's fresh copy of the tree would replace one in results/.
 [ -f "$work/scratch.json" ] || cp results/automate/scratch.json "$work/" 2>/dev/null
 running() { [ -f "$work/pid" ] && kill -0 "$(cat "$work/pid")" 2>/dev/null; }
