@@ -3,6 +3,8 @@
 import importlib.util
 import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -220,6 +222,29 @@ def test_missing_coacd_is_one_line_not_slab_pieces(monkeypatch):
     cube = box([0, 0, 0], [0.01, 0.01, 0.01])
     with pytest.raises(SrsaError, match=r"^coacd is not installed.*pip install coacd"):
         decompose.decompose(cube, 4, timeout_s=60)
+
+
+# Calls run_isolated at import, with no `if __name__ == "__main__"` guard: the spawned worker
+# imports this script again and dies before it has taken its end of the pipe.
+# The mesh is large, as a real one is: multiprocessing would block writing it to the dead worker.
+UNGUARDED_SCRIPT = """
+import numpy as np
+from srsa_jax.tasks import decompose
+try:
+    decompose.run_isolated(np.sum, np.zeros((200_000, 3)), timeout_s=60)
+except decompose.WorkerNotStarted as err:
+    print(f"error: {err}")
+"""
+
+
+def test_a_worker_dead_at_start_is_one_line_naming_the_fix(tmp_path):
+    script = tmp_path / "unguarded.py"
+    script.write_text(UNGUARDED_SCRIPT)
+    run = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=90, cwd=tmp_path
+    )
+    assert run.stdout.startswith("error: a sum worker process died at start (exit code 1)")
+    assert '`if __name__ == "__main__":` guard' in run.stdout
 
 
 def test_run_isolated_reports_exceptions():

@@ -2,7 +2,8 @@
 
 coacd 1.0.14 can abort the whole process (`std::logic_error: unexpected code path was hit`), so
 every call runs in a spawned child process; a crashed or timed-out child moves on to the next
-settings in the attempt list and, when all fail, to a slab fallback that needs no coacd.
+settings in the attempt list and, when all fail, to a slab fallback (with a warning). Without
+coacd installed, or when a child dies before it takes its work, it is an error, not a fallback.
 
 MJX collides mesh pairs as convex hulls and wants at most 32 vertices per hull, so each hull is
 reduced to a subset of its own vertices: the hull of a subset lies inside the original hull, so
@@ -37,6 +38,10 @@ DECOMPOSE_VERSION = "3"
 
 class WorkerCrashed(RuntimeError):
     """A child process died (abort, segfault, timeout) or raised."""
+
+
+class WorkerNotStarted(SrsaError):
+    """A child process died before it took its work (not a coacd failure: no retry helps)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,11 +98,12 @@ def _exit_with_parent(parent_pid: int) -> None:
             os._exit(3)
 
 
-def _child_main(conn, fn, args, parent_pid: int) -> None:
+def _child_main(conn, parent_pid: int) -> None:
     import threading
 
     threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
     try:
+        fn, args = conn.recv()
         conn.send(("ok", fn(*args)))
     except BaseException:  # report any failure to the parent instead of dying silently
         conn.send(("error", traceback.format_exc(limit=4)))
@@ -106,25 +112,35 @@ def _child_main(conn, fn, args, parent_pid: int) -> None:
 
 
 def run_isolated(fn: Callable, *args: Any, timeout_s: float | None = 600.0) -> Any:
-    """fn(*args) in a fresh spawned process; WorkerCrashed if it aborts, raises or times out.
+    """fn(*args) in a fresh spawned process; WorkerCrashed if it aborts, raises or times out,
+    WorkerNotStarted if it dies before it takes the work.
 
     fn must be importable (a module-level function) and its arguments and result picklable.
     """
+    name = getattr(fn, "__name__", fn)
     ctx = multiprocessing.get_context("spawn")
-    parent_conn, child_conn = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child_main, args=(child_conn, fn, args, os.getpid()), daemon=False)
+    parent_conn, child_conn = ctx.Pipe()
+    proc = ctx.Process(target=_child_main, args=(child_conn, os.getpid()), daemon=False)
     proc.start()
     child_conn.close()
     try:
+        # The work goes through our pipe, not Process's arguments: multiprocessing blocks forever
+        # writing large arguments to a child that died at start; our pipe breaks instead.
+        try:
+            parent_conn.send((fn, args))
+        except OSError as err:
+            proc.join(5.0)
+            raise WorkerNotStarted(
+                f"a {name} worker process died at start (exit code {proc.exitcode}); a script that "
+                'builds tasks when imported needs an `if __name__ == "__main__":` guard'
+            ) from err
         if not parent_conn.poll(timeout_s):
-            raise WorkerCrashed(f"{getattr(fn, '__name__', fn)} timed out after {timeout_s} s")
+            raise WorkerCrashed(f"{name} timed out after {timeout_s} s")
         try:
             status, payload = parent_conn.recv()
         except EOFError as err:
             proc.join(5.0)
-            raise WorkerCrashed(
-                f"{getattr(fn, '__name__', fn)} worker died (exit code {proc.exitcode})"
-            ) from err
+            raise WorkerCrashed(f"{name} worker died (exit code {proc.exitcode})") from err
     finally:
         if proc.is_alive():
             proc.join(1.0)
@@ -133,7 +149,7 @@ def run_isolated(fn: Callable, *args: Any, timeout_s: float | None = 600.0) -> A
             proc.join()
         parent_conn.close()
     if status != "ok":
-        raise WorkerCrashed(f"{getattr(fn, '__name__', fn)} raised: {payload.strip()}")
+        raise WorkerCrashed(f"{name} raised: {payload.strip()}")
     return payload
 
 
