@@ -398,6 +398,21 @@ def test_pieces_compile_in_mujoco_and_mjx(fast_builds):
         mjx.put_model(model)
 
 
+def test_a_cached_build_with_slab_pieces_is_named_on_load(fast_builds, tmp_path, capsys):
+    folder = automate.cache_dir() / "automate"
+    meta_path = max(folder.glob(f"{FAST_IDS[0]}-*.json"), key=lambda p: p.stat().st_mtime)
+    npz_path = meta_path.with_suffix(".npz")
+    meta = json.loads(meta_path.read_text())
+    meta["methods"] = ["slab-fallback", "coacd"]
+    (tmp_path / meta_path.name).write_text(json.dumps(meta))
+    assert automate._load_cached(FAST_IDS[0], tmp_path / meta_path.name, npz_path, 0.0)
+    warning = capsys.readouterr().err.strip()
+    assert warning.startswith(f"srsa: warning: AutoMate task {FAST_IDS[0]} in the cache has slab")
+    assert warning.endswith(f"delete {npz_path} to build it again")
+    assert automate._load_cached(FAST_IDS[0], meta_path, npz_path, 0.0)
+    assert capsys.readouterr().err == ""
+
+
 def test_second_load_comes_from_the_cache(fast_builds):
     root = automate_root()
     again = automate.build_automate_task(FAST_IDS[0], root)

@@ -619,9 +619,17 @@ def _load_cached(asset_id, meta_path: Path, npz_path: Path, start: float) -> Aut
                 _unpack(data, "plug_pieces"),
                 _unpack(data, "socket_pieces"),
             )
-        return _from_parts(meta, plug, socket, plug_pieces, socket_pieces, start, True)
+        build = _from_parts(meta, plug, socket, plug_pieces, socket_pieces, start, True)
     except READ_ERRORS:
         return None  # a damaged (e.g. truncated) entry is rebuilt
+    if "slab-fallback" in meta.get("methods", ()):
+        print(
+            f"srsa: warning: AutoMate task {asset_id} in the cache has slab-fallback pieces (coacd "
+            f"failed or was missing when it was built); delete {npz_path} to build it again",
+            file=sys.stderr,
+            flush=True,
+        )
+    return build
 
 
 def _from_parts(meta, plug, socket, plug_pieces, socket_pieces, start, from_cache) -> AutomateBuild:
