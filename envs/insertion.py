@@ -25,7 +25,7 @@ from mujoco import mjx
 from envs import controller as ctl
 from envs import panda, pose, rewards, scene, solver
 from envs.kinematics import kinematics
-from envs.model_bank import ModelBank
+from envs.model_bank import ModelBank, put_model
 from envs.substep import physics_substep
 from envs.task_data import TaskData, task_arrays
 from srsa_jax.config import apply_overrides
@@ -220,7 +220,7 @@ class InsertionEnv(Env):
         socket_geoms = self.index.socket_geoms
         self.bank = ModelBank(
             [
-                scene.erode_socket(mjx.put_model(mm, impl=config.impl), socket_geoms, depths)
+                scene.erode_socket(put_model(mm, impl=config.impl), socket_geoms, depths)
                 for mm, depths in zip(self.mj_models, self.socket_erosion, strict=True)
             ]
         )

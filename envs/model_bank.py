@@ -16,6 +16,34 @@ from mujoco import mjx
 from srsa_jax.errors import SrsaError
 
 
+class _HostConvert:
+    """jax.numpy as mujoco.mjx._src.mesh sees it in `put_model`, except that `array` of a host
+    array converts on the host and puts the result on the device in one transfer."""
+
+    def __getattr__(self, name):
+        return getattr(jnp, name)
+
+    @staticmethod
+    def array(x, dtype=None):
+        if isinstance(x, jax.Array) or np.ndim(x) == 0:
+            return jnp.array(x, dtype)
+        host = np.asarray(x, dtype)
+        return _on_device(host.astype(jax.dtypes.canonicalize_dtype(host.dtype), copy=False))
+
+
+def put_model(mj_model: mujoco.MjModel, impl=None) -> mjx.Model:
+    """mjx.put_model, the same leaves, without its cost per mesh: MJX turns each mesh's convex
+    data into jax arrays with jnp.array, which compiles a convert for every new array shape
+    (hundreds for an env of AutoMate tasks)."""
+    from mujoco.mjx._src import mesh as mjx_mesh
+
+    saved, mjx_mesh.jp = mjx_mesh.jp, _HostConvert()
+    try:
+        return mjx.put_model(mj_model, impl=impl)
+    finally:
+        mjx_mesh.jp = saved
+
+
 class ModelBank:
     """One mjx.Model per task, stored as a shared model plus the leaves that differ, stacked."""
 
@@ -120,10 +148,10 @@ def _without_degenerate_faces(mesh_id: int, mesh):
     if sound_edge.size:
         edges = np.where(sound_edge, edges, np.argmax(sound_edge))
     return mesh.replace(
-        face=jnp.asarray(np.asarray(mesh.face)[faces]),
-        face_normal=jnp.asarray(np.asarray(mesh.face_normal)[faces]),
-        edge=jnp.asarray(np.asarray(mesh.edge)[edges]),
-        edge_face_normal=jnp.asarray(efn[edges]),
+        face=_on_device(np.asarray(mesh.face)[faces]),
+        face_normal=_on_device(np.asarray(mesh.face_normal)[faces]),
+        edge=_on_device(np.asarray(mesh.edge)[edges]),
+        edge_face_normal=_on_device(efn[edges]),
     )
 
 
@@ -194,7 +222,13 @@ def _with_face_plane_normals(_, mesh):
         )
         side = on_face[:, None] & np.all(stored == normal[f], axis=-1)
         edge_normal[side] = fixed[f]
-    return mesh.replace(face_normal=jnp.asarray(fixed), edge_face_normal=jnp.asarray(edge_normal))
+    return mesh.replace(face_normal=_on_device(fixed), edge_face_normal=_on_device(edge_normal))
+
+
+def _on_device(x: np.ndarray) -> jax.Array:
+    """A host array (of a dtype jax keeps) as a device array by one transfer: jnp.asarray
+    compiles a convert program for every distinct shape, hundreds over an env's meshes."""
+    return jax.device_put(x)
 
 
 def _repeat_last(x, size, axis):
@@ -205,4 +239,4 @@ def _repeat_last(x, size, axis):
     if n != size:
         last = np.take(x, [n - 1], axis=axis)
         x = np.concatenate([x, np.repeat(last, size - n, axis=axis)], axis=axis)
-    return jnp.asarray(x)
+    return _on_device(x)

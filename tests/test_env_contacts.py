@@ -314,3 +314,20 @@ def test_pair_count_finds_the_pairs_in_contact(env, pushed_down):
     assert found > 0
     assert (within < len(env.index.plug_geoms) * len(env.index.socket_geoms)).all()
     assert within.sum() < spheres.sum()
+
+
+def test_put_model_gives_mjx_put_models_leaves(env):
+    """model_bank.put_model converts the convex mesh data on the host: every leaf, mesh data
+    included, equals mjx.put_model's in shape, dtype and value, and MJX's module is restored."""
+    from mujoco.mjx._src import mesh as mjx_mesh
+
+    for mj_model in env.mj_models:
+        ours, theirs = model_bank.put_model(mj_model), mjx.put_model(mj_model)
+        assert len(ours._impl.mesh_convex) == mj_model.nmesh > 0
+        mine, their = jax.tree.leaves(ours), jax.tree.leaves(theirs)
+        assert jax.tree.structure(ours) == jax.tree.structure(theirs)
+        for a, b in zip(mine, their, strict=True):
+            assert isinstance(a, jax.Array) == isinstance(b, jax.Array)
+            assert np.shape(a) == np.shape(b) and np.asarray(a).dtype == np.asarray(b).dtype
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert mjx_mesh.jp is jnp
