@@ -299,6 +299,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="only the breakdown, on freshly reset states of the first batch size (no rollout "
         "compile)",
     )  # fmt: skip
+    parser.add_argument(
+        "--build-only", action="store_true", help="time loading the tasks and building the env"
+    )
     parser.add_argument("--automate-dir", default=None)
     add_override_option(parser, "--set", "env config")
     return parser.parse_args(argv)
@@ -321,9 +324,17 @@ def main(argv=None) -> int:
     task_ids = task_set(tasks_arg, args.automate_dir)
     config = apply_overrides(default_config(), args.set)
     t0 = time.perf_counter()
-    env = make_env([get_task(t, args.automate_dir) for t in task_ids], config)
-    build_s = time.perf_counter() - t0
+    tasks = [get_task(t, args.automate_dir) for t in task_ids]
+    tasks_s = time.perf_counter() - t0
+    env = make_env(tasks, config)
+    build_s = time.perf_counter() - t0 - tasks_s
     device = jax.devices()[0]
+    if args.build_only:
+        print(f"{len(task_ids)} tasks loaded in {tasks_s:.1f} s, env built in {build_s:.1f} s")
+        record = {"tasks": len(task_ids), "tasks_s": round(tasks_s, 2), "env_s": round(build_s, 2)}
+        print(json.dumps({"bench": "env-build", "backend": backend, **record}))
+        return 0
+    build_s += tasks_s  # env_build_s of the throughput records: the tasks' loading included
     print(
         f"backend {backend} ({device.device_kind}), {len(task_ids)} tasks, "
         f"{env.n_substeps} substeps a policy step, env built in {build_s:.1f} s",
