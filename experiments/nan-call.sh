@@ -21,24 +21,12 @@ mkdir -p "$work" "$out"
 # with the pack the sweep reads every AutoMate task from it; without, it builds them (coacd)
 from=()
 [ -n "${SRSA_CACHE-}" ] && from=(--automate-dir "$SRSA_AUTOMATE_DIR" --cache "$SRSA_CACHE" --cached-only)
-running() { [ -f "$work/pid" ] && kill -0 "$(cat "$work/pid")" 2>/dev/null; }
-if ! running && [ ! -f "$work/done" ]; then
-  # setsid: the sweep, and the marker written when it succeeds, outlive the call
-  XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 setsid nohup sh -c \
-    'w=$1; shift; "$@" && touch "$w/done"' sh "$work" "$python" \
-    -m srsa_jax.tools.nan_sweep --tasks all "${from[@]}" --out "$work" "$@" \
-    >>"$work/log" 2>&1 </dev/null &
-  echo $! >"$work/pid"
-fi
-while [ $(($(date +%s) - started)) -lt $((${LIMIT:-560} - 30)) ]; do
-  sleep 5
-  running || break
-  [ $((($(date +%s) - started) % 40)) -lt 5 ] && grep -v -i "warn" "$work/log" | tail -n 1
-done
-grep -v -i "warn" "$work/log" | tail -n 3
+# shellcheck source=experiments/detached.sh
+. "$root/experiments/detached.sh"
+detached_start "$work" "$python" -m srsa_jax.tools.nan_sweep --tasks all "${from[@]}" \
+  --out "$work" "$@"
+detached_report "$work" $((started + ${LIMIT:-560} - 30))
 cp "$work/log" "$out/nan-sweep.log"
 # the record is rewritten after each group: a partial one lets a later machine keep that group
 cp "$work"/nan-sweep.json "$work"/nan-sweep.md "$out"/ 2>/dev/null
-if running; then echo "nan-call: still running; call again"; else
-  [ -f "$work/done" ] && echo "nan-call: done" || { echo "nan-call: the sweep failed" >&2; exit 1; }
-fi
+detached_status "$work" nan-call sweep

@@ -22,23 +22,11 @@ mkdir -p "$work" "$out"
 . "$root/experiments/automate-pack.sh"
 # The record lives under runs/: a call's fresh copy of the tree would replace one in results/.
 [ -f "$work/scratch.json" ] || cp results/automate/scratch.json "$work/" 2>/dev/null
-running() { [ -f "$work/pid" ] && kill -0 "$(cat "$work/pid")" 2>/dev/null; }
-if ! running && [ ! -f "$work/done" ]; then
-  # setsid: the run, and the marker written when it succeeds, outlive the call
-  XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 setsid nohup sh -c \
-    'w=$1; shift; "$@" && touch "$w/done"' sh "$work" "$python" \
-    -m srsa_jax.tools.automate_scratch --tasks "$tasks" --out "$work/run" \
-    --results "$work/scratch" "$@" >>"$work/log" 2>&1 </dev/null &
-  echo $! >"$work/pid"
-fi
-while [ $(($(date +%s) - started)) -lt $((${LIMIT:-560} - 45)) ]; do
-  sleep 5
-  running || break
-  [ $((($(date +%s) - started) % 40)) -lt 5 ] && grep -v -i "warn" "$work/log" | tail -n 1
-done
-grep -v -i "warn" "$work/log" | tail -n 3
+# shellcheck source=experiments/detached.sh
+. "$root/experiments/detached.sh"
+detached_start "$work" "$python" -m srsa_jax.tools.automate_scratch --tasks "$tasks" \
+  --out "$work/run" --results "$work/scratch" "$@"
+detached_report "$work" $((started + ${LIMIT:-560} - 45))
 cp "$work/log" "$out/scratch-${tasks//,/-}.log"
 [ -f "$work/done" ] && cp "$work"/scratch.json "$work"/scratch.md "$out"/
-if running; then echo "scratch-call: still running; call again"; else
-  [ -f "$work/done" ] && echo "scratch-call: done" || { echo "scratch-call: the run failed" >&2; exit 1; }
-fi
+detached_status "$work" scratch-call run
