@@ -325,16 +325,16 @@ def main(argv=None) -> int:
     config = apply_overrides(default_config(), args.set)
     t0 = time.perf_counter()
     tasks = [get_task(t, args.automate_dir) for t in task_ids]
-    tasks_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
     env = make_env(tasks, config)
-    build_s = time.perf_counter() - t0 - tasks_s
+    t2 = time.perf_counter()
     device = jax.devices()[0]
     if args.build_only:
-        print(f"{len(task_ids)} tasks loaded in {tasks_s:.1f} s, env built in {build_s:.1f} s")
-        record = {"tasks": len(task_ids), "tasks_s": round(tasks_s, 2), "env_s": round(build_s, 2)}
+        print(f"{len(task_ids)} tasks loaded in {t1 - t0:.1f} s, env built in {t2 - t1:.1f} s")
+        record = {"tasks": len(task_ids), "tasks_s": round(t1 - t0, 2), "env_s": round(t2 - t1, 2)}
         print(json.dumps({"bench": "env-build", "backend": backend, **record}))
         return 0
-    build_s += tasks_s  # env_build_s of the throughput records: the tasks' loading included
+    build_s = t2 - t0  # env_build_s of the throughput records: the tasks' loading included
     print(
         f"backend {backend} ({device.device_kind}), {len(task_ids)} tasks, "
         f"{env.n_substeps} substeps a policy step, env built in {build_s:.1f} s",
