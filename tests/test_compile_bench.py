@@ -26,3 +26,49 @@ def test_bad_arguments_name_themselves(argv, says, tmp_path):
     with pytest.raises(SrsaError, match=says):
         compile_bench.main([*argv, "--out", str(tmp_path)])
     assert not list(tmp_path.iterdir())
+
+
+def test_phases_split_the_first_iteration_and_the_compiled_program_trains():
+    """The three phases add up to the first iteration, and the iterations after it run the
+    compiled program: the state advances and the parameters change."""
+    import jax
+    import numpy as np
+
+    from srsa_jax.agents import point_mass
+    from srsa_jax.agents.config import preset_config
+    from srsa_jax.agents.trainer import MemberInit
+    from srsa_jax.tools.timing import time_trainer
+
+    config = preset_config(
+        "cpu-smoke",
+        [
+            "num_envs=8",
+            "ppo.horizon=8",
+            "ppo.minibatch_size=64",
+            "ppo.num_epochs=1",
+            "sil.enabled=False",
+            "network.lstm_size=8",
+            "network.actor_hidden_sizes=(8,)",
+            "network.critic_hidden_sizes=(8,)",
+        ],
+    )
+    env = point_mass.PointMass()
+    record, trainer, state = time_trainer(env, config, [MemberInit(seed=0)], 2, phases=True)
+    parts = [record[k] for k in compile_bench.PHASE_KEYS]
+    assert all(p >= 0 for p in parts) and parts[1] > 0
+    assert abs(sum(parts) - record["first_iteration_s"]) < 0.05 + 0.01 * sum(parts)
+    assert int(np.asarray(state.iteration).max()) == 3
+    fresh = trainer.init_population([MemberInit(seed=0)])
+    moved = jax.tree.map(
+        lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()), state.params, fresh.params
+    )
+    assert max(jax.tree.leaves(moved)) > 0
+    assert "trace and lower" in compile_bench.markdown(
+        {
+            "card": "cpu",
+            "commit": "x",
+            "date": "d",
+            "command": "c",
+            "runs": [{"kinematics": "ours", **record}],
+        }
+    )

@@ -5,8 +5,9 @@
 One env is built; then, for each of --kinematics (`ours`: envs.kinematics, `mjx`:
 mjx.kinematics in its place), a fresh Trainer of --members members on the first tasks of the
 set times its init, first iteration (trace, compile and run, without the persistent compilation
-cache) and --iterations more. Writes <out>/compile-bench.{json,md}: card, commit, date, command,
-and per variant init_s, first_iteration_s, env_steps_per_s.
+cache) and --iterations more; `--phases` cuts the first iteration into trace and lower, XLA
+compile and the first run. Writes <out>/compile-bench.{json,md}: card, commit, date, command,
+and per variant init_s, first_iteration_s (lower_s, compile_s, first_run_s), env_steps_per_s.
 """
 
 import argparse
@@ -21,6 +22,7 @@ from srsa_jax.errors import SrsaError
 from srsa_jax.io import atomic_write_json, atomic_write_text
 
 VARIANTS = ("ours", "mjx")
+PHASE_KEYS = ("lower_s", "compile_s", "first_run_s")
 
 
 def _use_kinematics(variant: str) -> None:
@@ -33,19 +35,28 @@ def _use_kinematics(variant: str) -> None:
     insertion.kinematics = substep.kinematics = fn
 
 
+def _split_note(timed: dict) -> str:
+    if PHASE_KEYS[0] not in timed:
+        return ""
+    lower, compile_s, run = (timed[k] for k in PHASE_KEYS)
+    return f" (trace and lower {lower:.1f} s, compile {compile_s:.1f} s, run {run:.1f} s)"
+
+
 def markdown(record: dict) -> str:
     lines = [
         "# First training iteration: envs.kinematics against mjx.kinematics",
         "",
         f"{record['card']}, commit {record['commit']}, {record['date']}: `{record['command']}`",
         "",
-        "| kinematics | members x envs | init (s) | first iteration (s) | env steps/s |",
-        "|---|---|---:|---:|---:|",
+        "| kinematics | members x envs | init (s) | first iteration (s) | of which trace and lower "
+        "/ compile / run (s) | env steps/s |",
+        "|---|---|---:|---:|---:|---:|",
     ]
     for r in record["runs"]:
+        split = " / ".join(f"{r[k]:.1f}" for k in PHASE_KEYS) if PHASE_KEYS[0] in r else "-"
         lines.append(
             f"| {r['kinematics']} | {r['members']} x {r['envs_per_member']} | {r['init_s']:.1f} "
-            f"| {r['first_iteration_s']:.1f} | {r['env_steps_per_s']:,.0f} |"
+            f"| {r['first_iteration_s']:.1f} | {split} | {r['env_steps_per_s']:,.0f} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -65,6 +76,9 @@ def main(argv=None) -> None:
     p.add_argument("--kinematics", default=",".join(VARIANTS), help="ours,mjx (in this order)")
     p.add_argument("--iterations", type=int, default=2, help="iterations timed after the first")
     p.add_argument("--out", type=Path, default=Path("results/bench"))
+    p.add_argument(
+        "--phases", action="store_true", help="time trace and lower, compile and run apart"
+    )
     args = p.parse_args(argv)
     variants = [v for v in args.kinematics.split(",") if v]
     if not variants or any(v not in VARIANTS for v in variants):
@@ -87,11 +101,12 @@ def main(argv=None) -> None:
     for variant in variants:
         _use_kinematics(variant)
         jax.clear_caches()
-        timed, _, _ = time_trainer(env, config, inits, args.iterations)
+        timed, _, _ = time_trainer(env, config, inits, args.iterations, args.phases)
         record["runs"].append({"kinematics": variant, **timed})
         print(
             f"[compile-bench] {variant}: init {timed['init_s']:.1f} s, first iteration "
-            f"{timed['first_iteration_s']:.1f} s, {timed['env_steps_per_s']:,.0f} env steps/s",
+            f"{timed['first_iteration_s']:.1f} s{_split_note(timed)}, "
+            f"{timed['env_steps_per_s']:,.0f} env steps/s",
             flush=True,
         )
         args.out.mkdir(parents=True, exist_ok=True)

@@ -14,21 +14,40 @@ from srsa_jax import provenance
 from srsa_jax.agents.trainer import MemberInit, Trainer
 
 
-def time_trainer(env: Env, config: ConfigDict, inits: Sequence[MemberInit], iterations: int):
+def time_trainer(
+    env: Env,
+    config: ConfigDict,
+    inits: Sequence[MemberInit],
+    iterations: int,
+    phases: bool = False,
+):
     """Builds a Trainer of len(inits) members, then times its init, first and next `iterations`
-    iterations. Returns (record, trainer, state); env_steps_per_s counts every member."""
+    iterations. Returns (record, trainer, state); env_steps_per_s counts every member.
+    `phases`: the first iteration is cut into trace and lower, XLA compile and the first run
+    (lower_s, compile_s, first_run_s; their sum is first_iteration_s), and every iteration runs
+    that compiled program."""
     t0 = time.perf_counter()
     trainer = Trainer(env, config, members=len(inits))
     state = trainer.init_population(list(inits))
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t0
+    split = {}
     t0 = time.perf_counter()
-    state, metrics = trainer.iteration(state)
+    step = trainer.iteration
+    if phases:
+        lowered = step.lower(state)
+        split["lower_s"] = round(time.perf_counter() - t0, 2)
+        step = lowered.compile()
+        split["compile_s"] = round(time.perf_counter() - t0 - split["lower_s"], 2)
+    t1 = time.perf_counter()
+    state, metrics = step(state)
     jax.block_until_ready(metrics)
     first_s = time.perf_counter() - t0
+    if phases:
+        split["first_run_s"] = round(time.perf_counter() - t1, 2)
     t0 = time.perf_counter()
     for _ in range(iterations):
-        state, metrics = trainer.iteration(state)
+        state, metrics = step(state)
     jax.block_until_ready(metrics)
     elapsed = max(time.perf_counter() - t0, 1e-9)
     samples = iterations * trainer.layout.env_steps_per_iteration * len(inits)
@@ -39,6 +58,7 @@ def time_trainer(env: Env, config: ConfigDict, inits: Sequence[MemberInit], iter
         "iterations": iterations,
         "init_s": round(init_s, 2),
         "first_iteration_s": round(first_s, 2),
+        **split,
         "iteration_s": round(elapsed / max(iterations, 1), 4),
         "env_steps_per_s": round(samples / elapsed, 1),
         "peak_memory_gb": provenance.peak_memory_gb(),
