@@ -167,3 +167,71 @@ def test_pair_kinds_of_the_insertion_scene():
     assert kind(plug, pad) == "plug-finger" and kind(pad, socket) == "finger-socket"
     assert kind(table, plug) == kind(pad, table) == kind(table, link) == "table"
     assert kind(link, plug) == kind(plug, plug) == "other"
+
+
+class ActionDrivenFakeEnv(FakeEnv):
+    """The plug-socket contact sits 2 mm (under FakeEnv's 0.4 mm margin) plus a depth drawn
+    from the reset key, which each step's first action moves by up to 0.1 mm: the deepest
+    contact of an env-episode is its slot's draws and nothing else."""
+
+    def _drawn(self, depth, t, task):
+        state = self._state(t, task)
+        dist = state.pipeline_state._impl.contact.dist.at[0].set(-0.0024 - depth)
+        data = state.pipeline_state.replace(
+            _impl=Impl(state.pipeline_state._impl.contact.replace(dist=dist))
+        )
+        return state.replace(pipeline_state=data, obs={"state": depth[None]})
+
+    def reset_task(self, rng, task_index):
+        return self._drawn(jax.random.uniform(rng, (), maxval=1e-3), jnp.int32(0), task_index)
+
+    def step(self, state, action):
+        depth = jnp.abs(state.obs["state"][0] + 1e-4 * action[0])
+        return self._drawn(depth, state.pipeline_state.t + 1, state.pipeline_state.task)
+
+
+def test_a_listed_deep_env_episode_replays_alone_to_its_depth():
+    from srsa_jax.tools import nan_replay
+
+    env = ActionDrivenFakeEnv()
+    batch, length = 6, 5
+    steps = 2 * batch * length * env.n_substeps
+    result = nan_sweep.sweep_group(
+        env, steps, batch, length, seed=3, minutes=None, print_fn=lambda *_: 0, deep_mm=0.0
+    )
+    listed = result["deep_episodes"]
+    assert {(e["episode"], e["slot"]) for e in listed} == {(k, b) for k in (0, 1) for b in range(6)}
+    replay = nan_replay.make_replay(env, batch, length, seed=3)
+    depths = {}
+    for entry in listed:
+        replayed = max(d for _, d, _, _ in replay(entry["episode"], entry["slot"])) * 1e3
+        assert abs(replayed - entry["depth_mm"]) < 1e-3, entry
+        depths[entry["episode"], entry["slot"]] = replayed
+    assert len({round(d, 4) for d in depths.values()}) > 6  # the draws differ by slot and episode
+    record = {"batch": batch, "groups": {"automate": result}}
+    deepest = nan_replay.pick_episode(record, "automate", None, None)
+    assert deepest["depth_mm"] == max(e["depth_mm"] for e in listed)
+
+
+def test_replay_arguments_that_cannot_work_are_one_line(tmp_path):
+    import json
+
+    import pytest
+
+    from srsa_jax.errors import SrsaError
+    from srsa_jax.tools import nan_replay
+
+    missing = tmp_path / "none.json"
+    with pytest.raises(SrsaError, match="does not exist"):
+        nan_replay.main(["--record", str(missing)])
+    record = tmp_path / "nan-sweep.json"
+    record.write_text(json.dumps({"batch": 4, "groups": {"procedural": {"deep_episodes": []}}}))
+    cases = [
+        (["--group", "automate"], "the record has procedural"),
+        (["--group", "procedural"], "lists no deep env-episode"),
+        (["--group", "procedural", "--episode", "1"], "go together"),
+        (["--group", "procedural", "--episode", "1", "--slot", "9"], "batch is 4"),
+    ]
+    for argv, says in cases:
+        with pytest.raises(SrsaError, match=says):
+            nan_replay.main(["--record", str(record), *argv])

@@ -37,6 +37,7 @@ from srsa_jax.errors import SrsaError
 DEFAULT_GPU_STEPS = 100_000_000  # physics steps
 DEFAULT_CPU_STEPS = 512
 PENETRATION_LIMIT_MM = 1.0  # env-episodes deeper than this are counted apart
+MAX_DEEP_LISTED = 200  # of them, listed by episode and slot for nan_replay
 RESULT_FILE = "nan-sweep.json"
 # Which geoms a contact joins: the table with anything, else the two sides' roles (finger: a pad)
 PAIR_KINDS = ("plug-socket", "plug-finger", "finger-socket", "table", "other")
@@ -169,25 +170,33 @@ def pair_kinds(env) -> np.ndarray:
     return by_roles[role[:, None], role[None, :]]
 
 
-def make_episode(env, batch: int, episode_length: int):
-    """jitted fn(key, task_index [B]) -> (nan [B] bool, penetration [B] m, penetration by pair
-    kind [B, K] m (PAIR_KINDS), plug-socket hull overlap [B] m): one episode of random actions
-    on `batch` envs on their tasks (`slot_tasks`). `env` has num_geoms and plug, socket, finger
-    and table geoms (insertion_geoms). The task index is an argument, not a constant of the
-    program: XLA would fold the per-task tables gathered by a constant index into [B, ...]
-    constants (minutes of compile for the 100 AutoMate tasks)."""
+def episode_draws(key, batch: int, episode_length: int):
+    """(reset keys [B], action keys [L]) of the episode whose key is `key`: env slot b's reset
+    and actions depend only on (key, batch, b), so nan_replay reruns one slot alone."""
     import jax
+
+    key_reset, key_actions = jax.random.split(key)
+    return jax.random.split(key_reset, batch), jax.random.split(key_actions, episode_length)
+
+
+def random_actions(key, batch: int, action_size: int):
+    """[B, A] uniform actions in [-1, 1] of one policy step."""
+    import jax
+
+    return jax.random.uniform(key, (batch, action_size), minval=-1.0, maxval=1.0)
+
+
+def make_check(env, batch: int):
+    """fn(batched state) -> (non-finite [B], deepest penetration [B] m, deepest by pair kind
+    [B, K] m, deepest plug-socket hull overlap [B] m), zero where not finite; `env` has the
+    geom facts of insertion_geoms."""
     import jax.numpy as jnp
 
     from envs.rewards import constraint_depth
 
-    reset = jax.vmap(env.reset_task)
-    step = jax.vmap(env.step)
     kinds = jnp.asarray(pair_kinds(env))
 
     def check(state):
-        """(non-finite [B], deepest penetration [B] m, deepest by pair kind [B, K] m, deepest
-        plug-socket hull overlap [B] m), zero where not finite."""
         d = state.pipeline_state
         finite = jnp.isfinite(d.qpos).all(-1) & jnp.isfinite(d.qvel).all(-1)
         contact = d._impl.contact
@@ -206,21 +215,36 @@ def make_episode(env, batch: int, episode_length: int):
             jnp.where(finite, overlap, 0.0),
         )
 
+    return check
+
+
+def make_episode(env, batch: int, episode_length: int):
+    """jitted fn(key, task_index [B]) -> (nan [B] bool, penetration [B] m, penetration by pair
+    kind [B, K] m (PAIR_KINDS), plug-socket hull overlap [B] m): one episode of random actions
+    on `batch` envs on their tasks (`slot_tasks`). `env` has num_geoms and plug, socket, finger
+    and table geoms (insertion_geoms). The task index is an argument, not a constant of the
+    program: XLA would fold the per-task tables gathered by a constant index into [B, ...]
+    constants (minutes of compile for the 100 AutoMate tasks)."""
+    import jax
+    import jax.numpy as jnp
+
+    reset = jax.vmap(env.reset_task)
+    step = jax.vmap(env.step)
+    check = make_check(env, batch)
+
     @jax.jit
     def episode(key, task_index):
-        key_reset, key_actions = jax.random.split(key)
-        state = reset(jax.random.split(key_reset, batch), task_index)
+        reset_keys, action_keys = episode_draws(key, batch, episode_length)
+        state = reset(reset_keys, task_index)
 
         def body(carry, key):
             state, (nan, *deepest) = carry
-            action = jax.random.uniform(key, (batch, env.action_size), minval=-1.0, maxval=1.0)
-            state = step(state, action)
+            state = step(state, random_actions(key, batch, env.action_size))
             nan_now, *deepest_now = check(state)
             deepest = [jnp.maximum(a, b) for a, b in zip(deepest, deepest_now, strict=True)]
             return (state, (nan | nan_now, *deepest)), None
 
-        keys = jax.random.split(key_actions, episode_length)
-        (_, worst), _ = jax.lax.scan(body, (state, check(state)), keys)
+        (_, worst), _ = jax.lax.scan(body, (state, check(state)), action_keys)
         return worst
 
     return episode
@@ -231,9 +255,19 @@ def slot_tasks(env, batch: int):
     return np.arange(batch, dtype=np.int32) % env.num_tasks
 
 
-def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, minutes, print_fn):
+def sweep_group(
+    env,
+    steps: int,
+    batch: int,
+    episode_length: int,
+    seed: int,
+    minutes,
+    print_fn,
+    deep_mm: float = PENETRATION_LIMIT_MM,
+):
     """Runs episodes until `steps` physics steps (or `minutes` of them, after the compile) are
-    done; per-task results."""
+    done; per-task results, and the first MAX_DEEP_LISTED env-episodes deeper than `deep_mm`
+    as (episode, slot, task, depth) for nan_replay."""
     import jax
 
     physics_per_episode = batch * episode_length * env.n_substeps
@@ -252,6 +286,7 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
     by_kind = np.zeros(len(PAIR_KINDS))
     hull_overlap = 0.0
     deep_by_task = np.zeros(env.num_tasks, np.int64)
+    deep_listed = []
     done = 0
     start = time.perf_counter()
     for k in range(episodes):
@@ -262,7 +297,17 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
         np.add.at(nan_by_task, tasks_in, nan.astype(np.int64))
         np.maximum.at(pen_by_task, tasks_in, pen)
         by_kind = np.maximum(by_kind, pen_kinds.max(axis=0))
-        np.add.at(deep_by_task, tasks_in, (pen * 1e3 > PENETRATION_LIMIT_MM).astype(np.int64))
+        deep = pen * 1e3 > deep_mm
+        np.add.at(deep_by_task, tasks_in, deep.astype(np.int64))
+        for slot in np.flatnonzero(deep)[: max(0, MAX_DEEP_LISTED - len(deep_listed))]:
+            deep_listed.append(
+                {
+                    "episode": k,
+                    "slot": int(slot),
+                    "task": env.task_ids[tasks_in[slot]],
+                    "depth_mm": round(float(pen[slot]) * 1e3, 4),
+                }
+            )
         done += 1
         elapsed = time.perf_counter() - start
         if done == 1 or done == episodes or done % 10 == 0:
@@ -289,6 +334,7 @@ def sweep_group(env, steps: int, batch: int, episode_length: int, seed: int, min
         "episodes_over_1mm_by_task": {
             t: int(n) for t, n in zip(env.task_ids, deep_by_task, strict=True) if n
         },
+        "deep_episodes": deep_listed,
         "compile_s": round(compile_s, 1),
         "run_s": round(time.perf_counter() - start, 1),
         "nan_by_task": {t: int(n) for t, n in zip(env.task_ids, nan_by_task, strict=True) if n},
