@@ -47,7 +47,7 @@ TEST_WORKERS ?= 2
 EXTRAS ?= dev
 
 .PHONY: install test test-slow lint train eval render library transfer-matrix disassembly \
-	features experiments study study-start study-wait study-export study-import bench-env bench-train bench-learner bench-iteration bench-compile bench-population bench-matrix bench-suite bench-scaling bench-nan bench-nan-pack scripted-table decomposition-report \
+	features experiments study study-start study-wait study-export study-import bench-env bench-train bench-learner bench-iteration bench-compile bench-population bench-matrix bench-suite bench-scaling bench-nan bench-nan-pack nan-replay scripted-table decomposition-report \
 	pair-count diagnose automate-scratch
 
 install:  ## create .venv and install the package with its test tools (CPU jax) [EXTRAS=dev,cluster for Ray]
@@ -172,6 +172,10 @@ bench-suite:  ## the benchmarks of docs/benchmarks.md in one run within BUDGET s
 
 bench-nan:  ## random actions on all 217 tasks (NAN_TASKS=procedural on a CPU): NaN count and deepest penetration to results/bench/nan-sweep.json [NAN_STEPS=]
 	$(BIN)/python -m srsa_jax.tools.nan_sweep --tasks $(NAN_TASKS) $(if $(NAN_STEPS),--steps $(NAN_STEPS)) --out results/bench
+
+NAN_GROUP ?= automate
+nan-replay:  ## the deepest env-episode that results/bench/nan-sweep.json lists, rerun alone step by step: its deep steps and their geom pairs [NAN_GROUP=procedural]
+	$(BIN)/python -m srsa_jax.tools.nan_replay --record results/bench/nan-sweep.json --group $(NAN_GROUP)
 
 NAN_PACK ?= automate-pack
 NAN_AUTOMATE_DIR ?= $(or $(SRSA_AUTOMATE_DIR),../shared/automate)
