@@ -7,6 +7,9 @@ from envs import insertion, kinematics, substep
 from srsa_jax.errors import SrsaError
 from srsa_jax.tools import compile_bench
 
+TINY_NETWORK = ["network.lstm_size=8", "network.actor_hidden_sizes=(8,)"]
+TINY_NETWORK += ["network.critic_hidden_sizes=(8,)"]
+
 
 def test_each_variant_points_both_call_sites_at_its_function():
     try:
@@ -39,19 +42,8 @@ def test_phases_split_the_first_iteration_and_the_compiled_program_trains():
     from srsa_jax.agents.trainer import MemberInit
     from srsa_jax.tools.timing import time_trainer
 
-    config = preset_config(
-        "cpu-smoke",
-        [
-            "num_envs=8",
-            "ppo.horizon=8",
-            "ppo.minibatch_size=64",
-            "ppo.num_epochs=1",
-            "sil.enabled=False",
-            "network.lstm_size=8",
-            "network.actor_hidden_sizes=(8,)",
-            "network.critic_hidden_sizes=(8,)",
-        ],
-    )
+    small = ["num_envs=8", "ppo.horizon=8", "ppo.minibatch_size=64", "ppo.num_epochs=1"]
+    config = preset_config("cpu-smoke", [*small, "sil.enabled=False", *TINY_NETWORK])
     env = point_mass.PointMass()
     record, trainer, state = time_trainer(env, config, [MemberInit(seed=0)], 2, phases=True)
     parts = [record[k] for k in compile_bench.PHASE_KEYS]
