@@ -235,3 +235,27 @@ def test_replay_arguments_that_cannot_work_are_one_line(tmp_path):
     for argv, says in cases:
         with pytest.raises(SrsaError, match=says):
             nan_replay.main(["--record", str(record), *argv])
+
+
+def test_a_saved_state_steps_again_to_the_same_depth(tmp_path):
+    import pytest
+
+    from srsa_jax.errors import SrsaError
+    from srsa_jax.tools import nan_replay
+
+    env = ActionDrivenFakeEnv()
+    replay = nan_replay.make_replay(env, 6, 5, seed=1)
+    steps, states, actions = replay(1, 4, keep=True)
+    assert steps == replay(1, 4) and len(states) == len(actions) == 5
+    path = tmp_path / "state.npz"
+    nan_replay.save_state(path, states[2], actions[2], {"step": 3})
+    state, action, meta = nan_replay.load_state(path, replay.template())
+    assert meta == {"step": 3}
+    _, again = replay.one_step(state, action)
+    assert abs(again[1] - steps[3][1]) < 1e-9 and again[1] != steps[2][1]
+    other = tmp_path / "other.npz"
+    nan_replay.save_state(other, {"a": states[2].obs["state"]}, actions[2], {})
+    with pytest.raises(SrsaError, match="another env"):
+        nan_replay.load_state(other, replay.template())
+    with pytest.raises(SrsaError, match="does not exist"):
+        nan_replay.load_state(tmp_path / "none.npz", replay.template())

@@ -9,7 +9,9 @@ reruns here, alone, on any backend: the group's env is rebuilt from the record (
 episode length, seed and env overrides) and the slot's episode is stepped one policy step at a
 time. Prints each step whose deepest contact is over --mm and the geom pair of that contact;
 the last line compares the episode's deepest with the record's. Whether a CPU finds the depth a
-GPU found tells a collider fault (both) from a numerical one (the GPU alone). Alone is not
+GPU found tells a collider fault (both) from a numerical one (the GPU alone). `--save-state F`
+also writes the state before the deepest step and its action; `--from-state F` runs only that
+step, on another backend than the one that saved it if you like. Alone is not
 bit-identical to inside the batch (other kernel shapes): on a CPU an AutoMate env's qpos alone
 and in a batch of 8 stay within 1e-6 over 128 steps.
 """
@@ -19,6 +21,8 @@ import json
 import os
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from srsa_jax.errors import SrsaError
 
@@ -35,6 +39,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--automate-dir", default=None)
     p.add_argument("--cache", type=Path, default=None, help="sets $SRSA_CACHE")
     p.add_argument("--json", type=Path, default=None, help="write every step's depth here")
+    p.add_argument(
+        "--save-state", type=Path, default=None, help="npz: the state before the deepest step"
+    )
+    p.add_argument(
+        "--from-state", type=Path, default=None, help="run only the step a --save-state file holds"
+    )
     return p.parse_args(argv)
 
 
@@ -84,10 +94,14 @@ def group_tasks(record: dict, group: str, automate_dir) -> list[str]:
     return ids
 
 
+Step = tuple[bool, float, float, tuple[int, int]]  # non-finite, deepest m, overlap m, geom pair
+
+
 def make_replay(env, batch: int, episode_length: int, seed: int):
-    """fn(episode, slot) -> [L + 1] (non-finite, deepest m, hull overlap m, geom pair) of that
-    env-episode of a sweep of `batch` envs: its reset, then each policy step. One compile
-    serves every slot."""
+    """fn(episode, slot, keep=False) -> [L + 1] Steps of that env-episode of a sweep of `batch`
+    envs (its reset, then each policy step), and with `keep` also the host state before each
+    step and its action ([L] each); fn.one_step(state, action) -> (state, Step) from a state of
+    one env. One compile serves every slot."""
     import jax
     import jax.numpy as jnp
 
@@ -102,6 +116,10 @@ def make_replay(env, batch: int, episode_length: int, seed: int):
         depth = (contact.includemargin - contact.dist).reshape(-1)
         return nan[0], deepest[0], overlap[0], contact.geom.reshape(-1, 2)[depth.argmax()]
 
+    def host(out) -> Step:
+        n, d, o, pair = jax.device_get(out)
+        return bool(n), float(d), float(o), (int(pair[0]), int(pair[1]))
+
     @jax.jit
     def reset(key, slot):
         reset_keys, _ = nan_sweep.episode_draws(key, batch, episode_length)
@@ -109,22 +127,71 @@ def make_replay(env, batch: int, episode_length: int, seed: int):
         return state, measured(state)
 
     @jax.jit
-    def step(state, action_key, slot):
-        action = nan_sweep.random_actions(action_key, batch, env.action_size)[slot][None]
+    def step(state, action):
         state = jax.vmap(env.step)(state, action)
         return state, measured(state)
 
-    def replay(episode: int, slot: int):
+    def replay(episode: int, slot: int, keep: bool = False):
         key = jax.random.fold_in(jax.random.PRNGKey(seed), episode)
         _, action_keys = nan_sweep.episode_draws(key, batch, episode_length)
         state, out = reset(key, slot)
-        steps = [jax.device_get(out)]
+        steps, states, actions = [host(out)], [], []
         for t in range(episode_length):
-            state, out = step(state, action_keys[t], slot)
-            steps.append(jax.device_get(out))
-        return [(bool(n), float(d), float(o), (int(p[0]), int(p[1]))) for n, d, o, p in steps]
+            action = nan_sweep.random_actions(action_keys[t], batch, env.action_size)[slot][None]
+            if keep:
+                states.append(jax.device_get(state))
+                actions.append(np.asarray(action))
+            state, out = step(state, action)
+            steps.append(host(out))
+        return (steps, states, actions) if keep else steps
 
+    def one_step(state, action):
+        state, out = step(state, jnp.asarray(action))
+        return state, host(out)
+
+    replay.one_step = one_step
+    replay.template = lambda: jax.device_get(reset(jax.random.PRNGKey(0), 0)[0])
     return replay
+
+
+def save_state(path: Path, state, action, meta: dict) -> None:
+    """The env state before a step, its action and `meta`, as one npz (written atomically)."""
+    import jax
+
+    leaves = {f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, action=np.asarray(action), meta=json.dumps(meta), **leaves)
+    os.replace(tmp, path)
+
+
+def load_state(path: Path, template):
+    """(state, action, meta) that save_state wrote, in `template`'s structure (a state of the
+    same env); SrsaError when it was saved from another env."""
+    import jax
+
+    try:
+        data = np.load(path)
+        names = sorted(k for k in data.files if k.startswith("leaf_"))
+        leaves, action, meta = (
+            [data[k] for k in names],
+            data["action"],
+            json.loads(str(data["meta"])),
+        )
+    except FileNotFoundError:
+        raise SrsaError(f"--from-state {path} does not exist; --save-state writes one") from None
+    except (OSError, ValueError, KeyError) as err:
+        raise SrsaError(
+            f"--from-state {path} is not a state that --save-state wrote: {err}"
+        ) from None
+    reference = jax.tree.leaves(template)
+    shapes = [np.shape(x) for x in reference]
+    if shapes != [x.shape for x in leaves]:
+        raise SrsaError(
+            f"--from-state {path} holds a state of another env ({len(leaves)} arrays against "
+            f"{len(reference)}): give the record and group it was saved from"
+        )
+    return jax.tree.unflatten(jax.tree.structure(template), leaves), action, meta
 
 
 def main(argv=None) -> int:
@@ -132,7 +199,8 @@ def main(argv=None) -> int:
     if args.cache is not None:
         os.environ["SRSA_CACHE"] = str(args.cache.absolute())
     record = read_record(args.record)
-    entry = pick_episode(record, args.group, args.episode, args.slot)
+    if args.from_state is None:
+        entry = pick_episode(record, args.group, args.episode, args.slot)
     from srsa_jax.tasks import automate
 
     os.environ[automate.MAX_HOLE_OPENING_ENV] = "inf"  # as the sweep: every task's physics
@@ -148,17 +216,29 @@ def main(argv=None) -> int:
     ids = group_tasks(record, args.group, args.automate_dir)
     config = apply_overrides(default_config(), record.get("env_overrides", []))
     env = insertion_geoms(make_env([get_task(t, args.automate_dir) for t in ids], config))
-    task = ids[entry["slot"] % len(ids)]
-    print(
-        f"replaying episode {entry['episode']} slot {entry['slot']} ({task}) of {args.record} "
-        f"on {jax.devices()[0].device_kind}",
-        flush=True,
-    )
     replay = make_replay(
         env, int(record["batch"]), int(record["episode_length"]), int(record["seed"])
     )
-    steps = replay(entry["episode"], entry["slot"])
     names = [env.mj_model.geom(i).name for i in range(env.mj_model.ngeom)]
+    backend = jax.devices()[0].device_kind
+    if args.from_state is not None:
+        state, action, meta = load_state(args.from_state, replay.template())
+        _, (nan, depth, overlap, pair) = replay.one_step(state, action)
+        print(
+            f"step {meta['step']} of episode {meta['episode']} slot {meta['slot']} "
+            f"({meta['task']}) from {args.from_state} on {backend}: "
+            f"{'NaN' if nan else f'{depth * 1e3:.3f} mm deep'}, {names[pair[0]]} x "
+            f"{names[pair[1]]}, hull overlap {overlap * 1e3:.3f} mm; on {meta['backend']} it was "
+            f"{meta['depth_mm']:.3f} mm"
+        )
+        return 0
+    task = ids[entry["slot"] % len(ids)]
+    print(
+        f"replaying episode {entry['episode']} slot {entry['slot']} ({task}) of {args.record} "
+        f"on {backend}",
+        flush=True,
+    )
+    steps, states, actions = replay(entry["episode"], entry["slot"], keep=True)
     for t, (nan, depth, overlap, pair) in enumerate(steps):
         if nan or depth * 1e3 > args.mm:
             what = "NaN" if nan else f"{depth * 1e3:.3f} mm deep"
@@ -166,18 +246,22 @@ def main(argv=None) -> int:
                 f"  step {t}: {what}, {names[pair[0]]} x {names[pair[1]]}, "
                 f"hull overlap {overlap * 1e3:.3f} mm"
             )
-    deepest = max(d for _, d, _, _ in steps) * 1e3
+    deepest_step = max(range(1, len(steps)), key=lambda t: steps[t][1])
+    deepest = steps[deepest_step][1] * 1e3
     recorded = entry["depth_mm"]
     against = f"; the record has {recorded:.3f} mm" if recorded is not None else ""
-    print(f"deepest {deepest:.3f} mm over {len(steps) - 1} steps{against}")
+    print(f"deepest {deepest:.3f} mm (step {deepest_step}) over {len(steps) - 1} steps{against}")
+    summary = {**entry, "task": task, "backend": jax.default_backend()}
+    if args.save_state is not None:
+        meta = {**summary, "step": deepest_step, "depth_mm": round(deepest, 4)}
+        save_state(args.save_state, states[deepest_step - 1], actions[deepest_step - 1], meta)
+        print(f"the state before step {deepest_step} is in {args.save_state}")
     if args.json is not None:
         atomic_write_json(
             args.json,
             {
-                **entry,
-                "task": task,
-                "backend": jax.default_backend(),
-                "replayed_depth_mm": round(deepest, 4),
+                **summary,
+                "replayed_depth_mm": round(max(d for _, d, _, _ in steps) * 1e3, 4),
                 "steps": [
                     {"nan": n, "depth_mm": round(d * 1e3, 4), "overlap_mm": round(o * 1e3, 4)}
                     for n, d, o, _ in steps
