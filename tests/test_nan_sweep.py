@@ -222,7 +222,7 @@ def test_replay_arguments_that_cannot_work_are_one_line(tmp_path):
     from srsa_jax.tools import nan_replay
 
     missing = tmp_path / "none.json"
-    with pytest.raises(SrsaError, match="does not exist"):
+    with pytest.raises(SrsaError, match="is missing"):
         nan_replay.main(["--record", str(missing)])
     record = tmp_path / "nan-sweep.json"
     record.write_text(json.dumps({"batch": 4, "groups": {"procedural": {"deep_episodes": []}}}))
@@ -257,5 +257,9 @@ def test_a_saved_state_steps_again_to_the_same_depth(tmp_path):
     nan_replay.save_state(other, {"a": states[2].obs["state"]}, actions[2], {})
     with pytest.raises(SrsaError, match="another env"):
         nan_replay.load_state(other, replay.template())
-    with pytest.raises(SrsaError, match="does not exist"):
+    with pytest.raises(SrsaError, match="is missing"):
         nan_replay.load_state(tmp_path / "none.npz", replay.template())
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(SrsaError, match="corrupt or incomplete"):
+        nan_replay.load_state(cut, replay.template())

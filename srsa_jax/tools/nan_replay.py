@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from srsa_jax.errors import SrsaError
+from srsa_jax.io import atomic_save_npz, atomic_write_json, load_npz, read_json
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -49,12 +50,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def read_record(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise SrsaError(f"--record {path} does not exist; give a nan-sweep.json") from None
-    except (OSError, ValueError) as err:
-        raise SrsaError(f"--record {path} is not a readable nan-sweep.json: {err}") from None
+    return read_json(path, "sweep record", "give the nan-sweep.json the sweep wrote")
 
 
 def pick_episode(record: dict, group: str, episode, slot) -> dict:
@@ -105,6 +101,7 @@ def make_replay(env, batch: int, episode_length: int, seed: int):
     import jax
     import jax.numpy as jnp
 
+    from envs.rewards import constraint_depth
     from srsa_jax.tools import nan_sweep
 
     tasks = jnp.asarray(nan_sweep.slot_tasks(env, batch))
@@ -113,7 +110,7 @@ def make_replay(env, batch: int, episode_length: int, seed: int):
     def measured(state):
         nan, deepest, _, overlap = check(state)
         contact = state.pipeline_state._impl.contact
-        depth = (contact.includemargin - contact.dist).reshape(-1)
+        depth = constraint_depth(contact.dist, contact.includemargin).reshape(-1)
         return nan[0], deepest[0], overlap[0], contact.geom.reshape(-1, 2)[depth.argmax()]
 
     def host(out) -> Step:
@@ -159,39 +156,25 @@ def save_state(path: Path, state, action, meta: dict) -> None:
     import jax
 
     leaves = {f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, action=np.asarray(action), meta=json.dumps(meta), **leaves)
-    os.replace(tmp, path)
+    atomic_save_npz(path, action=np.asarray(action), meta=np.asarray(json.dumps(meta)), **leaves)
 
 
 def load_state(path: Path, template):
     """(state, action, meta) that save_state wrote, in `template`'s structure (a state of the
-    same env); SrsaError when it was saved from another env."""
+    same env); SrsaError when it is missing, corrupt or saved from another env."""
     import jax
 
-    try:
-        data = np.load(path)
-        names = sorted(k for k in data.files if k.startswith("leaf_"))
-        leaves, action, meta = (
-            [data[k] for k in names],
-            data["action"],
-            json.loads(str(data["meta"])),
-        )
-    except FileNotFoundError:
-        raise SrsaError(f"--from-state {path} does not exist; --save-state writes one") from None
-    except (OSError, ValueError, KeyError) as err:
-        raise SrsaError(
-            f"--from-state {path} is not a state that --save-state wrote: {err}"
-        ) from None
+    fix = "write it again with --save-state"
+    data = load_npz(path, "saved state", required=("action", "meta"), fix=fix)
+    leaves = [data[k] for k in sorted(k for k in data if k.startswith("leaf_"))]
     reference = jax.tree.leaves(template)
-    shapes = [np.shape(x) for x in reference]
-    if shapes != [x.shape for x in leaves]:
+    if [np.shape(x) for x in reference] != [x.shape for x in leaves]:
         raise SrsaError(
             f"--from-state {path} holds a state of another env ({len(leaves)} arrays against "
             f"{len(reference)}): give the record and group it was saved from"
         )
-    return jax.tree.unflatten(jax.tree.structure(template), leaves), action, meta
+    state = jax.tree.unflatten(jax.tree.structure(template), leaves)
+    return state, data["action"], json.loads(str(data["meta"]))
 
 
 def main(argv=None) -> int:
@@ -209,7 +192,6 @@ def main(argv=None) -> int:
     import srsa_jax  # noqa: F401  (XLA flags before the backend starts)
     from envs.insertion import default_config, make_env
     from srsa_jax.config import apply_overrides
-    from srsa_jax.io import atomic_write_json
     from srsa_jax.tasks import get_task
     from srsa_jax.tools.nan_sweep import insertion_geoms
 

@@ -31,20 +31,22 @@ def time_trainer(
     state = trainer.init_population(list(inits))
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t0
-    split = {}
     t0 = time.perf_counter()
     step = trainer.iteration
     if phases:
         lowered = step.lower(state)
-        split["lower_s"] = round(time.perf_counter() - t0, 2)
+        t_lowered = time.perf_counter()
         step = lowered.compile()
-        split["compile_s"] = round(time.perf_counter() - t0 - split["lower_s"], 2)
-    t1 = time.perf_counter()
+    t_compiled = time.perf_counter()
     state, metrics = step(state)
     jax.block_until_ready(metrics)
-    first_s = time.perf_counter() - t0
+    t_ran = time.perf_counter()
+    first_s = t_ran - t0
+    split = {}
     if phases:
-        split["first_run_s"] = round(time.perf_counter() - t1, 2)
+        split["lower_s"] = round(t_lowered - t0, 2)
+        split["compile_s"] = round(t_compiled - t_lowered, 2)
+        split["first_run_s"] = round(t_ran - t_compiled, 2)
     t0 = time.perf_counter()
     for _ in range(iterations):
         state, metrics = step(state)
