@@ -193,7 +193,7 @@ def main(argv=None) -> int:
     from envs.insertion import default_config, make_env
     from srsa_jax.config import apply_overrides
     from srsa_jax.tasks import get_task
-    from srsa_jax.tools.nan_sweep import insertion_geoms
+    from srsa_jax.tools.nan_sweep import insertion_geoms, slot_tasks
 
     ids = group_tasks(record, args.group, args.automate_dir)
     config = apply_overrides(default_config(), record.get("env_overrides", []))
@@ -214,13 +214,16 @@ def main(argv=None) -> int:
             f"{meta['depth_mm']:.3f} mm"
         )
         return 0
-    task = ids[entry["slot"] % len(ids)]
+    task = env.task_ids[slot_tasks(env, int(record["batch"]))[entry["slot"]]]
     print(
         f"replaying episode {entry['episode']} slot {entry['slot']} ({task}) of {args.record} "
         f"on {backend}",
         flush=True,
     )
-    steps, states, actions = replay(entry["episode"], entry["slot"], keep=True)
+    # the states are kept (brought to the host each step) only to save one of them
+    keep = args.save_state is not None
+    replayed = replay(entry["episode"], entry["slot"], keep=keep)
+    steps, states, actions = replayed if keep else (replayed, None, None)
     for t, (nan, depth, overlap, pair) in enumerate(steps):
         if nan or depth * 1e3 > args.mm:
             what = "NaN" if nan else f"{depth * 1e3:.3f} mm deep"
